@@ -1,0 +1,169 @@
+"""The plant's step API, shared by the bench process and by in-process studies.
+
+One ``PlantSimulation`` holds the truth of a run (parameters, fault, road, sensor noise); the
+state is explicit and passed in and out of ``step``. Timing (section "Timing" of the README):
+
+* the ECU period is Ts (default 5 ms); ``step`` holds the given currents (zero-order hold,
+  clipped to 0..Imax) over one period and integrates with ``substeps`` classic RK4 steps
+  (default 10, i.e. 0.5 ms: the MR knee tanh(a1*zdot_def) is steep, see the accuracy test);
+* a sample at t_k = k*Ts is computed from x(t_k), the road at t_k and the currents held over the
+  period that ends at t_k: the sensors are read before the ECUs' new setpoint takes effect;
+* the fault switches on at the first internal step that starts at or after the onset time.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from plant_sim import dynamics
+from plant_sim.leak_fault import LeakFault
+from plant_sim.roads import Road, RoadError
+from plant_sim.vehicle_parameters import VehicleParameters
+
+SENSOR_GROUPS = ("acc_s", "acc_us", "zdef", "zdefdot")
+
+
+class SimulationError(ValueError):
+    """A run that cannot be set up (bad duration, road too short, bad noise spec)."""
+
+
+@dataclass(frozen=True)
+class SensorNoise:
+    """Standard deviation of white Gaussian noise per sensor group (m/s^2, m, m/s)."""
+
+    acc_s: float = 0.0
+    acc_us: float = 0.0
+    zdef: float = 0.0
+    zdefdot: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in SENSOR_GROUPS:
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise SimulationError(f"sensor noise {name} must be >= 0, got {value}")
+
+    def per_sensor(self) -> np.ndarray:
+        """Standard deviation for each of the 16 sensors, in sensor order."""
+        return np.repeat([self.acc_s, self.acc_us, self.zdef, self.zdefdot], 4)
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.per_sensor().any())
+
+
+@dataclass(frozen=True)
+class PlantState:
+    """Explicit plant state between two ECU periods."""
+
+    x: np.ndarray  # the 14 states of eq. (11)
+    period: int  # k: the state is x(k*Ts)
+    currents_a: np.ndarray = field(default_factory=lambda: np.zeros(4))  # held over the last period
+
+
+@dataclass(frozen=True)
+class PlantSample:
+    """What the plant shows at t_k: sensor values (noisy if configured) and noise-free truth."""
+
+    t_s: float
+    sensors: np.ndarray  # 16 values, order of dynamics.sensor_names()
+    truth: np.ndarray  # N_OUTPUTS values, order of dynamics.output_names()
+
+
+class PlantSimulation:
+    """Plant truth of one run and the step function that advances it by one ECU period."""
+
+    def __init__(self, road: Road, duration_s: float, params: VehicleParameters | None = None,
+                 fault: LeakFault | None = None, ecu_period_s: float = 0.005, substeps: int = 10,
+                 noise: SensorNoise | None = None, seed: int = 0):
+        if not (math.isfinite(duration_s) and duration_s > 0.0):
+            raise SimulationError(f"duration must be > 0 s, got {duration_s}")
+        if not (ecu_period_s > 0.0 and substeps >= 1):
+            raise SimulationError("ECU period must be > 0 and substeps >= 1")
+        if duration_s > road.end_time_s + 1e-9:
+            raise RoadError(f"road {road.name} ends at {road.end_time_s} s, before the run's "
+                            f"{duration_s} s")
+        self.road = road
+        self.params = params or VehicleParameters()
+        self.fault = fault or LeakFault()
+        self.noise = noise or SensorNoise()
+        self.ecu_period_s = ecu_period_s
+        self.substeps = substeps
+        self.internal_step_s = ecu_period_s / substeps
+        self.n_periods = int(round(duration_s / ecu_period_s))
+        if self.n_periods < 1:
+            raise SimulationError(f"duration {duration_s} s is shorter than one ECU period")
+        self._packed = dynamics.pack_parameters(self.params)
+        n_internal = self.n_periods * substeps
+        t_half = np.arange(2 * n_internal + 1) * (0.5 * self.internal_step_s)
+        self._road_half_m = np.ascontiguousarray(road.heights_m(t_half))
+        self._alpha_after = self.fault.alpha_per_corner()
+        self._onset_step = int(math.ceil(self.fault.onset_s / self.internal_step_s - 1e-9))
+        rng = np.random.default_rng(seed)
+        sigma = self.noise.per_sensor()
+        self._noise = (rng.standard_normal((self.n_periods + 1, dynamics.N_SENSORS)) * sigma
+                       if self.noise.enabled else None)
+
+    @property
+    def duration_s(self) -> float:
+        return self.n_periods * self.ecu_period_s
+
+    def alpha_at_period(self, period: int) -> np.ndarray:
+        """alpha per corner in force at t_k (and over the internal step that starts there)."""
+        step = period * self.substeps
+        return self._alpha_after if step >= self._onset_step else np.ones(4)
+
+    def road_at_period(self, period: int) -> np.ndarray:
+        return self._road_half_m[2 * period * self.substeps]
+
+    def initial_state(self) -> PlantState:
+        return PlantState(x=np.zeros(dynamics.N_STATES), period=0, currents_a=np.zeros(4))
+
+    def clip_currents(self, currents_a) -> np.ndarray:
+        currents = np.asarray(currents_a, dtype=float).reshape(4)
+        currents = np.where(np.isfinite(currents), currents, 0.0)
+        return np.clip(currents, 0.0, self.params.imax_a)
+
+    def sample(self, state: PlantState) -> PlantSample:
+        """Sensors and truth at the state's time (see module docstring for timing)."""
+        k = state.period
+        truth = np.empty(dynamics.N_OUTPUTS)
+        dynamics.evaluate_outputs(state.x, state.currents_a, self.alpha_at_period(k),
+                                  self.road_at_period(k),
+                                  self._packed, truth)
+        sensors = truth[dynamics.OUT_SENSORS:dynamics.OUT_SENSORS + dynamics.N_SENSORS].copy()
+        if self._noise is not None:
+            sensors += self._noise[k]
+        return PlantSample(t_s=k * self.ecu_period_s, sensors=sensors, truth=truth)
+
+    def step(self, state: PlantState, currents_a) -> tuple[PlantState, PlantSample]:
+        """Hold ``currents_a`` (A, FL..RR, clipped to 0..Imax) for one ECU period; sample at its end."""
+        if state.period >= self.n_periods:
+            raise SimulationError(f"the run ends at period {self.n_periods}")
+        currents = self.clip_currents(currents_a)
+        x = state.x.copy()
+        dynamics.rk4_advance(x, currents, self._alpha_after, self._onset_step, self._road_half_m,
+                             state.period * self.substeps, self.substeps, self.internal_step_s,
+                             self._packed)
+        new_state = PlantState(x=x, period=state.period + 1, currents_a=currents)
+        return new_state, self.sample(new_state)
+
+
+def run_open_loop(sim: PlantSimulation, current_a: float) -> tuple[np.ndarray, np.ndarray]:
+    """Run the whole scenario with one constant current on all dampers.
+
+    Returns (truth, sensors): shapes (n_periods + 1, N_OUTPUTS) and (n_periods + 1, N_SENSORS),
+    row k at t = k*Ts; sensors carry the configured noise.
+    """
+    truth = np.empty((sim.n_periods + 1, dynamics.N_OUTPUTS))
+    sensors = np.empty((sim.n_periods + 1, dynamics.N_SENSORS))
+    currents = sim.clip_currents([current_a] * 4)
+    state = PlantState(x=np.zeros(dynamics.N_STATES), period=0, currents_a=currents)
+    sample = sim.sample(state)
+    truth[0], sensors[0] = sample.truth, sample.sensors
+    for k in range(sim.n_periods):
+        state, sample = sim.step(state, currents)
+        truth[k + 1], sensors[k + 1] = sample.truth, sample.sensors
+    return truth, sensors
