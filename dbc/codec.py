@@ -1,0 +1,328 @@
+"""The one CAN codec: every frame of the project is encoded and decoded here, from the DBC.
+
+* Frames are addressed by message name; IDs, lengths, scales and layouts come from
+  ``suspension.dbc`` only.
+* E2E protection (AUTOSAR profile 2, computed by ``cantools.autosar.end_to_end``): for every
+  message whose DBC attribute ``E2EProfile`` is ``P02`` the codec fills the 4-bit ``Counter``
+  (per message, per codec instance) and the ``CRC`` (CRC8H2F over bytes 1.. plus the message's
+  ``E2EDataID``; the same data ID for all 16 counter values). Callers never pass them.
+* ``RxMonitor`` classifies received protected frames OK / REPEATED / LOST (wrong sequence) /
+  CRC_ERROR and flags a message as timed out after ``TIMEOUT_PERIODS`` cycle periods without a
+  valid frame (the opendbc convention). Time is passed in explicitly.
+
+Rounding: physical values are converted to raw integers by cantools (round half to even).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+import cantools
+from cantools.autosar.end_to_end import compute_profile2_crc
+
+DEFAULT_DBC_PATH = Path(__file__).with_name("suspension.dbc")
+E2E_SIGNALS = ("CRC", "Counter")
+TIMEOUT_PERIODS = 10
+
+
+class CodecError(ValueError):
+    """A frame that cannot be encoded or decoded, or a DBC that cannot be used."""
+
+
+def load_database(path: str | Path | None = None) -> cantools.database.can.Database:
+    """Load a DBC strictly (overlapping signals, bad lengths and syntax errors are refused)."""
+    path = Path(path) if path is not None else DEFAULT_DBC_PATH
+    try:
+        database = cantools.database.load_file(str(path), database_format="dbc", strict=True)
+    except FileNotFoundError:
+        raise CodecError(f"DBC file {path} does not exist") from None
+    except OSError as exc:
+        raise CodecError(f"cannot read DBC file {path}: {exc.strerror}") from None
+    except Exception as exc:  # cantools raises several parser error types
+        first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise CodecError(f"DBC file {path} is malformed: {first_line}") from None
+    if not database.messages:
+        raise CodecError(f"DBC file {path} defines no messages")
+    return database
+
+
+def _attribute(message, name: str):
+    """A DBC message attribute's value (ENUM attributes as their text), or None."""
+    dbc = message.dbc
+    if dbc is None or name not in dbc.attributes:
+        return None
+    attr = dbc.attributes[name]
+    if attr.definition.type_name == "ENUM":
+        return attr.definition.choices[attr.value]
+    return attr.value
+
+
+@dataclass(frozen=True)
+class MessageInfo:
+    """What the rest of the code may know about a message, all read from the DBC."""
+
+    name: str
+    frame_id: int
+    is_extended: bool
+    length: int
+    cycle_time_s: float | None
+    senders: tuple[str, ...]
+    e2e_data_id: int | None  # None: not E2E protected
+
+
+class E2EStatus(enum.Enum):
+    OK = "ok"
+    REPEATED = "repeated"
+    LOST = "lost"  # wrong sequence: one or more frames missing before this one
+    CRC_ERROR = "crc_error"
+    UNPROTECTED = "unprotected"
+
+
+class CanCodec:
+    """Encode/decode by message name with E2E fill. One instance per node (it owns tx counters)."""
+
+    def __init__(self, dbc_path: str | Path | None = None):
+        self.database = load_database(dbc_path)
+        self.dbc_path = Path(dbc_path) if dbc_path is not None else DEFAULT_DBC_PATH
+        self._by_name = {}
+        self._by_id = {}
+        for message in self.database.messages:
+            data_id = None
+            if _attribute(message, "E2EProfile") == "P02":
+                names = {s.name for s in message.signals}
+                if not set(E2E_SIGNALS) <= names or message.length < 2:
+                    raise CodecError(f"DBC message {message.name} is E2E protected but lacks "
+                                     f"CRC/Counter signals or is shorter than 2 bytes")
+                data_id = int(_attribute(message, "E2EDataID") or 0)
+            cycle_ms = message.cycle_time
+            info = MessageInfo(message.name, message.frame_id, message.is_extended_frame,
+                               message.length, cycle_ms / 1000.0 if cycle_ms else None,
+                               tuple(message.senders), data_id)
+            self._by_name[message.name] = (message, info)
+            self._by_id[(message.frame_id, message.is_extended_frame)] = (message, info)
+        self._tx_counters: dict[str, int] = {}
+        self.last_saturated: list[str] = []  # signals clamped by the last encode(saturate=True)
+
+    # -- lookup -------------------------------------------------------------------------------
+    def info(self, name: str) -> MessageInfo:
+        return self._entry(name)[1]
+
+    def messages(self) -> list[MessageInfo]:
+        return [info for _, info in self._by_name.values()]
+
+    def signal_names(self, name: str) -> list[str]:
+        """Signals the caller provides (E2E signals excluded for protected messages)."""
+        message, info = self._entry(name)
+        skip = E2E_SIGNALS if info.e2e_data_id is not None else ()
+        return [s.name for s in message.signals if s.name not in skip]
+
+    def signal_range(self, name: str, signal: str) -> tuple[float, float]:
+        message, _ = self._entry(name)
+        sig = message.get_signal_by_name(signal)
+        return float(sig.minimum), float(sig.maximum)
+
+    def lookup(self, frame_id: int, is_extended: bool = False) -> MessageInfo | None:
+        entry = self._by_id.get((frame_id, is_extended))
+        return entry[1] if entry else None
+
+    def _entry(self, name: str):
+        try:
+            return self._by_name[name]
+        except KeyError:
+            raise CodecError(f"no message {name!r} in {self.dbc_path.name}") from None
+
+    # -- encode -------------------------------------------------------------------------------
+    def encode(self, name: str, signals: dict[str, float], *, raw: bool = False,
+               saturate: bool = False, timestamp: float = 0.0) -> can.Message:
+        """A frame of message ``name`` with the given signal values (physical, or raw integers).
+
+        Every signal except CRC/Counter must be given. Values out of the DBC range raise
+        CodecError, unless ``saturate`` is set (then they are clamped to the range, as a sensor
+        would saturate; clamped names are in ``last_saturated``).
+        """
+        message, info = self._entry(name)
+        expected = self.signal_names(name)
+        if info.e2e_data_id is not None and any(s in signals for s in E2E_SIGNALS):
+            raise CodecError(f"{name}: CRC and Counter are filled by the codec, not by callers")
+        missing = [s for s in expected if s not in signals]
+        extra = [s for s in signals if s not in expected]
+        if missing or extra:
+            parts = []
+            if missing:
+                parts.append(f"missing {', '.join(missing)}")
+            if extra:
+                parts.append(f"unknown {', '.join(extra)}")
+            raise CodecError(f"{name}: {'; '.join(parts)}")
+        values = {}
+        self.last_saturated.clear()
+        for sig_name in expected:
+            sig = message.get_signal_by_name(sig_name)
+            value = signals[sig_name]
+            if isinstance(value, float) and not math.isfinite(value):
+                raise CodecError(f"{name}.{sig_name} = {value} is not a finite number")
+            low, high = self._limits(sig, raw)
+            if not low <= value <= high:
+                if not saturate:
+                    unit = "" if raw or not sig.unit else f" {sig.unit}"
+                    kind = " (raw)" if raw else ""
+                    raise CodecError(f"{name}.{sig_name} = {value:g}{unit}{kind} is outside "
+                                     f"[{low:g}, {high:g}]{unit}")
+                value = min(max(value, low), high)
+                self.last_saturated.append(sig_name)
+            values[sig_name] = value
+        if info.e2e_data_id is not None:
+            counter = self._tx_counters.get(name, -1) + 1 & 0xF
+            self._tx_counters[name] = counter
+            values["Counter"] = counter
+            values["CRC"] = 0
+        try:
+            data = bytearray(message.encode(values, scaling=not raw, strict=False))
+        except Exception as exc:
+            raise CodecError(f"{name}: cannot encode: {exc}") from None
+        if info.e2e_data_id is not None:
+            data[0] = compute_profile2_crc(bytes(data), info.e2e_data_id)
+        return can.Message(arbitration_id=info.frame_id, is_extended_id=info.is_extended,
+                           data=bytes(data), dlc=info.length, timestamp=timestamp)
+
+    @staticmethod
+    def _limits(sig, raw: bool) -> tuple[float, float]:
+        low = sig.minimum if sig.minimum is not None else -math.inf
+        high = sig.maximum if sig.maximum is not None else math.inf
+        if not raw:
+            return low, high
+        # raw limits: the physical range converted, and never beyond the bit width
+        width_low = -(1 << (sig.length - 1)) if sig.is_signed else 0
+        width_high = (1 << (sig.length - 1)) - 1 if sig.is_signed else (1 << sig.length) - 1
+        raw_low = math.ceil(round((low - sig.offset) / sig.scale, 9)) if math.isfinite(low) else width_low
+        raw_high = math.floor(round((high - sig.offset) / sig.scale, 9)) if math.isfinite(high) else width_high
+        return max(raw_low, width_low), min(raw_high, width_high)
+
+    # -- decode -------------------------------------------------------------------------------
+    def decode(self, frame_id: int, data: bytes, *, is_extended: bool = False,
+               raw: bool = False) -> tuple[MessageInfo, dict[str, float]]:
+        """(message info, signals) of a frame; numbers only (no choice names), CRC not checked."""
+        entry = self._by_id.get((frame_id, is_extended))
+        if entry is None:
+            raise CodecError(f"frame ID 0x{frame_id:X} is not in {self.dbc_path.name}")
+        message, info = entry
+        if len(data) < info.length:
+            raise CodecError(f"{info.name}: {len(data)} data bytes, the DBC defines {info.length}")
+        try:
+            values = message.decode(bytes(data[:info.length]), scaling=not raw,
+                                    decode_choices=False)
+        except Exception as exc:
+            raise CodecError(f"{info.name}: cannot decode: {exc}") from None
+        return info, values
+
+    def crc_ok(self, info: MessageInfo, data: bytes) -> bool:
+        """Whether a protected frame's CRC matches (True for unprotected messages)."""
+        if info.e2e_data_id is None:
+            return True
+        return compute_profile2_crc(bytes(data[:info.length]), info.e2e_data_id) == data[0]
+
+
+@dataclass
+class RxCounts:
+    ok: int = 0
+    repeated: int = 0
+    lost_frames: int = 0  # frames missing, from counter gaps
+    wrong_sequence: int = 0  # frames received after a gap
+    crc_errors: int = 0
+    unknown_ids: int = 0
+    timeouts: int = 0  # transitions into the timed-out state
+
+    @property
+    def errors(self) -> int:
+        return self.repeated + self.wrong_sequence + self.crc_errors
+
+
+@dataclass(frozen=True)
+class RxResult:
+    info: MessageInfo
+    signals: dict[str, float]
+    status: E2EStatus
+
+    @property
+    def valid(self) -> bool:
+        """Data usable by the application: new and intact (frames may have been lost before it)."""
+        return self.status in (E2EStatus.OK, E2EStatus.LOST, E2EStatus.UNPROTECTED)
+
+
+@dataclass
+class _RxState:
+    last_counter: int | None = None
+    last_valid_s: float | None = None
+    timed_out: bool = True
+
+
+@dataclass
+class RxMonitor:
+    """Receive-side E2E and timeout bookkeeping for the messages one node listens to."""
+
+    codec: CanCodec
+    timeout_periods: int = TIMEOUT_PERIODS
+    counts: RxCounts = field(default_factory=RxCounts)
+    per_message: dict[str, RxCounts] = field(default_factory=dict)
+    _state: dict[str, _RxState] = field(default_factory=dict)
+
+    def receive(self, frame: can.Message, now_s: float, *, raw: bool = False) -> RxResult | None:
+        """Check and decode one received frame; None for IDs the DBC does not know."""
+        info = self.codec.lookup(frame.arbitration_id, frame.is_extended_id)
+        if info is None or frame.is_error_frame or frame.is_remote_frame:
+            self.counts.unknown_ids += 1
+            return None
+        _, signals = self.codec.decode(frame.arbitration_id, frame.data,
+                                       is_extended=frame.is_extended_id, raw=raw)
+        state = self._state.setdefault(info.name, _RxState())
+        counts = self.per_message.setdefault(info.name, RxCounts())
+        status, gap = self._classify(info, frame.data, signals, state)
+        for tally in (self.counts, counts):
+            if status in (E2EStatus.OK, E2EStatus.UNPROTECTED):
+                tally.ok += 1
+            elif status is E2EStatus.REPEATED:
+                tally.repeated += 1
+            elif status is E2EStatus.CRC_ERROR:
+                tally.crc_errors += 1
+            elif status is E2EStatus.LOST:
+                tally.wrong_sequence += 1
+                tally.lost_frames += gap
+        if status not in (E2EStatus.CRC_ERROR, E2EStatus.REPEATED):
+            state.last_valid_s = now_s
+            state.timed_out = False
+        return RxResult(info, signals, status)
+
+    def _classify(self, info, data, signals, state) -> tuple[E2EStatus, int]:
+        """(status, number of frames missing before this one)."""
+        if info.e2e_data_id is None:
+            return E2EStatus.UNPROTECTED, 0
+        if not self.codec.crc_ok(info, data):
+            return E2EStatus.CRC_ERROR, 0
+        counter = int(signals["Counter"]) if "Counter" in signals else data[1] & 0xF
+        previous = state.last_counter
+        state.last_counter = counter
+        if previous is None or state.timed_out:
+            return E2EStatus.OK, 0  # first frame, or first after a timeout: resynchronise
+        delta = (counter - previous) & 0xF
+        if delta == 1:
+            return E2EStatus.OK, 0
+        if delta == 0:
+            return E2EStatus.REPEATED, 0
+        return E2EStatus.LOST, delta - 1
+
+    def timed_out(self, name: str, now_s: float) -> bool:
+        """True if no valid frame of ``name`` arrived within timeout_periods cycle times."""
+        info = self.codec.info(name)
+        state = self._state.setdefault(name, _RxState())
+        if state.last_valid_s is None:
+            return True
+        period = info.cycle_time_s or 0.0
+        stale = now_s - state.last_valid_s > self.timeout_periods * period + 1e-9
+        if stale and not state.timed_out:
+            state.timed_out = True
+            self.counts.timeouts += 1
+            self.per_message.setdefault(name, RxCounts()).timeouts += 1
+        return stale
