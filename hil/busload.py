@@ -1,0 +1,128 @@
+"""Bus load, per message and in total, from the DBC schedule or measured from a candump log.
+
+Bits per frame as can-utils' canbusload counts them (n = data bytes):
+    worst case (every stuff bit):  55 + 10*n standard, 80 + 10*n extended;
+    without stuffing (``-i``):     47 + 8*n standard,  67 + 8*n extended.
+CAN FD frames are counted with the same formulas at the nominal bit rate (an upper bound for BRS).
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import Iterable
+
+from dbc.codec import CanCodec
+from hil.candump_log import LogFrame
+
+DEFAULT_BITRATE = 500_000
+LOAD_GOAL_PERCENT = 50.0
+
+
+def frame_bits(n_bytes: int, extended: bool = False) -> tuple[int, int]:
+    """(worst-case, unstuffed) bits of one frame with ``n_bytes`` of data."""
+    if extended:
+        return 80 + 10 * n_bytes, 67 + 8 * n_bytes
+    return 55 + 10 * n_bytes, 47 + 8 * n_bytes
+
+
+@dataclass(frozen=True)
+class LoadRow:
+    name: str
+    frame_id: int
+    is_extended: bool
+    length: int
+    frames_per_s: float
+    worst_bits_per_s: float
+    unstuffed_bits_per_s: float
+    protected: bool  # E2E-protected control traffic (False: truth/instrumentation, unknown)
+
+
+@dataclass(frozen=True)
+class LoadReport:
+    rows: list[LoadRow]
+    bitrate: int
+    source: str
+    duration_s: float | None = None  # measured reports
+    skipped: int = 0  # frames left out (error frames); unknown IDs are rows of their own
+
+    def percent(self, bits_per_s: float) -> float:
+        return 100.0 * bits_per_s / self.bitrate
+
+    @property
+    def worst_percent(self) -> float:
+        return self.percent(sum(r.worst_bits_per_s for r in self.rows))
+
+    @property
+    def unstuffed_percent(self) -> float:
+        return self.percent(sum(r.unstuffed_bits_per_s for r in self.rows))
+
+    @property
+    def protected_worst_percent(self) -> float:
+        return self.percent(sum(r.worst_bits_per_s for r in self.rows if r.protected))
+
+
+def schedule_load(codec: CanCodec, bitrate: int = DEFAULT_BITRATE) -> tuple[LoadReport, list[str]]:
+    """Load of every cyclic DBC message at its GenMsgCycleTime; also the names without a cycle."""
+    rows, event_messages = [], []
+    for info in sorted(codec.messages(), key=lambda m: m.frame_id):
+        if not info.cycle_time_s:
+            event_messages.append(info.name)
+            continue
+        rate = 1.0 / info.cycle_time_s
+        worst, unstuffed = frame_bits(info.length, info.is_extended)
+        rows.append(LoadRow(info.name, info.frame_id, info.is_extended, info.length, rate,
+                            rate * worst, rate * unstuffed, info.e2e_data_id is not None))
+    return LoadReport(rows, bitrate, f"DBC schedule ({codec.dbc_path.name})"), event_messages
+
+
+def measured_load(frames: Iterable[LogFrame], codec: CanCodec, bitrate: int = DEFAULT_BITRATE,
+                  source: str = "log") -> LoadReport:
+    """Load measured over a log's time span (first to last frame)."""
+    tally: "OrderedDict[tuple[int, bool], list]" = OrderedDict()
+    first = last = None
+    skipped = 0
+    for frame in frames:
+        first = frame.timestamp_s if first is None else first
+        last = frame.timestamp_s
+        if frame.is_error:
+            skipped += 1
+            continue
+        worst, unstuffed = frame_bits(0 if frame.is_remote else frame.length, frame.is_extended)
+        entry = tally.setdefault((frame.can_id, frame.is_extended), [0, 0, 0, 0])
+        entry[0] += 1
+        entry[1] += worst
+        entry[2] += unstuffed
+        entry[3] = max(entry[3], frame.length)
+    if first is None or last <= first:
+        raise ValueError(f"{source}: needs frames spanning a time interval to measure a load")
+    span = last - first
+    rows = []
+    for (can_id, extended), (count, worst, unstuffed, length) in sorted(tally.items()):
+        info = codec.lookup(can_id, extended)
+        name = info.name if info else f"unknown 0x{can_id:X}"
+        rows.append(LoadRow(name, can_id, extended, length, count / span, worst / span,
+                            unstuffed / span, bool(info and info.e2e_data_id is not None)))
+    return LoadReport(rows, bitrate, source, duration_s=span, skipped=skipped)
+
+
+def format_report(report: LoadReport, event_messages: list[str] | None = None) -> str:
+    lines = [f"Bus load at {report.bitrate / 1000:g} kbit/s, {report.source}"
+             + (f", over {report.duration_s:.3f} s" if report.duration_s else "") + ":",
+             f"{'message':<22}{'id':>10}{'bytes':>6}{'frames/s':>10}{'worst %':>9}{'unstuffed %':>13}"]
+    for row in report.rows:
+        ident = f"0x{row.frame_id:08X}" if row.is_extended else f"0x{row.frame_id:03X}"
+        lines.append(f"{row.name:<22}{ident:>10}{row.length:>6}{row.frames_per_s:>10.1f}"
+                     f"{report.percent(row.worst_bits_per_s):>9.2f}"
+                     f"{report.percent(row.unstuffed_bits_per_s):>13.2f}")
+    total_rate = sum(r.frames_per_s for r in report.rows)
+    lines.append(f"{'total':<22}{'':>10}{'':>6}{total_rate:>10.1f}{report.worst_percent:>9.2f}"
+                 f"{report.unstuffed_percent:>13.2f}")
+    lines.append(f"E2E-protected control traffic alone: {report.protected_worst_percent:.2f} % worst case")
+    verdict = "met" if report.worst_percent <= LOAD_GOAL_PERCENT else "missed"
+    lines.append(f"goal <= {LOAD_GOAL_PERCENT:g} % worst case: {verdict} ({report.worst_percent:.2f} %)")
+    if event_messages:
+        lines.append(f"not counted (no GenMsgCycleTime): {', '.join(event_messages)}")
+    if report.skipped:
+        lines.append(f"error frames not counted: {report.skipped}")
+    return "\n".join(lines)

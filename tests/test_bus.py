@@ -1,0 +1,262 @@
+"""Bus selection and the embedded bus: nodes in separate processes see each other like on CAN."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+import can.interfaces.virtual
+import pytest
+
+from hil import bus as bus_module
+from hil.bus import BusError, BusSpec, interface_is_up, open_bus, parse_bus_spec
+from hil.embedded_bus import (VIRTUAL_CHANNEL, EmbeddedBusClient, EmbeddedBusDown,
+                              EmbeddedBusProcess, EmbeddedBusServer)
+
+NODE = str(Path(__file__).with_name("bus_node.py"))
+ROOT = Path(__file__).resolve().parents[1]
+VCAN_UP = str(ROOT / "hil" / "vcan-up")
+
+
+@pytest.fixture
+def embedded_server():
+    with EmbeddedBusProcess() as server:
+        yield server
+
+
+def test_six_processes_each_receive_every_other_frame_in_sender_order(embedded_server, tmp_path):
+    n_nodes, n_frames = 6, 300
+    start = time.time() + 2.0
+    procs = [subprocess.Popen([sys.executable, NODE, "exchange", f"embedded:{embedded_server.url}",
+                               str(i), str(n_nodes), str(n_frames), str(start),
+                               str(tmp_path / f"node{i}.json")]) for i in range(n_nodes)]
+    for proc in procs:
+        assert proc.wait(60) == 0
+    for i in range(n_nodes):
+        received = json.loads((tmp_path / f"node{i}.json").read_text())
+        assert set(received) == {str(j) for j in range(n_nodes) if j != i}
+        for sender, seqs in received.items():
+            assert seqs == list(range(n_frames)), f"node {i} from {sender}"
+
+
+def test_client_fails_within_a_second_when_the_server_is_killed(embedded_server):
+    client = subprocess.Popen([sys.executable, NODE, "block", f"embedded:{embedded_server.url}"],
+                              stdout=subprocess.PIPE, text=True)
+    assert client.stdout.readline().strip() == "READY"
+    killed_at = time.monotonic()
+    embedded_server.process.kill()
+    assert client.wait(5) == 3
+    elapsed = time.monotonic() - killed_at
+    out = client.stdout.read()
+    assert out.startswith("DOWN") and "went away" in out
+    assert elapsed < 1.0
+
+
+def test_a_killed_client_releases_its_server_side_bus():
+    """SIGKILL a client while the bus is flooded: its server-side virtual bus must go away."""
+    server = EmbeddedBusServer()
+    thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
+    thread.start()
+    channels = can.interfaces.virtual.channels
+    sender = EmbeddedBusClient(server.url)
+    baseline = len(channels[VIRTUAL_CHANNEL])
+    flooding = threading.Event()
+    flooding.set()
+
+    def flood():
+        while flooding.is_set():
+            sender.send(can.Message(arbitration_id=0x123, is_extended_id=False, data=b"\x01" * 8))
+
+    try:
+        victims = [subprocess.Popen([sys.executable, NODE, "block", f"embedded:{server.url}"],
+                                    stdout=subprocess.PIPE, text=True) for _ in range(3)]
+        for victim in victims:
+            assert victim.stdout.readline().strip() == "READY"
+        assert len(channels[VIRTUAL_CHANNEL]) == baseline + 3
+        flooder = threading.Thread(target=flood, daemon=True)
+        flooder.start()
+        time.sleep(0.3)
+        for victim in victims:
+            victim.send_signal(signal.SIGKILL)
+            victim.wait()
+        time.sleep(0.5)
+        flooding.clear()
+        flooder.join()
+        deadline = time.monotonic() + 3.0
+        while time.monotonic() < deadline and len(channels[VIRTUAL_CHANNEL]) > baseline:
+            time.sleep(0.05)
+        assert len(channels[VIRTUAL_CHANNEL]) == baseline
+        assert len(server.clients) == 1
+    finally:
+        flooding.clear()
+        sender.shutdown()
+        server.shutdown()
+        server.server_close()
+
+
+class _DeadClientSocket:
+    """A server-side websocket whose client is gone: sends fail, reads end once it is closed."""
+
+    protocol = "can.binary+json.v1"
+
+    def __init__(self):
+        import socket as socket_module
+        self.socket, self._peer = socket_module.socketpair()
+        self._requested = False
+
+    def wait(self, timeout=None):
+        return True
+
+    def read(self):
+        if not self._requested:
+            self._requested = True
+            return json.dumps({"type": "bus_request", "payload": {"config": {}}})
+        from can_remote.websocket import WebsocketClosed
+        while self.socket.fileno() != -1:
+            time.sleep(0.01)
+        raise WebsocketClosed(1006, "gone")
+
+    def send(self, obj):
+        if self._requested and isinstance(obj, bytearray):
+            raise BrokenPipeError(32, "Broken pipe")
+
+    def close(self, *args):
+        pass
+
+
+def test_server_releases_a_client_bus_when_sending_to_the_dead_client_fails():
+    from hil.embedded_bus import _ClientProtocol
+    config = {"interface": "virtual", "channel": "dead-client-test"}
+    protocol = _ClientProtocol(config, _DeadClientSocket())
+    channels = can.interfaces.virtual.channels
+    assert len(channels["dead-client-test"]) == 1
+    runner = threading.Thread(target=protocol.run, daemon=True)
+    runner.start()
+    other = can.Bus(interface="virtual", channel="dead-client-test")
+    other.send(can.Message(arbitration_id=0x10, is_extended_id=False, data=b"\x00"))
+    runner.join(5.0)
+    assert not runner.is_alive()
+    assert len(channels["dead-client-test"]) == 1  # only `other` is left
+    other.shutdown()
+
+
+def test_filters_given_at_construction_take_effect(embedded_server):
+    receiver = open_bus(f"embedded:{embedded_server.url}",
+                        can_filters=[{"can_id": 0x101, "can_mask": 0x7FF, "extended": False}])
+    sender = open_bus(f"embedded:{embedded_server.url}")
+    time.sleep(0.1)
+    for can_id in (0x100, 0x101, 0x102, 0x101):
+        sender.send(can.Message(arbitration_id=can_id, is_extended_id=False, data=b"\x00"))
+    got = []
+    while (msg := receiver.recv(0.5)) is not None:
+        got.append(msg.arbitration_id)
+    assert got == [0x101, 0x101]
+    receiver.shutdown()
+    sender.shutdown()
+
+
+def test_shutdown_is_bounded_when_the_server_is_frozen(embedded_server):
+    client = open_bus(f"embedded:{embedded_server.url}")
+    os.kill(embedded_server.pid, signal.SIGSTOP)
+    try:
+        started = time.monotonic()
+        client.shutdown()
+        assert time.monotonic() - started < 2.0
+    finally:
+        os.kill(embedded_server.pid, signal.SIGCONT)
+
+
+def test_joining_a_missing_server_is_a_clear_error():
+    with pytest.raises(BusError, match="connection refused"):
+        open_bus("embedded:1")
+
+
+def test_embedded_without_a_running_server_says_how_to_start_one(monkeypatch, tmp_path):
+    monkeypatch.delenv("FTC_EMBEDDED_BUS", raising=False)
+    monkeypatch.setattr(bus_module, "default_state_file", lambda: tmp_path / "none.json")
+    with pytest.raises(BusError, match="hil bus start"):
+        open_bus("embedded")
+
+
+def test_embedded_follows_the_environment_variable(embedded_server, monkeypatch):
+    monkeypatch.setenv("FTC_EMBEDDED_BUS", embedded_server.url)
+    bus = open_bus("embedded")
+    assert isinstance(bus, EmbeddedBusClient) and bus.url == embedded_server.url
+    bus.shutdown()
+
+
+@pytest.mark.skipif(interface_is_up("vcan0"), reason="vcan0 is up on this machine")
+def test_auto_picks_the_embedded_bus_where_vcan0_is_absent():
+    assert parse_bus_spec("auto") == BusSpec("embedded", None)
+
+
+@pytest.mark.skipif(os.path.exists("/sys/class/net/vcan0"), reason="vcan0 exists here")
+def test_socketcan_vcan0_fails_clearly_where_it_does_not_exist():
+    with pytest.raises(BusError) as info:
+        open_bus("socketcan:vcan0")
+    text = str(info.value)
+    assert "socketcan:vcan0" in text and ("no network interface" in text or "no SocketCAN" in text)
+    assert "embedded" in text
+
+
+@pytest.mark.parametrize("spec, message", [("nonsense", "not INTERFACE:CHANNEL"),
+                                           ("bogus:can0", "unknown python-can interface")])
+def test_bad_bus_specs_are_refused(spec, message):
+    with pytest.raises(BusError, match=message):
+        parse_bus_spec(spec)
+
+
+def test_no_spec_honours_python_can_configuration(monkeypatch):
+    monkeypatch.setenv("CAN_INTERFACE", "virtual")
+    monkeypatch.setenv("CAN_CHANNEL", "from-env")
+    bus = open_bus(None)
+    assert bus.channel_info == "Virtual bus channel from-env"
+    bus.shutdown()
+
+
+def run_vcan_up(*args, as_user=None):
+    cmd = [VCAN_UP, *args]
+    if as_user is not None:
+        cmd = ["setpriv", f"--reuid={as_user}", f"--regid={as_user}", "--clear-groups", *cmd]
+    return subprocess.run(cmd, capture_output=True, text=True)
+
+
+def test_vcan_up_help_documents_the_exit_codes():
+    result = run_vcan_up("--help")
+    assert result.returncode == 0
+    for code in ("0 ", "1 ", "2 ", "3 ", "4 "):
+        assert f"\n  {code}" in result.stdout
+
+
+def test_vcan_up_refuses_bad_usage():
+    assert run_vcan_up("--bogus").returncode == 1
+    assert run_vcan_up("bad name!").returncode == 1
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="needs root to drop privileges")
+def test_vcan_up_without_root_says_so():
+    result = run_vcan_up(as_user=65534)
+    assert result.returncode == 2 and "root" in result.stderr
+
+
+def _kernel_has_vcan():
+    return os.path.exists("/sys/module/vcan") or os.path.exists("/sys/class/net/vcan0")
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or _kernel_has_vcan(), reason="needs root and a kernel without vcan")
+def test_vcan_up_on_a_kernel_without_vcan_points_to_the_embedded_bus():
+    result = run_vcan_up("vcan7")
+    assert result.returncode == 3
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "no vcan support" in lines[0] and "embedded" in lines[0]
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="needs root")
+def test_vcan_up_down_of_an_absent_interface_is_fine():
+    result = run_vcan_up("--down", "vcan7")
+    assert result.returncode == 0 and "already absent" in result.stdout

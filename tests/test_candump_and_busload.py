@@ -1,0 +1,144 @@
+"""candump log lines of every kind, and bus load from the DBC schedule and from logs."""
+
+import re
+import subprocess
+import sys
+
+import can
+import pytest
+
+from dbc.codec import CanCodec
+from hil.busload import frame_bits, measured_load, schedule_load
+from hil.candump_log import LogFormatError, format_line, parse_line, read_log
+
+CODEC = CanCodec()
+
+
+@pytest.mark.parametrize("line, expected", [
+    ("(1436509052.249713) vcan0 123#DEADBEEF", dict(can_id=0x123, data=bytes.fromhex("DEADBEEF"))),
+    ("(1436509052.249713) can0  101#0011223344556677 R", dict(can_id=0x101, direction="R")),
+    ("(1436509052.249713) can1 1F334455#1122 T", dict(can_id=0x1F334455, is_extended=True, direction="T")),
+    ("(1436509052.249713123) vcan0 7A0#", dict(can_id=0x7A0, data=b"", timestamp_text="1436509052.249713123")),
+    ("(0.000001) vcan0 123#R", dict(is_remote=True, dlc=0)),
+    ("(0.000001) vcan0 123#R7", dict(is_remote=True, dlc=7)),
+    ("(0.000001) vcan0 123##1112233", dict(is_fd=True, fd_flags=1, data=bytes.fromhex("112233"))),
+    ("(0.000001) vcan0 20000080#0000000000000000", dict(is_error=True)),
+    ("(0.000001) vcan0 123#1122334455667788_C", dict(dlc=12, data=bytes.fromhex("1122334455667788"))),
+    ("(0.000001) vcan0 123#11.22.33", dict(data=bytes.fromhex("112233"))),
+])
+def test_log_lines_of_every_kind_parse(line, expected):
+    frame = parse_line(line, 1)
+    for key, value in expected.items():
+        assert getattr(frame, key) == value, key
+
+
+@pytest.mark.parametrize("line, reason", [
+    ("(1436509052.2497) vcan0 123#00", "not '(SECONDS.MICROS)"),
+    ("vcan0 123#00", "not '(SECONDS.MICROS)"),
+    ("(1.000000) vcan0 123", "has no '#'"),
+    ("(1.000000) vcan0 1234#00", "not 3 (standard) or 8"),
+    ("(1.000000) vcan0 800#00", "above 0x7FF"),
+    ("(1.000000) vcan0 123#0", "not whole hex bytes"),
+    ("(1.000000) vcan0 123#GG", "not whole hex bytes"),
+    ("(1.000000) vcan0 123#001122334455667788", "9 data bytes"),
+    ("(1.000000) vcan0 123##", "flags nibble"),
+    ("(1.000000) vcan0 123##0112233445566778899", "not a valid FD length"),
+    ("(1.000000) vcan0 123#R9", "remote frame length"),
+    ("(1.000000) vcan0 123#00_C", "needs 8 data bytes"),
+    ("(1.000000) vcan0 123#00 X", "not '(SECONDS.MICROS)"),
+])
+def test_malformed_lines_are_reported_with_their_number(line, reason):
+    with pytest.raises(LogFormatError, match=re.escape(reason)) as info:
+        list(read_log(["", "# comment", "(0.000000) vcan0 123#00", line], source="x.log"))
+    assert str(info.value).startswith("x.log line 4:")
+
+
+def test_our_line_format_is_byte_exact_candump_l():
+    assert format_line(12.5, "vcan0", 0x101, bytes([0x2E, 0xF0, 0xFF])) == "(12.500000) vcan0 101#2EF0FF"
+    assert format_line(1.0, "can0", 0x1ABCDEF, b"", is_extended=True) == "(1.000000) can0 01ABCDEF#"
+    for line in ("(12.500000) vcan0 101#2EF0FF", "(1.000000) can0 01ABCDEF#"):
+        frame = parse_line(line)
+        assert format_line(frame.timestamp_s, frame.channel, frame.can_id, frame.data,
+                           frame.is_extended) == line
+
+
+def test_python_can_writer_output_is_read(tmp_path):
+    path = tmp_path / "pc.log"
+    with can.CanutilsLogWriter(str(path), channel="vcan0") as writer:
+        for i in range(3):
+            writer.on_message_received(can.Message(timestamp=1.0 + i, arbitration_id=0x101 + i,
+                                                   is_extended_id=False, data=[i, 2 * i]))
+    frames = list(read_log(path.read_text().splitlines()))
+    assert [f.can_id for f in frames] == [0x101, 0x102, 0x103] and frames[2].data == bytes([2, 4])
+
+
+def test_frame_bits_follow_canbusload():
+    assert frame_bits(8) == (135, 111) and frame_bits(0) == (55, 47)
+    assert frame_bits(8, extended=True) == (160, 131)
+
+
+def test_schedule_load_from_the_dbc():
+    report, events = schedule_load(CODEC, 500_000)
+    assert events == []
+    rows = {r.name: r for r in report.rows}
+    assert rows["PLANT_SENSORS_FL"].frames_per_s == pytest.approx(200.0)
+    assert report.percent(rows["PLANT_SENSORS_FL"].worst_bits_per_s) == pytest.approx(5.4)
+    assert report.percent(rows["ECU_FL_OUT"].worst_bits_per_s) == pytest.approx(200 * 115 / 5000)
+    # independent total: sum of 55 + 10*n bits at 1000/cycle frames/s over every message
+    expected = sum((55 + 10 * m.length) * 1000 / m.cycle_time for m in CODEC.database.messages)
+    assert report.worst_percent == pytest.approx(100 * expected / 500_000)
+    assert report.protected_worst_percent < report.worst_percent
+
+
+def test_measured_load_of_a_log_following_the_schedule_matches_the_schedule():
+    codec = CanCodec()
+    lines = []
+    for k in range(2000):  # 10 s of the schedule
+        t = k * 0.005
+        for info in codec.messages():
+            period_cycles = round(info.cycle_time_s / 0.005)
+            if k % period_cycles == 0:
+                lines.append(format_line(t, "vcan0", info.frame_id, bytes(info.length)))
+    report = measured_load(read_log(lines), codec)
+    expected, _ = schedule_load(codec)
+    assert report.worst_percent == pytest.approx(expected.worst_percent, rel=0.01)
+
+
+def hil(*args):
+    return subprocess.run([sys.executable, "-m", "hil.cli", *args], capture_output=True, text=True)
+
+
+def test_busload_cli_prints_the_table_and_the_goal_verdict():
+    result = hil("busload")
+    assert result.returncode == 0
+    assert "PLANT_SENSORS_FL" in result.stdout and "total" in result.stdout
+    assert "goal <= 50 % worst case" in result.stdout
+
+
+def test_busload_cli_measures_a_log(tmp_path):
+    log = tmp_path / "c.log"
+    log.write_text("(0.000000) vcan0 101#0011223344556677\n(0.005000) vcan0 101#0011223344556677\n"
+                   "(0.010000) vcan0 7FF#00 R\n")
+    result = hil("busload", "--bitrate", "250000", str(log))
+    assert result.returncode == 0
+    assert "unknown 0x7FF" in result.stdout and "over 0.010 s" in result.stdout
+
+
+@pytest.mark.parametrize("args, content, message", [
+    (["LOG"], "(0.000000) vcan0 101#00\ngarbage\n", "line 2:"),
+    (["LOG"], "", "needs frames"),
+    (["--bitrate", "0"], None, "--bitrate must be > 0"),
+    (["--dbc", "DBC"], None, "malformed"),
+    (["missing.log"], None, "no such file"),
+])
+def test_busload_cli_errors_are_one_line(tmp_path, args, content, message):
+    log = tmp_path / "bad.log"
+    if content is not None:
+        log.write_text(content)
+    bad_dbc = tmp_path / "bad.dbc"
+    bad_dbc.write_text("nonsense")
+    args = [str(log) if a == "LOG" else str(bad_dbc) if a == "DBC" else a for a in args]
+    result = hil("busload", *args)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0] and "Traceback" not in result.stderr

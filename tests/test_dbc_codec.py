@@ -1,0 +1,252 @@
+"""The DBC and the one codec: layout rules, round trips at range ends, E2E fill and checks."""
+
+import subprocess
+import sys
+
+import crccheck
+import numpy as np
+import pytest
+
+from dbc.codec import CanCodec, CodecError, E2EStatus, RxMonitor, TIMEOUT_PERIODS, load_database
+
+CODEC = CanCodec()
+CONTROL = [m for m in CODEC.messages() if not m.name.startswith("TRUTH_")]
+
+
+def test_dbc_loads_strictly_and_dumps_cleanly():
+    db = load_database()
+    assert {n.name for n in db.nodes} == {"PLANT", "ECU_FL", "ECU_FR", "ECU_RL", "ECU_RR", "SUPERVISOR"}
+    result = subprocess.run([sys.executable, "-m", "cantools", "dump", str(CODEC.dbc_path)],
+                            capture_output=True, text=True)
+    assert result.returncode == 0 and "PLANT_SENSORS_FL" in result.stdout and not result.stderr
+
+
+def test_every_message_is_classic_11_bit_cyclic_with_one_sender_and_units():
+    db = load_database()
+    for message in db.messages:
+        assert not message.is_extended_frame and message.frame_id <= 0x7FF
+        assert 1 <= message.length <= 8 and not message.is_fd
+        assert message.cycle_time in (5, 10, 100), message.name
+        assert len(message.senders) == 1
+        for signal in message.signals:
+            if signal.name not in ("CRC", "Counter", "ResidualNorm") and signal.scale != 1:
+                assert signal.unit is not None, (message.name, signal.name)
+            assert signal.minimum is not None and signal.maximum is not None
+
+
+def test_priorities_put_sensors_and_setpoints_before_status_and_truth():
+    ids = {m.name: m.frame_id for m in CODEC.messages()}
+    control = [ids["PLANT_SYNC"], *(ids[f"PLANT_SENSORS_{c}"] for c in "FL FR RL RR".split()),
+               *(ids[f"ECU_{c}_OUT"] for c in "FL FR RL RR".split()), ids["SUP_CMD"]]
+    status = [v for k, v in ids.items() if k.startswith("HB_")]
+    truth = [v for k, v in ids.items() if k.startswith("TRUTH_")]
+    assert max(control) < min(status) and max(status) < min(truth)
+
+
+def test_every_control_frame_is_e2e_protected_with_a_unique_data_id():
+    data_ids = [m.e2e_data_id for m in CONTROL]
+    assert None not in data_ids and len(set(data_ids)) == len(data_ids)
+    assert all(m.e2e_data_id is None for m in CODEC.messages() if m.name.startswith("TRUTH_"))
+
+
+def range_ends(codec, name, raw):
+    message, _ = codec._entry(name)
+    lows, highs, mids = {}, {}, {}
+    for sig_name in codec.signal_names(name):
+        sig = message.get_signal_by_name(sig_name)
+        low, high = codec._limits(sig, raw)
+        lows[sig_name], highs[sig_name] = low, high
+        mids[sig_name] = (low + high) / 2 if not raw else (low + high) // 2
+    return lows, highs, mids
+
+
+@pytest.mark.parametrize("name", [m.name for m in CODEC.messages()])
+@pytest.mark.parametrize("raw", [False, True])
+def test_every_message_round_trips_at_its_range_ends(name, raw):
+    codec = CanCodec()
+    message, _ = codec._entry(name)
+    for values in range_ends(codec, name, raw):
+        frame = codec.encode(name, values, raw=raw)
+        assert frame.arbitration_id == codec.info(name).frame_id and frame.dlc == len(frame.data)
+        info, decoded = codec.decode(frame.arbitration_id, frame.data, raw=raw)
+        assert info.name == name
+        for sig_name, value in values.items():
+            resolution = 1 if raw else message.get_signal_by_name(sig_name).scale
+            assert decoded[sig_name] == pytest.approx(value, abs=resolution / 2 + 1e-9)
+
+
+def test_out_of_range_encode_fails_with_a_clear_message():
+    with pytest.raises(CodecError, match=r"ECU_FL_OUT.CurrentSetpoint = 6.5 A is outside \[0, 6\] A"):
+        CODEC.encode("ECU_FL_OUT", {"CornerMode": 1, "CurrentSetpoint": 6.5, "FaultEstimate": 0,
+                                    "ResidualNorm": 0})
+    with pytest.raises(CodecError, match=r"\(raw\) is outside \[0, 2000\]"):
+        CODEC.encode("ECU_FL_OUT", {"CornerMode": 1, "CurrentSetpoint": 2001, "FaultEstimate": 0,
+                                    "ResidualNorm": 0}, raw=True)
+
+
+@pytest.mark.parametrize("signals, message", [
+    ({"AccSprung": 0, "AccUnsprung": 0, "SuspDeflection": 0}, "missing SuspDeflectionRate"),
+    ({"AccSprung": 0, "AccUnsprung": 0, "SuspDeflection": 0, "SuspDeflectionRate": 0, "X": 1}, "unknown X"),
+    ({"AccSprung": 0, "AccUnsprung": 0, "SuspDeflection": 0, "SuspDeflectionRate": 0, "Counter": 1},
+     "filled by the codec"),
+    ({"AccSprung": float("nan"), "AccUnsprung": 0, "SuspDeflection": 0, "SuspDeflectionRate": 0},
+     "not a finite number"),
+])
+def test_bad_signal_sets_are_refused(signals, message):
+    with pytest.raises(CodecError, match=message):
+        CODEC.encode("PLANT_SENSORS_FL", signals)
+
+
+def test_unknown_message_and_frame_id_are_refused():
+    with pytest.raises(CodecError, match="no message 'NOPE'"):
+        CODEC.encode("NOPE", {})
+    with pytest.raises(CodecError, match="0x7FF is not in"):
+        CODEC.decode(0x7FF, b"\0" * 8)
+    with pytest.raises(CodecError, match="2 data bytes, the DBC defines 8"):
+        CODEC.decode(0x101, b"\0\0")
+
+
+def test_saturating_encode_clamps_like_a_sensor_and_says_which():
+    codec = CanCodec()
+    frame = codec.encode("PLANT_SENSORS_FL", {"AccSprung": 100.0, "AccUnsprung": -500.0,
+                                              "SuspDeflection": 0.01, "SuspDeflectionRate": 0.0},
+                         saturate=True)
+    assert codec.last_saturated == ["AccSprung", "AccUnsprung"]
+    _, values = codec.decode(frame.arbitration_id, frame.data)
+    assert values["AccSprung"] == pytest.approx(65.52) and values["AccUnsprung"] == pytest.approx(-327.68)
+
+
+def sensors(codec, value=0.0):
+    return codec.encode("PLANT_SENSORS_FR", {"AccSprung": value, "AccUnsprung": 0.0,
+                                             "SuspDeflection": 0.0, "SuspDeflectionRate": 0.0})
+
+
+def test_counter_and_crc_are_filled_per_message_and_crc_is_autosar_profile_2():
+    codec = CanCodec()
+    frames = [sensors(codec, 0.1 * i) for i in range(18)]
+    counters = [f.data[1] & 0xF for f in frames]
+    assert counters == [i % 16 for i in range(18)]
+    assert (codec.encode("SUP_CMD", {"FtcState": 0, "IsolatedCorner": 0, "CompForceFL": 0,
+                                     "CompForceFR": 0, "CompForceRL": 0, "CompForceRR": 0}).data[1] & 0xF) == 0
+    data_id = codec.info("PLANT_SENSORS_FR").e2e_data_id
+    for frame in frames:
+        expected = crccheck.crc.Crc8Autosar().calc(bytes(frame.data[1:]) + bytes([data_id]))
+        assert frame.data[0] == expected
+
+
+def monitor_with(frames, times):
+    monitor = RxMonitor(CanCodec())
+    return monitor, [monitor.receive(f, t) for f, t in zip(frames, times)]
+
+
+def test_checker_accepts_a_clean_sequence_across_the_counter_wrap():
+    codec = CanCodec()
+    frames = [sensors(codec) for _ in range(40)]
+    monitor, results = monitor_with(frames, np.arange(40) * 0.005)
+    assert all(r.status is E2EStatus.OK for r in results)
+    assert monitor.counts.ok == 40 and monitor.counts.errors == 0
+
+
+def test_checker_catches_a_flipped_bit():
+    codec = CanCodec()
+    frames = [sensors(codec) for _ in range(3)]
+    corrupted = bytearray(frames[1].data)
+    corrupted[5] ^= 0x10
+    frames[1].data = corrupted
+    monitor, results = monitor_with(frames, [0.0, 0.005, 0.010])
+    assert [r.status for r in results] == [E2EStatus.OK, E2EStatus.CRC_ERROR, E2EStatus.LOST]
+    assert not results[1].valid and monitor.counts.crc_errors == 1 and monitor.counts.lost_frames == 1
+
+
+def test_checker_catches_a_repeated_counter():
+    codec = CanCodec()
+    first, second = sensors(codec), sensors(codec)
+    monitor, results = monitor_with([first, second, second], [0.0, 0.005, 0.010])
+    assert results[2].status is E2EStatus.REPEATED and not results[2].valid
+    assert monitor.counts.repeated == 1
+
+
+def test_checker_catches_skipped_counters_and_counts_the_lost_frames():
+    codec = CanCodec()
+    frames = [sensors(codec) for _ in range(6)]
+    monitor, results = monitor_with([frames[0], frames[1], frames[4], frames[5]], [0, 0.005, 0.02, 0.025])
+    assert [r.status for r in results] == [E2EStatus.OK, E2EStatus.OK, E2EStatus.LOST, E2EStatus.OK]
+    assert results[2].valid  # intact data after a gap is still usable
+    assert monitor.counts.wrong_sequence == 1 and monitor.counts.lost_frames == 2
+
+
+def test_stale_message_times_out_after_n_periods_and_resynchronises():
+    codec = CanCodec()
+    monitor = RxMonitor(CanCodec())
+    assert monitor.timed_out("PLANT_SENSORS_FR", 0.0)  # never received
+    monitor.receive(sensors(codec), 1.0)
+    period = 0.005
+    assert not monitor.timed_out("PLANT_SENSORS_FR", 1.0 + TIMEOUT_PERIODS * period)
+    assert monitor.timed_out("PLANT_SENSORS_FR", 1.0 + (TIMEOUT_PERIODS + 1) * period)
+    assert monitor.counts.timeouts == 1
+    for _ in range(5):
+        sensors(codec)  # frames lost while timed out
+    result = monitor.receive(sensors(codec), 2.0)
+    assert result.status is E2EStatus.OK and not monitor.timed_out("PLANT_SENSORS_FR", 2.0)
+
+
+def test_repeated_frames_do_not_keep_a_message_alive():
+    codec = CanCodec()
+    monitor = RxMonitor(CanCodec())
+    frame = sensors(codec)
+    monitor.receive(frame, 0.0)
+    for k in range(1, 20):
+        monitor.receive(frame, k * 0.005)
+    assert monitor.timed_out("PLANT_SENSORS_FR", 19 * 0.005)
+
+
+def test_unprotected_truth_frames_decode_without_e2e():
+    codec = CanCodec()
+    frame = codec.encode("TRUTH_BODY", {"Roll": 0.01, "Pitch": -0.02, "HeaveAcc": 1.5, "Heave": 0.003})
+    result = RxMonitor(CanCodec()).receive(frame, 0.0)
+    assert result.status is E2EStatus.UNPROTECTED and result.signals["Roll"] == pytest.approx(0.01)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("VERSION \"\"\nBO_ 1 X: 8 A\n SG_ S : 0|70@1+ (1,0) [0|1] \"\" B\n", "malformed"),
+    ("this is not a dbc", "malformed"),
+])
+def test_malformed_dbc_is_one_clear_error(tmp_path, text, message):
+    path = tmp_path / "bad.dbc"
+    path.write_text(text)
+    with pytest.raises(CodecError, match=message) as info:
+        CanCodec(path)
+    assert "\n" not in str(info.value)
+
+
+def test_missing_dbc_is_a_clear_error(tmp_path):
+    with pytest.raises(CodecError, match="does not exist"):
+        CanCodec(tmp_path / "none.dbc")
+
+
+@pytest.mark.parametrize("road, duration, fault, current_a", [
+    ("T1", 20.0, ("FL", 0.5, 0.0), 0.0), ("T1", 20.0, ("FL", 0.5, 0.0), 6.0),
+    ("T2", 6.0, ("FL", 0.2, 1.5), 6.0), ("iso8608:E", 10.0, (None, 1.0, 0.0), 6.0),
+])
+def test_signal_ranges_cover_the_paper_scenarios(road, duration, fault, current_a):
+    from plant_sim import dynamics
+    from plant_sim.leak_fault import LeakFault
+    from plant_sim.roads import road_from_spec
+    from plant_sim.simulation import PlantSimulation, run_open_loop
+    sim = PlantSimulation(road_from_spec(road, 30.0, 3.67, duration, 0), duration, fault=LeakFault(*fault))
+    truth, _ = run_open_loop(sim, current_a)
+    checks = [("PLANT_SENSORS_FL", "AccSprung", dynamics.OUT_ACC_S),
+              ("PLANT_SENSORS_FL", "AccUnsprung", dynamics.OUT_ACC_US),
+              ("PLANT_SENSORS_FL", "SuspDeflection", dynamics.OUT_ZDEF),
+              ("PLANT_SENSORS_FL", "SuspDeflectionRate", dynamics.OUT_ZDEFDOT),
+              ("ECU_FL_OUT", "FaultEstimate", dynamics.OUT_FDELTA),
+              ("TRUTH_FDELTA", "FDeltaFL", dynamics.OUT_FDELTA),
+              ("TRUTH_DAMPER_FORCE", "DamperForceFL", dynamics.OUT_FORCE)]
+    for message, signal, column in checks:
+        low, high = CODEC.signal_range(message, signal)
+        values = truth[:, column:column + 4]
+        assert low <= values.min() and values.max() <= high, (message, signal)
+    for signal, column in (("Roll", dynamics.OUT_ROLL), ("Pitch", dynamics.OUT_PITCH),
+                           ("HeaveAcc", dynamics.OUT_HEAVE_ACC), ("Heave", dynamics.OUT_HEAVE)):
+        low, high = CODEC.signal_range("TRUTH_BODY", signal)
+        assert low <= truth[:, column].min() and truth[:, column].max() <= high, signal
