@@ -220,10 +220,14 @@ def test_no_spec_honours_python_can_configuration(monkeypatch):
 
 
 def run_vcan_up(*args, as_user=None):
-    cmd = [VCAN_UP, *args]
-    if as_user is not None:
-        cmd = ["setpriv", f"--reuid={as_user}", f"--regid={as_user}", "--clear-groups", *cmd]
-    return subprocess.run(cmd, capture_output=True, text=True)
+    if as_user is None:
+        return subprocess.run([VCAN_UP, *args], capture_output=True, text=True)
+    # As another user, bash reads the script from stdin (opened by us), so the test does not
+    # depend on that user being able to reach the checkout.
+    cmd = ["setpriv", f"--reuid={as_user}", f"--regid={as_user}", "--clear-groups",
+           "bash", "-s", "--", *args]
+    with open(VCAN_UP) as script:
+        return subprocess.run(cmd, stdin=script, capture_output=True, text=True, cwd="/")
 
 
 def test_vcan_up_help_documents_the_exit_codes():
