@@ -1,0 +1,79 @@
+"""The ECUs' calibration data (``ecu/calibration.toml``): their own belief about the car.
+
+The quarter-car of a corner (section IV.B) carries the sprung mass that rests on that corner
+in the static load distribution: m_s,front = ms*lr/(2*(lf+lr)), m_s,rear = ms*lf/(2*(lf+lr)).
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+CALIBRATION_PATH = Path(__file__).with_name("calibration.toml")
+CORNERS: tuple[str, ...] = ("FL", "FR", "RL", "RR")
+
+
+class CalibrationError(ValueError):
+    """A calibration file that cannot be used."""
+
+
+@dataclass(frozen=True)
+class QuarterCar:
+    """One corner as the LPV design sees it (eq. 1d-4 for a single corner)."""
+
+    ms_kg: float
+    mus_kg: float
+    ks_npm: float
+    kt_npm: float
+    b1_nspm: float
+    b2_npm: float
+    fc_npa: float
+    a1_spm: float
+    a2_pm: float
+
+
+@dataclass(frozen=True)
+class Calibration:
+    vehicle: dict
+    damper: dict
+    control: dict
+    lpv_design: dict
+    source: str
+
+    @property
+    def ts_s(self) -> float:
+        return float(self.control["ts_s"])
+
+    @property
+    def imax_a(self) -> float:
+        return float(self.damper["imax_a"])
+
+    def quarter_car(self, corner: str) -> QuarterCar:
+        if corner not in CORNERS:
+            raise CalibrationError(f"unknown corner {corner!r}; expected one of {', '.join(CORNERS)}")
+        v, d = self.vehicle, self.damper
+        front = corner in ("FL", "FR")
+        wheelbase = v["lf_m"] + v["lr_m"]
+        share = (v["lr_m"] if front else v["lf_m"]) / wheelbase / 2.0
+        return QuarterCar(
+            ms_kg=v["ms_kg"] * share,
+            mus_kg=v["mus_front_kg"] if front else v["mus_rear_kg"],
+            ks_npm=v["ks_front_npm"] if front else v["ks_rear_npm"],
+            kt_npm=v["kt_npm"], b1_nspm=d["b1_nspm"], b2_npm=d["b2_npm"], fc_npa=d["fc_npa"],
+            a1_spm=d["a1_spm"], a2_pm=d["a2_pm"])
+
+
+def load_calibration(path: str | Path | None = None) -> Calibration:
+    path = Path(path) if path is not None else CALIBRATION_PATH
+    try:
+        data = tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise CalibrationError(f"cannot read calibration {path}: {exc.strerror}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise CalibrationError(f"calibration {path} is malformed: {exc}") from None
+    try:
+        return Calibration(data["vehicle"], data["damper"], data["control"], data["lpv_design"],
+                           str(path))
+    except KeyError as exc:
+        raise CalibrationError(f"calibration {path} lacks section [{exc.args[0]}]") from None

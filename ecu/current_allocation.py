@@ -1,0 +1,76 @@
+"""Damper current of a corner: nominal LPV current plus the compensation current (eq. 29).
+
+The compensation force F_c (N, positive in the damper-force sign convention: F_sa > 0 when it
+pulls the body down, as in extension) is turned into a current by the inverse of eq. (4b),
+
+    I(F_c) = F_c * coth(v) / fc,     v = a1*zdot_def + a2*z_def,
+
+and limited as the paper describes: a negative I(F_c) asks for a force of the wrong sign for the
+damper's motion, which a semi-active damper cannot deliver, so no compensation current is added
+(and the request is reported as not deliverable); above Ic_max the current saturates. The
+compensation share is Ic_max = 2*Ic0 + In0 with In0 + Ic0 = Imax/2, and the total current never
+leaves 0..Imax. The delivered compensation force is what that current produces, never the
+request.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+
+class CompensationStatus(enum.Enum):
+    NONE = "none"  # no compensation requested
+    DELIVERED = "delivered"
+    SATURATED = "saturated"  # limited by Ic_max or by Imax
+    NOT_DISSIPATIVE = "not_dissipative"  # wrong sign for the damper's motion: nothing added
+
+
+@dataclass(frozen=True)
+class DamperModel:
+    fc_npa: float
+    a1_spm: float
+    a2_pm: float
+    imax_a: float
+    nominal_mean_current_a: float  # In0
+
+    @property
+    def compensation_max_a(self) -> float:
+        """Ic_max = 2*Ic0 + In0 with Ic0 = Imax/2 - In0 (eq. 29)."""
+        ic0 = self.imax_a / 2.0 - self.nominal_mean_current_a
+        return 2.0 * ic0 + self.nominal_mean_current_a
+
+
+@dataclass(frozen=True)
+class CurrentCommand:
+    total_current_a: float
+    compensation_current_a: float
+    requested_current_a: float  # I(F_c) before limits (inf where tanh(v) = 0)
+    delivered_force_n: float  # compensation force the compensation current produces
+    status: CompensationStatus
+
+
+def inverse_mr_current_a(damper: DamperModel, force_n: float, zdef_m: float, zdefdot_mps: float) -> float:
+    """I(F) = F*coth(v)/fc; +-inf when v = 0 (no force can be made there)."""
+    tanh_v = math.tanh(damper.a1_spm * zdefdot_mps + damper.a2_pm * zdef_m)
+    if tanh_v == 0.0:
+        return math.copysign(math.inf, force_n) if force_n else 0.0
+    return force_n / (damper.fc_npa * tanh_v)
+
+
+def allocate_current(damper: DamperModel, nominal_current_a: float, compensation_force_n: float,
+                     zdef_m: float, zdefdot_mps: float) -> CurrentCommand:
+    """Total current of the period from the nominal LPV current and the requested F_c."""
+    nominal = min(max(nominal_current_a, 0.0), damper.imax_a)
+    if compensation_force_n == 0.0:
+        return CurrentCommand(nominal, 0.0, 0.0, 0.0, CompensationStatus.NONE)
+    requested = inverse_mr_current_a(damper, compensation_force_n, zdef_m, zdefdot_mps)
+    if requested < 0.0:
+        return CurrentCommand(nominal, 0.0, requested, 0.0, CompensationStatus.NOT_DISSIPATIVE)
+    limit = min(damper.compensation_max_a, damper.imax_a - nominal)
+    compensation = min(requested, limit)
+    status = CompensationStatus.DELIVERED if compensation == requested else CompensationStatus.SATURATED
+    tanh_v = math.tanh(damper.a1_spm * zdefdot_mps + damper.a2_pm * zdef_m)
+    delivered = compensation * damper.fc_npa * tanh_v
+    return CurrentCommand(nominal + compensation, compensation, requested, delivered, status)
