@@ -120,6 +120,18 @@ class CanCodec:
         skip = E2E_SIGNALS if info.e2e_data_id is not None else ()
         return [s.name for s in message.signals if s.name not in skip]
 
+    def signal_scale(self, name: str, signal: str) -> tuple[float, float]:
+        """(factor, offset) of a signal: physical = factor * raw + offset."""
+        message, _ = self._entry(name)
+        sig = message.get_signal_by_name(signal)
+        return float(sig.scale), float(sig.offset)
+
+    def signal_raw_range(self, name: str, signal: str) -> tuple[int, int]:
+        """The raw integer range a signal may carry (its physical range, within its bit width)."""
+        message, _ = self._entry(name)
+        low, high = self._limits(message.get_signal_by_name(signal), True)
+        return int(low), int(high)
+
     def signal_range(self, name: str, signal: str) -> tuple[float, float]:
         message, _ = self._entry(name)
         sig = message.get_signal_by_name(signal)

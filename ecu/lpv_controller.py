@@ -9,7 +9,8 @@ Each period, from the measured z_def (m) and zdot_def (m/s):
     input filter u_f+ = af*u_f + (1 - af)*u (eq. 30),
     nominal current In = In0 + sign(v)*In0*tanh(u_f/In0).
 The current of the period is taken from u_f before the update (the design model's timing), so
-In spans (0, 2*In0). The controller data comes from ``ecu/lpv_controllers.json``.
+In spans (0, 2*In0). Anti-windup: u_f is held within +-FILTER_LIMIT*In0, where tanh(u_f/In0) is
+flat to 1e-4 and the saturated current no longer changes, so the filter cannot wind up. The controller data comes from ``ecu/lpv_controllers.json``.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from ecu.calibration import Calibration, QuarterCar
 from ecu.lpv_design_model import SchedulingBox
 
 CONTROLLERS_PATH = Path(__file__).with_name("lpv_controllers.json")
+FILTER_LIMIT = 5.0  # |u_f| <= 5*In0: tanh(5) = 1 - 9e-5
 
 
 class ControllerFileError(ValueError):
@@ -127,5 +129,6 @@ def step(controller: LpvCornerController, state: LpvState, zdef_m: float, zdefdo
     u = float(c[0] @ state.x + d[0] @ y)
     current = nominal_current_a(controller, state.u_filtered_a, sign_v)
     pole = controller.filter_pole
-    new_state = LpvState(x=a @ state.x + b @ y, u_filtered_a=pole * state.u_filtered_a + (1 - pole) * u)
-    return new_state, current
+    limit = FILTER_LIMIT * controller.mean_current_a
+    u_filtered = min(max(pole * state.u_filtered_a + (1 - pole) * u, -limit), limit)
+    return LpvState(x=a @ state.x + b @ y, u_filtered_a=u_filtered), current
