@@ -1,0 +1,63 @@
+"""Fault detection, isolation and estimation per cycle (one pure step over explicit state).
+
+Inputs of a cycle: the 16 sensor values (physical units, as decoded from the bus), the currents
+held over the previous period and the ones chosen for this period. rho1 = tanh(a1*zdot_def +
+a2*z_def) per corner is computed from the measurements and pulled into the current (eq. 13).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ecu import parity_space
+from ecu.calibration import CORNERS, Calibration
+from ecu.fault_isolation import IsolationSettings, IsolationState, isolation_step
+from ecu.vehicle_model import continuous_vehicle, discretise
+
+HORIZON = 0  # see ecu/parity_space.py and benchmarks/parity_study.py for the choice
+ZDEF, ZDEFDOT = slice(8, 12), slice(12, 16)
+
+
+@dataclass(frozen=True)
+class FdiState:
+    parity: parity_space.ParityState
+    isolation: IsolationState = field(default_factory=IsolationState)
+
+
+@dataclass(frozen=True)
+class FdiOutput:
+    scores: np.ndarray  # GLR score per corner (noise variances)
+    residuals: np.ndarray  # eq. (15) residual per corner (noise std units)
+    isolated: str | None
+    isolated_at_s: float | None
+    fault_estimate_n: float  # F_hat of the isolated corner (0 before isolation)
+
+
+def make_design(calibration: Calibration, sensor_lsb: np.ndarray) -> parity_space.ParityDesign:
+    """Parity design for all 16 sensors; noise = the DBC quantisation (LSB/sqrt(12))."""
+    model = discretise(continuous_vehicle(calibration), calibration.ts_s)
+    return parity_space.design(model, HORIZON, sensor_lsb / np.sqrt(12.0))
+
+
+def initial_state(design: parity_space.ParityDesign) -> FdiState:
+    return FdiState(parity_space.initial_state(design, 16))
+
+
+def fdi_step(design, settings: IsolationSettings, a1_spm: float, a2_pm: float, state: FdiState,
+             sensors: np.ndarray, current_prev_a: np.ndarray, current_now_a: np.ndarray,
+             t_s: float) -> tuple[FdiState, FdiOutput]:
+    rho1 = np.tanh(a1_spm * sensors[ZDEFDOT] + a2_pm * sensors[ZDEF])
+    parity = parity_space.push(state.parity, sensors, rho1 * current_prev_a, rho1 * current_now_a)
+    eps = parity_space.residual_vector(design, parity)
+    if eps is None:
+        return FdiState(parity, state.isolation), FdiOutput(np.zeros(4), np.zeros(4), None, None, 0.0)
+    scores = parity_space.glr_scores(design, eps)
+    isolation = isolation_step(settings, state.isolation, scores, t_s)
+    estimate = 0.0
+    if isolation.isolated is not None:
+        estimate = parity_space.fault_estimate_n(design, eps, CORNERS.index(isolation.isolated))
+    output = FdiOutput(scores, parity_space.isolation_residuals(design, eps), isolation.isolated,
+                       isolation.isolated_at_s, estimate)
+    return FdiState(parity, isolation), output

@@ -1,0 +1,81 @@
+"""Derive the isolation thresholds from fault-free runs: ``python -m ecu.fdi_thresholds``.
+
+Runs the plant with the LPV corners and the FDI on DBC-quantised sensors over fault-free roads
+(ISO 8608 A, B, C with two seeds each, T1, T2), and sets
+    detect_threshold = SAFETY * the largest GLR score seen,
+    separation_ratio = sqrt(smallest noise-free true/best-wrong score ratio of the design),
+    persistence = PERSISTENCE cycles,
+written to ``ecu/fdi_calibration.json`` with the statistics they came from.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+FDI_CALIBRATION_PATH = Path(__file__).with_name("fdi_calibration.json")
+SAFETY = 2.0
+PERSISTENCE = 3
+FAULT_FREE_RUNS = [("iso8608:A", 10.0, 3), ("iso8608:A", 10.0, 4), ("iso8608:B", 10.0, 3),
+                   ("iso8608:B", 10.0, 4), ("iso8608:C", 10.0, 3), ("iso8608:C", 10.0, 4),
+                   ("T1", 20.0, 0), ("T2", 6.0, 0)]
+
+
+def pure_fault_separation(design) -> float:
+    """Smallest, over faulty corners, of (true score / best wrong score) without noise."""
+    g = [design.whitening @ (design.N @ gf).sum(axis=1) for gf in design.stacked.G_f]
+    ratios = []
+    for i in range(4):
+        cos2 = max((g[j] @ g[i]) ** 2 / ((g[j] @ g[j]) * (g[i] @ g[i])) for j in range(4) if j != i)
+        ratios.append(1.0 / cos2)
+    return float(min(ratios))
+
+
+def load_isolation_settings(path: Path | None = None):
+    from ecu.fault_isolation import IsolationSettings
+    data = json.loads(Path(path or FDI_CALIBRATION_PATH).read_text())
+    return IsolationSettings(data["detect_threshold"], data["separation_ratio"], data["persistence"])
+
+
+def derive(calibration, codec) -> dict:
+    from ecu import fdi
+    from ecu.fault_isolation import IsolationSettings
+    from ecu.lpv_controller import load_controllers
+    from hil.in_process import lpv_corners, run_with_fdi, sensor_quantiser
+    from plant_sim.roads import road_from_spec
+    from plant_sim.simulation import PlantSimulation
+
+    design = fdi.make_design(calibration, sensor_quantiser(codec).lsb)
+    controllers = load_controllers(calibration)
+    never = IsolationSettings(float("inf"), float("inf"), 1 << 30)
+    stats = {}
+    for road, duration, seed in FAULT_FREE_RUNS:
+        sim = PlantSimulation(road_from_spec(road, 30.0, 3.67, duration, seed), duration)
+        _, log, _ = run_with_fdi(sim, lpv_corners(controllers), design, never, calibration, codec)
+        stats[f"{road} seed {seed}"] = float(log[:, :4].max())
+    worst = max(stats.values())
+    return {"detect_threshold": SAFETY * worst,
+            "separation_ratio": float(np.sqrt(pure_fault_separation(design))),
+            "persistence": PERSISTENCE,
+            "derived_from": {"max_fault_free_score": stats, "safety_factor": SAFETY,
+                             "pure_fault_separation": pure_fault_separation(design)},
+            "generated_by": "python -m ecu.fdi_thresholds"}
+
+
+def main(argv=None) -> int:
+    from dbc.codec import CanCodec
+    from ecu.calibration import load_calibration
+
+    out = Path(argv[0]) if argv else FDI_CALIBRATION_PATH
+    data = derive(load_calibration(), CanCodec())
+    out.write_text(json.dumps(data, indent=1) + "\n")
+    print(f"detect_threshold {data['detect_threshold']:.1f}, separation_ratio "
+          f"{data['separation_ratio']:.3f}, persistence {data['persistence']} -> {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -1,0 +1,109 @@
+"""Parity-space isolation and estimation (eq. 14-18) on the plant, with DBC-quantised sensors."""
+
+import json
+
+import numpy as np
+import pytest
+
+from dbc.codec import CanCodec
+from ecu import fdi, parity_space
+from ecu.calibration import CORNERS, load_calibration
+from ecu.fault_isolation import IsolationSettings, IsolationState, isolation_step
+from ecu.fdi_thresholds import FDI_CALIBRATION_PATH, derive, load_isolation_settings
+from ecu.lpv_controller import load_controllers
+from ecu.vehicle_model import continuous_vehicle, discretise
+from hil.in_process import lpv_corners, run_with_fdi, sensor_quantiser
+from plant_sim import dynamics as d
+from plant_sim.leak_fault import LeakFault
+from plant_sim.roads import road_from_spec
+from plant_sim.simulation import PlantSimulation
+
+CALIBRATION = load_calibration()
+CODEC = CanCodec()
+DESIGN = fdi.make_design(CALIBRATION, sensor_quantiser(CODEC).lsb)
+SETTINGS = load_isolation_settings()
+CONTROLLERS = load_controllers(CALIBRATION)
+
+
+def run(road, duration, fault, seed=0, settings=SETTINGS):
+    sim = PlantSimulation(road_from_spec(road, 30.0, 3.67, duration, seed), duration, fault=fault)
+    return run_with_fdi(sim, lpv_corners(CONTROLLERS), DESIGN, settings, CALIBRATION, CODEC)
+
+
+def test_residual_space_is_blind_to_state_and_road():
+    stacked = DESIGN.stacked
+    assert DESIGN.N.shape[0] == 4  # s = 0 with accelerometers, z_def and zdot_def
+    scale = np.abs(stacked.H).max()
+    assert np.abs(DESIGN.N @ stacked.H).max() < 1e-9 * scale
+    assert np.abs(DESIGN.N @ stacked.G_r).max() < 1e-9 * max(np.abs(stacked.G_r).max(), 1.0)
+    for g in stacked.G_f:
+        assert np.linalg.norm(DESIGN.N @ g) > 1e-6  # every fault shows
+
+
+def test_accelerometers_alone_at_s0_see_no_fault():
+    """The notes' check: with accelerometers only, s = 1 leaves only the rigid-body relation."""
+    model = discretise(continuous_vehicle(CALIBRATION), CALIBRATION.ts_s, ("acc_s", "acc_us"))
+    design = parity_space.design(model, 1, np.full(8, 0.01))
+    assert max(np.linalg.norm(design.N @ g) for g in design.stacked.G_f) < 1e-9
+
+
+def test_fault_free_relations_are_exact_without_quantisation():
+    sim = PlantSimulation(road_from_spec("T2", 30.0, 3.67, None, 0), 6.0)
+    a1, a2 = CALIBRATION.damper["a1_spm"], CALIBRATION.damper["a2_pm"]
+    state, sample = sim.initial_state(), None
+    sample = sim.sample(state)
+    fdi_state = fdi.initial_state(DESIGN)
+    previous = np.zeros(4)
+    worst = 0.0
+    for k in range(sim.n_periods):
+        currents = np.full(4, 1.0 + 0.5 * np.sin(k / 7.0))
+        fdi_state, out = fdi.fdi_step(DESIGN, SETTINGS, a1, a2, fdi_state, sample.sensors, previous, currents, sample.t_s)
+        worst = max(worst, out.scores.max())
+        previous = currents
+        state, sample = sim.step(state, currents)
+    assert worst < 1e-6
+
+
+@pytest.mark.parametrize("corner", CORNERS)
+def test_a_leak_at_each_corner_is_isolated_within_a_tenth_of_a_second(corner):
+    _, _, state = run("T2", 6.0, LeakFault(corner, 0.2, 1.5))
+    assert state.isolation.isolated == corner
+    assert 1.5 <= state.isolation.isolated_at_s <= 1.6
+
+
+def test_t1_front_left_isolated_and_estimated_within_ten_percent():
+    table, log, state = run("T1", 20.0, LeakFault("FL", 0.5, 0.0))
+    assert state.isolation.isolated == "FL" and state.isolation.isolated_at_s <= 0.1
+    k0 = int(round(state.isolation.isolated_at_s / 0.005))
+    true = table[k0:-1, d.OUT_FDELTA]
+    estimate = log[k0:-1, 8]
+    assert np.sqrt(np.mean((estimate - true) ** 2)) <= 0.10 * np.sqrt(np.mean(true ** 2))
+
+
+@pytest.mark.parametrize("road, duration, seed", [("T1", 20.0, 7), ("T2", 6.0, 7), ("iso8608:A", 10.0, 7),
+                                                  ("iso8608:B", 10.0, 7), ("iso8608:C", 10.0, 7)])
+def test_no_false_alarm_on_fault_free_roads(road, duration, seed):
+    _, log, state = run(road, duration, LeakFault(), seed)
+    assert state.isolation.isolated is None
+    assert log[:, :4].max() < SETTINGS.detect_threshold
+
+
+def test_stored_thresholds_are_reproduced():
+    stored = json.loads(FDI_CALIBRATION_PATH.read_text())
+    fresh = derive(CALIBRATION, CODEC)
+    assert fresh["detect_threshold"] == pytest.approx(stored["detect_threshold"], rel=1e-6)
+    assert fresh["separation_ratio"] == pytest.approx(stored["separation_ratio"], rel=1e-9)
+
+
+def test_isolation_needs_persistence_and_separation_then_latches():
+    settings = IsolationSettings(detect_threshold=100.0, separation_ratio=2.0, persistence=3)
+    state = IsolationState()
+    fl = np.array([500.0, 100.0, 50.0, 10.0])
+    ambiguous = np.array([500.0, 400.0, 0.0, 0.0])
+    for k, scores in enumerate([fl, fl, ambiguous, fl, fl]):
+        state = isolation_step(settings, state, scores, k * 0.005)
+        assert state.isolated is None
+    state = isolation_step(settings, state, fl, 0.025)
+    assert state.isolated == "FL" and state.isolated_at_s == pytest.approx(0.025)
+    state = isolation_step(settings, state, np.array([0.0, 900.0, 0.0, 0.0]), 0.03)
+    assert state.isolated == "FL"  # latched
