@@ -5,12 +5,15 @@ pulls the body down, as in extension) is turned into a current by the inverse of
 
     I(F_c) = F_c * coth(v) / fc,     v = a1*zdot_def + a2*z_def,
 
-and limited as the paper describes: a negative I(F_c) asks for a force of the wrong sign for the
-damper's motion, which a semi-active damper cannot deliver, so no compensation current is added
-(and the request is reported as not deliverable); above Ic_max the current saturates. The
-compensation share is Ic_max = 2*Ic0 + In0 with In0 + Ic0 = Imax/2, and the total current never
-leaves 0..Imax. The delivered compensation force is what that current produces, never the
-request.
+and limited so that the damper stays semi-active: a negative I(F_c) asks for a force against
+the damper's MR force, which can only be had by lowering the current below the nominal one, at
+most down to 0 A (the total MR force then stays dissipative); whatever a request needs beyond
+that is non-dissipative and not delivered (reported NOT_DISSIPATIVE). Upwards the compensation
+current saturates at Ic_max = 2*Ic0 + In0 with In0 + Ic0 = Imax/2, and at Imax for the total.
+The delivered compensation force is what the change of current produces, never the request.
+(Eq. 29 as printed adds no current for I(F_c) < 0; measured on T1 with the true lost force and a
+constant 2 A nominal current, that leaves roll at 0.77 of passive where lowering the current
+reaches 0.42, the figure of the independent check in the paper notes.)
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ class CompensationStatus(enum.Enum):
     NONE = "none"  # no compensation requested
     DELIVERED = "delivered"
     SATURATED = "saturated"  # limited by Ic_max or by Imax
-    NOT_DISSIPATIVE = "not_dissipative"  # wrong sign for the damper's motion: nothing added
+    NOT_DISSIPATIVE = "not_dissipative"  # would need a negative total current: limited at 0 A
 
 
 @dataclass(frozen=True)
@@ -66,11 +69,15 @@ def allocate_current(damper: DamperModel, nominal_current_a: float, compensation
     if compensation_force_n == 0.0:
         return CurrentCommand(nominal, 0.0, 0.0, 0.0, CompensationStatus.NONE)
     requested = inverse_mr_current_a(damper, compensation_force_n, zdef_m, zdefdot_mps)
-    if requested < 0.0:
-        return CurrentCommand(nominal, 0.0, requested, 0.0, CompensationStatus.NOT_DISSIPATIVE)
-    limit = min(damper.compensation_max_a, damper.imax_a - nominal)
-    compensation = min(requested, limit)
-    status = CompensationStatus.DELIVERED if compensation == requested else CompensationStatus.SATURATED
+    upper = min(damper.compensation_max_a, damper.imax_a - nominal)
+    lower = -nominal
+    compensation = min(max(requested, lower), upper)
+    if compensation == requested:
+        status = CompensationStatus.DELIVERED
+    elif requested < lower:
+        status = CompensationStatus.NOT_DISSIPATIVE
+    else:
+        status = CompensationStatus.SATURATED
     tanh_v = math.tanh(damper.a1_spm * zdefdot_mps + damper.a2_pm * zdef_m)
     delivered = compensation * damper.fc_npa * tanh_v
     return CurrentCommand(nominal + compensation, compensation, requested, delivered, status)

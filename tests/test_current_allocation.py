@@ -31,11 +31,16 @@ def test_deliverable_request_is_delivered_exactly():
     assert command.total_current_a == pytest.approx(1.2 + command.compensation_current_a)
 
 
-def test_a_force_of_the_wrong_sign_is_not_pretended():
-    command = allocate_current(DAMPER, 1.2, -800.0, 0.01, 0.2)  # asks to push while extending
-    assert command.status is CompensationStatus.NOT_DISSIPATIVE
-    assert command.compensation_current_a == 0.0 and command.delivered_force_n == 0.0
-    assert command.total_current_a == pytest.approx(1.2)
+def test_a_force_against_the_mr_force_is_made_by_lowering_the_current_to_zero_at_most():
+    zdef, zdefdot = 0.01, 0.2  # extending: the MR force is positive
+    small = allocate_current(DAMPER, 1.2, -300.0, zdef, zdefdot)
+    assert small.status is CompensationStatus.DELIVERED
+    assert small.delivered_force_n == pytest.approx(-300.0) and small.total_current_a < 1.2
+    large = allocate_current(DAMPER, 1.2, -5000.0, zdef, zdefdot)  # beyond what 1.2 A holds
+    assert large.status is CompensationStatus.NOT_DISSIPATIVE
+    assert large.total_current_a == 0.0
+    assert large.delivered_force_n == pytest.approx(mr_force(-1.2, zdef, zdefdot))  # only what was there
+    assert large.delivered_force_n > -5000.0
 
 
 def test_large_requests_saturate_at_the_share_and_at_imax():

@@ -1,0 +1,158 @@
+"""One scenario run in process: the plant plus the five ECU step functions, no bus.
+
+Timing (the same as on the lockstep bus): at cycle k the plant's sensors are quantised to the
+DBC resolution; each corner computes its nominal LPV current (fixed point), adds the
+compensation current for the force the supervisor commanded at cycle k-1 (eq. 29), and its
+fault estimate; the supervisor isolates from the parity residuals and turns the isolated
+corner's estimate into compensation forces for cycle k+1 (eq. 25).
+With s = 0 the residual of cycle k needs only the currents held over the previous period, which
+every node has from the previous cycle's frames.
+
+Controllers: ``passive`` (0 A), ``lpv`` (nominal LPV, no FDI/FTC), ``ftc`` (LPV + FDI + compensation).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ecu import fdi, lpv_fixed_point, parity_space
+from ecu.calibration import CORNERS, Calibration
+from ecu.current_allocation import CompensationStatus, DamperModel, allocate_current
+from ecu.fault_isolation import IsolationSettings, IsolationState, isolation_step
+from ecu.lpv_controller import load_controllers
+from ecu.reallocation import compensation_forces_n, compensation_matrix_from
+from hil.in_process import ZDEF, ZDEFDOT, sensor_quantiser
+from plant_sim import dynamics
+from plant_sim.simulation import PlantSimulation
+
+CONTROLLERS = ("passive", "lpv", "ftc")
+
+
+@dataclass(frozen=True)
+class ScenarioResult:
+    table: np.ndarray  # plant truth per sample
+    fault_estimates_n: np.ndarray  # (n+1, 4): each corner's own F_hat
+    compensation_forces_n: np.ndarray  # (n+1, 4) commanded
+    compensation_status: np.ndarray  # (n+1, 4) CompensationStatus values as strings
+    residuals: np.ndarray  # (n+1, 4) eq. (15)
+    isolated_corner: str | None
+    isolation_time_s: float | None
+    wall_s: float
+
+
+class InProcessBench:
+    """The ECU algorithms of one run, wired as on the bus but called directly."""
+
+    def __init__(self, calibration: Calibration, codec, settings: IsolationSettings, controller: str):
+        if controller not in CONTROLLERS:
+            raise ValueError(f"unknown controller {controller!r}; expected {', '.join(CONTROLLERS)}")
+        self.controller = controller
+        self.calibration = calibration
+        self.quantise = sensor_quantiser(codec)
+        self.fixed = lpv_fixed_point.fixed_point_corners(load_controllers(calibration), codec)
+        self.current_lsb, _ = codec.signal_scale("ECU_FL_OUT", "CurrentSetpoint")
+        self.zdef_lsb, _ = codec.signal_scale("PLANT_SENSORS_FL", "SuspDeflection")
+        self.rate_lsb, _ = codec.signal_scale("PLANT_SENSORS_FL", "SuspDeflectionRate")
+        self.design = fdi.make_design(calibration, self.quantise.lsb)
+        self.settings = settings
+        self.realloc = compensation_matrix_from(calibration)
+        d = calibration.damper
+        self.damper = DamperModel(d["fc_npa"], d["a1_spm"], d["a2_pm"], d["imax_a"],
+                                  calibration.control["nominal_mean_current_a"])
+        self.a1, self.a2 = d["a1_spm"], d["a2_pm"]
+
+    def run(self, sim: PlantSimulation) -> ScenarioResult:
+        started = time.perf_counter()
+        n = sim.n_periods
+        table = np.empty((n + 1, dynamics.N_OUTPUTS))
+        estimates = np.zeros((n + 1, 4))
+        forces_log = np.zeros((n + 1, 4))
+        status_log = np.full((n + 1, 4), CompensationStatus.NONE.value, dtype=object)
+        residual_log = np.zeros((n + 1, 4))
+        state = sim.initial_state()
+        sample = sim.sample(state)
+        table[0] = sample.truth
+        lpv_states = {c: lpv_fixed_point.initial_state(self.fixed[c]) for c in CORNERS}
+        parity = parity_space.initial_state(self.design, 16)
+        isolation = IsolationState()
+        previous_currents = np.zeros(4)
+        commanded_forces = np.zeros(4)  # from the supervisor's previous cycle
+        compensation_currents = np.zeros(4)
+        i0 = self.damper.nominal_mean_current_a
+        for k in range(n):
+            measured = self.quantise(sample.sensors)
+            zdef, zdefdot = measured[ZDEF], measured[ZDEFDOT]
+            currents = np.zeros(4)
+            if self.controller != "passive":
+                for i, corner in enumerate(CORNERS):
+                    comp_q15 = int(round(compensation_currents[i] / i0 * 2 ** 15))
+                    lpv_states[corner], raw = lpv_fixed_point.step(
+                        self.fixed[corner], lpv_states[corner], int(round(zdef[i] / self.zdef_lsb)),
+                        int(round(zdefdot[i] / self.rate_lsb)), comp_q15)
+                    command = allocate_current(self.damper, raw * self.current_lsb, commanded_forces[i],
+                                               zdef[i], zdefdot[i])
+                    currents[i] = command.total_current_a
+                    compensation_currents[i] = command.compensation_current_a
+                    status_log[k, i] = command.status.value
+            forces_log[k] = commanded_forces
+            if self.controller == "ftc":
+                rho1 = np.tanh(self.a1 * zdefdot + self.a2 * zdef)
+                parity = parity_space.push(parity, measured, rho1 * previous_currents, rho1 * currents)
+                eps = parity_space.residual_vector(self.design, parity)
+                if eps is not None:
+                    residual_log[k] = parity_space.isolation_residuals(self.design, eps)
+                    estimates[k] = [parity_space.fault_estimate_n(self.design, eps, i) for i in range(4)]
+                    isolation = isolation_step(self.settings, isolation,
+                                               parity_space.glr_scores(self.design, eps), sample.t_s)
+                if isolation.isolated is not None:
+                    corner_index = CORNERS.index(isolation.isolated)
+                    commanded_forces = compensation_forces_n(self.realloc, isolation.isolated,
+                                                             estimates[k, corner_index])
+            previous_currents = currents
+            state, sample = sim.step(state, currents)
+            table[k + 1] = sample.truth
+        return ScenarioResult(table, estimates, forces_log, status_log, residual_log,
+                              isolation.isolated, isolation.isolated_at_s, time.perf_counter() - started)
+
+
+def metrics(sim: PlantSimulation, result: ScenarioResult) -> dict:
+    """The metrics.json keys of section 'In-process runs' (issue 5), plus road holding and FTC detail."""
+    t = result.table
+    fault = sim.fault
+    rms = lambda col, n=1: float(np.sqrt(np.mean(t[:, col:col + n] ** 2)))
+    false_alarms = 0
+    if result.isolated_corner is not None:
+        wrong = result.isolated_corner != fault.corner
+        early = fault.corner is not None and result.isolation_time_s < fault.onset_s
+        false_alarms = int(wrong or early)
+    estimate_error = None
+    if result.isolated_corner is not None and result.isolated_corner == fault.corner:
+        i = CORNERS.index(fault.corner)
+        k0 = int(round(result.isolation_time_s / sim.ecu_period_s))
+        true = t[k0:-1, dynamics.OUT_FDELTA + i]
+        est = result.fault_estimates_n[k0:-1, i]
+        denominator = float(np.sqrt(np.mean(true ** 2)))
+        if denominator > 0:
+            estimate_error = float(np.sqrt(np.mean((est - true) ** 2)) / denominator)
+    statuses = result.compensation_status[:-1]
+    requested = statuses != CompensationStatus.NONE.value
+    return {
+        "roll_rms_rad": rms(dynamics.OUT_ROLL),
+        "pitch_rms_rad": rms(dynamics.OUT_PITCH),
+        "heave_acc_rms_mps2": rms(dynamics.OUT_HEAVE_ACC),
+        "tyre_force_rms_n": rms(dynamics.OUT_TYRE_FORCE, 4),
+        "isolated_corner": result.isolated_corner,
+        "isolation_time_s": result.isolation_time_s,
+        "false_alarms": false_alarms,
+        "fault_estimate_rel_rms_error": estimate_error,
+        "max_current_a": float(t[:, dynamics.OUT_CURRENT:dynamics.OUT_CURRENT + 4].max()),
+        "compensation_not_deliverable_fraction": (
+            float(np.mean(statuses[requested] == CompensationStatus.NOT_DISSIPATIVE.value)) if requested.any() else None),
+        "compensation_saturated_fraction": (
+            float(np.mean(statuses[requested] == CompensationStatus.SATURATED.value)) if requested.any() else None),
+        "sim_s": sim.duration_s,
+        "wall_s": result.wall_s,
+    }
