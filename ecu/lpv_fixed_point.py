@@ -107,6 +107,16 @@ class FixedPointCorner:
     current_unit_q15: int  # In0 in raw CurrentSetpoint counts, Q15
     current_raw_max: int
 
+    @property
+    def stacked(self) -> np.ndarray:
+        """(4, n + 1, n + 2): [[A, B], [C, D]] per vertex, blended in one product per step."""
+        return self._stacked
+
+    def __post_init__(self):
+        top = np.concatenate([self.A, self.B], axis=2)
+        bottom = np.concatenate([self.C, self.D], axis=2)
+        object.__setattr__(self, "_stacked", np.concatenate([top, bottom], axis=1).reshape(4, -1))
+
 
 @dataclass(frozen=True)
 class FixedPointState:
@@ -199,10 +209,10 @@ def step(fx: FixedPointCorner, state: FixedPointState, zdef_raw: int, zdefdot_ra
     rho1 = shift_round(tanh_v * _tanh_ratio_q15(w), Q15)
     rho2 = shift_round((ONE_Q15 + compensation_current_q15) * _tanh_ratio_q15(v), Q15)
     xi = polytope_weights_q15(fx, rho1, rho2)
-    a = shift_round(np.tensordot(xi, fx.A, axes=1), Q15)
-    b = shift_round(np.tensordot(xi, fx.B, axes=1), Q15)
-    c = shift_round(np.tensordot(xi, fx.C, axes=1), Q15)
-    d = shift_round(np.tensordot(xi, fx.D, axes=1), Q15)
+    n = fx.A.shape[1]
+    blended = shift_round(xi @ fx.stacked, Q15).reshape(n + 1, n + 2)  # every block: Q15 weights
+    a, b = blended[:n, :n], blended[:n, n:]
+    c, d = blended[n:, :n], blended[n:, n:]
     y = np.array([int(zdef_raw), int(zdefdot_raw)], dtype=np.int64)
     # output u/In0 in Q20, from the state before the update
     u_w = int(shift_round(int(c[0] @ state.x), fx.qc + fx.qx - QV) + shift_round(int(d[0] @ y), fx.qd - QV))

@@ -86,6 +86,7 @@ class ParityDesign:
     stacked: StackedModel
     N: np.ndarray  # left null space basis (rows) of [H G_r]
     whitening: np.ndarray  # L^-1 with Sigma_eps = L L^T
+    hypothesis_bases: list[np.ndarray]  # per corner: orthonormal basis of L^-1 N G_Fi
     isolation: np.ndarray  # 4 x dim: w_i^T per corner, scaled to unit residual noise std
     estimators: list[np.ndarray]  # per corner, (s+1) x dim: eps -> fault window
     noise_std_per_sensor: np.ndarray
@@ -122,7 +123,8 @@ def design(model: DiscreteVehicle, s: int, noise_std_per_sensor: np.ndarray,
         estimators.append(np.linalg.solve(g.T @ g + ridge * scale * np.eye(g.shape[1]), g.T))
     fault_gain = np.array([[abs(isolation[i] @ gains[j].sum(axis=1)) for j in range(4)] for i in range(4)])
     whitening = np.linalg.inv(np.linalg.cholesky(sigma_eps))
-    return ParityDesign(stacked, N, whitening, isolation, estimators, noise_std_per_sensor, fault_gain)
+    bases = [scipy.linalg.orth(whitening @ g) for g in gains]
+    return ParityDesign(stacked, N, whitening, bases, isolation, estimators, noise_std_per_sensor, fault_gain)
 
 
 @dataclass(frozen=True)
@@ -174,9 +176,4 @@ def glr_scores(design: ParityDesign, eps: np.ndarray) -> np.ndarray:
     |P_i e|^2 with e = L^-1 eps and P_i the projection on the whitened columns of N G_Fi.
     """
     e = design.whitening @ eps
-    scores = np.empty(4)
-    for i, g in enumerate(design.stacked.G_f):
-        gw = design.whitening @ (design.N @ g)
-        coef, *_ = np.linalg.lstsq(gw, e, rcond=None)
-        scores[i] = float(np.sum((gw @ coef) ** 2))
-    return scores
+    return np.array([float(np.sum((basis.T @ e) ** 2)) for basis in design.hypothesis_bases])

@@ -1,5 +1,8 @@
 """``hil``: the bench's command line.
 
+    hil run --in-process --road ... --controller {passive,lpv,ftc} --out DIR
+                                                        one scenario, plant + ECU steps in one process
+    hil paper --in-process [--out DIR]                  the paper's T1/T2 study, table and figures
     hil busload [--dbc PATH] [--bitrate 500000] [LOG]   bus load from the DBC schedule or a candump log
     hil bus serve [--port N]                            run an embedded bus in the foreground
     hil bus start | stop | status                       a background embedded bus for separately started nodes
@@ -15,7 +18,19 @@ import signal
 import sys
 import time
 
+import json
+from pathlib import Path
+
+import numpy as np
+
 from dbc.codec import CanCodec, CodecError
+from ecu.calibration import CalibrationError, load_calibration
+from ecu.lpv_controller import ControllerFileError
+from plant_sim.cli import add_scenario_arguments, simulation_from_args
+from plant_sim.leak_fault import FaultError
+from plant_sim.roads import RoadError
+from plant_sim.simulation import SimulationError
+from plant_sim.vehicle_parameters import ParameterError
 from hil import busload
 from hil.candump_log import LogFormatError, read_log
 from hil.embedded_bus import (EmbeddedBusDown, EmbeddedBusProcess, default_state_file, health_check,
@@ -51,6 +66,69 @@ def _cmd_busload(args) -> int:
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     print(busload.format_report(report))
+    return 0
+
+
+def _output_dir(path: str) -> Path:
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {path} exists and is not a directory")
+    if not out.parent.is_dir():
+        raise UsageError(f"--out {path}: parent directory {out.parent} does not exist")
+    out.mkdir(exist_ok=True)
+    return out
+
+
+def _write_json(path: Path, data) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data, indent=1) + "\n")
+    os.replace(tmp, path)
+
+
+def _cmd_run(args) -> int:
+    from ecu.fdi_thresholds import load_isolation_settings
+    from hil.scenario import InProcessBench, metrics
+    from plant_sim import dynamics
+    from plant_sim.trace_csv import write_trace_csv
+
+    if not args.in_process:
+        raise UsageError("hil run over the bus is not available yet; add --in-process")
+    sim = simulation_from_args(args)
+    out = _output_dir(args.out)
+    bench = InProcessBench(load_calibration(), CanCodec(), load_isolation_settings(), args.controller)
+    result = bench.run(sim)
+    data = metrics(sim, result)
+    data.update(controller=args.controller, road=sim.road.name, fault_corner=sim.fault.corner,
+                alpha=sim.fault.alpha, fault_time_s=sim.fault.onset_s, mode="in-process")
+    names = dynamics.output_names()
+    keep = ["heave_m", "roll_rad", "pitch_rad", "heave_acc_mps2"] + [
+        f"{p}_{c}{u}" for p, u in (("current", "_a"), ("force", "_n"), ("fdelta", "_n"), ("tyre_force", "_n"))
+        for c in ("fl", "fr", "rl", "rr")]
+    columns = {n: result.table[:, names.index(n)] for n in keep}
+    for i, c in enumerate(("fl", "fr", "rl", "rr")):
+        columns[f"fault_estimate_{c}_n"] = result.fault_estimates_n[:, i]
+        columns[f"compensation_force_{c}_n"] = result.compensation_forces_n[:, i]
+        columns[f"residual_{c}"] = result.residuals[:, i]
+    write_trace_csv(str(out / "trace.csv"), np.arange(sim.n_periods + 1) * sim.ecu_period_s, columns)
+    _write_json(out / "metrics.json", data)
+    iso = (f"{data['isolated_corner']} at {data['isolation_time_s']:.3f} s" if data["isolated_corner"] else "none")
+    print(f"{args.controller} on {sim.road.name}, {sim.duration_s:g} s: roll RMS {data['roll_rms_rad']:.5g} rad, "
+          f"heave acc RMS {data['heave_acc_rms_mps2']:.4g} m/s^2, isolated {iso}, "
+          f"{sim.duration_s / data['wall_s']:.0f}x real time -> {out}/metrics.json")
+    return 0
+
+
+def _cmd_paper(args) -> int:
+    from ecu.fdi_thresholds import load_isolation_settings
+    from hil.paper import format_table, run_study, write_study
+
+    if not args.in_process:
+        raise UsageError("hil paper over the bus is not available yet; add --in-process")
+    out = _output_dir(args.out)
+    results, tables = run_study(load_calibration(), CanCodec(), load_isolation_settings())
+    print(format_table(results))
+    for path in write_study(out, results, tables):
+        print(f"wrote {path}")
     return 0
 
 
@@ -102,6 +180,18 @@ def _cmd_bus_status(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog=PROG, description="HIL bench of the fault-tolerant suspension")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    run = sub.add_parser("run", help="run one scenario (plant + ECUs)")
+    add_scenario_arguments(run)
+    run.add_argument("--controller", choices=("passive", "lpv", "ftc"), default="ftc",
+                     help="passive (0 A), lpv (no FTC) or ftc (LPV + FDI + compensation); default ftc")
+    run.add_argument("--in-process", action="store_true", help="step plant and ECUs in this process")
+    run.add_argument("--out", required=True, metavar="DIR", help="directory for metrics.json and trace.csv")
+    run.set_defaults(handler=_cmd_run)
+    paper = sub.add_parser("paper", help="the paper's T1/T2 study: table, paper.json, figures")
+    paper.add_argument("--in-process", action="store_true", help="step plant and ECUs in this process")
+    paper.add_argument("--out", default="paper_out", metavar="DIR", help="output directory (default paper_out)")
+    paper.set_defaults(handler=_cmd_paper)
+
     load = sub.add_parser("busload", help="bus load from the DBC schedule or a candump log")
     load.add_argument("--dbc", default=None, help="DBC file (default: the project's)")
     load.add_argument("--bitrate", type=int, default=busload.DEFAULT_BITRATE, help="bit/s (default 500000)")
@@ -125,7 +215,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
         return args.handler(args)
-    except (UsageError, CodecError, LogFormatError, EmbeddedBusDown) as exc:
+    except (UsageError, CodecError, LogFormatError, EmbeddedBusDown, ParameterError, FaultError,
+            RoadError, SimulationError, CalibrationError, ControllerFileError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except FileNotFoundError as exc:

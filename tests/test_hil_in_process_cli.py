@@ -1,0 +1,70 @@
+"""``hil run --in-process`` and ``hil paper --in-process`` as a user runs them."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+REQUIRED_KEYS = {"roll_rms_rad", "pitch_rms_rad", "heave_acc_rms_mps2", "isolated_corner", "isolation_time_s",
+                 "false_alarms", "fault_estimate_rel_rms_error", "max_current_a", "sim_s", "wall_s"}
+
+
+def hil(*args):
+    return subprocess.run([sys.executable, "-m", "hil.cli", *args], capture_output=True, text=True)
+
+
+def test_run_writes_metrics_and_isolates_the_leak(tmp_path):
+    result = hil("run", "--in-process", "--road", "T2", "--fault-corner", "RR", "--alpha", "0.2",
+                 "--fault-time", "1.5", "--controller", "ftc", "--out", str(tmp_path / "r"))
+    assert result.returncode == 0, result.stderr
+    metrics = json.loads((tmp_path / "r" / "metrics.json").read_text())
+    assert REQUIRED_KEYS <= set(metrics)
+    assert metrics["isolated_corner"] == "RR" and metrics["false_alarms"] == 0
+    assert 1.5 <= metrics["isolation_time_s"] <= 1.6
+    assert metrics["fault_estimate_rel_rms_error"] < 0.10
+    assert (tmp_path / "r" / "trace.csv").read_text().startswith("t,heave_m,roll_rad")
+
+
+def test_passive_run_draws_no_current(tmp_path):
+    result = hil("run", "--in-process", "--road", "T2", "--controller", "passive", "--out", str(tmp_path / "p"))
+    assert result.returncode == 0, result.stderr
+    metrics = json.loads((tmp_path / "p" / "metrics.json").read_text())
+    assert metrics["max_current_a"] == 0.0 and metrics["isolated_corner"] is None
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--road", "T2"], "add --in-process"),
+    (["--in-process", "--road", "T9"], "unknown road"),
+    (["--in-process", "--road", "T2", "--controller", "pid"], "invalid choice"),
+    (["--in-process", "--road", "T2", "--fault-corner", "XL", "--alpha", "0.5"], "unknown corner"),
+    (["--in-process", "--road", "T2", "--fault-corner", "FL", "--alpha", "-1"], "alpha must be in [0, 1]"),
+])
+def test_bad_run_input_is_one_line_exit_2(tmp_path, args, message):
+    result = hil("run", *args, "--out", str(tmp_path / "x"))
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0] and "Traceback" not in result.stderr
+    assert not (tmp_path / "x").exists()
+
+
+def test_run_refuses_an_output_path_that_is_a_file(tmp_path):
+    target = tmp_path / "file"
+    target.write_text("keep")
+    result = hil("run", "--in-process", "--road", "T2", "--out", str(target))
+    assert result.returncode == 2 and "not a directory" in result.stderr
+    assert target.read_text() == "keep"
+
+
+def test_paper_study_writes_the_table_json_and_figures(tmp_path):
+    result = hil("paper", "--in-process", "--out", str(tmp_path / "paper"))
+    assert result.returncode == 0, result.stderr
+    assert "normalised roll RMS" in result.stdout
+    data = json.loads((tmp_path / "paper" / "paper.json").read_text())
+    t1 = data["results"]["T1"]
+    assert t1["passive"]["roll_rms_normalised"] == 1.0
+    assert t1["ftc"]["roll_rms_normalised"] < t1["lpv"]["roll_rms_normalised"] < 1.0  # FTC helps on T1
+    assert t1["ftc"]["isolated_corner"] == "FL"
+    assert data["results"]["T2"]["lpv_fault_free"]["isolated_corner"] is None
+    for name in ("fig3_fault_estimation_T1.png", "fig4_roll_T1.png", "fig5_front_right_T1.png", "fig6_roll_T2.png"):
+        assert (tmp_path / "paper" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
