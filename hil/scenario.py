@@ -9,6 +9,7 @@ With s = 0 the residual of cycle k needs only the currents held over the previou
 every node has from the previous cycle's frames.
 
 Controllers: ``passive`` (0 A), ``lpv`` (nominal LPV, no FDI/FTC), ``ftc`` (LPV + FDI + compensation).
+The FDI runs in integers on the raw CAN values (``ecu.fdi_fixed_point``) unless ``float_fdi``.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ecu import fdi, lpv_fixed_point, parity_space
+from ecu import fdi, fdi_fixed_point, lpv_fixed_point, parity_space
 from ecu.calibration import CORNERS, Calibration
 from ecu.current_allocation import CompensationStatus, DamperModel, allocate_current
 from ecu.fault_isolation import IsolationSettings, IsolationState, isolation_step
@@ -46,7 +47,8 @@ class ScenarioResult:
 class InProcessBench:
     """The ECU algorithms of one run, wired as on the bus but called directly."""
 
-    def __init__(self, calibration: Calibration, codec, settings: IsolationSettings, controller: str):
+    def __init__(self, calibration: Calibration, codec, settings: IsolationSettings, controller: str,
+                 float_fdi: bool = False):
         if controller not in CONTROLLERS:
             raise ValueError(f"unknown controller {controller!r}; expected {', '.join(CONTROLLERS)}")
         self.controller = controller
@@ -57,6 +59,10 @@ class InProcessBench:
         self.zdef_lsb, _ = codec.signal_scale("PLANT_SENSORS_FL", "SuspDeflection")
         self.rate_lsb, _ = codec.signal_scale("PLANT_SENSORS_FL", "SuspDeflectionRate")
         self.design = fdi.make_design(calibration, self.quantise.lsb)
+        self.float_fdi = float_fdi
+        self.fdi_fixed = fdi_fixed_point.design_fixed_point(
+            self.design, self.quantise.lsb, self.current_lsb, calibration.damper["a1_spm"],
+            calibration.damper["a2_pm"])
         self.settings = settings
         self.realloc = compensation_matrix_from(calibration)
         d = calibration.damper
@@ -94,19 +100,26 @@ class InProcessBench:
                         int(round(zdefdot[i] / self.rate_lsb)), comp_q15)
                     command = allocate_current(self.damper, raw * self.current_lsb, commanded_forces[i],
                                                zdef[i], zdefdot[i])
-                    currents[i] = command.total_current_a
+                    # the setpoint as the bus carries it (DBC resolution, the codec's rounding)
+                    currents[i] = np.rint(command.total_current_a / self.current_lsb) * self.current_lsb
                     compensation_currents[i] = command.compensation_current_a
                     status_log[k, i] = command.status.value
             forces_log[k] = commanded_forces
             if self.controller == "ftc":
-                rho1 = np.tanh(self.a1 * zdefdot + self.a2 * zdef)
-                parity = parity_space.push(parity, measured, rho1 * previous_currents, rho1 * currents)
-                eps = parity_space.residual_vector(self.design, parity)
-                if eps is not None:
+                if self.float_fdi:
+                    rho1 = np.tanh(self.a1 * zdefdot + self.a2 * zdef)
+                    parity = parity_space.push(parity, measured, rho1 * previous_currents, rho1 * currents)
+                    eps = parity_space.residual_vector(self.design, parity)
                     residual_log[k] = parity_space.isolation_residuals(self.design, eps)
                     estimates[k] = [parity_space.fault_estimate_n(self.design, eps, i) for i in range(4)]
-                    isolation = isolation_step(self.settings, isolation,
-                                               parity_space.glr_scores(self.design, eps), sample.t_s)
+                    scores = parity_space.glr_scores(self.design, eps)
+                else:
+                    out = fdi_fixed_point.fdi_step(self.fdi_fixed, np.rint(measured / self.quantise.lsb),
+                                                   np.rint(previous_currents / self.current_lsb))
+                    residual_log[k] = out.residuals_q / 2.0 ** fdi_fixed_point.QE
+                    estimates[k] = out.estimates_n
+                    scores = out.scores_q / 2.0 ** (2 * fdi_fixed_point.QE)
+                isolation = isolation_step(self.settings, isolation, scores, sample.t_s)
                 if isolation.isolated is not None:
                     corner_index = CORNERS.index(isolation.isolated)
                     commanded_forces = compensation_forces_n(self.realloc, isolation.isolated,
