@@ -67,5 +67,20 @@ def main():
             print(f"{name:<24}{s:>3}{design.N.shape[0]:>10}{sensitivity:>14.3g}{residual:>30.3g}")
 
 
+def chosen_design_sensitivities():
+    """Sensitivity of the chosen design's residuals (all 16 sensors, s = 0) to faults and road."""
+    from ecu import fdi
+    calibration = load_calibration()
+    design = fdi.make_design(calibration, sensor_quantiser(CanCodec()).lsb)
+    print("\nChosen design (16 sensors, s = 0): eq. (15) residual i per 1 kN of F_delta,j, in noise std")
+    print("          " + "".join(f"{'F_' + c:>10}" for c in ("FL", "FR", "RL", "RR")) + f"{'road (per m)':>16}")
+    for i, corner in enumerate(("FL", "FR", "RL", "RR")):
+        w = design.isolation[i]
+        faults = [abs(w @ (design.N @ g).sum(axis=1)) * 1000 for g in design.stacked.G_f]
+        road = np.abs(w @ design.N @ design.stacked.G_r).max()
+        print(f"  r_{corner:<6}" + "".join(f"{x:>10.1f}" for x in faults) + f"{road:>16.2e}")
+
+
 if __name__ == "__main__":
+    chosen_design_sensitivities()
     main()

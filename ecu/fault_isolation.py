@@ -6,6 +6,13 @@ when its score is above ``detect_threshold`` and exceeds the runner-up by ``sepa
 for ``persistence`` consecutive cycles; the decision then latches (a leak does not heal) and its
 time is the cycle at which it is made. Thresholds come from fault-free runs
 (``python -m ecu.fdi_thresholds``), not from a scenario with a fault.
+
+Physical consistency: a leak removes a share of the damper force (eq. 7: F_delta = (1 - alpha)
+F_sa), so hypothesis i is admissible only while its estimate implies a loss ratio
+F_hat_i / F_nominal,i between MIN_LOSS_RATIO and MAX_LOSS_RATIO, F_nominal computed from the
+calibration and the measurements. Without this gate dampers a few percent off their
+calibration raised false alarms (measured: b1 +-10 %, fc +-5 % on all four corners); with it,
+leaks milder than alpha = 1 - MIN_LOSS_RATIO = 0.75 are not isolated.
 """
 
 from __future__ import annotations
@@ -15,6 +22,24 @@ from dataclasses import dataclass
 import numpy as np
 
 from ecu.calibration import CORNERS
+
+MIN_LOSS_RATIO = 0.25  # smaller apparent losses are calibration error, not a leak
+MAX_LOSS_RATIO = 1.2  # a leak loses at most all of the force (20 % margin for noise)
+
+
+def admissible_hypotheses(estimates_n: np.ndarray, nominal_force_n: np.ndarray) -> np.ndarray:
+    """Per corner: is a leak there consistent with the estimate (sign and share of the force)?"""
+    nominal = np.where(nominal_force_n == 0.0, np.inf, nominal_force_n)
+    ratio = estimates_n / nominal
+    return (ratio >= MIN_LOSS_RATIO) & (ratio <= MAX_LOSS_RATIO)
+
+
+def nominal_damper_force_n(damper: dict, zdef_m: np.ndarray, zdefdot_mps: np.ndarray,
+                           held_current_a: np.ndarray) -> np.ndarray:
+    """Eq. (4) with the calibration: the healthy force the accelerations of this sample feel."""
+    v = damper["a1_spm"] * zdefdot_mps + damper["a2_pm"] * zdef_m
+    return (damper["b1_nspm"] * zdefdot_mps + damper["b2_npm"] * zdef_m
+            + held_current_a * damper["fc_npa"] * np.tanh(v))
 
 
 @dataclass(frozen=True)
@@ -34,12 +59,14 @@ class IsolationState:
 
 
 def isolation_step(settings: IsolationSettings, state: IsolationState, scores: np.ndarray,
-                   t_s: float) -> IsolationState:
+                   t_s: float, admissible: np.ndarray | None = None) -> IsolationState:
     if state.isolated is not None:
         return state
     order = np.argsort(scores)
     best, second = int(order[-1]), float(scores[order[-2]])
     strong = scores[best] > settings.detect_threshold and scores[best] > settings.separation_ratio * max(second, 1e-12)
+    if admissible is not None:  # the gate vetoes the best hypothesis; it does not re-rank
+        strong = strong and bool(admissible[best])
     if not strong:
         return IsolationState()
     if state.candidate == best:

@@ -13,7 +13,8 @@ import numpy as np
 
 from ecu import parity_space
 from ecu.calibration import CORNERS, Calibration
-from ecu.fault_isolation import IsolationSettings, IsolationState, isolation_step
+from ecu.fault_isolation import (IsolationSettings, IsolationState, admissible_hypotheses, isolation_step,
+                                 nominal_damper_force_n)
 from ecu.vehicle_model import continuous_vehicle, discretise
 
 HORIZON = 0  # see ecu/parity_space.py and benchmarks/parity_study.py for the choice
@@ -45,19 +46,22 @@ def initial_state(design: parity_space.ParityDesign) -> FdiState:
     return FdiState(parity_space.initial_state(design, 16))
 
 
-def fdi_step(design, settings: IsolationSettings, a1_spm: float, a2_pm: float, state: FdiState,
+def fdi_step(design, settings: IsolationSettings, damper: dict, state: FdiState,
              sensors: np.ndarray, current_prev_a: np.ndarray, current_now_a: np.ndarray,
              t_s: float) -> tuple[FdiState, FdiOutput]:
-    rho1 = np.tanh(a1_spm * sensors[ZDEFDOT] + a2_pm * sensors[ZDEF])
+    """``damper``: the calibration's [damper] table (eq. 4 coefficients)."""
+    rho1 = np.tanh(damper["a1_spm"] * sensors[ZDEFDOT] + damper["a2_pm"] * sensors[ZDEF])
     parity = parity_space.push(state.parity, sensors, rho1 * current_prev_a, rho1 * current_now_a)
     eps = parity_space.residual_vector(design, parity)
     if eps is None:
         return FdiState(parity, state.isolation), FdiOutput(np.zeros(4), np.zeros(4), None, None, 0.0)
     scores = parity_space.glr_scores(design, eps)
-    isolation = isolation_step(settings, state.isolation, scores, t_s)
+    estimates = np.array([parity_space.fault_estimate_n(design, eps, i) for i in range(4)])
+    nominal = nominal_damper_force_n(damper, sensors[ZDEF], sensors[ZDEFDOT], current_prev_a)
+    isolation = isolation_step(settings, state.isolation, scores, t_s, admissible_hypotheses(estimates, nominal))
     estimate = 0.0
     if isolation.isolated is not None:
-        estimate = parity_space.fault_estimate_n(design, eps, CORNERS.index(isolation.isolated))
+        estimate = float(estimates[CORNERS.index(isolation.isolated)])
     output = FdiOutput(scores, parity_space.isolation_residuals(design, eps), isolation.isolated,
                        isolation.isolated_at_s, estimate)
     return FdiState(parity, isolation), output

@@ -104,7 +104,6 @@ def run_with_fdi(sim: PlantSimulation, currents_of, fdi_design, settings, calibr
     from ecu import fdi
 
     quantise = sensor_quantiser(codec)
-    a1, a2 = calibration.damper["a1_spm"], calibration.damper["a2_pm"]
     state = sim.initial_state()
     sample = sim.sample(state)
     table = np.empty((sim.n_periods + 1, dynamics.N_OUTPUTS))
@@ -115,8 +114,8 @@ def run_with_fdi(sim: PlantSimulation, currents_of, fdi_design, settings, calibr
     for k in range(sim.n_periods):
         measured = quantise(sample.sensors)
         currents = np.clip(np.asarray(currents_of(measured), dtype=float), 0.0, calibration.imax_a)
-        fdi_state, out = fdi.fdi_step(fdi_design, settings, a1, a2, fdi_state, measured, previous,
-                                      currents, sample.t_s)
+        fdi_state, out = fdi.fdi_step(fdi_design, settings, calibration.damper, fdi_state, measured,
+                                      previous, currents, sample.t_s)
         log[k, :4], log[k, 4:8], log[k, 8] = out.scores, out.residuals, out.fault_estimate_n
         previous = currents.copy()
         state, sample = sim.step(state, currents)

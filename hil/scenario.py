@@ -22,7 +22,8 @@ import numpy as np
 from ecu import fdi, fdi_fixed_point, lpv_fixed_point, parity_space
 from ecu.calibration import CORNERS, Calibration
 from ecu.current_allocation import CompensationStatus, DamperModel, allocate_current
-from ecu.fault_isolation import IsolationSettings, IsolationState, isolation_step
+from ecu.fault_isolation import (IsolationSettings, IsolationState, admissible_hypotheses, isolation_step,
+                                 nominal_damper_force_n)
 from ecu.lpv_controller import load_controllers
 from ecu.reallocation import compensation_forces_n, compensation_matrix_from
 from hil.in_process import ZDEF, ZDEFDOT, sensor_quantiser
@@ -119,7 +120,9 @@ class InProcessBench:
                     residual_log[k] = out.residuals_q / 2.0 ** fdi_fixed_point.QE
                     estimates[k] = out.estimates_n
                     scores = out.scores_q / 2.0 ** (2 * fdi_fixed_point.QE)
-                isolation = isolation_step(self.settings, isolation, scores, sample.t_s)
+                nominal = nominal_damper_force_n(self.calibration.damper, zdef, zdefdot, previous_currents)
+                isolation = isolation_step(self.settings, isolation, scores, sample.t_s,
+                                           admissible_hypotheses(estimates[k], nominal))
                 if isolation.isolated is not None:
                     corner_index = CORNERS.index(isolation.isolated)
                     commanded_forces = compensation_forces_n(self.realloc, isolation.isolated,

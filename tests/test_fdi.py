@@ -49,7 +49,6 @@ def test_accelerometers_alone_at_s0_see_no_fault():
 
 def test_fault_free_relations_are_exact_without_quantisation():
     sim = PlantSimulation(road_from_spec("T2", 30.0, 3.67, None, 0), 6.0)
-    a1, a2 = CALIBRATION.damper["a1_spm"], CALIBRATION.damper["a2_pm"]
     state, sample = sim.initial_state(), None
     sample = sim.sample(state)
     fdi_state = fdi.initial_state(DESIGN)
@@ -57,7 +56,8 @@ def test_fault_free_relations_are_exact_without_quantisation():
     worst = 0.0
     for k in range(sim.n_periods):
         currents = np.full(4, 1.0 + 0.5 * np.sin(k / 7.0))
-        fdi_state, out = fdi.fdi_step(DESIGN, SETTINGS, a1, a2, fdi_state, sample.sensors, previous, currents, sample.t_s)
+        fdi_state, out = fdi.fdi_step(DESIGN, SETTINGS, CALIBRATION.damper, fdi_state, sample.sensors, previous,
+                                      currents, sample.t_s)
         worst = max(worst, out.scores.max())
         previous = currents
         state, sample = sim.step(state, currents)
@@ -107,3 +107,19 @@ def test_isolation_needs_persistence_and_separation_then_latches():
     assert state.isolated == "FL" and state.isolated_at_s == pytest.approx(0.025)
     state = isolation_step(settings, state, np.array([0.0, 900.0, 0.0, 0.0]), 0.03)
     assert state.isolated == "FL"  # latched
+
+
+@pytest.mark.parametrize("override", [{"b1_nspm": 3113.0}, {"b1_nspm": 2547.0}, {"fc_npa": 570.9},
+                                      {"ms_kg": 2133.6}])
+def test_calibration_mismatch_raises_no_alarm_and_the_leak_is_still_found(override):
+    """The plant's dampers or mass a few percent off the ECUs' calibration (eq. 7 gate)."""
+    from hil.scenario import InProcessBench, metrics
+    from plant_sim.vehicle_parameters import VehicleParameters
+    params = VehicleParameters().with_overrides(override)
+    bench = InProcessBench(CALIBRATION, CODEC, SETTINGS, "ftc")
+    road = road_from_spec("T2", 30.0, 3.67, None, 0)
+    fault_free = metrics(sim := PlantSimulation(road, 6.0, params=params), bench.run(sim))
+    assert fault_free["isolated_corner"] is None
+    leaking = PlantSimulation(road, 6.0, params=params, fault=LeakFault("FL", 0.2, 1.5))
+    m = metrics(leaking, bench.run(leaking))
+    assert m["isolated_corner"] == "FL" and m["isolation_time_s"] <= 1.6

@@ -1,0 +1,32 @@
+"""In-process closed loop speed: plant + four fixed-point LPV corners + integer FDI + supervisor.
+
+    python benchmarks/in_process_speed.py      (T1, FTC, front-left leak; best of 3)
+"""
+
+import time
+
+from dbc.codec import CanCodec
+from ecu.calibration import load_calibration
+from ecu.fdi_thresholds import load_isolation_settings
+from hil.scenario import InProcessBench
+from plant_sim.leak_fault import LeakFault
+from plant_sim.roads import road_from_spec
+from plant_sim.simulation import PlantSimulation
+
+
+def main():
+    calibration, codec, settings = load_calibration(), CanCodec(), load_isolation_settings()
+    for controller in ("passive", "lpv", "ftc"):
+        bench = InProcessBench(calibration, codec, settings, controller)
+        best = float("inf")
+        for _ in range(3):
+            sim = PlantSimulation(road_from_spec("T1", 30.0, 3.67, None, 0), 20.0, fault=LeakFault("FL", 0.5, 0.0))
+            started = time.perf_counter()
+            bench.run(sim)
+            best = min(best, time.perf_counter() - started)
+        print(f"T1 20 s, {controller:<8}: {20.0 / best:6.1f}x real time ({best / 4000 * 1e6:.0f} us per 5 ms cycle)"
+              + ("   target >= 50x" if controller == "ftc" else ""))
+
+
+if __name__ == "__main__":
+    main()
