@@ -54,21 +54,25 @@ class CurrentCommand:
     status: CompensationStatus
 
 
-def inverse_mr_current_a(damper: DamperModel, force_n: float, zdef_m: float, zdefdot_mps: float) -> float:
-    """I(F) = F*coth(v)/fc; +-inf when v = 0 (no force can be made there)."""
+def inverse_mr_current_a(damper: DamperModel, force_n: float, zdef_m: float, zdefdot_mps: float,
+                         authority: float = 1.0) -> float:
+    """I(F) = F*coth(v)/(authority*fc); +-inf when v = 0 (no force can be made there).
+
+    ``authority`` is the share of the MR force the damper still delivers (alpha of a leaking one).
+    """
     tanh_v = math.tanh(damper.a1_spm * zdefdot_mps + damper.a2_pm * zdef_m)
-    if tanh_v == 0.0:
+    if tanh_v == 0.0 or authority == 0.0:
         return math.copysign(math.inf, force_n) if force_n else 0.0
-    return force_n / (damper.fc_npa * tanh_v)
+    return force_n / (authority * damper.fc_npa * tanh_v)
 
 
 def allocate_current(damper: DamperModel, nominal_current_a: float, compensation_force_n: float,
-                     zdef_m: float, zdefdot_mps: float) -> CurrentCommand:
+                     zdef_m: float, zdefdot_mps: float, authority: float = 1.0) -> CurrentCommand:
     """Total current of the period from the nominal LPV current and the requested F_c."""
     nominal = min(max(nominal_current_a, 0.0), damper.imax_a)
     if compensation_force_n == 0.0:
         return CurrentCommand(nominal, 0.0, 0.0, 0.0, CompensationStatus.NONE)
-    requested = inverse_mr_current_a(damper, compensation_force_n, zdef_m, zdefdot_mps)
+    requested = inverse_mr_current_a(damper, compensation_force_n, zdef_m, zdefdot_mps, authority)
     upper = min(damper.compensation_max_a, damper.imax_a - nominal)
     lower = -nominal
     compensation = min(max(requested, lower), upper)
@@ -79,5 +83,5 @@ def allocate_current(damper: DamperModel, nominal_current_a: float, compensation
     else:
         status = CompensationStatus.SATURATED
     tanh_v = math.tanh(damper.a1_spm * zdefdot_mps + damper.a2_pm * zdef_m)
-    delivered = compensation * damper.fc_npa * tanh_v
+    delivered = compensation * authority * damper.fc_npa * tanh_v
     return CurrentCommand(nominal + compensation, compensation, requested, delivered, status)

@@ -95,10 +95,11 @@ def _cmd_run(args) -> int:
         raise UsageError("hil run over the bus is not available yet; add --in-process")
     sim = simulation_from_args(args)
     out = _output_dir(args.out)
-    bench = InProcessBench(load_calibration(), CanCodec(), load_isolation_settings(), args.controller)
+    bench = InProcessBench(load_calibration(), CanCodec(), load_isolation_settings(), args.controller,
+                           allocation=args.allocation)
     result = bench.run(sim)
     data = metrics(sim, result)
-    data.update(controller=args.controller, road=sim.road.name, fault_corner=sim.fault.corner,
+    data.update(controller=args.controller, allocation=args.allocation, road=sim.road.name, fault_corner=sim.fault.corner,
                 alpha=sim.fault.alpha, fault_time_s=sim.fault.onset_s, mode="in-process")
     names = dynamics.output_names()
     keep = ["heave_m", "roll_rad", "pitch_rad", "heave_acc_mps2"] + [
@@ -184,6 +185,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_scenario_arguments(run)
     run.add_argument("--controller", choices=("passive", "lpv", "ftc"), default="ftc",
                      help="passive (0 A), lpv (no FTC) or ftc (LPV + FDI + compensation); default ftc")
+    run.add_argument("--allocation", choices=("paper", "constrained"), default="paper",
+                     help="compensation: eq. (25) on the healthy dampers (paper, default) or bounded "
+                          "least squares over all four (constrained)")
     run.add_argument("--in-process", action="store_true", help="step plant and ECUs in this process")
     run.add_argument("--out", required=True, metavar="DIR", help="directory for metrics.json and trace.csv")
     run.set_defaults(handler=_cmd_run)

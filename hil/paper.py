@@ -1,7 +1,8 @@
 """The paper's study (section V) in process: T1 and T2, four configurations, figures like Fig. 3-6.
 
-Configurations: passive with the fault, LPV without FTC with the fault, LPV + FTC with the fault,
-LPV without fault. Roll RMS is normalised by the passive run with the same fault.
+Configurations: passive with the fault, LPV without FTC with the fault, LPV + FTC with the fault
+(eq. 25, the paper's scheme), LPV + FTC with the constrained allocation over all four dampers
+(ecu/constrained_allocation.py), LPV without fault. Roll RMS is normalised by the passive run with the same fault.
 """
 
 from __future__ import annotations
@@ -20,12 +21,13 @@ from plant_sim.roads import road_from_spec
 from plant_sim.simulation import PlantSimulation
 
 TESTS = {"T1": (20.0, LeakFault("FL", 0.5, 0.0)), "T2": (6.0, LeakFault("FL", 0.2, 1.5))}
-CONFIGS = ("passive", "lpv", "ftc", "lpv_fault_free")
+CONFIGS = ("passive", "lpv", "ftc", "ftc_constrained", "lpv_fault_free")
 PAPER_NORMALISED_ROLL = {"T1": {"lpv": 0.78, "ftc": 0.18}, "T2": {"lpv": 0.75, "ftc": 0.57, "lpv_fault_free": 0.80}}
 
 
 def run_study(calibration, codec, settings, speed_kmh: float = 30.0):
     benches = {c: InProcessBench(calibration, codec, settings, c) for c in ("passive", "lpv", "ftc")}
+    benches["ftc_constrained"] = InProcessBench(calibration, codec, settings, "ftc", allocation="constrained")
     results, tables = {}, {}
     for test, (duration, fault) in TESTS.items():
         results[test], tables[test] = {}, {}
@@ -107,7 +109,7 @@ def write_figures(out_dir: Path, results, tables) -> list[Path]:
         written.append(_save(fig, out_dir / f"fig{fig_no}_roll_{test}.png"))
 
     fig, ax = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
-    for config in ("lpv", "ftc"):
+    for config in ("lpv", "ftc", "ftc_constrained"):
         ax[0].plot(time_s, t1[config].table[:, dynamics.OUT_FORCE + fr], lw=0.8, label=config)
         ax[1].plot(time_s, t1[config].table[:, dynamics.OUT_CURRENT + fr], lw=0.8, label=config)
     ax[0].set_ylabel("F_sa2 (N)")

@@ -21,6 +21,7 @@ import numpy as np
 
 from ecu import fdi, fdi_fixed_point, lpv_fixed_point, parity_space
 from ecu.calibration import CORNERS, Calibration
+from ecu.constrained_allocation import ConstrainedAllocator
 from ecu.current_allocation import CompensationStatus, DamperModel, allocate_current
 from ecu.fault_isolation import (IsolationSettings, IsolationState, admissible_hypotheses, isolation_step,
                                  nominal_damper_force_n)
@@ -31,6 +32,7 @@ from plant_sim import dynamics
 from plant_sim.simulation import PlantSimulation
 
 CONTROLLERS = ("passive", "lpv", "ftc")
+ALLOCATIONS = ("paper", "constrained")  # eq. (25) on the healthy dampers / ecu.constrained_allocation
 
 
 @dataclass(frozen=True)
@@ -49,9 +51,12 @@ class InProcessBench:
     """The ECU algorithms of one run, wired as on the bus but called directly."""
 
     def __init__(self, calibration: Calibration, codec, settings: IsolationSettings, controller: str,
-                 float_fdi: bool = False):
+                 float_fdi: bool = False, allocation: str = "paper"):
         if controller not in CONTROLLERS:
             raise ValueError(f"unknown controller {controller!r}; expected {', '.join(CONTROLLERS)}")
+        if allocation not in ALLOCATIONS:
+            raise ValueError(f"unknown allocation {allocation!r}; expected {', '.join(ALLOCATIONS)}")
+        self.allocation = allocation
         self.controller = controller
         self.calibration = calibration
         self.quantise = sensor_quantiser(codec)
@@ -70,6 +75,7 @@ class InProcessBench:
         self.damper = DamperModel(d["fc_npa"], d["a1_spm"], d["a2_pm"], d["imax_a"],
                                   calibration.control["nominal_mean_current_a"])
         self.a1, self.a2 = d["a1_spm"], d["a2_pm"]
+        self.allocator = ConstrainedAllocator(calibration.vehicle, d, self.damper.nominal_mean_current_a)
 
     def run(self, sim: PlantSimulation) -> ScenarioResult:
         started = time.perf_counter()
@@ -89,18 +95,23 @@ class InProcessBench:
         commanded_forces = np.zeros(4)  # from the supervisor's previous cycle
         compensation_currents = np.zeros(4)
         i0 = self.damper.nominal_mean_current_a
+        loss_num = loss_den = 0.0  # running loss-ratio estimate of the isolated corner
+        authority = np.ones(4)
+        nominal_currents = np.full(4, i0)
         for k in range(n):
             measured = self.quantise(sample.sensors)
             zdef, zdefdot = measured[ZDEF], measured[ZDEFDOT]
             currents = np.zeros(4)
+            felt_compensation = compensation_currents.copy()  # held over the period just ended
             if self.controller != "passive":
                 for i, corner in enumerate(CORNERS):
                     comp_q15 = int(round(compensation_currents[i] / i0 * 2 ** 15))
                     lpv_states[corner], raw = lpv_fixed_point.step(
                         self.fixed[corner], lpv_states[corner], int(round(zdef[i] / self.zdef_lsb)),
                         int(round(zdefdot[i] / self.rate_lsb)), comp_q15)
+                    nominal_currents[i] = raw * self.current_lsb
                     command = allocate_current(self.damper, raw * self.current_lsb, commanded_forces[i],
-                                               zdef[i], zdefdot[i])
+                                               zdef[i], zdefdot[i], authority[i])
                     # the setpoint as the bus carries it (DBC resolution, the codec's rounding)
                     currents[i] = np.rint(command.total_current_a / self.current_lsb) * self.current_lsb
                     compensation_currents[i] = command.compensation_current_a
@@ -124,9 +135,21 @@ class InProcessBench:
                 isolation = isolation_step(self.settings, isolation, scores, sample.t_s,
                                            admissible_hypotheses(estimates[k], nominal))
                 if isolation.isolated is not None:
-                    corner_index = CORNERS.index(isolation.isolated)
-                    commanded_forces = compensation_forces_n(self.realloc, isolation.isolated,
-                                                             estimates[k, corner_index])
+                    c = CORNERS.index(isolation.isolated)
+                    loss_num += estimates[k, c] * nominal[c]
+                    loss_den += nominal[c] ** 2
+                    remaining = 1.0 - min(max(loss_num / loss_den, 0.0), 0.95) if loss_den > 0 else 1.0
+                    if self.allocation == "paper":
+                        commanded_forces = compensation_forces_n(self.realloc, isolation.isolated,
+                                                                 estimates[k, c])
+                    else:
+                        authority[c] = remaining
+                        # F_hat measures the loss at the current actually held, which includes the
+                        # leaking damper's own compensation; the target is the loss at nominal current.
+                        tanh_c = np.tanh(self.a1 * zdefdot[c] + self.a2 * zdef[c])
+                        nominal_loss = estimates[k, c] - (1.0 - remaining) * self.damper.fc_npa * tanh_c * felt_compensation[c]
+                        commanded_forces = self.allocator.forces(c, nominal_loss, remaining, zdef, zdefdot,
+                                                                 nominal_currents)
             previous_currents = currents
             state, sample = sim.step(state, currents)
             table[k + 1] = sample.truth

@@ -65,6 +65,7 @@ def test_paper_study_writes_the_table_json_and_figures(tmp_path):
     assert t1["passive"]["roll_rms_normalised"] == 1.0
     assert t1["ftc"]["roll_rms_normalised"] < t1["lpv"]["roll_rms_normalised"] < 1.0  # FTC helps on T1
     assert t1["ftc"]["isolated_corner"] == "FL"
+    assert t1["ftc_constrained"]["roll_rms_normalised"] < t1["ftc"]["roll_rms_normalised"]
     assert data["results"]["T2"]["lpv_fault_free"]["isolated_corner"] is None
     for name in ("fig3_fault_estimation_T1.png", "fig4_roll_T1.png", "fig5_front_right_T1.png", "fig6_roll_T2.png"):
         assert (tmp_path / "paper" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

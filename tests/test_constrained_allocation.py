@@ -1,0 +1,73 @@
+"""Constrained compensation over all four dampers (issue: beyond eq. 25)."""
+
+import numpy as np
+import pytest
+from scipy.optimize import lsq_linear
+
+from dbc.codec import CanCodec
+from ecu.calibration import load_calibration
+from ecu.constrained_allocation import (RIDGE, SWEEPS, ConstrainedAllocator, achievable_intervals,
+                                        allocate_forces, load_weights)
+from ecu.fdi_thresholds import load_isolation_settings
+from ecu.reallocation import body_load_matrix
+from hil.scenario import InProcessBench, metrics
+from plant_sim.leak_fault import LeakFault
+from plant_sim.roads import road_from_spec
+from plant_sim.simulation import PlantSimulation
+
+CALIBRATION = load_calibration()
+A = load_weights(2032.0, 844.0, 4434.0)[:, None] * body_load_matrix(1.56, 2.11, 0.85, 0.85)
+
+
+def test_fixed_sweeps_reach_the_bounded_least_squares_optimum():
+    rng = np.random.default_rng(0)
+    mu = RIDGE * float(np.einsum("ij,ij->j", A, A).mean())
+    augmented = np.vstack([A, np.sqrt(mu) * np.eye(4)])
+    for _ in range(300):
+        lo, hi = -rng.uniform(0, 2000, 4), rng.uniform(0, 2000, 4)
+        one_sided = rng.random(4) < 0.5
+        lo[one_sided] = 0.0
+        target = A[:, rng.integers(4)] * rng.uniform(-3000, 3000)
+        x = allocate_forces(A, target, lo, hi, SWEEPS)
+        assert np.all(x >= lo - 1e-9) and np.all(x <= hi + 1e-9)
+        reference = lsq_linear(augmented, np.concatenate([target, np.zeros(4)]), bounds=(lo, hi)).x
+        cost = lambda v: np.sum((A @ v - target) ** 2) + mu * np.sum(v ** 2)
+        assert cost(x) <= cost(reference) + 0.005 * max(np.sum(target ** 2), 1.0)  # measured worst 0.17 %
+
+
+def test_with_room_to_spare_the_lost_loads_are_restored():
+    target = A[:, 0] * 500.0
+    x = allocate_forces(A, target, np.full(4, -1e5), np.full(4, 1e5))
+    np.testing.assert_allclose(A @ x, target, rtol=0.05)
+
+
+def test_intervals_follow_motion_current_range_and_leak():
+    tanh_v = np.array([0.5, -1.0, 0.0, 1.0])
+    lo, hi = achievable_intervals(tanh_v, np.array([0.5, 1, 1, 1]), 600.0, np.array([1.0, 2.0, 1.0, 0.0]), 6.0)
+    np.testing.assert_allclose(lo, [-150.0, -2400.0, 0.0, 0.0])
+    np.testing.assert_allclose(hi, [750.0, 1200.0, 0.0, 3600.0])
+
+
+def test_allocator_includes_the_leaking_damper():
+    allocator = ConstrainedAllocator(CALIBRATION.vehicle, CALIBRATION.damper, 1.0)
+    forces = allocator.forces(0, 800.0, 0.5, np.zeros(4), np.full(4, 0.2))  # all extending
+    assert forces[0] > 0.0  # the leaking corner is asked for part of its own loss
+
+
+def run(allocation, road="T1", duration=20.0, fault=LeakFault("FL", 0.5, 0.0)):
+    sim = PlantSimulation(road_from_spec(road, 30.0, 3.67, None, 0), duration, fault=fault)
+    bench = InProcessBench(CALIBRATION, CanCodec(), load_isolation_settings(), "ftc", allocation=allocation)
+    return metrics(sim, bench.run(sim))
+
+
+def test_constrained_allocation_beats_eq_25_on_t1_and_asks_for_what_can_be_delivered():
+    paper, constrained = run("paper"), run("constrained")
+    assert constrained["isolated_corner"] == paper["isolated_corner"] == "FL"
+    assert constrained["roll_rms_rad"] < 0.7 * paper["roll_rms_rad"]
+    assert constrained["compensation_not_deliverable_fraction"] < 0.5 * paper["compensation_not_deliverable_fraction"]
+    assert constrained["max_current_a"] <= 6.0
+
+
+def test_unknown_allocation_is_refused():
+    with pytest.raises(ValueError, match="unknown allocation"):
+        InProcessBench(CALIBRATION, CanCodec(), load_isolation_settings(), "ftc", allocation="magic")
