@@ -34,6 +34,7 @@ class FdiOutput:
     isolated: str | None
     isolated_at_s: float | None
     fault_estimate_n: float  # F_hat of the isolated corner (0 before isolation)
+    estimates_n: np.ndarray  # F_hat of every corner, each as if it were the leaking one
 
 
 def make_design(calibration: Calibration, sensor_lsb: np.ndarray) -> parity_space.ParityDesign:
@@ -54,7 +55,8 @@ def fdi_step(design, settings: IsolationSettings, damper: dict, state: FdiState,
     parity = parity_space.push(state.parity, sensors, rho1 * current_prev_a, rho1 * current_now_a)
     eps = parity_space.residual_vector(design, parity)
     if eps is None:
-        return FdiState(parity, state.isolation), FdiOutput(np.zeros(4), np.zeros(4), None, None, 0.0)
+        return FdiState(parity, state.isolation), FdiOutput(np.zeros(4), np.zeros(4), None, None, 0.0,
+                                                            np.zeros(4))
     scores = parity_space.glr_scores(design, eps)
     estimates = np.array([parity_space.fault_estimate_n(design, eps, i) for i in range(4)])
     nominal = nominal_damper_force_n(damper, sensors[ZDEF], sensors[ZDEFDOT], current_prev_a)
@@ -63,5 +65,5 @@ def fdi_step(design, settings: IsolationSettings, damper: dict, state: FdiState,
     if isolation.isolated is not None:
         estimate = float(estimates[CORNERS.index(isolation.isolated)])
     output = FdiOutput(scores, parity_space.isolation_residuals(design, eps), isolation.isolated,
-                       isolation.isolated_at_s, estimate)
+                       isolation.isolated_at_s, estimate, estimates)
     return FdiState(parity, isolation), output

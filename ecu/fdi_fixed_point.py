@@ -12,25 +12,14 @@ The float reference is ``ecu.parity_space`` / ``ecu.fdi``.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from ecu.lpv_fixed_point import QV, Q15, _tanh_q15, shift_round
 from ecu.parity_space import ParityDesign
+from ecu.q_format import Q15, QV, exponent_for as _exponent, quantise as _q, shift_round, signed_tanh_q15
 
 QE = 8  # whitened residual in Q8 (1/256 noise std)
-COEF_BITS = 20
-
-
-def _exponent(values: np.ndarray) -> int:
-    peak = float(np.max(np.abs(values)))
-    return COEF_BITS - 1 - math.ceil(math.log2(peak)) if peak > 0 else COEF_BITS - 1
-
-
-def _q(values: np.ndarray, exponent: int) -> np.ndarray:
-    return np.rint(values * 2.0 ** exponent).astype(np.int64)
 
 
 @dataclass(frozen=True)
@@ -80,7 +69,7 @@ def fdi_step(fx: FixedPointFdi, sensors_raw: np.ndarray, previous_current_raw: n
     """One cycle: raw sensors (16 counts, DBC order) and the raw currents held over the last period."""
     y = np.asarray(sensors_raw, dtype=np.int64)
     v = fx.kv_zdot * y[12:16] + fx.kv_z * y[8:12]  # Q20
-    tanh_v = np.array([_tanh_q15(int(x)) if x >= 0 else -_tanh_q15(int(x)) for x in v], dtype=np.int64)
+    tanh_v = np.array([signed_tanh_q15(int(x)) for x in v], dtype=np.int64)
     felt = tanh_v * np.asarray(previous_current_raw, dtype=np.int64)  # Q15 * raw
     e = shift_round(fx.ky @ y, fx.qy - QE) - shift_round(fx.ku @ felt, fx.qu - QE)
     projections = shift_round(fx.bases @ e, fx.qb)  # Q(QE)

@@ -1,6 +1,7 @@
 """Derive the isolation thresholds from fault-free runs: ``python -m ecu.fdi_thresholds``.
 
-Runs the plant with the LPV corners and the FDI on DBC-quantised sensors over fault-free roads
+Runs the in-process bench (fixed-point LPV corners, integer FDI on DBC-quantised sensors, the
+run time of the ECUs) over fault-free roads
 (ISO 8608 A, B, C with two seeds each, T1, T2), and sets
     detect_threshold = SAFETY * the largest GLR score seen,
     separation_ratio = sqrt(smallest noise-free true/best-wrong score ratio of the design),
@@ -43,20 +44,19 @@ def load_isolation_settings(path: Path | None = None):
 def derive(calibration, codec) -> dict:
     from ecu import fdi
     from ecu.fault_isolation import IsolationSettings
-    from ecu.lpv_controller import load_controllers
-    from hil.in_process import lpv_corners, run_with_fdi, sensor_quantiser
+    from hil.in_process import sensor_quantiser
+    from hil.scenario import InProcessBench
     from plant_sim.roads import road_from_spec
     from plant_sim.simulation import PlantSimulation
 
-    design = fdi.make_design(calibration, sensor_quantiser(codec).lsb)
-    controllers = load_controllers(calibration)
     never = IsolationSettings(float("inf"), float("inf"), 1 << 30)
+    bench = InProcessBench(calibration, codec, never, "ftc")
     stats = {}
     for road, duration, seed in FAULT_FREE_RUNS:
         sim = PlantSimulation(road_from_spec(road, 30.0, 3.67, duration, seed), duration)
-        _, log, _ = run_with_fdi(sim, lpv_corners(controllers), design, never, calibration, codec)
-        stats[f"{road} seed {seed}"] = float(log[:, :4].max())
+        stats[f"{road} seed {seed}"] = float(bench.run(sim).scores.max())
     worst = max(stats.values())
+    design = fdi.make_design(calibration, sensor_quantiser(codec).lsb)
     return {"detect_threshold": SAFETY * worst,
             "separation_ratio": float(np.sqrt(pure_fault_separation(design))),
             "persistence": PERSISTENCE,

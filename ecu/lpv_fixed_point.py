@@ -13,8 +13,7 @@ Same algorithm as ``ecu.lpv_controller`` (the float reference), realised for fix
   linear interpolation, polytope weights in Q15 that sum to exactly 2^15;
 * the filter state is held as w = u_f/In0 in Q20, clamped to +-FILTER_LIMIT (anti-windup, as in
   the float reference).
-Rounding rule, everywhere at run time: round half up, i.e. (x + 2^(s-1)) >> s with an arithmetic
-shift (what C code on the ECU does); offline coefficients are rounded to nearest.
+Rounding: ``ecu.q_format`` (round half up at run time).
 """
 
 from __future__ import annotations
@@ -26,61 +25,8 @@ import numpy as np
 import scipy.linalg
 
 from ecu.lpv_controller import FILTER_LIMIT, LpvCornerController
-
-Q15 = 15
-ONE_Q15 = 1 << Q15
-QV = 20  # v, w in Q20
-COEF_BITS = 20  # |coefficient| < 2^20
-STATE_HEADROOM_BITS = 30  # bound on |state| < 2^30 (int32 leaves one more bit)
-TABLE_STEP_SHIFT = 6  # table step 1/64 in v
-TABLE_MAX = 16.0
-INT32_MIN, INT32_MAX = -(1 << 31), (1 << 31) - 1
-
-
-def shift_round(value, shift: int):
-    """value / 2^shift, rounded half up (arithmetic shift); shift <= 0 multiplies."""
-    if shift > 0:
-        return (value + (1 << (shift - 1))) >> shift
-    return value << (-shift)
-
-
-def _table(fn) -> np.ndarray:
-    grid = np.arange(int(TABLE_MAX * (1 << TABLE_STEP_SHIFT)) + 2) / (1 << TABLE_STEP_SHIFT)
-    return np.rint(fn(grid) * ONE_Q15).astype(np.int64)
-
-
-TANH_Q15 = _table(np.tanh)
-TANH_RATIO_Q15 = _table(lambda v: np.where(v == 0, 1.0, np.tanh(v) / np.where(v == 0, 1.0, v)))
-
-
-def table_lookup(table: np.ndarray, v_q20: int, beyond) -> int:
-    """Linear interpolation of a table at |v| (v in Q20); ``beyond(v_q20)`` past the table."""
-    v = abs(int(v_q20))
-    shift = QV - TABLE_STEP_SHIFT
-    index = v >> shift
-    if index >= len(table) - 1:
-        return beyond(v)
-    frac = v & ((1 << shift) - 1)
-    low, high = int(table[index]), int(table[index + 1])
-    return low + shift_round((high - low) * frac, shift)
-
-
-def _tanh_q15(v_q20: int) -> int:
-    return table_lookup(TANH_Q15, v_q20, lambda v: ONE_Q15)
-
-
-def _tanh_ratio_q15(v_q20: int) -> int:
-    return table_lookup(TANH_RATIO_Q15, v_q20, lambda v: (ONE_Q15 << QV) // v)  # ~1/v there
-
-
-def _exponent(values: np.ndarray) -> int:
-    peak = float(np.max(np.abs(values)))
-    return COEF_BITS - 1 - math.ceil(math.log2(peak)) if peak > 0 else COEF_BITS - 1
-
-
-def _quantise(values: np.ndarray, exponent: int) -> np.ndarray:
-    return np.rint(values * 2.0 ** exponent).astype(np.int64)
-
+from ecu.q_format import (ONE_Q15, Q15, QV, STATE_HEADROOM_BITS, INT32_MAX, INT32_MIN, exponent_for,
+                          quantise, shift_round, signed_tanh_q15, tanh_q15, tanh_ratio_q15)
 
 @dataclass(frozen=True)
 class FixedPointCorner:
@@ -162,11 +108,11 @@ def design_fixed_point(ctrl: LpvCornerController, zdef_factor: float, zdefdot_fa
     C, D = C / i0, D / i0  # the output is w = u / In0
     bound = _l1_state_bound(A, B, np.array(input_raw_max, dtype=float))
     qx = STATE_HEADROOM_BITS - math.ceil(math.log2(bound))
-    qa, qb, qc, qd = (_exponent(m) for m in (A, B, C, D))
+    qa, qb, qc, qd = (exponent_for(m) for m in (A, B, C, D))
     af = ctrl.filter_pole
     box = ctrl.box
     return FixedPointCorner(
-        A=_quantise(A, qa), B=_quantise(B, qb), C=_quantise(C, qc), D=_quantise(D, qd),
+        A=quantise(A, qa), B=quantise(B, qb), C=quantise(C, qc), D=quantise(D, qd),
         qa=qa, qb=qb, qc=qc, qd=qd, qx=qx,
         kv_zdot=round(ctrl.a1_spm * zdefdot_factor * (1 << QV)),
         kv_z=round(ctrl.a2_pm * zdef_factor * (1 << QV)),
@@ -204,10 +150,10 @@ def step(fx: FixedPointCorner, state: FixedPointState, zdef_raw: int, zdefdot_ra
     ``compensation_current_q15`` is Ic in units of In0 (Q15), for rho2's mean current.
     """
     v = fx.kv_zdot * int(zdefdot_raw) + fx.kv_z * int(zdef_raw)  # Q20
-    tanh_v = _tanh_q15(v)
+    tanh_v = tanh_q15(v)
     w = state.w_q20
-    rho1 = shift_round(tanh_v * _tanh_ratio_q15(w), Q15)
-    rho2 = shift_round((ONE_Q15 + compensation_current_q15) * _tanh_ratio_q15(v), Q15)
+    rho1 = shift_round(tanh_v * tanh_ratio_q15(w), Q15)
+    rho2 = shift_round((ONE_Q15 + compensation_current_q15) * tanh_ratio_q15(v), Q15)
     xi = polytope_weights_q15(fx, rho1, rho2)
     n = fx.A.shape[1]
     blended = shift_round(xi @ fx.stacked, Q15).reshape(n + 1, n + 2)  # every block: Q15 weights
@@ -217,7 +163,7 @@ def step(fx: FixedPointCorner, state: FixedPointState, zdef_raw: int, zdefdot_ra
     # output u/In0 in Q20, from the state before the update
     u_w = int(shift_round(int(c[0] @ state.x), fx.qc + fx.qx - QV) + shift_round(int(d[0] @ y), fx.qd - QV))
     # current of this period from w before the update: In = In0*(1 + sign(v)*tanh(w))
-    tanh_w = _tanh_q15(w) if w >= 0 else -_tanh_q15(w)
+    tanh_w = signed_tanh_q15(w)
     signed = tanh_w if v >= 0 else -tanh_w
     current_raw = shift_round(fx.current_unit_q15 * (ONE_Q15 + signed), 2 * Q15)
     current_raw = min(max(current_raw, 0), fx.current_raw_max)

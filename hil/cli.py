@@ -223,6 +223,9 @@ def main(argv: list[str] | None = None) -> int:
             RoadError, SimulationError, CalibrationError, ControllerFileError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    except BrokenPipeError:  # output piped into head & co.: not an error
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except FileNotFoundError as exc:
         print(f"{PROG}: error: {exc.filename}: no such file", file=sys.stderr)
         return EXIT_USAGE

@@ -95,29 +95,3 @@ def sensor_quantiser(codec) -> Callable[[np.ndarray], np.ndarray]:
     quantise.lsb = lsb
     return quantise
 
-
-def run_with_fdi(sim: PlantSimulation, currents_of, fdi_design, settings, calibration, codec):
-    """Closed loop with the FDI step on quantised sensors. Returns (truth table, FDI log, state).
-
-    The FDI log has one row per period: GLR scores (4), eq. (15) residuals (4), F_hat.
-    """
-    from ecu import fdi
-
-    quantise = sensor_quantiser(codec)
-    state = sim.initial_state()
-    sample = sim.sample(state)
-    table = np.empty((sim.n_periods + 1, dynamics.N_OUTPUTS))
-    log = np.zeros((sim.n_periods + 1, 9))
-    table[0] = sample.truth
-    fdi_state = fdi.initial_state(fdi_design)
-    previous = np.zeros(4)
-    for k in range(sim.n_periods):
-        measured = quantise(sample.sensors)
-        currents = np.clip(np.asarray(currents_of(measured), dtype=float), 0.0, calibration.imax_a)
-        fdi_state, out = fdi.fdi_step(fdi_design, settings, calibration.damper, fdi_state, measured,
-                                      previous, currents, sample.t_s)
-        log[k, :4], log[k, 4:8], log[k, 8] = out.scores, out.residuals, out.fault_estimate_n
-        previous = currents.copy()
-        state, sample = sim.step(state, currents)
-        table[k + 1] = sample.truth
-    return table, log, fdi_state

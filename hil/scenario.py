@@ -6,7 +6,8 @@ compensation current for the force the supervisor commanded at cycle k-1 (eq. 29
 fault estimate; the supervisor isolates from the parity residuals and turns the isolated
 corner's estimate into compensation forces for cycle k+1 (eq. 25).
 With s = 0 the residual of cycle k needs only the currents held over the previous period, which
-every node has from the previous cycle's frames.
+every node has from the previous cycle's frames. This is the one closed loop of the project's
+in-process studies; the isolation thresholds are derived from it too (ecu.fdi_thresholds).
 
 Controllers: ``passive`` (0 A), ``lpv`` (nominal LPV, no FDI/FTC), ``ftc`` (LPV + FDI + compensation).
 The FDI runs in integers on the raw CAN values (``ecu.fdi_fixed_point``) unless ``float_fdi``.
@@ -19,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ecu import fdi, fdi_fixed_point, lpv_fixed_point, parity_space
+from ecu import fdi, fdi_fixed_point, lpv_fixed_point
 from ecu.calibration import CORNERS, Calibration
 from ecu.constrained_allocation import ConstrainedAllocator
 from ecu.current_allocation import CompensationStatus, DamperModel, allocate_current
@@ -42,6 +43,7 @@ class ScenarioResult:
     compensation_forces_n: np.ndarray  # (n+1, 4) commanded
     compensation_status: np.ndarray  # (n+1, 4) CompensationStatus values as strings
     residuals: np.ndarray  # (n+1, 4) eq. (15)
+    scores: np.ndarray  # (n+1, 4) GLR score per hypothesis (noise variances)
     isolated_corner: str | None
     isolation_time_s: float | None
     wall_s: float
@@ -85,11 +87,12 @@ class InProcessBench:
         forces_log = np.zeros((n + 1, 4))
         status_log = np.full((n + 1, 4), CompensationStatus.NONE.value, dtype=object)
         residual_log = np.zeros((n + 1, 4))
+        score_log = np.zeros((n + 1, 4))
         state = sim.initial_state()
         sample = sim.sample(state)
         table[0] = sample.truth
         lpv_states = {c: lpv_fixed_point.initial_state(self.fixed[c]) for c in CORNERS}
-        parity = parity_space.initial_state(self.design, 16)
+        fdi_state = fdi.initial_state(self.design)
         isolation = IsolationState()
         previous_currents = np.zeros(4)
         commanded_forces = np.zeros(4)  # from the supervisor's previous cycle
@@ -118,22 +121,20 @@ class InProcessBench:
                     status_log[k, i] = command.status.value
             forces_log[k] = commanded_forces
             if self.controller == "ftc":
+                nominal = nominal_damper_force_n(self.calibration.damper, zdef, zdefdot, previous_currents)
                 if self.float_fdi:
-                    rho1 = np.tanh(self.a1 * zdefdot + self.a2 * zdef)
-                    parity = parity_space.push(parity, measured, rho1 * previous_currents, rho1 * currents)
-                    eps = parity_space.residual_vector(self.design, parity)
-                    residual_log[k] = parity_space.isolation_residuals(self.design, eps)
-                    estimates[k] = [parity_space.fault_estimate_n(self.design, eps, i) for i in range(4)]
-                    scores = parity_space.glr_scores(self.design, eps)
+                    fdi_state, out = fdi.fdi_step(self.design, self.settings, self.calibration.damper,
+                                                  fdi_state, measured, previous_currents, currents, sample.t_s)
+                    residual_log[k], estimates[k], score_log[k] = out.residuals, out.estimates_n, out.scores
+                    isolation = fdi_state.isolation
                 else:
                     out = fdi_fixed_point.fdi_step(self.fdi_fixed, np.rint(measured / self.quantise.lsb),
                                                    np.rint(previous_currents / self.current_lsb))
                     residual_log[k] = out.residuals_q / 2.0 ** fdi_fixed_point.QE
                     estimates[k] = out.estimates_n
-                    scores = out.scores_q / 2.0 ** (2 * fdi_fixed_point.QE)
-                nominal = nominal_damper_force_n(self.calibration.damper, zdef, zdefdot, previous_currents)
-                isolation = isolation_step(self.settings, isolation, scores, sample.t_s,
-                                           admissible_hypotheses(estimates[k], nominal))
+                    score_log[k] = out.scores_q / 2.0 ** (2 * fdi_fixed_point.QE)
+                    isolation = isolation_step(self.settings, isolation, score_log[k], sample.t_s,
+                                               admissible_hypotheses(estimates[k], nominal))
                 if isolation.isolated is not None:
                     c = CORNERS.index(isolation.isolated)
                     loss_num += estimates[k, c] * nominal[c]
@@ -153,7 +154,7 @@ class InProcessBench:
             previous_currents = currents
             state, sample = sim.step(state, currents)
             table[k + 1] = sample.truth
-        return ScenarioResult(table, estimates, forces_log, status_log, residual_log,
+        return ScenarioResult(table, estimates, forces_log, status_log, residual_log, score_log,
                               isolation.isolated, isolation.isolated_at_s, time.perf_counter() - started)
 
 

@@ -10,9 +10,9 @@ from ecu import fdi, parity_space
 from ecu.calibration import CORNERS, load_calibration
 from ecu.fault_isolation import IsolationSettings, IsolationState, isolation_step
 from ecu.fdi_thresholds import FDI_CALIBRATION_PATH, derive, load_isolation_settings
-from ecu.lpv_controller import load_controllers
 from ecu.vehicle_model import continuous_vehicle, discretise
-from hil.in_process import lpv_corners, run_with_fdi, sensor_quantiser
+from hil.in_process import sensor_quantiser
+from hil.scenario import InProcessBench
 from plant_sim import dynamics as d
 from plant_sim.leak_fault import LeakFault
 from plant_sim.roads import road_from_spec
@@ -22,12 +22,15 @@ CALIBRATION = load_calibration()
 CODEC = CanCodec()
 DESIGN = fdi.make_design(CALIBRATION, sensor_quantiser(CODEC).lsb)
 SETTINGS = load_isolation_settings()
-CONTROLLERS = load_controllers(CALIBRATION)
 
 
-def run(road, duration, fault, seed=0, settings=SETTINGS):
+BENCH = InProcessBench(CALIBRATION, CODEC, SETTINGS, "ftc")
+
+
+def run(road, duration, fault, seed=0):
+    """The in-process bench (fixed-point LPV, integer FDI, compensation): its result."""
     sim = PlantSimulation(road_from_spec(road, 30.0, 3.67, duration, seed), duration, fault=fault)
-    return run_with_fdi(sim, lpv_corners(CONTROLLERS), DESIGN, settings, CALIBRATION, CODEC)
+    return BENCH.run(sim)
 
 
 def test_residual_space_is_blind_to_state_and_road():
@@ -66,26 +69,26 @@ def test_fault_free_relations_are_exact_without_quantisation():
 
 @pytest.mark.parametrize("corner", CORNERS)
 def test_a_leak_at_each_corner_is_isolated_within_a_tenth_of_a_second(corner):
-    _, _, state = run("T2", 6.0, LeakFault(corner, 0.2, 1.5))
-    assert state.isolation.isolated == corner
-    assert 1.5 <= state.isolation.isolated_at_s <= 1.6
+    result = run("T2", 6.0, LeakFault(corner, 0.2, 1.5))
+    assert result.isolated_corner == corner
+    assert 1.5 <= result.isolation_time_s <= 1.6
 
 
 def test_t1_front_left_isolated_and_estimated_within_ten_percent():
-    table, log, state = run("T1", 20.0, LeakFault("FL", 0.5, 0.0))
-    assert state.isolation.isolated == "FL" and state.isolation.isolated_at_s <= 0.1
-    k0 = int(round(state.isolation.isolated_at_s / 0.005))
-    true = table[k0:-1, d.OUT_FDELTA]
-    estimate = log[k0:-1, 8]
+    result = run("T1", 20.0, LeakFault("FL", 0.5, 0.0))
+    assert result.isolated_corner == "FL" and result.isolation_time_s <= 0.1
+    k0 = int(round(result.isolation_time_s / 0.005))
+    true = result.table[k0:-1, d.OUT_FDELTA]
+    estimate = result.fault_estimates_n[k0:-1, 0]
     assert np.sqrt(np.mean((estimate - true) ** 2)) <= 0.10 * np.sqrt(np.mean(true ** 2))
 
 
 @pytest.mark.parametrize("road, duration, seed", [("T1", 20.0, 7), ("T2", 6.0, 7), ("iso8608:A", 10.0, 7),
                                                   ("iso8608:B", 10.0, 7), ("iso8608:C", 10.0, 7)])
 def test_no_false_alarm_on_fault_free_roads(road, duration, seed):
-    _, log, state = run(road, duration, LeakFault(), seed)
-    assert state.isolation.isolated is None
-    assert log[:, :4].max() < SETTINGS.detect_threshold
+    result = run(road, duration, LeakFault(), seed)
+    assert result.isolated_corner is None
+    assert result.scores.max() < SETTINGS.detect_threshold
 
 
 def test_stored_thresholds_are_reproduced():
@@ -113,7 +116,7 @@ def test_isolation_needs_persistence_and_separation_then_latches():
                                       {"ms_kg": 2133.6}])
 def test_calibration_mismatch_raises_no_alarm_and_the_leak_is_still_found(override):
     """The plant's dampers or mass a few percent off the ECUs' calibration (eq. 7 gate)."""
-    from hil.scenario import InProcessBench, metrics
+    from hil.scenario import metrics
     from plant_sim.vehicle_parameters import VehicleParameters
     params = VehicleParameters().with_overrides(override)
     bench = InProcessBench(CALIBRATION, CODEC, SETTINGS, "ftc")

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from dbc.codec import CanCodec
-from ecu import lpv_controller, lpv_fixed_point as fp
+from ecu import lpv_controller, lpv_fixed_point as fp, q_format
 from ecu.calibration import load_calibration
 from hil.in_process import lpv_corners, lpv_fixed_point_corners, rms, run_closed_loop
 from plant_sim import dynamics as d
@@ -22,16 +22,16 @@ IMAX_A = 6.0
 
 
 def test_rounding_is_half_up_with_an_arithmetic_shift():
-    assert [fp.shift_round(v, 1) for v in (3, 1, -1, -3, -4)] == [2, 1, 0, -1, -2]
-    assert fp.shift_round(5, -2) == 20
+    assert [q_format.shift_round(v, 1) for v in (3, 1, -1, -3, -4)] == [2, 1, 0, -1, -2]
+    assert q_format.shift_round(5, -2) == 20
 
 
 def test_tanh_tables_are_accurate_to_one_q15_step():
     for v in np.linspace(-20, 20, 4001):
         v_q20 = int(round(v * 2**20))
-        assert abs(fp._tanh_q15(v_q20) / 2**15 - np.tanh(abs(v))) < 2 / 2**15
+        assert abs(q_format.tanh_q15(v_q20) / 2**15 - np.tanh(abs(v))) < 2 / 2**15
         expected = np.tanh(v) / v if v else 1.0
-        assert abs(fp._tanh_ratio_q15(v_q20) / 2**15 - expected) < 2 / 2**15
+        assert abs(q_format.tanh_ratio_q15(v_q20) / 2**15 - expected) < 2 / 2**15
 
 
 def test_polytope_weights_are_a_partition_of_unity():
