@@ -17,7 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ecu.parity_space import ParityDesign
-from ecu.q_format import Q15, QV, exponent_for as _exponent, quantise as _q, shift_round, signed_tanh_q15
+from ecu.lpv_fixed_point import signed_tanh_q15_array
+from ecu.q_format import Q15, QV, exponent_for as _exponent, quantise as _q, shift_round
 
 QE = 8  # whitened residual in Q8 (1/256 noise std)
 
@@ -69,7 +70,7 @@ def fdi_step(fx: FixedPointFdi, sensors_raw: np.ndarray, previous_current_raw: n
     """One cycle: raw sensors (16 counts, DBC order) and the raw currents held over the last period."""
     y = np.asarray(sensors_raw, dtype=np.int64)
     v = fx.kv_zdot * y[12:16] + fx.kv_z * y[8:12]  # Q20
-    tanh_v = np.array([signed_tanh_q15(int(x)) for x in v], dtype=np.int64)
+    tanh_v = signed_tanh_q15_array(v)
     felt = tanh_v * np.asarray(previous_current_raw, dtype=np.int64)  # Q15 * raw
     e = shift_round(fx.ky @ y, fx.qy - QE) - shift_round(fx.ku @ felt, fx.qu - QE)
     projections = shift_round(fx.bases @ e, fx.qb)  # Q(QE)

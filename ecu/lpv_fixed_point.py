@@ -21,12 +21,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import scipy.linalg
 
 from ecu.lpv_controller import FILTER_LIMIT, LpvCornerController
-from ecu.q_format import (ONE_Q15, Q15, QV, STATE_HEADROOM_BITS, INT32_MAX, INT32_MIN, exponent_for,
-                          quantise, shift_round, signed_tanh_q15, tanh_q15, tanh_ratio_q15)
+from ecu.q_format import (INT32_MAX, INT32_MIN, ONE_Q15, Q15, QV, STATE_HEADROOM_BITS, TABLE_STEP_SHIFT,
+                          TANH_Q15, TANH_RATIO_Q15, exponent_for, quantise)
 
 @dataclass(frozen=True)
 class FixedPointCorner:
@@ -58,7 +59,15 @@ class FixedPointCorner:
         """(4, n + 1, n + 2): [[A, B], [C, D]] per vertex, blended in one product per step."""
         return self._stacked
 
+    def kernel_params(self) -> np.ndarray:
+        return self._params
+
     def __post_init__(self):
+        params = np.array([self.qa, self.qb, self.qc, self.qd, self.qx, self.kv_zdot, self.kv_z,
+                           self.filter_a_q30, self.filter_b_q30, self.w_limit_q20, self.rho1_min_q15,
+                           self.rho1_span_inv_q15, self.rho2_min_q15, self.rho2_span_inv_q15,
+                           self.current_unit_q15, self.current_raw_max], dtype=np.int64)
+        object.__setattr__(self, "_params", params)
         top = np.concatenate([self.A, self.B], axis=2)
         bottom = np.concatenate([self.C, self.D], axis=2)
         object.__setattr__(self, "_stacked", np.concatenate([top, bottom], axis=1).reshape(4, -1))
@@ -130,48 +139,112 @@ def initial_state(fx: FixedPointCorner) -> FixedPointState:
     return FixedPointState(x=np.zeros(fx.A.shape[1], dtype=np.int64), w_q20=0)
 
 
-def _clip_q15(value: int) -> int:
-    return min(max(value, 0), ONE_Q15)
-
-
 def polytope_weights_q15(fx: FixedPointCorner, rho1_q15: int, rho2_q15: int) -> np.ndarray:
-    a = _clip_q15(shift_round((rho1_q15 - fx.rho1_min_q15) * fx.rho1_span_inv_q15, Q15))
-    b = _clip_q15(shift_round((rho2_q15 - fx.rho2_min_q15) * fx.rho2_span_inv_q15, Q15))
-    xi0 = shift_round((ONE_Q15 - a) * (ONE_Q15 - b), Q15)
-    xi1 = shift_round(a * (ONE_Q15 - b), Q15)
-    xi2 = shift_round((ONE_Q15 - a) * b, Q15)
-    return np.array([xi0, xi1, xi2, ONE_Q15 - xi0 - xi1 - xi2], dtype=np.int64)
+    """The kernel's polytope weights (Q15, summing to exactly 2^15)."""
+    p = fx.kernel_params()
+    return np.array(_weights(np.int64(rho1_q15), np.int64(rho2_q15), p[10], p[11], p[12], p[13]), dtype=np.int64)
+
+
+@numba.njit(cache=True)
+def _sr(value, shift):
+    """shift_round for int64 scalars inside the kernel."""
+    if shift > 0:
+        return (value + (np.int64(1) << (shift - 1))) >> shift
+    return value << (-shift)
+
+
+@numba.njit(cache=True)
+def _lookup(table, v_q20, ratio):
+    """Table at |v| (Q20), linear interpolation; past the table 1 (tanh) or ~1/v (tanh(v)/v)."""
+    v = abs(v_q20)
+    shift = QV - TABLE_STEP_SHIFT
+    index = v >> shift
+    if index >= table.shape[0] - 1:
+        if ratio:
+            return (np.int64(ONE_Q15) << QV) // v
+        return np.int64(ONE_Q15)
+    frac = v & ((np.int64(1) << shift) - 1)
+    low = table[index]
+    return low + _sr((table[index + 1] - low) * frac, shift)
+
+
+@numba.njit(cache=True)
+def _weights(rho1, rho2, r1min, r1inv, r2min, r2inv):
+    """Bilinear convex coordinates on the 4 vertices, Q15, the last one closing the sum."""
+    one = np.int64(ONE_Q15)
+    a = min(max(_sr((rho1 - r1min) * r1inv, Q15), 0), one)
+    b = min(max(_sr((rho2 - r2min) * r2inv, Q15), 0), one)
+    xi0 = _sr((one - a) * (one - b), Q15)
+    xi1 = _sr(a * (one - b), Q15)
+    xi2 = _sr((one - a) * b, Q15)
+    return xi0, xi1, xi2, one - xi0 - xi1 - xi2
+
+
+@numba.njit(cache=True)
+def _step_kernel(stacked, n, params, tanh_table, ratio_table, x, w, zdef_raw, zdefdot_raw, comp_q15):
+    """The integer step (see ``step``); params = FixedPointCorner.kernel_params()."""
+    qa, qb, qc, qd, qx = params[0], params[1], params[2], params[3], params[4]
+    kv_zdot, kv_z, fa, fb, wlim = params[5], params[6], params[7], params[8], params[9]
+    r1min, r1inv, r2min, r2inv, unit, cmax = params[10], params[11], params[12], params[13], params[14], params[15]
+    one = np.int64(ONE_Q15)
+    v = kv_zdot * zdefdot_raw + kv_z * zdef_raw  # Q20
+    tanh_v = _lookup(tanh_table, v, False)
+    rho1 = _sr(tanh_v * _lookup(ratio_table, w, True), Q15)
+    rho2 = _sr((one + comp_q15) * _lookup(ratio_table, v, True), Q15)
+    xi0, xi1, xi2, xi3 = _weights(rho1, rho2, r1min, r1inv, r2min, r2inv)
+    k_total = stacked.shape[1]
+    blended = np.empty(k_total, dtype=np.int64)
+    for k in range(k_total):  # every block blended with the Q15 weights
+        blended[k] = _sr(xi0 * stacked[0, k] + xi1 * stacked[1, k] + xi2 * stacked[2, k] + xi3 * stacked[3, k], Q15)
+    cols = n + 2
+    acc_c = np.int64(0)
+    for j in range(n):
+        acc_c += blended[n * cols + j] * x[j]
+    acc_d = blended[n * cols + n] * zdef_raw + blended[n * cols + n + 1] * zdefdot_raw
+    u_w = _sr(acc_c, qc + qx - QV) + _sr(acc_d, qd - QV)  # output u/In0, Q20, from the old state
+    tanh_w = _lookup(tanh_table, w, False)
+    if w < 0:
+        tanh_w = -tanh_w
+    signed = tanh_w if v >= 0 else -tanh_w
+    current = min(max(_sr(unit * (one + signed), 2 * Q15), 0), cmax)
+    x_new = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        acc_a = np.int64(0)
+        for j in range(n):
+            acc_a += blended[i * cols + j] * x[j]
+        acc_b = blended[i * cols + n] * zdef_raw + blended[i * cols + n + 1] * zdefdot_raw
+        value = _sr(acc_a, qa) + _sr(acc_b, qb - qx)
+        x_new[i] = min(max(value, INT32_MIN), INT32_MAX)
+    w_new = min(max(_sr(fa * w + fb * u_w, 30), -wlim), wlim)
+    return x_new, w_new, current
+
+
+@numba.njit(cache=True)
+def signed_tanh_q15_array(v_q20):
+    """tanh(v) in Q15 for an int64 array v in Q20 (the kernel's table)."""
+    out = np.empty(v_q20.shape[0], dtype=np.int64)
+    for i in range(v_q20.shape[0]):
+        t = _lookup(TANH_Q15, v_q20[i], False)
+        out[i] = t if v_q20[i] >= 0 else -t
+    return out
 
 
 def step(fx: FixedPointCorner, state: FixedPointState, zdef_raw: int, zdefdot_raw: int,
          compensation_current_q15: int = 0) -> tuple[FixedPointState, int]:
     """One period on raw integers: (next state, CurrentSetpoint raw count).
 
-    ``compensation_current_q15`` is Ic in units of In0 (Q15), for rho2's mean current.
+    v = a1*zdot + a2*z (Q20); rho1 = |tanh v|*tanh(w)/w, rho2 = (1 + Ic/In0)*tanh(v)/v (Q15);
+    polytope weights (Q15, summing to 2^15) blend [[A, B], [C, D]]; u/In0 = C x + D y (Q20) from
+    the old state; the current of the period In0*(1 + sign(v)*tanh(w)) in raw counts; x+ = A x + B y
+    saturated to int32; w+ = af*w + (1 - af)*u clamped (anti-windup). ``compensation_current_q15``
+    is Ic in units of In0 (Q15). Compiled with numba; ``_step_kernel.py_func`` is the same code
+    in plain Python.
     """
-    v = fx.kv_zdot * int(zdefdot_raw) + fx.kv_z * int(zdef_raw)  # Q20
-    tanh_v = tanh_q15(v)
-    w = state.w_q20
-    rho1 = shift_round(tanh_v * tanh_ratio_q15(w), Q15)
-    rho2 = shift_round((ONE_Q15 + compensation_current_q15) * tanh_ratio_q15(v), Q15)
-    xi = polytope_weights_q15(fx, rho1, rho2)
-    n = fx.A.shape[1]
-    blended = shift_round(xi @ fx.stacked, Q15).reshape(n + 1, n + 2)  # every block: Q15 weights
-    a, b = blended[:n, :n], blended[:n, n:]
-    c, d = blended[n:, :n], blended[n:, n:]
-    y = np.array([int(zdef_raw), int(zdefdot_raw)], dtype=np.int64)
-    # output u/In0 in Q20, from the state before the update
-    u_w = int(shift_round(int(c[0] @ state.x), fx.qc + fx.qx - QV) + shift_round(int(d[0] @ y), fx.qd - QV))
-    # current of this period from w before the update: In = In0*(1 + sign(v)*tanh(w))
-    tanh_w = signed_tanh_q15(w)
-    signed = tanh_w if v >= 0 else -tanh_w
-    current_raw = shift_round(fx.current_unit_q15 * (ONE_Q15 + signed), 2 * Q15)
-    current_raw = min(max(current_raw, 0), fx.current_raw_max)
-    x_new = shift_round(a @ state.x, fx.qa) + shift_round(b @ y, fx.qb - fx.qx)
-    x_new = np.clip(x_new, INT32_MIN, INT32_MAX)
-    w_new = shift_round(fx.filter_a_q30 * w + fx.filter_b_q30 * u_w, 30)
-    w_new = min(max(w_new, -fx.w_limit_q20), fx.w_limit_q20)
-    return FixedPointState(x=x_new, w_q20=w_new), current_raw
+    x_new, w_new, current = _step_kernel(fx.stacked, fx.A.shape[1], fx.kernel_params(), TANH_Q15,
+                                         TANH_RATIO_Q15, state.x, np.int64(state.w_q20),
+                                         np.int64(zdef_raw), np.int64(zdefdot_raw),
+                                         np.int64(compensation_current_q15))
+    return FixedPointState(x=x_new, w_q20=int(w_new)), int(current)
 
 
 def fixed_point_corners(controllers: dict, codec) -> dict[str, FixedPointCorner]:
@@ -185,3 +258,4 @@ def fixed_point_corners(controllers: dict, codec) -> dict[str, FixedPointCorner]
     return {corner: design_fixed_point(ctrl, zdef_factor, zdefdot_factor, raw_max, current_factor,
                                        current_raw_max)
             for corner, ctrl in controllers.items()}
+

@@ -36,26 +36,6 @@ TANH_Q15 = _table(np.tanh)
 TANH_RATIO_Q15 = _table(lambda v: np.where(v == 0, 1.0, np.tanh(v) / np.where(v == 0, 1.0, v)))
 
 
-def table_lookup(table: np.ndarray, v_q20: int, beyond) -> int:
-    """Linear interpolation of a table at |v| (v in Q20); ``beyond(v_q20)`` past the table."""
-    v = abs(int(v_q20))
-    shift = QV - TABLE_STEP_SHIFT
-    index = v >> shift
-    if index >= len(table) - 1:
-        return beyond(v)
-    frac = v & ((1 << shift) - 1)
-    low, high = int(table[index]), int(table[index + 1])
-    return low + shift_round((high - low) * frac, shift)
-
-
-def tanh_q15(v_q20: int) -> int:
-    return table_lookup(TANH_Q15, v_q20, lambda v: ONE_Q15)
-
-
-def tanh_ratio_q15(v_q20: int) -> int:
-    return table_lookup(TANH_RATIO_Q15, v_q20, lambda v: (ONE_Q15 << QV) // v)  # ~1/v there
-
-
 def exponent_for(values: np.ndarray, bits: int = COEF_BITS) -> int:
     """Q exponent that keeps max |values| * 2^q below 2^(bits-1)."""
     peak = float(np.max(np.abs(values)))
@@ -63,12 +43,5 @@ def exponent_for(values: np.ndarray, bits: int = COEF_BITS) -> int:
 
 
 def quantise(values: np.ndarray, exponent: int) -> np.ndarray:
-    """round(values * 2^exponent) as int64."""
+    """round(values * 2^exponent) as int64 (offline: round to nearest)."""
     return np.rint(values * 2.0 ** exponent).astype(np.int64)
-
-
-
-
-def signed_tanh_q15(v_q20: int) -> int:
-    """tanh(v) in Q15 for a signed v in Q20."""
-    return tanh_q15(v_q20) if v_q20 >= 0 else -tanh_q15(v_q20)

@@ -107,11 +107,12 @@ class InProcessBench:
             currents = np.zeros(4)
             felt_compensation = compensation_currents.copy()  # held over the period just ended
             if self.controller != "passive":
+                zdef_raw = np.rint(zdef / self.zdef_lsb).astype(np.int64)
+                rate_raw = np.rint(zdefdot / self.rate_lsb).astype(np.int64)
+                comp_q15 = np.rint(compensation_currents / i0 * 2 ** 15).astype(np.int64)
                 for i, corner in enumerate(CORNERS):
-                    comp_q15 = int(round(compensation_currents[i] / i0 * 2 ** 15))
                     lpv_states[corner], raw = lpv_fixed_point.step(
-                        self.fixed[corner], lpv_states[corner], int(round(zdef[i] / self.zdef_lsb)),
-                        int(round(zdefdot[i] / self.rate_lsb)), comp_q15)
+                        self.fixed[corner], lpv_states[corner], zdef_raw[i], rate_raw[i], comp_q15[i])
                     nominal_currents[i] = raw * self.current_lsb
                     command = allocate_current(self.damper, raw * self.current_lsb, commanded_forces[i],
                                                zdef[i], zdefdot[i], authority[i])

@@ -28,10 +28,12 @@ def test_rounding_is_half_up_with_an_arithmetic_shift():
 
 def test_tanh_tables_are_accurate_to_one_q15_step():
     for v in np.linspace(-20, 20, 4001):
-        v_q20 = int(round(v * 2**20))
-        assert abs(q_format.tanh_q15(v_q20) / 2**15 - np.tanh(abs(v))) < 2 / 2**15
+        v_q20 = np.int64(round(v * 2**20))
+        assert abs(fp._lookup(q_format.TANH_Q15, v_q20, False) / 2**15 - np.tanh(abs(v))) < 2 / 2**15
         expected = np.tanh(v) / v if v else 1.0
-        assert abs(q_format.tanh_ratio_q15(v_q20) / 2**15 - expected) < 2 / 2**15
+        assert abs(fp._lookup(q_format.TANH_RATIO_Q15, v_q20, True) / 2**15 - expected) < 2 / 2**15
+    signed = fp.signed_tanh_q15_array(np.array([-3 << 20, 0, 3 << 20], dtype=np.int64))
+    assert signed[0] == -signed[2] and signed[1] == 0
 
 
 def test_polytope_weights_are_a_partition_of_unity():
