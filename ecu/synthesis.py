@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import importlib.util
 import json
 import sys
 import time
@@ -316,9 +317,7 @@ def main(argv=None) -> int:
     parser.add_argument("--calibration", default=None, help="calibration TOML (default: ecu/calibration.toml)")
     parser.add_argument("--out", default=str(CONTROLLERS_PATH), help="controller file to write")
     args = parser.parse_args(argv)
-    try:
-        import cvxpy  # noqa: F401
-    except ImportError:
+    if importlib.util.find_spec("cvxpy") is None:
         print("ecu.synthesis: error: cvxpy is missing; install with pip install '.[synthesis]'",
               file=sys.stderr)
         return 2

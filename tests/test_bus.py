@@ -15,8 +15,7 @@ import pytest
 
 from hil import bus as bus_module
 from hil.bus import BusError, BusSpec, interface_is_up, open_bus, parse_bus_spec
-from hil.embedded_bus import (VIRTUAL_CHANNEL, EmbeddedBusClient, EmbeddedBusDown,
-                              EmbeddedBusProcess, EmbeddedBusServer)
+from hil.embedded_bus import VIRTUAL_CHANNEL, EmbeddedBusClient, EmbeddedBusProcess, EmbeddedBusServer
 
 NODE = str(Path(__file__).with_name("bus_node.py"))
 ROOT = Path(__file__).resolve().parents[1]

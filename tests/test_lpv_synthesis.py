@@ -8,7 +8,7 @@ import pytest
 
 from ecu import lpv_controller
 from ecu.calibration import CORNERS, load_calibration
-from ecu.lpv_design_model import SchedulingBox, vertex_plants
+from ecu.lpv_design_model import vertex_plants
 from ecu.synthesis import (CONTROLLERS_PATH, VertexController, _scaled, bounded_real_lmi, closed_loop,
                            hinf_norm_discrete, lyapunov_from_lmi)
 
