@@ -37,9 +37,7 @@ RIDGE = 0.02
 ROLL_WEIGHT = 1.0
 
 
-def load_weights(ms_kg: float, ixx_kgm2: float, iyy_kgm2: float) -> np.ndarray:
-    """W on [heave N, roll N m, pitch N m]."""
-    return np.array([1.0, ROLL_WEIGHT, 1.0])
+LOAD_WEIGHTS = np.array([1.0, ROLL_WEIGHT, 1.0])  # W on [heave N, roll N m, pitch N m]
 
 
 def achievable_intervals(tanh_v: np.ndarray, alpha: np.ndarray, fc_npa: float, nominal_current_a,
@@ -76,7 +74,7 @@ class ConstrainedAllocator:
 
     def __init__(self, vehicle: dict, damper: dict, mean_current_a: float):
         g = body_load_matrix(vehicle["lf_m"], vehicle["lr_m"], vehicle["tf_m"], vehicle["tr_m"])
-        self.weighted_g = load_weights(vehicle["ms_kg"], vehicle["ixx_kgm2"], vehicle["iyy_kgm2"])[:, None] * g
+        self.weighted_g = LOAD_WEIGHTS[:, None] * g
         self.fc, self.a1, self.a2 = damper["fc_npa"], damper["a1_spm"], damper["a2_pm"]
         self.imax = damper["imax_a"]
         self.mean_current = mean_current_a

@@ -61,21 +61,18 @@ def lpv_fixed_point_corners(fixed: dict, codec) -> Callable[[np.ndarray], np.nda
     from ecu import lpv_fixed_point
 
     order = ("FL", "FR", "RL", "RR")
-    zdef_factor, _ = codec.signal_scale("PLANT_SENSORS_FL", "SuspDeflection")
-    zdefdot_factor, _ = codec.signal_scale("PLANT_SENSORS_FL", "SuspDeflectionRate")
+    quantise = sensor_quantiser(codec)
     current_factor, _ = codec.signal_scale("ECU_FL_OUT", "CurrentSetpoint")
-    zdef_lo, zdef_hi = codec.signal_raw_range("PLANT_SENSORS_FL", "SuspDeflection")
-    rate_lo, rate_hi = codec.signal_raw_range("PLANT_SENSORS_FL", "SuspDeflectionRate")
     states = {c: lpv_fixed_point.initial_state(fixed[c]) for c in order}
     currents = np.zeros(4)
 
     def step(sensors: np.ndarray) -> np.ndarray:
-        zdef_raw = np.clip(np.rint(sensors[ZDEF] / zdef_factor), zdef_lo, zdef_hi).astype(np.int64)
-        rate_raw = np.clip(np.rint(sensors[ZDEFDOT] / zdefdot_factor), rate_lo, rate_hi).astype(np.int64)
+        raw = np.rint(quantise(sensors) / quantise.lsb).astype(np.int64)
+        zdef_raw, rate_raw = raw[ZDEF], raw[ZDEFDOT]
         for i, corner in enumerate(order):
-            states[corner], raw = lpv_fixed_point.step(fixed[corner], states[corner],
-                                                       int(zdef_raw[i]), int(rate_raw[i]))
-            currents[i] = raw * current_factor
+            states[corner], setpoint = lpv_fixed_point.step(fixed[corner], states[corner],
+                                                            zdef_raw[i], rate_raw[i])
+            currents[i] = setpoint * current_factor
         return currents
 
     return step

@@ -64,8 +64,6 @@ class InProcessBench:
         self.quantise = sensor_quantiser(codec)
         self.fixed = lpv_fixed_point.fixed_point_corners(load_controllers(calibration), codec)
         self.current_lsb, _ = codec.signal_scale("ECU_FL_OUT", "CurrentSetpoint")
-        self.zdef_lsb, _ = codec.signal_scale("PLANT_SENSORS_FL", "SuspDeflection")
-        self.rate_lsb, _ = codec.signal_scale("PLANT_SENSORS_FL", "SuspDeflectionRate")
         self.design = fdi.make_design(calibration, self.quantise.lsb)
         self.float_fdi = float_fdi
         self.fdi_fixed = fdi_fixed_point.design_fixed_point(
@@ -107,8 +105,8 @@ class InProcessBench:
             currents = np.zeros(4)
             felt_compensation = compensation_currents.copy()  # held over the period just ended
             if self.controller != "passive":
-                zdef_raw = np.rint(zdef / self.zdef_lsb).astype(np.int64)
-                rate_raw = np.rint(zdefdot / self.rate_lsb).astype(np.int64)
+                raw = np.rint(measured / self.quantise.lsb).astype(np.int64)
+                zdef_raw, rate_raw = raw[ZDEF], raw[ZDEFDOT]
                 comp_q15 = np.rint(compensation_currents / i0 * 2 ** 15).astype(np.int64)
                 for i, corner in enumerate(CORNERS):
                     lpv_states[corner], raw = lpv_fixed_point.step(

@@ -6,8 +6,8 @@ from scipy.optimize import lsq_linear
 
 from dbc.codec import CanCodec
 from ecu.calibration import load_calibration
-from ecu.constrained_allocation import (RIDGE, SWEEPS, ConstrainedAllocator, achievable_intervals,
-                                        allocate_forces, load_weights)
+from ecu.constrained_allocation import (LOAD_WEIGHTS, RIDGE, SWEEPS, ConstrainedAllocator,
+                                        achievable_intervals, allocate_forces)
 from ecu.fdi_thresholds import load_isolation_settings
 from ecu.reallocation import body_load_matrix
 from hil.scenario import InProcessBench, metrics
@@ -16,7 +16,7 @@ from plant_sim.roads import road_from_spec
 from plant_sim.simulation import PlantSimulation
 
 CALIBRATION = load_calibration()
-A = load_weights(2032.0, 844.0, 4434.0)[:, None] * body_load_matrix(1.56, 2.11, 0.85, 0.85)
+A = LOAD_WEIGHTS[:, None] * body_load_matrix(1.56, 2.11, 0.85, 0.85)
 
 
 def test_fixed_sweeps_reach_the_bounded_least_squares_optimum():
