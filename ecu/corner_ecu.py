@@ -1,0 +1,224 @@
+"""One corner ECU's cycle as a pure step function on raw CAN integers (no bus, no clock).
+
+Inputs of cycle k (what the corner decodes from the bus, in raw counts): the 16 sensors of
+cycle k (PLANT_SENSORS_xx), the four CurrentSetpoints of cycle k-1 (ECU_xx_OUT, its own
+included: the currents held over the period that ended at t_k) and the supervisor's command of
+cycle k-1 (SUP_CMD), or None when that command is missing or stale.
+
+Per cycle, for corner i:
+* nominal current from the LPV/H-inf law (section IV; fixed point ``ecu.lpv_fixed_point``, or the
+  float reference ``ecu.lpv_controller`` with ``float_law``), the compensation current of the
+  previous cycle scheduling rho2 (eq. 28);
+* plus the compensation current for the force SUP_CMD asks of this corner (eq. 29,
+  ``ecu.current_allocation``); a leaking corner (SUP_CMD names it) scales by its own estimated
+  remaining share when the constrained allocation is in use;
+* its own fault estimate F_hat_i and the GLR score of its hypothesis from the integer parity FDI
+  (s = 0, eq. 14-18, ``ecu.fdi_fixed_point``) on the same bus data every node has;
+* ECU_xx_OUT: CornerMode, CurrentSetpoint, FaultEstimate and ResidualNorm =
+  sqrt(score_i / detection threshold) (>= 1: the hypothesis is above the threshold).
+
+Safe outputs: ``passive_output`` (0 A, PASSIVE_FALLBACK) when the corner's sensors are stale.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ecu import fdi, fdi_fixed_point, lpv_controller, lpv_fixed_point
+from ecu.calibration import CORNERS, Calibration
+from ecu.current_allocation import CompensationStatus, DamperModel, allocate_current
+from ecu.fault_isolation import IsolationSettings, nominal_damper_force_n
+
+CONTROLLERS = ("passive", "lpv", "ftc")
+ZDEF, ZDEFDOT = fdi.ZDEF, fdi.ZDEFDOT
+SENSOR_SIGNALS = ("AccSprung", "AccUnsprung", "SuspDeflection", "SuspDeflectionRate")
+
+# CornerMode values (the DBC's VAL_ table)
+MODE_INIT, MODE_NOMINAL, MODE_COMPENSATING, MODE_PASSIVE_FALLBACK = 0, 1, 2, 3
+# FtcState values of SUP_CMD (the DBC's VAL_ table)
+FTC_MONITORING, FTC_ISOLATED, FTC_COMPENSATING_EQ25, FTC_COMPENSATING_CONSTRAINED = 0, 1, 2, 3
+MAX_REMAINING_LOSS = 0.95  # a leak estimate never claims more than 95 % of the force lost
+
+
+@dataclass(frozen=True)
+class SupervisorCommand:
+    """SUP_CMD in raw counts."""
+
+    ftc_state: int
+    isolated_corner: int  # 0 none, 1..4 = FL..RR
+    compensation_force_raw: tuple[int, int, int, int]
+
+
+@dataclass(frozen=True)
+class WireScales:
+    """Factors and raw ranges of the signals the ECUs exchange, read from the DBC once."""
+
+    sensor_lsb: np.ndarray  # (16,) per raw count, DBC sensor order
+    current_lsb_a: float
+    current_raw_max: int
+    estimate_lsb_n: float
+    estimate_raw_range: tuple[int, int]
+    residual_lsb: float
+    residual_raw_range: tuple[int, int]
+    force_lsb_n: float
+    force_raw_range: tuple[int, int]
+
+    @classmethod
+    def from_codec(cls, codec) -> "WireScales":
+        lsb = np.repeat([codec.signal_scale("PLANT_SENSORS_FL", s)[0] for s in SENSOR_SIGNALS], 4)
+        return cls(lsb, codec.signal_scale("ECU_FL_OUT", "CurrentSetpoint")[0],
+                   codec.signal_raw_range("ECU_FL_OUT", "CurrentSetpoint")[1],
+                   codec.signal_scale("ECU_FL_OUT", "FaultEstimate")[0],
+                   codec.signal_raw_range("ECU_FL_OUT", "FaultEstimate"),
+                   codec.signal_scale("ECU_FL_OUT", "ResidualNorm")[0],
+                   codec.signal_raw_range("ECU_FL_OUT", "ResidualNorm"),
+                   codec.signal_scale("SUP_CMD", "CompForceFL")[0],
+                   codec.signal_raw_range("SUP_CMD", "CompForceFL"))
+
+
+def to_raw(value: float, lsb: float, raw_range: tuple[int, int]) -> int:
+    """A physical value as the codec would carry it: round half to even, saturated to the range."""
+    return int(min(max(round(value / lsb), raw_range[0]), raw_range[1]))
+
+
+@dataclass(frozen=True)
+class CornerConfig:
+    corner: str
+    index: int
+    controller: str
+    float_law: bool
+    wire: WireScales
+    damper: DamperModel
+    damper_table: dict
+    fixed_law: lpv_fixed_point.FixedPointCorner | None
+    float_law_ctrl: lpv_controller.LpvCornerController | None
+    fdi: fdi_fixed_point.FixedPointFdi | None
+    detect_threshold_q: int
+
+
+@dataclass(frozen=True)
+class CornerState:
+    law: object  # FixedPointState or LpvState
+    compensation_current_a: float = 0.0  # held over the period just ended
+    loss_num: float = 0.0  # running loss-ratio estimate while this corner is isolated
+    loss_den: float = 0.0
+
+
+@dataclass(frozen=True)
+class CornerOutput:
+    mode: int
+    setpoint_raw: int
+    fault_estimate_raw: int
+    residual_norm_raw: int
+    # diagnostics, not on the wire
+    nominal_current_a: float = 0.0
+    compensation_current_a: float = 0.0
+    compensation_status: str = CompensationStatus.NONE.value
+    fault_estimate_n: float = 0.0
+    residual: float = 0.0  # eq. (15) residual of this corner (noise std)
+    scores: np.ndarray = field(default_factory=lambda: np.zeros(4))  # all four GLR scores
+
+
+def make_corner_config(corner: str, calibration: Calibration, codec, settings: IsolationSettings,
+                       controller: str = "ftc", float_law: bool = False, controllers=None) -> CornerConfig:
+    if corner not in CORNERS:
+        raise ValueError(f"unknown corner {corner!r}; expected one of {', '.join(CORNERS)}")
+    if controller not in CONTROLLERS:
+        raise ValueError(f"unknown controller {controller!r}; expected {', '.join(CONTROLLERS)}")
+    wire = WireScales.from_codec(codec)
+    d = calibration.damper
+    damper = DamperModel(d["fc_npa"], d["a1_spm"], d["a2_pm"], d["imax_a"],
+                         calibration.control["nominal_mean_current_a"])
+    fixed = float_ctrl = None
+    if controller != "passive":
+        controllers = controllers if controllers is not None else lpv_controller.load_controllers(calibration)
+        if float_law:
+            float_ctrl = controllers[corner]
+        else:
+            fixed = lpv_fixed_point.fixed_point_corners({corner: controllers[corner]}, codec)[corner]
+    fx = None
+    if controller == "ftc":
+        design = fdi.make_design(calibration, wire.sensor_lsb)
+        fx = fdi_fixed_point.design_fixed_point(design, wire.sensor_lsb, wire.current_lsb_a,
+                                                d["a1_spm"], d["a2_pm"])
+    threshold = settings.detect_threshold
+    threshold_q = fdi_fixed_point.score_threshold_q(threshold) if math.isfinite(threshold) else 0
+    return CornerConfig(corner, CORNERS.index(corner), controller, float_law, wire, damper, dict(d),
+                        fixed, float_ctrl, fx, threshold_q)
+
+
+def initial_state(config: CornerConfig) -> CornerState:
+    if config.fixed_law is not None:
+        return CornerState(lpv_fixed_point.initial_state(config.fixed_law))
+    if config.float_law_ctrl is not None:
+        return CornerState(lpv_controller.initial_state(config.float_law_ctrl))
+    return CornerState(None)
+
+
+def passive_output() -> CornerOutput:
+    """The safe output with stale sensors: 0 A (the passive damper)."""
+    return CornerOutput(MODE_PASSIVE_FALLBACK, 0, 0, 0)
+
+
+def residual_norm_raw(config: CornerConfig, score_q: int) -> int:
+    """sqrt(score / threshold) in ResidualNorm counts, by integer square root."""
+    if config.detect_threshold_q <= 0:
+        return 0
+    scale = round(1.0 / config.wire.residual_lsb)
+    value = math.isqrt((int(score_q) * scale * scale) // config.detect_threshold_q)
+    return int(min(value, config.wire.residual_raw_range[1]))
+
+
+def corner_step(config: CornerConfig, state: CornerState, sensors_raw: np.ndarray,
+                previous_setpoints_raw: np.ndarray, command: SupervisorCommand | None
+                ) -> tuple[CornerState, CornerOutput]:
+    """One cycle of corner ``config.corner`` (see the module docstring)."""
+    if config.controller == "passive":
+        return state, CornerOutput(MODE_NOMINAL, 0, 0, 0)
+    wire, i = config.wire, config.index
+    sensors_raw = np.asarray(sensors_raw, dtype=np.int64)
+    zdef_raw, rate_raw = int(sensors_raw[ZDEF][i]), int(sensors_raw[ZDEFDOT][i])
+    zdef, zdefdot = zdef_raw * wire.sensor_lsb[8], rate_raw * wire.sensor_lsb[12]
+    i0 = config.damper.nominal_mean_current_a
+    if config.fixed_law is not None:
+        comp_q15 = int(np.rint(state.compensation_current_a / i0 * 2 ** 15))
+        law, nominal_raw = lpv_fixed_point.step(config.fixed_law, state.law, zdef_raw, rate_raw, comp_q15)
+        nominal = nominal_raw * wire.current_lsb_a
+    else:
+        law, nominal = lpv_controller.step(config.float_law_ctrl, state.law, zdef, zdefdot,
+                                           state.compensation_current_a)
+    force = 0.0
+    isolated_here = False
+    if command is not None:
+        force = command.compensation_force_raw[i] * wire.force_lsb_n
+        isolated_here = command.isolated_corner == i + 1
+    # FDI of this corner (stateless for s = 0)
+    estimate_n = residual = 0.0
+    scores = np.zeros(4)
+    residual_raw = 0
+    loss_num, loss_den = state.loss_num, state.loss_den
+    if config.fdi is not None:
+        out = fdi_fixed_point.fdi_step(config.fdi, sensors_raw, previous_setpoints_raw)
+        estimate_n = float(out.estimates_n[i])
+        residual = float(out.residuals_q[i]) / 2.0 ** fdi_fixed_point.QE
+        scores = out.scores_q / 2.0 ** (2 * fdi_fixed_point.QE)
+        residual_raw = residual_norm_raw(config, out.scores_q[i])
+        if isolated_here:
+            held = previous_setpoints_raw[i] * wire.current_lsb_a
+            nominal_force = float(nominal_damper_force_n(config.damper_table, np.array([zdef]),
+                                                         np.array([zdefdot]), np.array([held]))[0])
+            loss_num += estimate_n * nominal_force
+            loss_den += nominal_force ** 2
+    authority = 1.0
+    if isolated_here and command.ftc_state == FTC_COMPENSATING_CONSTRAINED and loss_den > 0:
+        authority = 1.0 - min(max(loss_num / loss_den, 0.0), MAX_REMAINING_LOSS)
+    cmd = allocate_current(config.damper, nominal, force, zdef, zdefdot, authority)
+    setpoint_raw = to_raw(cmd.total_current_a, wire.current_lsb_a, (0, wire.current_raw_max))
+    mode = MODE_COMPENSATING if cmd.status is not CompensationStatus.NONE else MODE_NOMINAL
+    output = CornerOutput(mode, setpoint_raw, to_raw(estimate_n, wire.estimate_lsb_n, wire.estimate_raw_range),
+                          residual_raw, nominal, cmd.compensation_current_a, cmd.status.value, estimate_n,
+                          residual, scores)
+    return CornerState(law, cmd.compensation_current_a, loss_num, loss_den), output

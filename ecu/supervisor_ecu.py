@@ -1,0 +1,183 @@
+"""The supervisor ECU's cycle as a pure step function on raw CAN integers (no bus, no clock).
+
+Inputs of cycle k (decoded from the bus): the 16 sensors of cycle k, the four CurrentSetpoints
+of cycle k-1 (held over the period that ended at t_k), and the corners' ECU_xx_OUT of cycle k
+(CurrentSetpoint and FaultEstimate; a corner whose frame is missing is marked invalid).
+
+Per cycle:
+* the GLR scores of the four single-leak hypotheses from the integer parity FDI (s = 0,
+  eq. 14-18, ``ecu.fdi_fixed_point``; ``float_fdi``: the float reference ``ecu.fdi``), and the
+  isolation decision (``ecu.fault_isolation``: threshold, separation, persistence, latch, and the
+  eq. 7 loss-ratio gate on the corners' estimates);
+* once a corner is isolated, the compensation forces from that corner's F_hat as its ECU sent it
+  (5 N resolution; the supervisor's own estimate where the frame is missing): eq. (25) on the
+  healthy dampers (``ecu.reallocation``), or the constrained allocation over all four
+  (``ecu.constrained_allocation``);
+* SUP_CMD: FtcState, IsolatedCorner, CompForceFL..RR, which the corners apply at cycle k+1.
+
+The constrained allocation needs each corner's nominal (LPV) current and the leaking corner's own
+compensation current, which the bus does not carry: the supervisor reconstructs them from the
+setpoint each corner sent and the force it had asked of it (``shadow_compensation_a``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ecu import fdi, fdi_fixed_point
+from ecu.calibration import CORNERS, Calibration
+from ecu.constrained_allocation import ConstrainedAllocator
+from ecu.corner_ecu import (CONTROLLERS, FTC_COMPENSATING_CONSTRAINED, FTC_COMPENSATING_EQ25, FTC_MONITORING,
+                            MAX_REMAINING_LOSS, ZDEF, ZDEFDOT, SupervisorCommand, WireScales, to_raw)
+from ecu.current_allocation import DamperModel, inverse_mr_current_a
+from ecu.fault_isolation import IsolationSettings, IsolationState, admissible_hypotheses, isolation_step, \
+    nominal_damper_force_n
+from ecu.reallocation import compensation_forces_n, compensation_matrix_from
+
+ALLOCATIONS = ("paper", "constrained")  # eq. (25) on the healthy dampers / ecu.constrained_allocation
+
+
+@dataclass(frozen=True)
+class SupervisorConfig:
+    controller: str
+    allocation: str
+    float_fdi: bool
+    wire: WireScales
+    settings: IsolationSettings
+    damper: DamperModel
+    damper_table: dict
+    fdi: fdi_fixed_point.FixedPointFdi
+    design: object  # float parity design (float_fdi)
+    realloc: np.ndarray
+    allocator: ConstrainedAllocator
+
+
+@dataclass(frozen=True)
+class SupervisorState:
+    isolation: IsolationState = IsolationState()
+    float_fdi: object = None
+    loss_num: float = 0.0
+    loss_den: float = 0.0
+    forces_n: np.ndarray = field(default_factory=lambda: np.zeros(4))  # commanded last cycle
+    shadow_compensation_a: np.ndarray = field(default_factory=lambda: np.zeros(4))
+
+
+@dataclass(frozen=True)
+class SupervisorOutput:
+    command: SupervisorCommand
+    scores: np.ndarray  # GLR score per hypothesis (noise variances)
+    estimates_n: np.ndarray  # the estimates the supervisor used
+    isolated_corner: str | None
+    isolated_at_s: float | None
+
+
+def make_supervisor_config(calibration: Calibration, codec, settings: IsolationSettings,
+                           controller: str = "ftc", allocation: str = "paper",
+                           float_fdi: bool = False) -> SupervisorConfig:
+    if controller not in CONTROLLERS:
+        raise ValueError(f"unknown controller {controller!r}; expected {', '.join(CONTROLLERS)}")
+    if allocation not in ALLOCATIONS:
+        raise ValueError(f"unknown allocation {allocation!r}; expected {', '.join(ALLOCATIONS)}")
+    wire = WireScales.from_codec(codec)
+    d = calibration.damper
+    damper = DamperModel(d["fc_npa"], d["a1_spm"], d["a2_pm"], d["imax_a"],
+                         calibration.control["nominal_mean_current_a"])
+    design = fdi.make_design(calibration, wire.sensor_lsb)
+    fx = fdi_fixed_point.design_fixed_point(design, wire.sensor_lsb, wire.current_lsb_a, d["a1_spm"], d["a2_pm"])
+    return SupervisorConfig(controller, allocation, float_fdi, wire, settings, damper, dict(d), fx, design,
+                            compensation_matrix_from(calibration),
+                            ConstrainedAllocator(calibration.vehicle, d, damper.nominal_mean_current_a))
+
+
+def initial_state(config: SupervisorConfig) -> SupervisorState:
+    return SupervisorState(float_fdi=fdi.initial_state(config.design) if config.float_fdi else None)
+
+
+def idle_command() -> SupervisorCommand:
+    """No compensation (the supervisor's safe output)."""
+    return SupervisorCommand(FTC_MONITORING, 0, (0, 0, 0, 0))
+
+
+def shadow_compensation_a(damper: DamperModel, setpoint_a: float, force_n: float, zdef_m: float,
+                          zdefdot_mps: float, authority: float = 1.0) -> float:
+    """The compensation current a corner added to reach ``setpoint_a`` for ``force_n`` (eq. 29 inverted).
+
+    ``ecu.current_allocation.allocate_current`` clips the request within [-In, min(Ic_max, Imax - In)];
+    where a limit was hit the nominal current In is not observable and is taken as In0 (at 0 A) or
+    as the largest one the limit allows (at Imax).
+    """
+    if force_n == 0.0:
+        return 0.0
+    requested = inverse_mr_current_a(damper, force_n, zdef_m, zdefdot_mps, authority)
+    imax, ic_max = damper.imax_a, damper.compensation_max_a
+    if setpoint_a <= 0.0 and requested < 0.0:
+        return -min(damper.nominal_mean_current_a, -requested)
+    if setpoint_a >= imax and requested > 0.0:
+        return min(requested, ic_max)
+    compensation = min(requested, ic_max) if math.isfinite(requested) else 0.0
+    nominal = min(max(setpoint_a - compensation, 0.0), imax)
+    return setpoint_a - nominal
+
+
+def supervisor_step(config: SupervisorConfig, state: SupervisorState, sensors_raw: np.ndarray,
+                    previous_setpoints_raw: np.ndarray, setpoints_raw: np.ndarray,
+                    fault_estimates_raw: np.ndarray, reports_valid: np.ndarray, t_s: float
+                    ) -> tuple[SupervisorState, SupervisorOutput]:
+    """One cycle (see the module docstring); ``t_s`` only labels the isolation time."""
+    if config.controller != "ftc":
+        return state, SupervisorOutput(idle_command(), np.zeros(4), np.zeros(4), None, None)
+    wire = config.wire
+    sensors_raw = np.asarray(sensors_raw, dtype=np.int64)
+    previous_setpoints_raw = np.asarray(previous_setpoints_raw, dtype=np.int64)
+    measured = sensors_raw * wire.sensor_lsb
+    zdef, zdefdot = measured[ZDEF], measured[ZDEFDOT]
+    previous_currents = previous_setpoints_raw * wire.current_lsb_a
+    currents = np.asarray(setpoints_raw, dtype=np.int64) * wire.current_lsb_a
+    reported = np.asarray(fault_estimates_raw, dtype=np.int64) * wire.estimate_lsb_n
+    valid = np.asarray(reports_valid, dtype=bool)
+    nominal_force = nominal_damper_force_n(config.damper_table, zdef, zdefdot, previous_currents)
+    float_state = state.float_fdi
+    if config.float_fdi:
+        float_state, out = fdi.fdi_step(config.design, config.settings, config.damper_table, float_state,
+                                        measured, previous_currents, currents, t_s)
+        scores, estimates, isolation = out.scores, out.estimates_n, float_state.isolation
+    else:
+        out = fdi_fixed_point.fdi_step(config.fdi, sensors_raw, previous_setpoints_raw)
+        scores = out.scores_q / 2.0 ** (2 * fdi_fixed_point.QE)
+        estimates = np.where(valid, reported, out.estimates_n.astype(float))
+        isolation = isolation_step(config.settings, state.isolation, scores, t_s,
+                                   admissible_hypotheses(estimates, nominal_force))
+    forces = np.zeros(4)
+    loss_num, loss_den = state.loss_num, state.loss_den
+    shadow = np.zeros(4)
+    ftc_state = FTC_MONITORING
+    if isolation.isolated is not None:
+        c = CORNERS.index(isolation.isolated)
+        loss_num += estimates[c] * nominal_force[c]
+        loss_den += nominal_force[c] ** 2
+        remaining = 1.0 - min(max(loss_num / loss_den, 0.0), MAX_REMAINING_LOSS) if loss_den > 0 else 1.0
+        if config.allocation == "paper":
+            ftc_state = FTC_COMPENSATING_EQ25
+            forces = compensation_forces_n(config.realloc, isolation.isolated, estimates[c])
+        else:
+            ftc_state = FTC_COMPENSATING_CONSTRAINED
+            authority = np.ones(4)
+            authority[c] = remaining
+            shadow = np.array([shadow_compensation_a(config.damper, currents[j], state.forces_n[j], zdef[j],
+                                                     zdefdot[j], authority[j]) for j in range(4)])
+            nominal_currents = np.clip(currents - shadow, 0.0, config.damper.imax_a)
+            # F_hat measures the loss at the current actually held, which includes the leaking
+            # damper's own compensation of the last period; the target is the loss at nominal current.
+            d = config.damper
+            tanh_c = np.tanh(d.a1_spm * zdefdot[c] + d.a2_pm * zdef[c])
+            nominal_loss = estimates[c] - (1.0 - remaining) * d.fc_npa * tanh_c * state.shadow_compensation_a[c]
+            forces = config.allocator.forces(c, nominal_loss, remaining, zdef, zdefdot, nominal_currents)
+    forces_raw = tuple(to_raw(f, wire.force_lsb_n, wire.force_raw_range) for f in forces)
+    command = SupervisorCommand(ftc_state, 0 if isolation.isolated is None else CORNERS.index(isolation.isolated) + 1,
+                                forces_raw)
+    new_state = SupervisorState(isolation, float_state, loss_num, loss_den,
+                                np.array(forces_raw, dtype=float) * wire.force_lsb_n, shadow)
+    return new_state, SupervisorOutput(command, scores, estimates, isolation.isolated, isolation.isolated_at_s)
