@@ -149,8 +149,13 @@ class CanCodec:
 
     # -- encode -------------------------------------------------------------------------------
     def encode(self, name: str, signals: dict[str, float], *, raw: bool = False,
-               saturate: bool = False, timestamp: float = 0.0) -> can.Message:
+               saturate: bool = False, timestamp: float = 0.0, cycle: int | None = None) -> can.Message:
         """A frame of message ``name`` with the given signal values (physical, or raw integers).
+
+        ``cycle``: for a frame sent once per plant cycle, the cycle number; the alive counter is
+        then that number mod 16 (so every node's control frames of one cycle carry the same
+        counter, and a node that rejoins resumes the common sequence); otherwise the counter
+        is this codec's own per-message sequence.
 
         Every signal except CRC/Counter must be given. Values out of the DBC range raise
         CodecError, unless ``saturate`` is set (then they are clamped to the range, as a sensor
@@ -187,7 +192,7 @@ class CanCodec:
                 self.last_saturated.append(sig_name)
             values[sig_name] = value
         if info.e2e_data_id is not None:
-            counter = self._tx_counters.get(name, -1) + 1 & 0xF
+            counter = (self._tx_counters.get(name, -1) + 1 if cycle is None else cycle) & 0xF
             self._tx_counters[name] = counter
             values["Counter"] = counter
             values["CRC"] = 0
@@ -324,6 +329,11 @@ class RxMonitor:
         if delta == 0:
             return E2EStatus.REPEATED, 0
         return E2EStatus.LOST, delta - 1
+
+    def last_valid_s(self, name: str) -> float | None:
+        """Receive time of the last valid frame of ``name`` (None: none yet)."""
+        state = self._state.get(name)
+        return None if state is None else state.last_valid_s
 
     def timed_out(self, name: str, now_s: float) -> bool:
         """True if no valid frame of ``name`` arrived within timeout_periods cycle times."""

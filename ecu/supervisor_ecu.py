@@ -1,23 +1,25 @@
 """The supervisor ECU's cycle as a pure step function on raw CAN integers (no bus, no clock).
 
-Inputs of cycle k (decoded from the bus): the 16 sensors of cycle k, the four CurrentSetpoints
-of cycle k-1 (held over the period that ended at t_k), and the corners' ECU_xx_OUT of cycle k
-(CurrentSetpoint and FaultEstimate; a corner whose frame is missing is marked invalid).
+Inputs of cycle k (decoded from the bus): the 16 sensors of cycle k and the four
+CurrentSetpoints of cycle k-1 (held over the period that ended at t_k). Nothing of cycle k from
+the corners is needed, so the supervisor computes in parallel with them and its command, applied
+by the corners at cycle k+1, is on the bus before the plant's next sensors (two bus hops per
+lockstep cycle, not three).
 
 Per cycle:
-* the GLR scores of the four single-leak hypotheses from the integer parity FDI (s = 0,
-  eq. 14-18, ``ecu.fdi_fixed_point``; ``float_fdi``: the float reference ``ecu.fdi``), and the
-  isolation decision (``ecu.fault_isolation``: threshold, separation, persistence, latch, and the
-  eq. 7 loss-ratio gate on the corners' estimates);
-* once a corner is isolated, the compensation forces from that corner's F_hat as its ECU sent it
-  (5 N resolution; the supervisor's own estimate where the frame is missing): eq. (25) on the
-  healthy dampers (``ecu.reallocation``), or the constrained allocation over all four
+* the GLR scores and estimates of the four single-leak hypotheses from the integer parity FDI
+  (s = 0, eq. 14-18, ``ecu.fdi_fixed_point``; ``float_fdi``: the float reference ``ecu.fdi``), and
+  the isolation decision (``ecu.fault_isolation``: threshold, separation, persistence, latch and
+  the eq. 7 loss-ratio gate); the corners send their own F_hat too (ECU_xx_OUT), for the record;
+* once a corner is isolated, the compensation forces from its F_hat: eq. (25) on the healthy
+  dampers (``ecu.reallocation``), or the constrained allocation over all four
   (``ecu.constrained_allocation``);
-* SUP_CMD: FtcState, IsolatedCorner, CompForceFL..RR, which the corners apply at cycle k+1.
+* SUP_CMD: FtcState, IsolatedCorner, CompForceFL..RR (10 N resolution).
 
 The constrained allocation needs each corner's nominal (LPV) current and the leaking corner's own
-compensation current, which the bus does not carry: the supervisor reconstructs them from the
-setpoint each corner sent and the force it had asked of it (``shadow_compensation_a``).
+compensation current, which the bus does not carry: the supervisor reconstructs those of cycle
+k-1 from the setpoint each corner sent and the force it had asked of it
+(``shadow_compensation_a``).
 """
 
 from __future__ import annotations
@@ -61,8 +63,11 @@ class SupervisorState:
     float_fdi: object = None
     loss_num: float = 0.0
     loss_den: float = 0.0
-    forces_n: np.ndarray = field(default_factory=lambda: np.zeros(4))  # commanded last cycle
-    shadow_compensation_a: np.ndarray = field(default_factory=lambda: np.zeros(4))
+    forces_n: np.ndarray = field(default_factory=lambda: np.zeros(4))  # commanded at k-1 (applied at k)
+    forces_before_n: np.ndarray = field(default_factory=lambda: np.zeros(4))  # commanded at k-2
+    zdef_m: np.ndarray = field(default_factory=lambda: np.zeros(4))  # sensors of k-1
+    zdefdot_mps: np.ndarray = field(default_factory=lambda: np.zeros(4))
+    remaining: float = 1.0  # estimated remaining share of the isolated damper
 
 
 @dataclass(frozen=True)
@@ -123,9 +128,7 @@ def shadow_compensation_a(damper: DamperModel, setpoint_a: float, force_n: float
 
 
 def supervisor_step(config: SupervisorConfig, state: SupervisorState, sensors_raw: np.ndarray,
-                    previous_setpoints_raw: np.ndarray, setpoints_raw: np.ndarray,
-                    fault_estimates_raw: np.ndarray, reports_valid: np.ndarray, t_s: float
-                    ) -> tuple[SupervisorState, SupervisorOutput]:
+                    previous_setpoints_raw: np.ndarray, t_s: float) -> tuple[SupervisorState, SupervisorOutput]:
     """One cycle (see the module docstring); ``t_s`` only labels the isolation time."""
     if config.controller != "ftc":
         return state, SupervisorOutput(idle_command(), np.zeros(4), np.zeros(4), None, None)
@@ -135,24 +138,20 @@ def supervisor_step(config: SupervisorConfig, state: SupervisorState, sensors_ra
     measured = sensors_raw * wire.sensor_lsb
     zdef, zdefdot = measured[ZDEF], measured[ZDEFDOT]
     previous_currents = previous_setpoints_raw * wire.current_lsb_a
-    currents = np.asarray(setpoints_raw, dtype=np.int64) * wire.current_lsb_a
-    reported = np.asarray(fault_estimates_raw, dtype=np.int64) * wire.estimate_lsb_n
-    valid = np.asarray(reports_valid, dtype=bool)
     nominal_force = nominal_damper_force_n(config.damper_table, zdef, zdefdot, previous_currents)
     float_state = state.float_fdi
-    if config.float_fdi:
+    if config.float_fdi:  # s = 0: the current of cycle k does not enter the residual
         float_state, out = fdi.fdi_step(config.design, config.settings, config.damper_table, float_state,
-                                        measured, previous_currents, currents, t_s)
+                                        measured, previous_currents, previous_currents, t_s)
         scores, estimates, isolation = out.scores, out.estimates_n, float_state.isolation
     else:
         out = fdi_fixed_point.fdi_step(config.fdi, sensors_raw, previous_setpoints_raw)
         scores = out.scores_q / 2.0 ** (2 * fdi_fixed_point.QE)
-        estimates = np.where(valid, reported, out.estimates_n.astype(float))
+        estimates = out.estimates_n.astype(float)
         isolation = isolation_step(config.settings, state.isolation, scores, t_s,
                                    admissible_hypotheses(estimates, nominal_force))
     forces = np.zeros(4)
-    loss_num, loss_den = state.loss_num, state.loss_den
-    shadow = np.zeros(4)
+    loss_num, loss_den, remaining = state.loss_num, state.loss_den, state.remaining
     ftc_state = FTC_MONITORING
     if isolation.isolated is not None:
         c = CORNERS.index(isolation.isolated)
@@ -165,19 +164,22 @@ def supervisor_step(config: SupervisorConfig, state: SupervisorState, sensors_ra
         else:
             ftc_state = FTC_COMPENSATING_CONSTRAINED
             authority = np.ones(4)
-            authority[c] = remaining
-            shadow = np.array([shadow_compensation_a(config.damper, currents[j], state.forces_n[j], zdef[j],
-                                                     zdefdot[j], authority[j]) for j in range(4)])
-            nominal_currents = np.clip(currents - shadow, 0.0, config.damper.imax_a)
+            authority[c] = state.remaining
+            # cycle k-1 as the corners computed it: setpoint = nominal + compensation for F(k-2)
+            shadow = np.array([shadow_compensation_a(config.damper, previous_currents[j], state.forces_before_n[j],
+                                                     state.zdef_m[j], state.zdefdot_mps[j], authority[j])
+                               for j in range(4)])
+            nominal_currents = np.clip(previous_currents - shadow, 0.0, config.damper.imax_a)
             # F_hat measures the loss at the current actually held, which includes the leaking
-            # damper's own compensation of the last period; the target is the loss at nominal current.
+            # damper's own compensation; the target is the loss at nominal current.
             d = config.damper
             tanh_c = np.tanh(d.a1_spm * zdefdot[c] + d.a2_pm * zdef[c])
-            nominal_loss = estimates[c] - (1.0 - remaining) * d.fc_npa * tanh_c * state.shadow_compensation_a[c]
+            nominal_loss = estimates[c] - (1.0 - remaining) * d.fc_npa * tanh_c * shadow[c]
             forces = config.allocator.forces(c, nominal_loss, remaining, zdef, zdefdot, nominal_currents)
     forces_raw = tuple(to_raw(f, wire.force_lsb_n, wire.force_raw_range) for f in forces)
     command = SupervisorCommand(ftc_state, 0 if isolation.isolated is None else CORNERS.index(isolation.isolated) + 1,
                                 forces_raw)
     new_state = SupervisorState(isolation, float_state, loss_num, loss_den,
-                                np.array(forces_raw, dtype=float) * wire.force_lsb_n, shadow)
+                                np.array(forces_raw, dtype=float) * wire.force_lsb_n, state.forces_n,
+                                zdef, zdefdot, remaining)
     return new_state, SupervisorOutput(command, scores, estimates, isolation.isolated, isolation.isolated_at_s)

@@ -26,7 +26,7 @@ from ecu.current_allocation import CompensationStatus
 from ecu.fault_isolation import IsolationSettings
 from ecu.lpv_controller import load_controllers
 from ecu.supervisor_ecu import ALLOCATIONS
-from hil.in_process import ZDEF, ZDEFDOT, sensor_quantiser  # noqa: F401  (re-exported for studies)
+from hil.in_process import sensor_quantiser
 from plant_sim import dynamics
 from plant_sim.simulation import PlantSimulation
 
@@ -84,7 +84,6 @@ class InProcessBench:
         sup_state = supervisor_ecu.initial_state(self.supervisor)
         previous_setpoints = np.zeros(4, dtype=np.int64)
         command = None  # SUP_CMD of the previous cycle (none before the first)
-        valid = np.ones(4, dtype=bool)
         wire = self.wire
         out = None
         for k in range(n):
@@ -101,7 +100,7 @@ class InProcessBench:
                 forces_log[k] = np.array(command.compensation_force_raw) * wire.force_lsb_n
             estimates[k] = reported * wire.estimate_lsb_n
             sup_state, out = supervisor_ecu.supervisor_step(self.supervisor, sup_state, raw, previous_setpoints,
-                                                            setpoints, reported, valid, sample.t_s)
+                                                            sample.t_s)
             score_log[k] = out.scores
             setpoint_log[k] = setpoints
             command, previous_setpoints = out.command, setpoints

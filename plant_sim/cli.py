@@ -111,6 +111,44 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_run(args: argparse.Namespace) -> int:
+    from hil.node_runtime import NodeError
+    from plant_sim.bench_process import MODES, PlantNode, write_summary
+
+    sim = simulation_from_args(args)
+    if args.mode not in MODES:
+        raise UsageError(f"--mode must be one of {', '.join(MODES)}, got {args.mode!r}")
+    for flag, value in (("--stall-timeout", args.stall_timeout), ("--start-timeout", args.start_timeout)):
+        if not (math.isfinite(value) and value >= 0):
+            raise UsageError(f"{flag} must be >= 0 s, got {value}")
+    if args.summary and not os.path.isdir(os.path.dirname(os.path.abspath(args.summary))):
+        raise UsageError(f"--summary: directory of {args.summary} does not exist")
+    try:
+        node = PlantNode(sim, args.bus, args.mode, args.stall_timeout or 1.0, args.start_timeout, args.progress)
+    except NodeError as exc:
+        raise UsageError(str(exc)) from None
+    import can
+    try:
+        summary = node.run()
+    except TimeoutError as exc:
+        print(f"{PROG} run: {exc}", file=sys.stderr)
+        return 4
+    except can.CanError as exc:
+        print(f"{PROG} run: bus error: {str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__}",
+              file=sys.stderr)
+        return 3
+    finally:
+        node.shell.close()
+    if args.summary:
+        write_summary(args.summary, summary)
+    if summary.get("interrupted"):
+        return 130
+    print(f"{PROG} run: {summary['cycles']} cycles ({summary['sim_s']:g} s) in {summary['wall_s']:.2f} s "
+          f"({summary['rtf']:.2f}x real time), {summary['frames_sent']} frames sent, {summary['stalls']} stalls, "
+          f"{summary['deadline_misses']} deadline misses", file=sys.stderr)
+    return 0 if summary["completed"] else 130
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog=PROG, description="7-DOF semi-active suspension plant (HIL plant model)")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -120,6 +158,17 @@ def build_parser() -> argparse.ArgumentParser:
                           help="constant damper current on all corners, A (default 0 = passive)")
     simulate.add_argument("--out", required=True, metavar="FILE.csv", help="trace to write")
     simulate.set_defaults(handler=_cmd_simulate)
+    run = sub.add_parser("run", help="run the plant as the HIL bench's bus node (time master)")
+    add_scenario_arguments(run)
+    run.add_argument("--bus", default=None, help="bus spec: socketcan:vcan0, embedded[:PORT], auto")
+    run.add_argument("--mode", default="lockstep", help="lockstep (default) or realtime")
+    run.add_argument("--stall-timeout", type=float, default=1.0, metavar="S",
+                     help="lockstep: longest wall-clock wait for a corner's setpoint (default 1 s)")
+    run.add_argument("--start-timeout", type=float, default=0.0, metavar="S",
+                     help="give up if the ECUs are not all heard within S (default 0: wait)")
+    run.add_argument("--summary", default=None, metavar="FILE.json", help="write the run's counters here")
+    run.add_argument("--progress", action="store_true", help="print the simulated time every second")
+    run.set_defaults(handler=_cmd_run)
     return parser
 
 
@@ -137,6 +186,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{PROG}: interrupted", file=sys.stderr)
         return 130
     except OSError as exc:
+        if exc.strerror is None:  # bus errors (python-can) carry no errno text
+            print(f"{PROG}: bus error: {str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__}",
+                  file=sys.stderr)
+            return 3
         print(f"{PROG}: error: {exc.filename or ''}: {exc.strerror}", file=sys.stderr)
         return 1
 

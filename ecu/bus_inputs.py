@@ -1,0 +1,90 @@
+"""Per-cycle input buffers of a bus node: frames of one plant cycle, matched by their alive counter.
+
+Every control frame of cycle k carries the counter k mod 16 (``dbc.codec.CanCodec.encode(cycle=)``),
+so a node gathers the four sensor frames, the four corner outputs and the supervisor command of a
+cycle by counter, not by arrival order (two senders may interleave differently at two receivers).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ecu.calibration import CORNERS
+from ecu.corner_ecu import SENSOR_SIGNALS, SupervisorCommand
+
+SENSOR_MESSAGES = tuple(f"PLANT_SENSORS_{c}" for c in CORNERS)
+OUTPUT_MESSAGES = tuple(f"ECU_{c}_OUT" for c in CORNERS)
+COUNTER_MODULO = 16
+
+
+def previous(counter: int) -> int:
+    return (counter - 1) % COUNTER_MODULO
+
+
+class CycleInputs:
+    """What a node has received, per counter value (the last 16 cycles)."""
+
+    def __init__(self):
+        self.sensors: dict[int, dict[int, tuple[int, int, int, int]]] = {}
+        self.setpoints: dict[int, dict[int, int]] = {}  # counter -> corner index -> CurrentSetpoint raw
+        self.estimates: dict[int, dict[int, int]] = {}  # counter -> corner index -> FaultEstimate raw
+        self.commands: dict[int, SupervisorCommand] = {}
+        self.latest_setpoint: dict[int, int] = {}  # corner index -> last CurrentSetpoint raw
+        self.latest_command: SupervisorCommand | None = None
+        self.last_sensor_counter: int | None = None
+        self.sync: dict[str, int] | None = None  # the last PLANT_SYNC's signals
+
+    def add(self, name: str, signals: dict) -> int | None:
+        """Store one decoded frame (raw signals); returns the counter of a sensor frame, else None."""
+        counter = int(signals.get("Counter", -1))
+        if name in SENSOR_MESSAGES:
+            i = SENSOR_MESSAGES.index(name)
+            if self.last_sensor_counter != counter:
+                self.sensors.pop(counter, None)  # a stale entry 16 cycles old
+                self.setpoints.pop(counter, None)
+                self.estimates.pop(counter, None)
+                self.commands.pop(counter, None)
+                self.last_sensor_counter = counter
+            self.sensors.setdefault(counter, {})[i] = tuple(int(signals[s]) for s in SENSOR_SIGNALS)
+            return counter
+        if name in OUTPUT_MESSAGES:
+            i = OUTPUT_MESSAGES.index(name)
+            self.setpoints.setdefault(counter, {})[i] = int(signals["CurrentSetpoint"])
+            self.estimates.setdefault(counter, {})[i] = int(signals["FaultEstimate"])
+            self.latest_setpoint[i] = int(signals["CurrentSetpoint"])
+        elif name == "SUP_CMD":
+            command = SupervisorCommand(int(signals["FtcState"]), int(signals["IsolatedCorner"]),
+                                        tuple(int(signals[f"CompForce{c}"]) for c in CORNERS))
+            self.commands[counter] = command
+            self.latest_command = command
+        elif name == "PLANT_SYNC":
+            self.sync = {k: int(v) for k, v in signals.items()}
+        return None
+
+    def sensors_complete(self, counter: int) -> bool:
+        return len(self.sensors.get(counter, {})) == 4
+
+    def sensor_vector(self, counter: int) -> np.ndarray:
+        """The 16 raw sensors of a cycle in DBC order (acc_s x4, acc_us x4, z_def x4, zdot_def x4)."""
+        per_corner = self.sensors[counter]
+        vector = np.zeros(16, dtype=np.int64)
+        for i, values in per_corner.items():
+            for g, value in enumerate(values):
+                vector[4 * g + i] = value
+        return vector
+
+    def setpoints_of(self, counter: int, fallback: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """(raw setpoints, which were received for that cycle); missing ones from the latest known."""
+        got = self.setpoints.get(counter, {})
+        values = np.zeros(4, dtype=np.int64)
+        valid = np.zeros(4, dtype=bool)
+        for i in range(4):
+            if i in got:
+                values[i], valid[i] = got[i], True
+            elif fallback:
+                values[i] = self.latest_setpoint.get(i, 0)
+        return values, valid
+
+    def estimates_of(self, counter: int) -> np.ndarray:
+        got = self.estimates.get(counter, {})
+        return np.array([got.get(i, 0) for i in range(4)], dtype=np.int64)

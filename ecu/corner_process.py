@@ -1,0 +1,141 @@
+"""``ecu-corner --corner {FL,FR,RL,RR}``: one corner ECU on the bus (a thin shell around
+``ecu.corner_ecu.corner_step``).
+
+Each plant cycle: gather the four sensor frames of the cycle (alive counter k mod 16), the
+other corners' setpoints and the supervisor's command of cycle k-1, step, send ECU_xx_OUT with
+the cycle's counter. In lockstep (PLANT_SYNC.TimingMode) it waits for the inputs of cycle k-1
+from partners that are present (a frame of theirs within ``PRESENCE_S``), at most ``WAIT_S``;
+in real time it uses the latest it has. Without the supervisor's command it runs the nominal
+law without compensation; with stale sensors (after having run) it sends the passive output
+(0 A, PASSIVE_FALLBACK) every period on its own clock. Heartbeats report missing partners.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+from ecu import corner_ecu
+from ecu.bus_inputs import OUTPUT_MESSAGES, SENSOR_MESSAGES, CycleInputs, previous
+from ecu.calibration import CORNERS, CalibrationError, load_calibration
+from hil.node_runtime import (STATE_DEGRADED, STATE_RUNNING, STATE_WAITING, NodeError, NodeShell, OneLineParser,
+                              run_node)
+
+PRESENCE_S = 0.5  # a partner counts as present if a control frame of it arrived this recently
+WAIT_S = 0.25  # lockstep: longest wait for a present partner's frame of the previous cycle
+LOCKSTEP, REALTIME = 0, 1  # PLANT_SYNC.TimingMode
+
+
+def parse_args(argv):
+    parser = OneLineParser(prog="ecu-corner", description=__doc__.splitlines()[0])
+    parser.add_argument("--corner", required=True, help="FL, FR, RL or RR")
+    parser.add_argument("--bus", default=None, help="bus spec (socketcan:vcan0, embedded[:PORT], auto)")
+    parser.add_argument("--float", dest="float_law", action="store_true",
+                        help="run the float reference LPV law instead of the fixed-point one")
+    parser.add_argument("--controller", default="ftc", help="passive, lpv or ftc (default ftc)")
+    parser.add_argument("--calibration", default=None, help="ECU calibration TOML (default ecu/calibration.toml)")
+    return parser.parse_args(argv)
+
+
+class CornerNode:
+    def __init__(self, args):
+        corner = args.corner.strip().upper()
+        if corner not in CORNERS:
+            raise NodeError(f"unknown corner {args.corner!r}; expected one of {', '.join(CORNERS)}")
+        if args.controller not in corner_ecu.CONTROLLERS:
+            raise NodeError(f"unknown controller {args.controller!r}; expected {', '.join(corner_ecu.CONTROLLERS)}")
+        from ecu.fdi_thresholds import load_isolation_settings
+        try:
+            calibration = load_calibration(args.calibration)
+        except CalibrationError as exc:
+            raise NodeError(str(exc)) from None
+        self.index = CORNERS.index(corner)
+        self.out_name = f"ECU_{corner}_OUT"
+        listen = ("PLANT_SYNC", *SENSOR_MESSAGES, *OUTPUT_MESSAGES, "SUP_CMD", "HB_PLANT", "HB_SUPERVISOR",
+                  *(f"HB_ECU_{c}" for c in CORNERS))
+        self.shell = NodeShell(f"ECU_{corner}", args.bus, listen=listen)
+        try:
+            self.config = corner_ecu.make_corner_config(corner, calibration, self.shell.codec,
+                                                        load_isolation_settings(), args.controller, args.float_law)
+        except ValueError as exc:  # e.g. controllers made from another calibration
+            self.shell.close()
+            raise NodeError(str(exc)) from None
+        self.state = corner_ecu.initial_state(self.config)
+        self.inputs = CycleInputs()
+        self.own_setpoints: dict[int, int] = {}
+        self.ready: int | None = None  # counter of a cycle whose sensors are complete
+        self.ready_since = 0.0
+        self.has_run = False
+        self.next_fallback_s = 0.0
+        self.period_s = self.shell.codec.info("PLANT_SYNC").cycle_time_s
+
+    def _recent_message(self, message: str) -> bool:
+        return self.shell.message_recent(message, PRESENCE_S)
+
+    def _inputs_complete(self, counter: int) -> bool:
+        prev = previous(counter)
+        for i, name in enumerate(OUTPUT_MESSAGES):
+            if i != self.index and self._recent_message(name) and i not in self.inputs.setpoints.get(prev, {}):
+                return False
+        if self._recent_message("SUP_CMD") and prev not in self.inputs.commands:
+            return False
+        return True
+
+    def _step(self, counter: int) -> None:
+        prev = previous(counter)
+        setpoints, _ = self.inputs.setpoints_of(prev)
+        setpoints[self.index] = self.own_setpoints.get(prev, self.inputs.latest_setpoint.get(self.index, 0))
+        realtime = (self.inputs.sync or {}).get("TimingMode", LOCKSTEP) == REALTIME
+        command = self.inputs.commands.get(prev)
+        if command is None and realtime and not self.shell.partner_timed_out("SUPERVISOR"):
+            command = self.inputs.latest_command
+        self.state, out = corner_ecu.corner_step(self.config, self.state, self.inputs.sensor_vector(counter),
+                                                 setpoints, command)
+        self._send(out, counter)
+        self.own_setpoints[counter] = out.setpoint_raw
+        self.inputs.latest_setpoint[self.index] = out.setpoint_raw
+        self.has_run = True
+        self.shell.state = STATE_RUNNING if command is not None or self.config.controller != "ftc" else STATE_DEGRADED
+
+    def _send(self, out, counter):
+        self.shell.send(self.out_name, {"CornerMode": out.mode, "CurrentSetpoint": out.setpoint_raw,
+                                        "FaultEstimate": out.fault_estimate_raw,
+                                        "ResidualNorm": out.residual_norm_raw}, cycle=counter)
+
+    def loop(self) -> int:
+        shell = self.shell
+        try:
+            while not shell.stop_requested:
+                shell.heartbeat_if_due()
+                result = shell.receive(0.002)
+                if result is not None:
+                    counter = self.inputs.add(result.info.name, result.signals)
+                    if counter is not None and self.inputs.sensors_complete(counter):
+                        self.ready, self.ready_since = counter, time.monotonic()
+                if self.ready is not None:
+                    realtime = (self.inputs.sync or {}).get("TimingMode", LOCKSTEP) == REALTIME
+                    if realtime or self._inputs_complete(self.ready) or time.monotonic() - self.ready_since > WAIT_S:
+                        counter, self.ready = self.ready, None
+                        self._step(counter)
+                elif self.has_run and shell.partner_timed_out("PLANT"):
+                    now = time.monotonic()
+                    if now >= self.next_fallback_s:
+                        self.next_fallback_s = now + self.period_s
+                        out = corner_ecu.passive_output()
+                        shell.send(self.out_name, {"CornerMode": out.mode, "CurrentSetpoint": 0, "FaultEstimate": 0,
+                                                   "ResidualNorm": 0})
+                        shell.state = STATE_DEGRADED
+                elif not self.has_run:
+                    shell.state = STATE_WAITING
+        finally:
+            shell.close()
+        return 0
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    return run_node(lambda: CornerNode(parse_args(argv)).loop(), "ecu-corner")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,109 @@
+"""``ecu-supervisor``: the supervisor ECU on the bus (a thin shell around
+``ecu.supervisor_ecu.supervisor_step``).
+
+Each plant cycle k: gather the four sensor frames (alive counter k mod 16) and the corners'
+CurrentSetpoints of cycle k-1, step, send SUP_CMD with the cycle's counter; the corners apply it
+at cycle k+1. In lockstep it waits (at most ``WAIT_S``) for the setpoints of k-1 of corners that
+are present (an output frame within ``PRESENCE_S``); in real time it uses the latest it has.
+Started alone it sends nothing but its heartbeat (no command = no compensation at the corners).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+from ecu import supervisor_ecu
+from ecu.bus_inputs import SENSOR_MESSAGES, OUTPUT_MESSAGES, CycleInputs, previous
+from ecu.calibration import CORNERS, CalibrationError, load_calibration
+from ecu.corner_ecu import CONTROLLERS
+from hil.node_runtime import STATE_DEGRADED, STATE_RUNNING, STATE_WAITING, NodeError, NodeShell, OneLineParser, \
+    run_node
+
+PRESENCE_S = 0.5
+WAIT_S = 0.25
+REALTIME = 1
+
+
+def parse_args(argv):
+    parser = OneLineParser(prog="ecu-supervisor", description=__doc__.splitlines()[0])
+    parser.add_argument("--bus", default=None, help="bus spec (socketcan:vcan0, embedded[:PORT], auto)")
+    parser.add_argument("--controller", default="ftc", help="passive, lpv or ftc (default ftc; only ftc compensates)")
+    parser.add_argument("--allocation", default="paper", help="paper (eq. 25) or constrained")
+    parser.add_argument("--float-fdi", action="store_true", help="float parity FDI (reference) instead of integers")
+    parser.add_argument("--calibration", default=None, help="ECU calibration TOML (default ecu/calibration.toml)")
+    return parser.parse_args(argv)
+
+
+class SupervisorNode:
+    def __init__(self, args):
+        if args.controller not in CONTROLLERS:
+            raise NodeError(f"unknown controller {args.controller!r}; expected {', '.join(CONTROLLERS)}")
+        if args.allocation not in supervisor_ecu.ALLOCATIONS:
+            raise NodeError(f"unknown allocation {args.allocation!r}; expected "
+                            f"{', '.join(supervisor_ecu.ALLOCATIONS)}")
+        from ecu.fdi_thresholds import load_isolation_settings
+        try:
+            calibration = load_calibration(args.calibration)
+        except CalibrationError as exc:
+            raise NodeError(str(exc)) from None
+        listen = ("PLANT_SYNC", *SENSOR_MESSAGES, *OUTPUT_MESSAGES, "HB_PLANT", *(f"HB_ECU_{c}" for c in CORNERS))
+        self.shell = NodeShell("SUPERVISOR", args.bus, listen=listen)
+        self.config = supervisor_ecu.make_supervisor_config(calibration, self.shell.codec, load_isolation_settings(),
+                                                            args.controller, args.allocation, args.float_fdi)
+        self.state = supervisor_ecu.initial_state(self.config)
+        self.inputs = CycleInputs()
+        self.period_s = self.shell.codec.info("PLANT_SYNC").cycle_time_s
+        self.ready: int | None = None
+        self.ready_since = 0.0
+        self.cycles = 0  # cycles stepped since start (labels the isolation time if no sync is seen)
+        self.previous_setpoints = None
+
+    def _inputs_complete(self, counter: int) -> bool:
+        got = self.inputs.setpoints.get(previous(counter), {})
+        return all(i in got or not self.shell.message_recent(OUTPUT_MESSAGES[i], PRESENCE_S) for i in range(4))
+
+    def _step(self, counter: int) -> None:
+        prev, valid = self.inputs.setpoints_of(previous(counter))
+        t_s = self.cycles * self.period_s
+        self.state, out = supervisor_ecu.supervisor_step(self.config, self.state, self.inputs.sensor_vector(counter),
+                                                         prev, t_s)
+        c = out.command
+        signals = {"FtcState": c.ftc_state, "IsolatedCorner": c.isolated_corner}
+        signals.update({f"CompForce{name}": c.compensation_force_raw[i] for i, name in enumerate(CORNERS)})
+        self.shell.send("SUP_CMD", signals, cycle=counter)
+        self.cycles += 1
+        self.shell.state = STATE_RUNNING if valid.all() or self.cycles == 1 else STATE_DEGRADED
+
+    def loop(self) -> int:
+        shell = self.shell
+        try:
+            while not shell.stop_requested:
+                shell.heartbeat_if_due()
+                result = shell.receive(0.002)
+                if result is not None:
+                    name = result.info.name
+                    counter = self.inputs.add(name, result.signals)
+                    if counter is not None and self.inputs.sensors_complete(counter):
+                        self.ready, self.ready_since = counter, time.monotonic()
+                    if name == "PLANT_SYNC" and result.signals.get("RunState") == 0:
+                        self.cycles = 0  # a new run (IDLE before the first cycle)
+                if self.ready is not None:
+                    realtime = (self.inputs.sync or {}).get("TimingMode", 0) == REALTIME
+                    if realtime or self._inputs_complete(self.ready) or time.monotonic() - self.ready_since > WAIT_S:
+                        counter, self.ready = self.ready, None
+                        self._step(counter)
+                if self.ready is None and shell.partner_timed_out("PLANT"):
+                    shell.state = STATE_WAITING
+        finally:
+            shell.close()
+        return 0
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    return run_node(lambda: SupervisorNode(parse_args(argv)).loop(), "ecu-supervisor")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,163 @@
+"""The thin shell every bus node shares: receive + check, send, heartbeat, partner timeouts, stop.
+
+A node process is: open the bus, then loop receive -> decode (``dbc.codec.RxMonitor``: E2E and
+timeouts) -> step (a pure function of ``ecu.corner_ecu`` / ``ecu.supervisor_ecu`` /
+``plant_sim.simulation``) -> encode -> send. This module holds the parts that are the same for
+all of them; it knows no algorithm. SIGINT/SIGTERM set ``stop_requested``; the node finishes its
+loop and closes the bus.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import time
+
+import can
+
+from dbc.codec import CanCodec, CodecError, RxMonitor, RxResult
+from hil.bus import BusError, open_bus
+from hil.embedded_bus import EmbeddedBusDown
+
+NODES = ("PLANT", "ECU_FL", "ECU_FR", "ECU_RL", "ECU_RR", "SUPERVISOR")  # TimeoutMask bit order
+PARTNER_MESSAGE = {"PLANT": "PLANT_SYNC", "ECU_FL": "ECU_FL_OUT", "ECU_FR": "ECU_FR_OUT",
+                   "ECU_RL": "ECU_RL_OUT", "ECU_RR": "ECU_RR_OUT", "SUPERVISOR": "SUP_CMD"}
+# NodeState values (the DBC's VAL_ table)
+STATE_INIT, STATE_WAITING, STATE_RUNNING, STATE_DEGRADED, STATE_STOPPING = 0, 1, 2, 3, 4
+
+
+class NodeError(Exception):
+    """A node that cannot run; the message is one line for the user."""
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """Bad flags end in one line (NodeError), not a usage dump."""
+
+    def error(self, message):
+        raise NodeError(message)
+
+
+class NodeShell:
+    """Bus, codec and receive bookkeeping of one node (``node`` is its DBC node name)."""
+
+    def __init__(self, node: str, bus_spec: str | None, codec: CanCodec | None = None,
+                 listen: tuple[str, ...] | None = None):
+        if node not in NODES:
+            raise NodeError(f"unknown node {node!r}")
+        self.node = node
+        self.codec = codec or CanCodec()
+        self.monitor = RxMonitor(self.codec)
+        self.partners = tuple(n for n in NODES if n != node)
+        filters = None
+        if listen is not None:
+            filters = [{"can_id": self.codec.info(name).frame_id, "can_mask": 0x7FF, "extended": False}
+                       for name in listen]
+        try:
+            self.bus = open_bus(bus_spec, can_filters=filters)
+        except BusError as exc:
+            raise NodeError(str(exc)) from None
+        self.heartbeat_name = f"HB_{node}"
+        self.heartbeat_period_s = self.codec.info(self.heartbeat_name).cycle_time_s or 0.1
+        self._next_heartbeat_s = 0.0
+        self.state = STATE_WAITING
+        self.frames_sent = 0
+        self.stop_requested = False
+        self.last_heard_s: dict[str, float] = {}
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._on_signal)
+
+    def _on_signal(self, *_):
+        self.stop_requested = True
+
+    # -- receive ----------------------------------------------------------------------------
+    def receive(self, timeout_s: float) -> RxResult | None:
+        """The next valid frame of a known message (None on timeout); bad frames are counted."""
+        deadline = time.monotonic() + max(timeout_s, 0.0)
+        while True:
+            remaining = deadline - time.monotonic()
+            frame = self.bus.recv(max(remaining, 0.0))
+            if frame is None:
+                return None
+            now = time.monotonic()
+            try:
+                result = self.monitor.receive(frame, now, raw=True)
+            except CodecError:
+                self.monitor.counts.unknown_ids += 1
+                result = None
+            if result is not None:
+                sender = result.info.senders[0] if result.info.senders else None
+                if sender is not None and result.valid:
+                    self.last_heard_s[sender] = now
+                if result.valid:
+                    return result
+            if time.monotonic() >= deadline:
+                return None
+
+    def partner_timed_out(self, partner: str, now_s: float | None = None) -> bool:
+        return self.monitor.timed_out(PARTNER_MESSAGE[partner], time.monotonic() if now_s is None else now_s)
+
+    def message_recent(self, name: str, window_s: float) -> bool:
+        """Whether a valid frame of message ``name`` arrived within ``window_s``."""
+        last = self.monitor.last_valid_s(name)
+        return last is not None and time.monotonic() - last <= window_s
+
+    def heard_recently(self, partner: str, window_s: float) -> bool:
+        """Whether any valid frame of ``partner`` (heartbeat included) arrived within ``window_s``."""
+        heard = self.last_heard_s.get(partner)
+        return heard is not None and time.monotonic() - heard <= window_s
+
+    def timeout_mask(self) -> int:
+        now = time.monotonic()
+        mask = 0
+        for bit, partner in enumerate(NODES):
+            if partner != self.node and self.partner_timed_out(partner, now):
+                mask |= 1 << bit
+        return mask
+
+    # -- send -------------------------------------------------------------------------------
+    def send(self, name: str, signals: dict, *, cycle: int | None = None, raw: bool = True) -> can.Message:
+        frame = self.codec.encode(name, signals, raw=raw, saturate=True, cycle=cycle)
+        self.bus.send(frame)
+        self.frames_sent += 1
+        return frame
+
+    def heartbeat_if_due(self) -> None:
+        now = time.monotonic()
+        if now < self._next_heartbeat_s:
+            return
+        self._next_heartbeat_s = now + self.heartbeat_period_s
+        self.send(self.heartbeat_name, {"NodeState": self.state, "TimeoutMask": self.timeout_mask(),
+                                        "E2EErrors": min(self.monitor.counts.errors, 255)})
+
+    def close(self) -> None:
+        self.state = STATE_STOPPING
+        try:
+            self._next_heartbeat_s = 0.0
+            self.heartbeat_if_due()
+        except (can.CanError, CodecError, OSError):
+            pass
+        try:
+            self.bus.shutdown()
+        except (can.CanError, OSError):
+            pass
+
+
+def run_node(main_loop, describe: str) -> int:
+    """Run ``main_loop()`` with one-line errors: bad flags, bus loss and Ctrl-C never print tracebacks."""
+    try:
+        return int(main_loop() or 0)
+    except SystemExit as exc:  # --help
+        return int(exc.code or 0)
+    except NodeError as exc:
+        print(f"{describe}: {exc}", file=sys.stderr)
+        return 2
+    except EmbeddedBusDown as exc:
+        print(f"{describe}: the embedded bus went away: {exc}", file=sys.stderr)
+        return 3
+    except (can.CanError, OSError) as exc:
+        print(f"{describe}: bus error: {str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__}",
+              file=sys.stderr)
+        return 3
+    except KeyboardInterrupt:
+        return 130

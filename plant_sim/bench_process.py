@@ -1,0 +1,194 @@
+"""``plant-sim run``: the plant as a bus node, the HIL bench's time master.
+
+Waits until the five ECUs are heard (heartbeats), then per cycle k: sample the plant, send
+PLANT_SYNC and the four PLANT_SENSORS frames (alive counter = k mod 16; sensors at DBC
+resolution, saturated to their range) and, every TRUTH_BODY period, the truth frames; then
+* lockstep: wait for the four ECU_xx_OUT of cycle k (their counter) from the corners present,
+  at most ``--stall-timeout`` of wall clock; a corner that misses it is reported (a stall) and
+  not waited for again until it is heard;
+* realtime: wait until the cycle's deadline k*Ts on the wall clock; a corner without a setpoint
+  of cycle k is a deadline miss, its latest valid setpoint is used (0 A once timed out);
+and advance the plant one period with those currents (``PlantSimulation.step``). A corner
+whose frames stopped gets 0 A (the passive damper). At the end: PLANT_SYNC with RunState
+FINISHED, and ``--summary`` JSON (frames sent, stalls, deadline misses, jitter, wall time).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+
+import numpy as np
+
+from plant_sim import dynamics
+from plant_sim.simulation import PlantSimulation
+
+CORNERS = ("FL", "FR", "RL", "RR")
+SENSOR_SIGNALS = ("AccSprung", "AccUnsprung", "SuspDeflection", "SuspDeflectionRate")
+ECU_NODES = ("ECU_FL", "ECU_FR", "ECU_RL", "ECU_RR", "SUPERVISOR")
+PRESENCE_S = 0.5
+RUN_IDLE, RUN_RUNNING, RUN_FINISHED = 0, 1, 2  # PLANT_SYNC.RunState
+LOCKSTEP, REALTIME = 0, 1  # PLANT_SYNC.TimingMode
+MODES = {"lockstep": LOCKSTEP, "realtime": REALTIME}
+
+
+def truth_frames(truth: np.ndarray) -> dict[str, dict[str, float]]:
+    """The truth frames' physical signals from one sample's truth row."""
+    d = dynamics
+    frames = {"TRUTH_BODY": {"Roll": truth[d.OUT_ROLL], "Pitch": truth[d.OUT_PITCH],
+                             "HeaveAcc": truth[d.OUT_HEAVE_ACC], "Heave": truth[d.OUT_HEAVE]},
+              "TRUTH_FDELTA": {f"FDelta{c}": truth[d.OUT_FDELTA + i] for i, c in enumerate(CORNERS)},
+              "TRUTH_DAMPER_FORCE": {f"DamperForce{c}": truth[d.OUT_FORCE + i] for i, c in enumerate(CORNERS)}}
+    return {name: {k: float(v) for k, v in signals.items()} for name, signals in frames.items()}
+
+
+class PlantNode:
+    def __init__(self, sim: PlantSimulation, bus_spec: str | None, mode: str, stall_timeout_s: float,
+                 start_timeout_s: float, progress: bool = False):
+        from hil.in_process import sensor_quantiser
+        from hil.node_runtime import NodeShell
+
+        listen = (*(f"ECU_{c}_OUT" for c in CORNERS), *(f"HB_{n}" for n in ECU_NODES))
+        self.shell = NodeShell("PLANT", bus_spec, listen=listen)
+        self.sim, self.mode = sim, MODES[mode]
+        codec = self.shell.codec
+        self.period_s = codec.info("PLANT_SYNC").cycle_time_s
+        if not math.isclose(self.period_s, sim.ecu_period_s):
+            raise ValueError(f"the DBC cycle {self.period_s} s differs from the plant's period {sim.ecu_period_s} s")
+        self.truth_every = max(1, int(round(codec.info("TRUTH_BODY").cycle_time_s / self.period_s)))
+        self.quantise = sensor_quantiser(codec)
+        self.current_lsb_a = codec.signal_scale("ECU_FL_OUT", "CurrentSetpoint")[0]
+        self.stall_timeout_s, self.start_timeout_s = stall_timeout_s, start_timeout_s
+        self.progress = progress
+        self.stalls = 0
+        self.deadline_misses = 0
+        self.jitter_s: list[float] = []
+        self.absent: set[int] = set()
+        self.latest_setpoint = np.zeros(4, dtype=np.int64)
+        self.setpoint_log = np.zeros((sim.n_periods, 4), dtype=np.int64)
+
+    def _sync(self, k: int, run_state: int) -> None:
+        self.shell.send("PLANT_SYNC", {"RunState": run_state, "TimingMode": self.mode}, cycle=k)
+
+    def _wait_for_partners(self) -> bool:
+        shell = self.shell
+        started = time.monotonic()
+        reported = None
+        while not shell.stop_requested:
+            shell.heartbeat_if_due()
+            shell.receive(0.01)
+            missing = [n for n in ECU_NODES if not shell.heard_recently(n, PRESENCE_S)]
+            if not missing:
+                return True
+            if missing != reported:
+                print(f"plant-sim run: waiting for {', '.join(missing)}", file=sys.stderr, flush=True)
+                reported = missing
+            if self.start_timeout_s > 0 and time.monotonic() - started > self.start_timeout_s:
+                raise TimeoutError(f"partners missing after {self.start_timeout_s:g} s: {', '.join(missing)}")
+        return False
+
+    def _collect(self, k: int, deadline_s: float) -> np.ndarray:
+        """Setpoints (raw) of cycle k: received ones, else the latest valid one or 0."""
+        shell = self.shell
+        counter = k & 0xF
+        got: dict[int, int] = {}
+        lockstep = self.mode == LOCKSTEP
+        while True:
+            waiting = [i for i in range(4) if i not in got and (not lockstep or i not in self.absent)]
+            if not waiting or shell.stop_requested:
+                break
+            remaining = deadline_s - time.monotonic()
+            if remaining <= 0:
+                break
+            result = shell.receive(min(remaining, 0.05))
+            shell.heartbeat_if_due()
+            if result is None or not result.info.name.startswith("ECU_") or not result.info.name.endswith("_OUT"):
+                if result is not None and result.info.name.startswith("HB_ECU_"):
+                    self.absent.discard(CORNERS.index(result.info.name[7:]))
+                continue
+            i = CORNERS.index(result.info.name[4:6])
+            self.absent.discard(i)
+            self.latest_setpoint[i] = int(result.signals["CurrentSetpoint"])
+            if int(result.signals["Counter"]) == counter:
+                got[i] = int(result.signals["CurrentSetpoint"])
+        setpoints = np.zeros(4, dtype=np.int64)
+        late = [i for i in range(4) if i not in got]
+        if late:
+            if lockstep:
+                stalled = [i for i in late if i not in self.absent]
+                if stalled:
+                    self.stalls += 1
+                    names = ", ".join(f"ECU_{CORNERS[i]}" for i in stalled)
+                    print(f"plant-sim run: stall at cycle {k}: no setpoint from {names} within "
+                          f"{self.stall_timeout_s:g} s; 0 A there until it is heard again", file=sys.stderr, flush=True)
+                    self.absent.update(stalled)
+            else:
+                self.deadline_misses += len(late)
+        for i in range(4):
+            if i in got:
+                setpoints[i] = got[i]
+            elif not shell.partner_timed_out(f"ECU_{CORNERS[i]}") and not (lockstep and i in self.absent):
+                setpoints[i] = self.latest_setpoint[i]
+        return setpoints
+
+    def run(self) -> dict:
+        shell, sim = self.shell, self.sim
+        dynamics.warm_up()
+        if not self._wait_for_partners():
+            return {"interrupted": True}
+        from hil.node_runtime import STATE_RUNNING
+        shell.state = STATE_RUNNING
+        state = sim.initial_state()
+        sample = sim.sample(state)
+        started = time.monotonic()
+        cycle_start = started
+        k = 0
+        last_progress = started
+        while k < sim.n_periods and not shell.stop_requested:
+            if self.mode == REALTIME:
+                scheduled = started + k * self.period_s
+                now = time.monotonic()
+                if now < scheduled:
+                    time.sleep(scheduled - now)
+                cycle_start = time.monotonic()
+                self.jitter_s.append(cycle_start - scheduled)
+            raw = np.rint(self.quantise(sample.sensors) / self.quantise.lsb).astype(np.int64)
+            self._sync(k, RUN_RUNNING)
+            for i, corner in enumerate(CORNERS):
+                shell.send(f"PLANT_SENSORS_{corner}", {s: int(raw[4 * g + i]) for g, s in enumerate(SENSOR_SIGNALS)},
+                           cycle=k)
+            if k % self.truth_every == 0:
+                for name, signals in truth_frames(sample.truth).items():
+                    shell.send(name, signals, raw=False)
+            shell.heartbeat_if_due()
+            deadline = (started + (k + 1) * self.period_s if self.mode == REALTIME
+                        else time.monotonic() + self.stall_timeout_s)
+            setpoints = self._collect(k, deadline)
+            self.setpoint_log[k] = setpoints
+            state, sample = sim.step(state, setpoints * self.current_lsb_a)
+            k += 1
+            if self.progress and time.monotonic() - last_progress > 1.0:
+                last_progress = time.monotonic()
+                print(f"plant-sim run: {k * self.period_s:.1f} / {sim.duration_s:g} s simulated", file=sys.stderr,
+                      flush=True)
+        wall_s = time.monotonic() - started
+        self._sync(k, RUN_FINISHED)
+        jitter = np.abs(np.array(self.jitter_s)) if self.jitter_s else None
+        return {"cycles": k, "completed": k == sim.n_periods, "frames_sent": shell.frames_sent,
+                "stalls": self.stalls, "deadline_misses": self.deadline_misses if self.mode == REALTIME else 0,
+                "jitter_p50_ms": float(np.percentile(jitter, 50) * 1e3) if jitter is not None else None,
+                "jitter_p99_ms": float(np.percentile(jitter, 99) * 1e3) if jitter is not None else None,
+                "jitter_max_ms": float(jitter.max() * 1e3) if jitter is not None else None,
+                "wall_s": wall_s, "sim_s": k * self.period_s,
+                "rtf": (k * self.period_s / wall_s) if wall_s > 0 else None,
+                "e2e_errors_seen": shell.monitor.counts.errors}
+
+
+def write_summary(path: str, data: dict) -> None:
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as handle:
+        json.dump(data, handle, indent=1)
+    os.replace(tmp, path)
