@@ -24,6 +24,7 @@ from hil.node_runtime import (STATE_DEGRADED, STATE_RUNNING, STATE_WAITING, Node
 PRESENCE_S = 0.5  # a partner counts as present if a control frame of it arrived this recently
 WAIT_S = 0.25  # lockstep: longest wait for a present partner's frame of the previous cycle
 LOCKSTEP, REALTIME = 0, 1  # PLANT_SYNC.TimingMode
+RUN_FINISHED = 2  # PLANT_SYNC.RunState
 
 
 def parse_args(argv):
@@ -34,6 +35,7 @@ def parse_args(argv):
                         help="run the float reference LPV law instead of the fixed-point one")
     parser.add_argument("--controller", default="ftc", help="passive, lpv or ftc (default ftc)")
     parser.add_argument("--calibration", default=None, help="ECU calibration TOML (default ecu/calibration.toml)")
+    parser.add_argument("--summary", default=None, metavar="FILE.json", help="write the node's counters here at exit")
     return parser.parse_args(argv)
 
 
@@ -61,6 +63,9 @@ class CornerNode:
             self.shell.close()
             raise NodeError(str(exc)) from None
         self.state = corner_ecu.initial_state(self.config)
+        self.summary_path = args.summary
+        # compile the integer law now, not in the first cycle (lockstep stall guard)
+        corner_ecu.corner_step(self.config, self.state, [0] * 16, [0] * 4, None)
         self.inputs = CycleInputs()
         self.own_setpoints: dict[int, int] = {}
         self.ready: int | None = None  # counter of a cycle whose sensors are complete
@@ -68,6 +73,9 @@ class CornerNode:
         self.has_run = False
         self.next_fallback_s = 0.0
         self.period_s = self.shell.codec.info("PLANT_SYNC").cycle_time_s
+
+    def _run_finished(self) -> bool:
+        return (self.inputs.sync or {}).get("RunState") == RUN_FINISHED
 
     def _recent_message(self, message: str) -> bool:
         return self.shell.message_recent(message, PRESENCE_S)
@@ -117,7 +125,7 @@ class CornerNode:
                     if realtime or self._inputs_complete(self.ready) or time.monotonic() - self.ready_since > WAIT_S:
                         counter, self.ready = self.ready, None
                         self._step(counter)
-                elif self.has_run and shell.partner_timed_out("PLANT"):
+                elif self.has_run and shell.partner_timed_out("PLANT") and not self._run_finished():
                     now = time.monotonic()
                     if now >= self.next_fallback_s:
                         self.next_fallback_s = now + self.period_s
@@ -128,7 +136,7 @@ class CornerNode:
                 elif not self.has_run:
                     shell.state = STATE_WAITING
         finally:
-            shell.close()
+            shell.close(self.summary_path)
         return 0
 
 

@@ -32,6 +32,7 @@ def parse_args(argv):
     parser.add_argument("--allocation", default="paper", help="paper (eq. 25) or constrained")
     parser.add_argument("--float-fdi", action="store_true", help="float parity FDI (reference) instead of integers")
     parser.add_argument("--calibration", default=None, help="ECU calibration TOML (default ecu/calibration.toml)")
+    parser.add_argument("--summary", default=None, metavar="FILE.json", help="write the node's counters here at exit")
     return parser.parse_args(argv)
 
 
@@ -52,6 +53,7 @@ class SupervisorNode:
         self.config = supervisor_ecu.make_supervisor_config(calibration, self.shell.codec, load_isolation_settings(),
                                                             args.controller, args.allocation, args.float_fdi)
         self.state = supervisor_ecu.initial_state(self.config)
+        self.summary_path = args.summary
         self.inputs = CycleInputs()
         self.period_s = self.shell.codec.info("PLANT_SYNC").cycle_time_s
         self.ready: int | None = None
@@ -96,7 +98,7 @@ class SupervisorNode:
                 if self.ready is None and shell.partner_timed_out("PLANT"):
                     shell.state = STATE_WAITING
         finally:
-            shell.close()
+            shell.close(self.summary_path)
         return 0
 
 

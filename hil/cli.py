@@ -91,9 +91,9 @@ def _cmd_run(args) -> int:
     from plant_sim import dynamics
     from plant_sim.trace_csv import write_trace_csv
 
-    if not args.in_process:
-        raise UsageError("hil run over the bus is not available yet; add --in-process")
     sim = simulation_from_args(args)
+    if not args.in_process:
+        return _run_over_bus(args, sim)
     out = _output_dir(args.out)
     bench = InProcessBench(load_calibration(), CanCodec(), load_isolation_settings(), args.controller,
                            allocation=args.allocation)
@@ -116,6 +116,76 @@ def _cmd_run(args) -> int:
     print(f"{args.controller} on {sim.road.name}, {sim.duration_s:g} s: roll RMS {data['roll_rms_rad']:.5g} rad, "
           f"heave acc RMS {data['heave_acc_rms_mps2']:.4g} m/s^2, isolated {iso}, "
           f"{sim.duration_s / data['wall_s']:.0f}x real time -> {out}/metrics.json")
+    return 0
+
+
+def _run_over_bus(args, sim) -> int:
+    from hil.bus import BusError, parse_bus_spec
+    from hil.bus_run import BenchError, run_bench
+
+    if args.mode not in ("lockstep", "realtime"):
+        raise UsageError(f"--mode must be lockstep or realtime, got {args.mode!r}")
+    if not args.timeout > 0:
+        raise UsageError(f"--timeout must be > 0 s, got {args.timeout}")
+    try:
+        parse_bus_spec(args.bus or "auto")
+    except BusError as exc:
+        raise UsageError(str(exc)) from None
+    out = _output_dir(args.out)
+    settings = {"controller": args.controller, "allocation": args.allocation, "road": sim.road.name,
+                "duration_s": sim.duration_s, "speed_kmh": args.speed, "fault_corner": sim.fault.corner,
+                "alpha": sim.fault.alpha, "fault_time_s": sim.fault.onset_s, "seed": args.seed,
+                "plant_param": " ".join(args.plant_param), "mode": args.mode, "float_law": args.float_law}
+    try:
+        code, data = run_bench(args, out, settings)
+    except (BenchError, BusError) as exc:
+        raise UsageError(str(exc)) from None
+    iso = (f"{data['isolated_corner']} at {data['isolation_time_s']:.3f} s" if data["isolated_corner"] else "none")
+    rtf = f"{data['rtf']:.2f}x real time" if data.get("rtf") else "rtf n/a"
+    print(f"{args.controller} on {sim.road.name} over {data.get('exit_codes') and args.bus or 'auto'} ({args.mode}): "
+          f"roll RMS {data['roll_rms_rad']:.5g} rad, isolated {iso}, {data['frames_logged']} frames logged "
+          f"({data['frames_lost']} lost), E2E errors {data['e2e_errors']}, bus load {data['bus_load_percent']:.1f} %, "
+          f"{rtf} -> {out}/")
+    return code
+
+
+def _cmd_log(args) -> int:
+    from hil.bus import BusError
+    from hil.bus_logger import main as log_main
+
+    if args.time not in ("sim", "wall"):
+        raise UsageError(f"--time must be sim or wall, got {args.time!r}")
+    out = _output_dir(args.out)
+    args.out = str(out)
+    try:
+        return log_main(args)
+    except BusError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def _cmd_analyze(args) -> int:
+    from hil.log_analysis import analyze_file, format_report, write_plots
+
+    codec = CanCodec(args.dbc) if args.dbc else CanCodec()
+    path = Path(args.log)
+    if not path.is_file():
+        raise UsageError(f"{args.log}: no such log file")
+    try:
+        decoded, data = analyze_file(path, codec)
+    except UnicodeDecodeError:
+        raise UsageError(f"{args.log} is not a text candump log") from None
+    print(f"{path}: {decoded.frames} frames on {', '.join(sorted(decoded.channels)) or '-'}; "
+          f"{decoded.unknown_ids} with IDs not in the DBC, {decoded.skipped_other} FD/remote/error frames skipped")
+    for key in ("roll_rms_rad", "pitch_rms_rad", "heave_acc_rms_mps2", "isolated_corner", "isolation_time_s",
+                "false_alarms", "fault_estimate_rel_rms_error", "max_current_a", "e2e_errors", "bus_load_percent"):
+        value = data[key]
+        print(f"  {key:<32}{value:.6g}" if isinstance(value, float) else f"  {key:<32}{value}")
+    if args.out:
+        out = _output_dir(args.out)
+        plots = write_plots(decoded, out) if decoded.series else []
+        _write_json(out / "metrics.json", data)
+        (out / "report.md").write_text(format_report(data, {"log": str(path)}, plots))
+        print(f"wrote {out}/metrics.json, report.md and {len(plots)} plots")
     return 0
 
 
@@ -189,8 +259,26 @@ def build_parser() -> argparse.ArgumentParser:
                      help="compensation: eq. (25) on the healthy dampers (paper, default) or bounded "
                           "least squares over all four (constrained)")
     run.add_argument("--in-process", action="store_true", help="step plant and ECUs in this process")
-    run.add_argument("--out", required=True, metavar="DIR", help="directory for metrics.json and trace.csv")
+    run.add_argument("--bus", default=None, help="over the bus: auto (default), embedded[:PORT], socketcan:vcan0, ...")
+    run.add_argument("--mode", default="lockstep", help="over the bus: lockstep (default) or realtime")
+    run.add_argument("--float", dest="float_law", action="store_true", help="corners run the float LPV law")
+    run.add_argument("--timeout", type=float, default=900.0, metavar="S", help="give up after S of wall clock")
+    run.add_argument("--out", required=True, metavar="DIR", help="output directory")
     run.set_defaults(handler=_cmd_run)
+    log = sub.add_parser("log", help="record the bus to DIR/candump.log and DIR/run.mcap until Ctrl-C")
+    log.add_argument("--bus", default=None, help="bus spec (default: python-can configuration)")
+    log.add_argument("--out", required=True, metavar="DIR")
+    log.add_argument("--time", default="wall", help="timestamps: wall (default) or sim (lockstep cycles)")
+    log.add_argument("--dbc", default=None, help="DBC for the MCAP channels (default: the project's)")
+    log.add_argument("--settings", default=None, help="JSON object stored as the MCAP's run metadata")
+    log.add_argument("--ready-file", default=None, help=argparse.SUPPRESS)
+    log.add_argument("--summary", default=None, help=argparse.SUPPRESS)
+    log.set_defaults(handler=_cmd_log)
+    analyze = sub.add_parser("analyze", help="decode a candump log, recompute the run's metrics and plots")
+    analyze.add_argument("log", help="candump -L / -l log (ours or can-utils')")
+    analyze.add_argument("--dbc", default=None, help="DBC file (default: the project's)")
+    analyze.add_argument("--out", default=None, metavar="DIR", help="write metrics.json, report.md, plots here")
+    analyze.set_defaults(handler=_cmd_analyze)
     paper = sub.add_parser("paper", help="the paper's T1/T2 study: table, paper.json, figures")
     paper.add_argument("--in-process", action="store_true", help="step plant and ECUs in this process")
     paper.add_argument("--out", default="paper_out", metavar="DIR", help="output directory (default paper_out)")

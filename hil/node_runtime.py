@@ -130,7 +130,13 @@ class NodeShell:
         self.send(self.heartbeat_name, {"NodeState": self.state, "TimeoutMask": self.timeout_mask(),
                                         "E2EErrors": min(self.monitor.counts.errors, 255)})
 
-    def close(self) -> None:
+    def summary(self) -> dict:
+        counts = self.monitor.counts
+        return {"node": self.node, "frames_sent": self.frames_sent, "e2e_errors": counts.errors,
+                "crc_errors": counts.crc_errors, "lost_frames": counts.lost_frames, "repeated": counts.repeated,
+                "timeouts": counts.timeouts}
+
+    def close(self, summary_path: str | None = None) -> None:
         self.state = STATE_STOPPING
         try:
             self._next_heartbeat_s = 0.0
@@ -141,6 +147,18 @@ class NodeShell:
             self.bus.shutdown()
         except (can.CanError, OSError):
             pass
+        if summary_path:
+            write_json_atomic(summary_path, self.summary())
+
+
+def write_json_atomic(path: str, data: dict) -> None:
+    import json
+    import os
+
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as handle:
+        json.dump(data, handle, indent=1)
+    os.replace(tmp, path)
 
 
 def run_node(main_loop, describe: str) -> int:

@@ -15,9 +15,7 @@ FINISHED, and ``--summary`` JSON (frames sent, stalls, deadline misses, jitter, 
 
 from __future__ import annotations
 
-import json
 import math
-import os
 import sys
 import time
 
@@ -188,7 +186,5 @@ class PlantNode:
 
 
 def write_summary(path: str, data: dict) -> None:
-    tmp = f"{path}.tmp"
-    with open(tmp, "w") as handle:
-        json.dump(data, handle, indent=1)
-    os.replace(tmp, path)
+    from hil.node_runtime import write_json_atomic
+    write_json_atomic(path, data)

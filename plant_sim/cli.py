@@ -139,6 +139,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         return 3
     finally:
         node.shell.close()
+    summary["frames_sent"] = node.shell.frames_sent  # with the closing heartbeat
     if args.summary:
         write_summary(args.summary, summary)
     if summary.get("interrupted"):

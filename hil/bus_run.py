@@ -1,0 +1,213 @@
+"""``hil run`` over the bus: the HIL bench as separate processes, like a bench of real ECUs.
+
+Order: the embedded bus (if the spec asks for it and none is given), the logger (``hil log``),
+the four ``ecu-corner`` and the ``ecu-supervisor`` processes, then ``plant-sim run`` (the time
+master, which waits until it hears all five). When the plant finishes, the ECUs get SIGTERM,
+then the logger; each node writes a summary (frames sent, E2E counts). The log is analysed with
+``hil.log_analysis`` (the code of ``hil analyze``) into metrics.json, report.md and the plots.
+Exit non-zero if a process failed or if frames sent and frames logged differ.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from ecu.calibration import CORNERS
+
+STOP_TIMEOUT_S = 10.0
+
+
+class BenchError(Exception):
+    """The bench could not run; one line for the user."""
+
+
+def plant_flags(args) -> list[str]:
+    """The scenario flags of ``hil run`` as ``plant-sim run`` takes them."""
+    flags = ["--road", args.road, "--speed", repr(args.speed), "--fault-corner", args.fault_corner,
+             "--fault-time", repr(args.fault_time), "--seed", str(args.seed)]
+    if args.duration is not None:
+        flags += ["--duration", repr(args.duration)]
+    if args.alpha is not None:
+        flags += ["--alpha", repr(args.alpha)]
+    for item in args.plant_param:
+        flags += ["--plant-param", item]
+    for item in args.sensor_noise:
+        flags += ["--sensor-noise", item]
+    return flags
+
+
+def _python(module: str, *flags: str) -> list[str]:
+    return [sys.executable, "-m", module, *flags]
+
+
+class Bench:
+    """The processes of one run; ``stop()`` always leaves nothing running."""
+
+    def __init__(self, out: Path):
+        self.out = out
+        self.nodes_dir = out / "nodes"
+        self.nodes_dir.mkdir(exist_ok=True)
+        self.processes: dict[str, subprocess.Popen] = {}
+        self.server = None
+
+    def start(self, name: str, command: list[str]) -> subprocess.Popen:
+        log = open(self.nodes_dir / f"{name}.log", "w")
+        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        log.close()
+        self.processes[name] = process
+        return process
+
+    def terminate(self, names, timeout_s: float = STOP_TIMEOUT_S) -> None:
+        for name in names:
+            process = self.processes.get(name)
+            if process is not None and process.poll() is None:
+                process.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + timeout_s
+        for name in names:
+            process = self.processes.get(name)
+            if process is None:
+                continue
+            try:
+                process.wait(max(deadline - time.monotonic(), 0.1))
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+
+    def stop(self) -> None:
+        self.terminate([n for n in self.processes if n != "logger"])
+        self.terminate(["logger"])
+        if self.server is not None:
+            self.server.stop()
+            self.server = None
+
+
+def _bus_for_run(spec_text: str | None, bench: Bench) -> str:
+    from hil.bus import BusError, embedded_url, parse_bus_spec
+
+    spec = parse_bus_spec(spec_text or "auto")
+    if spec.interface != "embedded":
+        return str(spec)
+    if spec.channel is None:
+        try:
+            return f"embedded:{embedded_url(None)}"
+        except BusError:
+            from hil.embedded_bus import EmbeddedBusProcess
+            bench.server = EmbeddedBusProcess(0)
+            return f"embedded:{bench.server.url}"
+    return f"embedded:{spec.channel}"
+
+
+def _wait_file(path: Path, process: subprocess.Popen, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not path.exists():
+        if process.poll() is not None:
+            raise BenchError(f"{what} exited with code {process.returncode} before it was ready")
+        if time.monotonic() > deadline:
+            raise BenchError(f"{what} not ready after {timeout_s:g} s")
+        time.sleep(0.05)
+
+
+def _read_json(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def run_bench(args, out: Path, settings: dict) -> tuple[int, dict]:
+    """Run the bench; returns (exit code, metrics)."""
+    from dbc.codec import CanCodec
+    from hil.log_analysis import analyze_file, format_report, write_plots
+
+    bench = Bench(out)
+    codes: dict[str, int | None] = {}
+    try:
+        bus = _bus_for_run(args.bus, bench)
+        settings = {**settings, "bus": bus}
+        ready = out / "nodes" / "logger.ready"
+        ready.unlink(missing_ok=True)
+        logger = bench.start("logger", _python("hil.cli", "log", "--bus", bus, "--out", str(out),
+                                               "--time", "sim" if args.mode == "lockstep" else "wall",
+                                               "--settings", json.dumps(settings), "--ready-file", str(ready),
+                                               "--summary", str(out / "nodes" / "logger.json")))
+        _wait_file(ready, logger, 30.0, "the logger")
+        common = ["--bus", bus, "--controller", args.controller]
+        for corner in CORNERS:
+            bench.start(f"ECU_{corner}", _python("ecu.corner_process", "--corner", corner, *common,
+                                                 *(["--float"] if args.float_law else []),
+                                                 "--summary", str(out / "nodes" / f"ECU_{corner}.json")))
+        bench.start("SUPERVISOR", _python("ecu.supervisor_process", *common, "--allocation", args.allocation,
+                                          "--summary", str(out / "nodes" / "SUPERVISOR.json")))
+        plant = bench.start("PLANT", _python("plant_sim.cli", "run", *plant_flags(args), "--bus", bus,
+                                             "--mode", args.mode, "--start-timeout", "60", "--progress",
+                                             "--summary", str(out / "nodes" / "PLANT.json")))
+        started = time.monotonic()
+        last_line = ""
+        while plant.poll() is None:
+            time.sleep(0.2)
+            failed = [n for n, p in bench.processes.items() if n != "PLANT" and p.poll() is not None]
+            if failed:
+                raise BenchError(f"{failed[0]} exited with code {bench.processes[failed[0]].returncode} "
+                                 f"during the run (see {out}/nodes/{failed[0]}.log)")
+            line = _last_progress(out / "nodes" / "PLANT.log")
+            if line and line != last_line:
+                print(line, file=sys.stderr, flush=True)
+                last_line = line
+            if time.monotonic() - started > args.timeout:
+                raise BenchError(f"the run did not finish within {args.timeout:g} s")
+        codes["PLANT"] = plant.returncode
+    finally:
+        bench.stop()
+    for name, process in bench.processes.items():
+        codes.setdefault(name, process.returncode)
+    summaries = {name: _read_json(out / "nodes" / f"{name}.json") for name in bench.processes}
+    decoded, metrics = analyze_file(out / "candump.log", CanCodec())
+    plant_summary = summaries.get("PLANT") or {}
+    senders = [n for n in bench.processes if n != "logger"]
+    frames_sent = sum((summaries[n] or {}).get("frames_sent", 0) for n in senders)
+    frames_logged = (summaries.get("logger") or {}).get("frames_logged", decoded.frames)
+    metrics.update({
+        "frames_sent": frames_sent, "frames_logged": frames_logged,
+        "frames_lost": frames_sent - frames_logged,
+        "deadline_misses": plant_summary.get("deadline_misses"),
+        "stalls": plant_summary.get("stalls"),
+        "jitter_p50_ms": plant_summary.get("jitter_p50_ms"), "jitter_p99_ms": plant_summary.get("jitter_p99_ms"),
+        "rtf": plant_summary.get("rtf"), "wall_s": plant_summary.get("wall_s"),
+        "mode": args.mode, "exit_codes": codes,
+        "node_e2e_errors": {n: (summaries[n] or {}).get("e2e_errors") for n in senders},
+    })
+    metrics.update({k: settings[k] for k in ("controller", "allocation", "road") if k in settings})
+    plots = write_plots(decoded, out)
+    from hil.node_runtime import write_json_atomic
+    write_json_atomic(str(out / "metrics.json"), metrics)
+    (out / "report.md").write_text(format_report(metrics, settings, plots))
+    failed = {n: c for n, c in codes.items() if c not in (0, None)}
+    code = 0
+    if failed:
+        print(f"hil run: process(es) failed: {', '.join(f'{n} (exit {c})' for n, c in failed.items())}; "
+              f"see {out}/nodes/", file=sys.stderr)
+        code = 1
+    if frames_sent != frames_logged:
+        print(f"hil run: {frames_sent} frames sent but {frames_logged} logged", file=sys.stderr)
+        code = 1
+    if not plant_summary.get("completed"):
+        code = code or 1
+    return code, metrics
+
+
+def _last_progress(path: Path) -> str:
+    try:
+        with open(path, "rb") as handle:
+            handle.seek(0, os.SEEK_END)
+            size = handle.tell()
+            handle.seek(max(0, size - 400))
+            lines = handle.read().decode(errors="replace").strip().splitlines()
+    except OSError:
+        return ""
+    return lines[-1] if lines else ""

@@ -1,0 +1,245 @@
+"""``hil analyze``: a candump log decoded with the DBC, the run's metrics recomputed, plots drawn.
+
+Reads our ``candump.log`` or any can-utils log (``-x`` R/T suffixes, CAN FD ``##`` lines, error
+frames, extended IDs: all parsed by ``hil.candump_log``; frames whose ID the DBC does not know,
+FD, remote and error frames are skipped and counted). Per message the E2E checks of the
+receivers are replayed (``dbc.codec.RxMonitor`` on the log's timestamps).
+
+Metrics (the keys of the in-process run; None where the bus does not carry the quantity):
+roll/pitch/heave-acceleration RMS from TRUTH_BODY; the isolated corner and the isolation time
+(first SUP_CMD naming a corner, at the start of its cycle); false alarms (a corner isolated other
+than the one whose TRUTH_FDELTA is non-zero, or before its loss starts); the fault-estimate
+error (that corner's FaultEstimate against its F_delta at the truth samples after isolation); the
+largest CurrentSetpoint; E2E errors; and the bus load measured over the log
+(``hil.busload.measured_load``, 55 + 10 n bits per frame).
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from dbc.codec import CanCodec, CodecError, RxMonitor
+from ecu.calibration import CORNERS
+from hil.busload import measured_load
+from hil.candump_log import LogFrame, read_log
+
+TRUTH_MESSAGES = ("TRUTH_BODY", "TRUTH_FDELTA", "TRUTH_DAMPER_FORCE")
+
+
+@dataclass
+class DecodedLog:
+    series: dict = field(default_factory=lambda: defaultdict(list))  # message -> [(t, cycle, signals)]
+    frames: int = 0
+    unknown_ids: int = 0
+    skipped_other: int = 0  # FD, remote and error frames
+    e2e: dict = field(default_factory=dict)
+    load_percent: float | None = None
+    load_unstuffed_percent: float | None = None
+    channels: set = field(default_factory=set)
+
+    def times(self, name: str) -> np.ndarray:
+        return np.array([t for t, _, _ in self.series.get(name, [])])
+
+    def cycles(self, name: str) -> np.ndarray:
+        """Plant cycle of each frame: PLANT_SYNC frames seen before it, minus one."""
+        return np.array([k for _, k, _ in self.series.get(name, [])], dtype=np.int64)
+
+    def values(self, name: str, signal: str) -> np.ndarray:
+        return np.array([s[signal] for _, _, s in self.series.get(name, [])], dtype=float)
+
+
+def decode_log(lines, codec: CanCodec, source: str = "log") -> DecodedLog:
+    """Decode every frame of a log (raises LogFormatError with the line number of a bad line)."""
+    decoded = DecodedLog()
+    monitor = RxMonitor(codec)
+    kept: list[LogFrame] = []
+    cycle = -1
+    for frame in read_log(lines, source):
+        decoded.frames += 1
+        decoded.channels.add(frame.channel)
+        kept.append(frame)
+        if frame.is_fd or frame.is_remote or frame.is_error:
+            decoded.skipped_other += 1
+            continue
+        info = codec.lookup(frame.can_id, frame.is_extended)
+        if info is None:
+            decoded.unknown_ids += 1
+            continue
+        message = _as_message(frame)
+        try:
+            result = monitor.receive(message, frame.timestamp_s)
+        except CodecError:
+            decoded.unknown_ids += 1
+            continue
+        if info.name == "PLANT_SYNC":
+            cycle += 1
+        decoded.series[info.name].append((frame.timestamp_s, cycle, result.signals))
+    counts = monitor.counts
+    decoded.e2e = {"e2e_errors": counts.errors, "crc_errors": counts.crc_errors,
+                   "wrong_sequence": counts.wrong_sequence, "lost_frames": counts.lost_frames,
+                   "repeated": counts.repeated}
+    try:
+        report = measured_load(kept, codec, source=source)
+        decoded.load_percent, decoded.load_unstuffed_percent = report.worst_percent, report.unstuffed_percent
+    except ValueError:
+        pass
+    return decoded
+
+
+def _as_message(frame: LogFrame):
+    import can
+
+    return can.Message(arbitration_id=frame.can_id, is_extended_id=frame.is_extended, data=frame.data,
+                       timestamp=frame.timestamp_s)
+
+
+def _rms(x: np.ndarray) -> float | None:
+    return float(np.sqrt(np.mean(x ** 2))) if x.size else None
+
+
+def metrics_from_log(decoded: DecodedLog, period_s: float) -> dict:
+    roll = decoded.values("TRUTH_BODY", "Roll")
+    truth_t = decoded.times("TRUTH_FDELTA")
+    truth_k = decoded.cycles("TRUTH_FDELTA")
+    fdelta = np.column_stack([decoded.values("TRUTH_FDELTA", f"FDelta{c}") for c in CORNERS]) \
+        if truth_t.size else np.zeros((0, 4))
+    faulty = None
+    onset_s = None
+    if fdelta.size:
+        peaks = np.abs(fdelta).max(axis=0)
+        if peaks.max() > 0:
+            faulty = int(np.argmax(peaks))
+            onset_s = float(truth_k[np.argmax(np.abs(fdelta[:, faulty]) > 0)] * period_s)
+    iso = decoded.values("SUP_CMD", "IsolatedCorner")
+    isolated = isolation_time = None
+    if iso.size and (iso > 0).any():
+        first = int(np.argmax(iso > 0))
+        isolated = CORNERS[int(iso[first]) - 1]
+        isolation_time = float(decoded.cycles("SUP_CMD")[first] * period_s)
+    false_alarms = 0
+    if isolated is not None:
+        wrong = faulty is None or CORNERS.index(isolated) != faulty
+        early = onset_s is not None and isolation_time < onset_s - period_s
+        false_alarms = int(wrong or early)
+    estimate_error = None
+    if isolated is not None and faulty is not None and CORNERS.index(isolated) == faulty:
+        name = f"ECU_{isolated}_OUT"
+        est_k, est = decoded.cycles(name), decoded.values(name, "FaultEstimate")
+        by_cycle = dict(zip(est_k.tolist(), est.tolist()))  # the estimate of cycle k, from sample k's sensors
+        pairs = [(by_cycle[k], f) for k, f in zip(truth_k.tolist(), fdelta[:, faulty].tolist())
+                 if k * period_s >= isolation_time and k in by_cycle]
+        if pairs:
+            est_a, true = np.array(pairs).T
+            denominator = _rms(true)
+            if denominator:
+                estimate_error = float(np.sqrt(np.mean((est_a - true) ** 2)) / denominator)
+    setpoints = [decoded.values(f"ECU_{c}_OUT", "CurrentSetpoint") for c in CORNERS]
+    max_current = max((float(s.max()) for s in setpoints if s.size), default=None)
+    syncs = decoded.cycles("PLANT_SYNC")
+    cycles_run = int(syncs.max()) if syncs.size else None  # the last sync (FINISHED) follows the last cycle
+    return {
+        "roll_rms_rad": _rms(roll),
+        "pitch_rms_rad": _rms(decoded.values("TRUTH_BODY", "Pitch")),
+        "heave_acc_rms_mps2": _rms(decoded.values("TRUTH_BODY", "HeaveAcc")),
+        "tyre_force_rms_n": None,  # not on the bus
+        "isolated_corner": isolated,
+        "isolation_time_s": isolation_time,
+        "false_alarms": false_alarms,
+        "fault_estimate_rel_rms_error": estimate_error,
+        "max_current_a": max_current,
+        "compensation_not_deliverable_fraction": None,  # the corners' status is not on the bus
+        "compensation_saturated_fraction": None,
+        "sim_s": cycles_run * period_s if cycles_run else None,
+        "truth_samples": int(roll.size),
+        **decoded.e2e,
+        "bus_load_percent": decoded.load_percent,
+        "bus_load_unstuffed_percent": decoded.load_unstuffed_percent,
+        "frames_in_log": decoded.frames,
+        "unknown_ids": decoded.unknown_ids,
+        "skipped_fd_remote_error": decoded.skipped_other,
+    }
+
+
+def write_plots(decoded: DecodedLog, out_dir: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+
+    def save(fig, name):
+        path = out_dir / name
+        fig.tight_layout()
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        written.append(path)
+
+    t = decoded.times("TRUTH_BODY")
+    fig, ax = plt.subplots(figsize=(8, 3))
+    ax.plot(t, decoded.values("TRUTH_BODY", "Roll") * 1e3, lw=0.8)
+    ax.set(xlabel="t (s)", ylabel="roll (mrad)", title="Roll angle (TRUTH_BODY)")
+    save(fig, "roll.png")
+    fig, axes = plt.subplots(4, 1, figsize=(8, 8), sharex=True)
+    td = decoded.times("TRUTH_DAMPER_FORCE")
+    ts = decoded.times("SUP_CMD")
+    for ax, c in zip(axes, CORNERS):
+        ax.plot(td, decoded.values("TRUTH_DAMPER_FORCE", f"DamperForce{c}"), lw=0.6, label="damper force")
+        if ts.size:
+            ax.plot(ts, decoded.values("SUP_CMD", f"CompForce{c}"), lw=0.8, label="compensation request")
+        ax.set_ylabel(f"{c} (N)")
+    axes[0].legend(loc="upper right", fontsize=7)
+    axes[-1].set_xlabel("t (s)")
+    save(fig, "forces.png")
+    fig, ax = plt.subplots(figsize=(8, 3))
+    for c in CORNERS:
+        name = f"ECU_{c}_OUT"
+        ax.plot(decoded.times(name), decoded.values(name, "CurrentSetpoint"), lw=0.6, label=c)
+    ax.set(xlabel="t (s)", ylabel="current setpoint (A)", title="Damper currents (ECU_xx_OUT)")
+    ax.legend(fontsize=7)
+    save(fig, "currents.png")
+    fig, ax = plt.subplots(figsize=(8, 3))
+    for c in CORNERS:
+        name = f"ECU_{c}_OUT"
+        ax.plot(decoded.times(name), decoded.values(name, "ResidualNorm"), lw=0.6, label=c)
+    ax.axhline(1.0, color="k", lw=0.5, ls="--")
+    ax.set(xlabel="t (s)", ylabel="sqrt(score / threshold)", title="Isolation residuals (ResidualNorm)")
+    ax.legend(fontsize=7)
+    save(fig, "residuals.png")
+    fig, axes = plt.subplots(4, 1, figsize=(8, 8), sharex=True)
+    tf = decoded.times("TRUTH_FDELTA")
+    for ax, c in zip(axes, CORNERS):
+        ax.plot(tf, decoded.values("TRUTH_FDELTA", f"FDelta{c}"), lw=0.8, label="F_delta (truth)")
+        name = f"ECU_{c}_OUT"
+        ax.plot(decoded.times(name), decoded.values(name, "FaultEstimate"), "--", lw=0.6, label="F_delta estimate")
+        ax.set_ylabel(f"{c} (N)")
+    axes[0].legend(loc="upper right", fontsize=7)
+    axes[-1].set_xlabel("t (s)")
+    save(fig, "fault_estimates.png")
+    return written
+
+
+def format_report(metrics: dict, settings: dict | None = None, plots=()) -> str:
+    lines = ["# HIL run report", ""]
+    if settings:
+        lines += ["## Settings", "", "| setting | value |", "| --- | --- |"]
+        lines += [f"| {k} | {v} |" for k, v in settings.items()]
+        lines.append("")
+    lines += ["## Metrics", "", "| metric | value |", "| --- | --- |"]
+    for key, value in metrics.items():
+        text = f"{value:.6g}" if isinstance(value, float) else ("-" if value is None else str(value))
+        lines.append(f"| {key} | {text} |")
+    if plots:
+        lines += ["", "## Plots", ""] + [f"![{Path(p).stem}]({Path(p).name})" for p in plots]
+    return "\n".join(lines) + "\n"
+
+
+def analyze_file(path: Path, codec: CanCodec) -> tuple[DecodedLog, dict]:
+    with open(path, encoding="ascii", errors="strict") as handle:
+        decoded = decode_log(handle, codec, source=str(path))
+    period = codec.info("PLANT_SYNC").cycle_time_s
+    return decoded, metrics_from_log(decoded, period)
