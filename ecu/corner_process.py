@@ -4,8 +4,10 @@
 Each plant cycle: gather the four sensor frames of the cycle (alive counter k mod 16), the
 other corners' setpoints and the supervisor's command of cycle k-1, step, send ECU_xx_OUT with
 the cycle's counter. In lockstep (PLANT_SYNC.TimingMode) it waits for the inputs of cycle k-1
-from partners that are present (a frame of theirs within ``PRESENCE_S``), at most ``WAIT_S``;
-in real time it uses the latest it has. Without the supervisor's command it runs the nominal
+from partners that are present (a frame of theirs within ``PRESENCE_S``), at most ``WAIT_S`` for corners and ``COMMAND_WAIT_S`` for the supervisor;
+in real time it uses the latest it has. (In lockstep the other corners' setpoints of k-1 are on
+the bus before the plant's sensors of k, since the plant waited for them; the supervisor's
+command of k-1 is the one input the plant does not wait for.) Without the supervisor's command it runs the nominal
 law without compensation; with stale sensors (after having run) it sends the passive output
 (0 A, PASSIVE_FALLBACK) every period on its own clock. Heartbeats report missing partners.
 """
@@ -22,7 +24,8 @@ from hil.node_runtime import (STATE_DEGRADED, STATE_RUNNING, STATE_WAITING, Node
                               run_node)
 
 PRESENCE_S = 0.5  # a partner counts as present if a control frame of it arrived this recently
-WAIT_S = 0.25  # lockstep: longest wait for a present partner's frame of the previous cycle
+WAIT_S = 0.02  # lockstep: longest wait for another corner's setpoint of k-1 (causally there already)
+COMMAND_WAIT_S = 0.1  # lockstep: longest wait for the supervisor's command of k-1
 LOCKSTEP, REALTIME = 0, 1  # PLANT_SYNC.TimingMode
 RUN_FINISHED = 2  # PLANT_SYNC.RunState
 
@@ -80,10 +83,11 @@ class CornerNode:
     def _recent_message(self, message: str) -> bool:
         return self.shell.message_recent(message, PRESENCE_S)
 
-    def _inputs_complete(self, counter: int) -> bool:
+    def _inputs_complete(self, counter: int, corners_waited_out: bool = False) -> bool:
         prev = previous(counter)
         for i, name in enumerate(OUTPUT_MESSAGES):
-            if i != self.index and self._recent_message(name) and i not in self.inputs.setpoints.get(prev, {}):
+            if (not corners_waited_out and i != self.index and self._recent_message(name)
+                    and i not in self.inputs.setpoints.get(prev, {})):
                 return False
         if self._recent_message("SUP_CMD") and prev not in self.inputs.commands:
             return False
@@ -122,7 +126,8 @@ class CornerNode:
                         self.ready, self.ready_since = counter, time.monotonic()
                 if self.ready is not None:
                     realtime = (self.inputs.sync or {}).get("TimingMode", LOCKSTEP) == REALTIME
-                    if realtime or self._inputs_complete(self.ready) or time.monotonic() - self.ready_since > WAIT_S:
+                    waited = time.monotonic() - self.ready_since
+                    if realtime or self._inputs_complete(self.ready, waited > WAIT_S) or waited > COMMAND_WAIT_S:
                         counter, self.ready = self.ready, None
                         self._step(counter)
                 elif self.has_run and shell.partner_timed_out("PLANT") and not self._run_finished():

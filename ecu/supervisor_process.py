@@ -21,7 +21,7 @@ from hil.node_runtime import STATE_DEGRADED, STATE_RUNNING, STATE_WAITING, NodeE
     run_node
 
 PRESENCE_S = 0.5
-WAIT_S = 0.25
+WAIT_S = 0.02  # the corners' setpoints of k-1 precede the sensors of k (the plant waited for them)
 REALTIME = 1
 
 

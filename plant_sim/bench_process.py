@@ -96,12 +96,13 @@ class PlantNode:
         lockstep = self.mode == LOCKSTEP
         while True:
             waiting = [i for i in range(4) if i not in got and (not lockstep or i not in self.absent)]
-            if not waiting or shell.stop_requested:
+            if shell.stop_requested:
                 break
             remaining = deadline_s - time.monotonic()
-            if remaining <= 0:
+            # nothing (more) to wait for: still take what has arrived (a corner rejoining)
+            result = shell.receive(min(remaining, 0.05) if waiting and remaining > 0 else 0.0)
+            if result is None and (not waiting or remaining <= 0):
                 break
-            result = shell.receive(min(remaining, 0.05))
             shell.heartbeat_if_due()
             if result is None or not result.info.name.startswith("ECU_") or not result.info.name.endswith("_OUT"):
                 if result is not None and result.info.name.startswith("HB_ECU_"):

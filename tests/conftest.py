@@ -1,5 +1,7 @@
 """Shared helpers for the plant tests."""
 
+pytest_plugins = ["hil.pytest_plugin"]
+
 import numpy as np
 import pytest
 

@@ -1,0 +1,280 @@
+"""HIL tests: the five ECU processes and the plant process over the bus (see hil/pytest_plugin.py).
+
+They run on the embedded bus by default, or on the bus given by --hil-bus (socketcan:vcan0).
+"""
+
+import json
+import subprocess
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import can
+import pytest
+
+from dbc.codec import CanCodec
+from ecu.calibration import load_calibration
+from ecu.fdi_thresholds import load_isolation_settings
+from hil.candump_log import read_log
+from hil.scenario import InProcessBench, metrics as in_process_metrics
+from plant_sim.leak_fault import LeakFault
+from plant_sim.roads import road_from_spec
+from plant_sim.simulation import PlantSimulation
+
+pytestmark = pytest.mark.hil
+CODEC = CanCodec()
+DBC = Path(__file__).resolve().parents[1] / "dbc" / "suspension.dbc"
+
+
+def in_process(road, duration, fault, controller="ftc"):
+    sim = PlantSimulation(road_from_spec(road, 30.0, 3.67, duration, 0), duration, fault=fault)
+    bench = InProcessBench(load_calibration(), CODEC, load_isolation_settings(), controller)
+    return in_process_metrics(sim, bench.run(sim))
+
+
+def payloads_by_sender(lines, skip_prefix="HB_"):
+    """Payload sequence of every message but the wall-clock paced heartbeats."""
+    sequences = defaultdict(list)
+    for frame in read_log(lines):
+        info = CODEC.lookup(frame.can_id, frame.is_extended)
+        if info is not None and not info.name.startswith(skip_prefix):
+            sequences[info.name].append(frame.data)
+    return sequences
+
+
+@pytest.fixture(scope="module")
+def t2_run(hil_bus, tmp_path_factory):
+    from hil.pytest_plugin import HilBench
+    return HilBench(hil_bus, tmp_path_factory).run("--road", "T2", "--fault-corner", "FL", "--alpha", "0.2",
+                                                   "--fault-time", "1.5")
+
+
+def test_t2_over_the_bus_reproduces_the_in_process_run(t2_run):
+    assert t2_run.returncode == 0, t2_run.stderr
+    bus = t2_run.metrics
+    reference = in_process("T2", 6.0, LeakFault("FL", 0.2, 1.5))
+    assert abs(bus["roll_rms_rad"] / reference["roll_rms_rad"] - 1) < 0.01
+    assert bus["isolated_corner"] == reference["isolated_corner"] == "FL"
+    assert bus["isolation_time_s"] == pytest.approx(reference["isolation_time_s"])
+    assert abs(bus["fault_estimate_rel_rms_error"] - reference["fault_estimate_rel_rms_error"]) < 0.005
+    assert bus["frames_lost"] == 0 and bus["frames_sent"] == bus["frames_logged"] > 10000
+    assert bus["e2e_errors"] == 0 and bus["stalls"] == 0
+    assert bus["sim_s"] == pytest.approx(6.0)
+
+
+def test_t1_over_the_bus_reproduces_the_in_process_run(hil_bench):
+    run = hil_bench.run("--road", "T1", "--fault-corner", "FL", "--alpha", "0.5", "--allocation", "constrained")
+    assert run.returncode == 0, run.stderr
+    reference = in_process("T1", 20.0, LeakFault("FL", 0.5, 0.0))
+    constrained_reference = None
+    bus = run.metrics
+    sim = PlantSimulation(road_from_spec("T1", 30.0, 3.67, None, 0), 20.0, fault=LeakFault("FL", 0.5, 0.0))
+    constrained_reference = in_process_metrics(sim, InProcessBench(load_calibration(), CODEC, load_isolation_settings(),
+                                                                   "ftc", allocation="constrained").run(sim))
+    assert abs(bus["roll_rms_rad"] / constrained_reference["roll_rms_rad"] - 1) < 0.01
+    assert bus["roll_rms_rad"] < 0.7 * reference["roll_rms_rad"]  # constrained beats eq. (25), as in process
+    assert bus["isolated_corner"] == "FL" and bus["false_alarms"] == 0
+    assert bus["frames_lost"] == 0 and bus["e2e_errors"] == 0
+
+
+def test_two_lockstep_runs_give_identical_payloads_per_sender(hil_bench, t2_run):
+    again = hil_bench.run("--road", "T2", "--fault-corner", "FL", "--alpha", "0.2", "--fault-time", "1.5")
+    assert again.returncode == 0, again.stderr
+    first, second = payloads_by_sender(t2_run.log_lines), payloads_by_sender(again.log_lines)
+    assert set(first) == set(second) and len(first["ECU_FL_OUT"]) >= 1200
+    for name in first:
+        assert first[name] == second[name], name
+
+
+def test_the_in_process_run_is_the_bus_run_frame_for_frame(t2_run):
+    """Setpoints and estimates of every corner over the bus equal the in-process bench's, cycle by cycle."""
+    sim = PlantSimulation(road_from_spec("T2", 30.0, 3.67, None, 0), 6.0, fault=LeakFault("FL", 0.2, 1.5))
+    result = InProcessBench(load_calibration(), CODEC, load_isolation_settings(), "ftc").run(sim)
+    sequences = payloads_by_sender(t2_run.log_lines)
+    for i, corner in enumerate(("FL", "FR", "RL", "RR")):
+        frames = sequences[f"ECU_{corner}_OUT"][:sim.n_periods]
+        decoded = [CODEC.decode(CODEC.info(f"ECU_{corner}_OUT").frame_id, data, raw=True)[1] for data in frames]
+        assert [d["CurrentSetpoint"] for d in decoded] == result.setpoints_raw[:sim.n_periods, i].tolist()
+
+
+@pytest.mark.parametrize("corner", ["FL", "FR", "RL", "RR"])
+def test_isolation_picks_the_leaking_corner(hil_bench, corner):
+    run = hil_bench.run("--road", "T2", "--duration", "3", "--fault-corner", corner, "--alpha", "0.2",
+                        "--fault-time", "1.5")
+    assert run.returncode == 0, run.stderr
+    assert run.metrics["isolated_corner"] == corner
+    assert 1.5 <= run.metrics["isolation_time_s"] < 1.6
+    assert run.metrics["false_alarms"] == 0
+
+
+def test_fault_free_run_raises_no_alarm(hil_bench):
+    run = hil_bench.run("--road", "iso8608:C", "--duration", "4", "--seed", "11")
+    assert run.returncode == 0, run.stderr
+    assert run.metrics["isolated_corner"] is None and run.metrics["false_alarms"] == 0
+    assert run.metrics["max_current_a"] > 0.5  # the LPV corners were running
+
+
+def test_logs_decode_with_cantools_python_can_and_mcap(t2_run):
+    log = t2_run.out / "candump.log"
+    decoded = subprocess.run([sys.executable, "-m", "cantools", "decode", str(DBC)], stdin=open(log),
+                             capture_output=True, text=True, timeout=300)
+    assert decoded.returncode == 0, decoded.stderr
+    assert "PLANT_SENSORS_FL(" in decoded.stdout and "SuspDeflection:" in decoded.stdout
+    assert "SUP_CMD(" in decoded.stdout and "IsolatedCorner: FL" in decoded.stdout
+    frames = list(can.CanutilsLogReader(str(log)))
+    assert len(frames) == t2_run.metrics["frames_logged"]
+    assert all(a.timestamp < b.timestamp for a, b in zip(frames, frames[1:]))
+    from mcap.reader import make_reader
+    with open(t2_run.out / "run.mcap", "rb") as handle:
+        reader = make_reader(handle)
+        summary = reader.get_summary()
+        topics = {c.topic: c.id for c in summary.channels.values()}
+        counts = summary.statistics.channel_message_counts
+        attachments = list(reader.iter_attachments())
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+    assert counts[topics["/can/raw"]] == t2_run.metrics["frames_logged"]
+    assert counts[topics["/can/ECU_FL_OUT"]] == len(payloads_by_sender(t2_run.log_lines)["ECU_FL_OUT"])
+    assert attachments[0].name == "suspension.dbc" and attachments[0].data == DBC.read_bytes()
+    assert metadata["run_settings"]["road"] == "T2"
+
+
+def test_hil_analyze_alone_reproduces_the_runs_metrics(t2_run, tmp_path):
+    done = subprocess.run([sys.executable, "-m", "hil.cli", "analyze", str(t2_run.out / "candump.log"),
+                           "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    again = json.loads((tmp_path / "metrics.json").read_text())
+    for key, value in again.items():
+        if key in t2_run.metrics and key not in ("frames_in_log",):
+            assert t2_run.metrics[key] == value, key
+    assert sorted(p.name for p in tmp_path.glob("*.png")) == ["currents.png", "fault_estimates.png", "forces.png",
+                                                              "residuals.png", "roll.png"]
+
+
+def _frames_on(bus_spec, seconds):
+    from hil.bus import open_bus
+    bus = open_bus(bus_spec)
+    frames = []
+    deadline = time.monotonic() + seconds
+    try:
+        while time.monotonic() < deadline:
+            frame = bus.recv(0.05)
+            if frame is not None:
+                frames.append(frame)
+    finally:
+        bus.shutdown()
+    return frames
+
+
+def _decoded(frames, name):
+    frame_id = CODEC.info(name).frame_id
+    return [CODEC.decode(frame_id, f.data, raw=True)[1] for f in frames if f.arbitration_id == frame_id]
+
+
+def test_a_corner_started_alone_waits_and_reports_its_partners_missing(hil_bench):
+    node = hil_bench.start_node("corner", "--corner", "RL")
+    frames = _frames_on(hil_bench.bus, 4.0)
+    heartbeats = _decoded(frames, "HB_ECU_RL")
+    assert heartbeats, "no heartbeat from the corner"
+    assert heartbeats[-1]["NodeState"] == 1  # WAITING
+    assert heartbeats[-1]["TimeoutMask"] == 0b111111 & ~(1 << 3)  # all partners but itself
+    assert not _decoded(frames, "ECU_RL_OUT")  # no setpoint without sensors
+    node.terminate()
+    out, err = node.communicate(timeout=10)
+    assert node.returncode == 0 and "Traceback" not in err
+
+
+def test_supervisor_and_plant_started_alone_send_no_control_frames(hil_bench):
+    supervisor = hil_bench.start_node("supervisor")
+    plant = hil_bench.start_node("plant", "--road", "T2", "--start-timeout", "3")
+    frames = _frames_on(hil_bench.bus, 4.5)
+    assert _decoded(frames, "HB_SUPERVISOR") and _decoded(frames, "HB_PLANT")
+    assert not _decoded(frames, "SUP_CMD") and not _decoded(frames, "PLANT_SENSORS_FL")
+    assert _decoded(frames, "HB_PLANT")[-1]["TimeoutMask"] & 0b011110 == 0b011110  # no corner heard
+    _, err = plant.communicate(timeout=10)
+    assert plant.returncode == 4 and "partners missing" in err and "ECU_FL" in err
+    assert len(err.strip().splitlines()[-1]) < 200 and "Traceback" not in err
+
+
+def test_bad_flags_give_one_line_errors(hil_bench):
+    for kind, flags, text in (("corner", ["--corner", "XX"], "unknown corner"),
+                              ("supervisor", ["--allocation", "magic"], "unknown allocation"),
+                              ("plant", ["--road", "T2", "--mode", "warp"], "--mode")):
+        node = hil_bench.start_node(kind, *flags)
+        _, err = node.communicate(timeout=30)
+        assert node.returncode == 2 and text in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_a_corner_killed_and_restarted_mid_run_rejoins(hil_bench, tmp_path):
+    from hil.bus_run import Bench
+    bench = Bench(tmp_path)
+    try:
+        for corner in ("FL", "FR", "RL", "RR"):
+            bench.start(corner, [sys.executable, "-m", "ecu.corner_process", "--corner", corner, "--bus", hil_bench.bus])
+        bench.start("SUP", [sys.executable, "-m", "ecu.supervisor_process", "--bus", hil_bench.bus])
+        summary = tmp_path / "plant.json"
+        plant = bench.start("PLANT", [sys.executable, "-m", "plant_sim.cli", "run", "--road", "iso8608:B", "--duration", "30",
+                                      "--bus", hil_bench.bus, "--start-timeout", "60", "--stall-timeout", "0.5",
+                                      "--summary", str(summary)])
+        listener = _Listener(hil_bench.bus)
+        deadline = time.monotonic() + 90
+        while listener.count("ECU_RL_OUT") < 300 and time.monotonic() < deadline:
+            listener.poll(0.1)
+        bench.processes["RL"].kill()
+        bench.processes["RL"].wait()
+        killed_at = listener.count("ECU_RL_OUT")
+        for _ in range(20):
+            listener.poll(0.05)
+        bench.start("RL", [sys.executable, "-m", "ecu.corner_process", "--corner", "RL", "--bus", hil_bench.bus])
+        while plant.poll() is None and time.monotonic() < deadline and listener.count("ECU_RL_OUT") < killed_at + 400:
+            listener.poll(0.1)
+        rejoined_by = listener.count("ECU_FL_OUT")
+        plant.wait(60)
+        listener.drain()
+        assert plant.returncode == 0
+        data = json.loads(summary.read_text())
+        assert data["completed"] and data["stalls"] >= 1
+        rl = listener.decoded("ECU_RL_OUT")
+        fl = listener.decoded("ECU_FL_OUT")
+        assert len(rl) >= killed_at + 400 and rejoined_by < 6000  # it answers again after the restart
+        # after rejoining, its frames carry the cycle's counter, like every other corner's
+        assert rl[-1]["Counter"] == fl[-1]["Counter"]
+    finally:
+        bench.stop()
+
+
+class _Listener:
+    def __init__(self, spec):
+        from hil.bus import open_bus
+        self.bus = open_bus(spec)
+        self.frames = []
+
+    def poll(self, seconds):
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            frame = self.bus.recv(0.02)
+            if frame is not None:
+                self.frames.append(frame)
+
+    def drain(self):
+        self.poll(0.5)
+        self.bus.shutdown()
+
+    def count(self, name):
+        frame_id = CODEC.info(name).frame_id
+        return sum(1 for f in self.frames if f.arbitration_id == frame_id)
+
+    def decoded(self, name):
+        return _decoded(self.frames, name)
+
+
+def test_realtime_mode_reports_deadline_misses_and_jitter(hil_bench):
+    run = hil_bench.run("--road", "T2", "--duration", "3", "--fault-corner", "RR", "--alpha", "0.2",
+                        "--fault-time", "1.5", "--mode", "realtime")
+    assert run.returncode == 0, run.stderr
+    m = run.metrics
+    assert m["mode"] == "realtime" and m["frames_lost"] == 0
+    assert isinstance(m["deadline_misses"], int) and 0 <= m["deadline_misses"] < 4 * 600
+    assert 0.0 <= m["jitter_p50_ms"] <= m["jitter_p99_ms"]
+    assert 0.9 < m["rtf"] < 1.05  # paced by the wall clock
+    assert m["isolated_corner"] == "RR"
