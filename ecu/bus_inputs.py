@@ -33,6 +33,7 @@ class CycleInputs:
         self.latest_command: SupervisorCommand | None = None
         self.last_sensor_counter: int | None = None
         self.sync: dict[str, int] | None = None  # the last PLANT_SYNC's signals
+        self.sync_cycle: int | None = None  # cycle number of the last PLANT_SYNC (its counter unwrapped)
 
     def add(self, name: str, signals: dict) -> int | None:
         """Store one decoded frame (raw signals); returns the counter of a sensor frame, else None."""
@@ -58,6 +59,10 @@ class CycleInputs:
             self.commands[counter] = command
             self.latest_command = command
         elif name == "PLANT_SYNC":
+            if self.sync is None or self.sync_cycle is None:
+                self.sync_cycle = counter
+            else:
+                self.sync_cycle += (counter - self.sync["Counter"]) % COUNTER_MODULO or COUNTER_MODULO
             self.sync = {k: int(v) for k, v in signals.items()}
         return None
 

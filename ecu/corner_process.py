@@ -89,8 +89,9 @@ class CornerNode:
             if (not corners_waited_out and i != self.index and self._recent_message(name)
                     and i not in self.inputs.setpoints.get(prev, {})):
                 return False
-        if self._recent_message("SUP_CMD") and prev not in self.inputs.commands:
-            return False
+        supervisor_alive = self._recent_message("SUP_CMD") or self.shell.heard_recently("SUPERVISOR", PRESENCE_S)
+        if self.has_run and supervisor_alive and prev not in self.inputs.commands:
+            return False  # (the first cycle a corner computes has no command of k-1 to wait for)
         return True
 
     def _step(self, counter: int) -> None:

@@ -54,6 +54,8 @@ class SupervisorNode:
                                                             args.controller, args.allocation, args.float_fdi)
         self.state = supervisor_ecu.initial_state(self.config)
         self.summary_path = args.summary
+        # compile the integer FDI now, not in the first cycle (the corners would run without commands)
+        supervisor_ecu.supervisor_step(self.config, self.state, [0] * 16, [0] * 4, 0.0)
         self.inputs = CycleInputs()
         self.period_s = self.shell.codec.info("PLANT_SYNC").cycle_time_s
         self.ready: int | None = None
@@ -67,7 +69,8 @@ class SupervisorNode:
 
     def _step(self, counter: int) -> None:
         prev, valid = self.inputs.setpoints_of(previous(counter))
-        t_s = self.cycles * self.period_s
+        cycle = self.inputs.sync_cycle if self.inputs.sync_cycle is not None else self.cycles
+        t_s = cycle * self.period_s  # labels the isolation time
         self.state, out = supervisor_ecu.supervisor_step(self.config, self.state, self.inputs.sensor_vector(counter),
                                                          prev, t_s)
         c = out.command

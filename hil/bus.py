@@ -4,7 +4,7 @@ Specs (``--bus``):
     socketcan:vcan0      SocketCAN (any ``INTERFACE:CHANNEL`` python-can knows works the same way)
     embedded             the embedded bus: ``$FTC_EMBEDDED_BUS`` if set, else the one recorded by
                          ``hil bus start``
-    embedded:URL|PORT    the embedded bus at ws://127.0.0.1:PORT/ (or the given URL)
+    embedded:URL|PORT    the embedded bus at tcp://127.0.0.1:PORT (or the given URL)
     auto                 socketcan:vcan0 if vcan0 exists and is up, else embedded
     (none)               python-can's own configuration (~/.canrc, can.ini, CAN_INTERFACE/CAN_CHANNEL)
 Errors come as ``BusError`` with a one-line message.
@@ -79,8 +79,8 @@ def embedded_url(channel: str | None) -> str:
     """URL of the embedded bus named by an ``embedded[:...]`` spec."""
     if channel:
         if channel.isdigit():
-            return f"ws://127.0.0.1:{channel}/"
-        return channel if "://" in channel else f"ws://{channel}/"
+            return f"tcp://127.0.0.1:{channel}"
+        return channel if "://" in channel else f"tcp://{channel}"
     if os.environ.get(STATE_ENV):
         return os.environ[STATE_ENV]
     state = read_state(default_state_file())

@@ -1,21 +1,28 @@
 """The embedded bus: one CAN bus shared by processes on a kernel without vcan.
 
-A python-can-remote websocket server, bound to 127.0.0.1, hosts one python-can ``virtual``
-channel; each client process gets its own virtual bus on that channel, so every frame a client
-sends reaches every other client, like nodes on one CAN bus (per-sender order is kept; two
-receivers may see two concurrent senders interleaved differently).
+A small hub on 127.0.0.1 (TCP) to which every node process connects; each frame a client sends
+reaches every other client (and the sender itself if it asked for its own frames), like nodes on
+one CAN bus: per-sender order is kept, and the hub forwards frames in the order it receives them,
+so all receivers see one common order (a frame sent after receiving another is seen after it
+everywhere). Filters (python-can ``can_filters``) are given at construction and applied in the
+hub, so a node is not woken by frames it does not listen to.
 
-Known flaws of python-can-remote 0.3 handled here:
-* a client killed with SIGKILL left its server-side virtual bus registered, its queue filling
-  forever: the per-client loops here always shut the per-client bus down;
-* ``set_filters()`` after construction is ignored: filters are taken at construction only, and
-  applied both on the server side and in the client;
-* a dead server surfaced as a websocket error (not a ``can.CanError``) or, in ``shutdown()``,
-  as a hang: the client raises ``EmbeddedBusDown`` (a ``can.CanOperationError``) and shuts down
-  within a bounded time.
+Wire protocol (ours; version 1): the client sends one JSON line ``{"version": 1, "filters": [...],
+"receive_own_messages": bool}``, the hub answers ``OK\\n``; then both sides exchange records of
+a 15-byte little-endian header (timestamp f64 s, arbitration id u32, flags u8: 1 extended,
+2 remote, 4 error, 8 FD, 16 BRS, 32 ESI, DLC u8, data length u8) and the data bytes. One
+thread and one ``selectors`` loop serve all clients; what a client cannot take at once is
+queued for it (a client whose queue passes ``MAX_QUEUE_BYTES`` is dropped: a stuck node must
+not stall the bus). A client that disappears (even by SIGKILL) is dropped when its socket
+closes; a dead hub surfaces in every client as ``EmbeddedBusDown`` (a ``can.CanOperationError``)
+at the next receive or send, and ``shutdown`` never blocks.
 
-Run a server in the foreground with ``python -m hil.embedded_bus [--port N]``; it prints
-``READY ws://127.0.0.1:PORT/`` once it accepts clients.
+This replaced python-can-remote's websocket server (one thread per client and direction): on
+this machine's two cores it used about 0.25 ms of CPU per forwarded frame, a third of the bench's
+CPU, and capped the lockstep bench near 1x real time (measured with ``benchmarks/hil_bench.py``).
+
+Run a hub in the foreground with ``python -m hil.embedded_bus [--port N]``; it prints
+``READY tcp://127.0.0.1:PORT`` once it accepts clients.
 """
 
 from __future__ import annotations
@@ -24,62 +31,76 @@ import argparse
 import json
 import os
 import select
+import selectors
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import threading
 import time
-from http.server import HTTPServer
 from pathlib import Path
-from socketserver import ThreadingMixIn
 
 import can
-from can_remote.client import RemoteBus
-from can_remote.protocol import RemoteError
-from can_remote.server import ClientRequestHandler, RemoteServerProtocol
-from can_remote.websocket import WebSocket, WebsocketClosed, get_accept_key
 
 HOST = "127.0.0.1"
-VIRTUAL_CHANNEL = "ftc-embedded-bus"
 READY_PREFIX = "READY "
 STATE_ENV = "FTC_EMBEDDED_BUS"  # URL of the embedded bus to join, overrides the state file
+PROTOCOL_VERSION = 1
+HEADER = struct.Struct("<dIBBB")
+FLAG_EXTENDED, FLAG_REMOTE, FLAG_ERROR, FLAG_FD, FLAG_BRS, FLAG_ESI = 1, 2, 4, 8, 16, 32
+MAX_QUEUE_BYTES = 64 << 20
+HELLO_LIMIT = 1 << 16
 
 
 class EmbeddedBusDown(can.CanOperationError):
     """The embedded bus server cannot be reached or went away."""
 
 
-# ---------------------------------------------------------------------------------- server ----
-class _ClientProtocol(RemoteServerProtocol):
-    """Per-client protocol whose loops always release the client's virtual bus."""
-
-    def _send_to_client(self):
-        try:
-            while self.running:
-                msg = self.bus.recv(0.2)
-                if msg is not None:
-                    self.send_msg(msg)
-        except Exception:  # the client's socket is gone
-            pass
-        finally:
-            self.running = False
-            self.bus.shutdown()
-            _close_quietly(self._ws.socket)
-
-    def run(self):
-        self._send_thread.start()
-        try:
-            self._receive_from_client()
-        except Exception:  # connection reset, malformed frame: drop this client only
-            pass
-        finally:
-            self.running = False
-            _close_quietly(self._ws.socket)
-            self._send_thread.join(2.0)
+def encode_record(msg: can.Message) -> bytes:
+    flags = ((FLAG_EXTENDED if msg.is_extended_id else 0) | (FLAG_REMOTE if msg.is_remote_frame else 0)
+             | (FLAG_ERROR if msg.is_error_frame else 0) | (FLAG_FD if msg.is_fd else 0)
+             | (FLAG_BRS if msg.bitrate_switch else 0) | (FLAG_ESI if msg.error_state_indicator else 0))
+    data = bytes(msg.data or b"")
+    return HEADER.pack(msg.timestamp or time.time(), msg.arbitration_id, flags, msg.dlc, len(data)) + data
 
 
-def _close_quietly(sock):
+def decode_record(buffer: bytes | bytearray | memoryview, offset: int) -> tuple[can.Message | None, int]:
+    """(message, next offset) of the record at ``offset``, or (None, offset) if it is incomplete."""
+    if len(buffer) - offset < HEADER.size:
+        return None, offset
+    timestamp, can_id, flags, dlc, length = HEADER.unpack_from(buffer, offset)
+    end = offset + HEADER.size + length
+    if len(buffer) < end:
+        return None, offset
+    msg = can.Message(timestamp=timestamp, arbitration_id=can_id, is_extended_id=bool(flags & FLAG_EXTENDED),
+                      is_remote_frame=bool(flags & FLAG_REMOTE), is_error_frame=bool(flags & FLAG_ERROR),
+                      is_fd=bool(flags & FLAG_FD), bitrate_switch=bool(flags & FLAG_BRS),
+                      error_state_indicator=bool(flags & FLAG_ESI), dlc=dlc,
+                      data=bytes(buffer[offset + HEADER.size:end]), check=False)
+    return msg, end
+
+
+def _record_end(buffer: bytearray, offset: int) -> int:
+    """End of the record at ``offset`` (or -1 if incomplete) without building a message."""
+    if len(buffer) - offset < HEADER.size:
+        return -1
+    end = offset + HEADER.size + buffer[offset + HEADER.size - 1]
+    return end if len(buffer) >= end else -1
+
+
+def _matches(filters, can_id: int, extended: bool) -> bool:
+    if not filters:
+        return True
+    for f in filters:
+        if "extended" in f and bool(f["extended"]) != extended:
+            continue
+        if (can_id ^ f["can_id"]) & f["can_mask"] == 0:
+            return True
+    return False
+
+
+def _close_quietly(sock) -> None:
     try:
         sock.shutdown(socket.SHUT_RDWR)
     except OSError:
@@ -90,62 +111,177 @@ def _close_quietly(sock):
         pass
 
 
-class _ClientHandler(ClientRequestHandler):
-    def start_websocket(self):
-        self.send_response(101)
-        self.send_header("Upgrade", "WebSocket")
-        self.send_header("Connection", "Upgrade")
-        self.send_header("Sec-WebSocket-Accept", get_accept_key(self.headers["Sec-WebSocket-Key"]))
-        offered = [p.strip() for p in self.headers.get("Sec-WebSocket-Protocol", "can.json.v1").split(",")]
-        protocol_name = "can.binary+json.v1" if "can.binary+json.v1" in offered else "can.json.v1"
-        self.send_header("Sec-WebSocket-Protocol", protocol_name)
-        self.end_headers()
-        websocket = WebSocket(None, protocol_name, sock=self.request)
-        try:
-            protocol = _ClientProtocol(self.server.config, websocket)
-        except Exception:
-            return
-        self.server.clients.append(protocol)
-        try:
-            protocol.run()
-        finally:
-            self.server.clients.remove(protocol)
-            self.close_connection = True
+# ---------------------------------------------------------------------------------- server ----
+class _Client:
+    def __init__(self, sock: socket.socket):
+        self.sock = sock
+        self.inbuf = bytearray()
+        self.outbuf = bytearray()
+        self.hello_done = False
+        self.filters = None
+        self.receive_own = False
+        self.writing = False
 
 
-class EmbeddedBusServer(ThreadingMixIn, HTTPServer):
-    """The server itself (in-process). Binds 127.0.0.1 only."""
+class EmbeddedBusServer:
+    """The hub itself (in-process): ``serve_forever()`` in a thread, ``shutdown()`` to stop it.
 
-    daemon_threads = True
-    allow_reuse_address = True
+    Binds 127.0.0.1 only."""
 
     def __init__(self, port: int = 0):
-        self.config = {"interface": "virtual", "channel": VIRTUAL_CHANNEL,
-                       "preserve_timestamps": True}
-        self.clients: list[_ClientProtocol] = []
-        HTTPServer.__init__(self, (HOST, port), _ClientHandler)
+        self._listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self._listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            self._listener.bind((HOST, port))
+        except OSError:
+            self._listener.close()
+            raise
+        self._listener.listen(64)
+        self._listener.setblocking(False)
+        self.server_port = self._listener.getsockname()[1]
+        self._selector = selectors.DefaultSelector()
+        self._selector.register(self._listener, selectors.EVENT_READ, None)
+        self.clients: list[_Client] = []
+        self._stop = threading.Event()
+        self._stopped = threading.Event()
+        self.frames_forwarded = 0
 
     @property
     def url(self) -> str:
-        return f"ws://{HOST}:{self.server_port}/"
+        return f"tcp://{HOST}:{self.server_port}"
+
+    def serve_forever(self, poll_interval: float = 0.1) -> None:
+        try:
+            while not self._stop.is_set():
+                for key, events in self._selector.select(poll_interval):
+                    if key.data is None:
+                        self._accept()
+                        continue
+                    client = key.data
+                    if events & selectors.EVENT_READ:
+                        self._read(client)
+                    if events & selectors.EVENT_WRITE and client in self.clients:
+                        self._flush(client)
+                for client in list(self.clients):
+                    if len(client.outbuf) > MAX_QUEUE_BYTES:
+                        self._drop(client)  # stuck: it must not stall the bus
+                    elif client.outbuf and not client.writing:
+                        self._flush(client)
+        finally:
+            self._stopped.set()
+
+    def shutdown(self) -> None:
+        self._stop.set()
+        self._stopped.wait(5.0)
+
+    def server_close(self) -> None:
+        for client in list(self.clients):
+            self._drop(client)
+        try:
+            self._selector.unregister(self._listener)
+        except (KeyError, ValueError):
+            pass
+        self._listener.close()
+        self._selector.close()
+
+    def _accept(self) -> None:
+        try:
+            sock, _ = self._listener.accept()
+        except (BlockingIOError, OSError):
+            return
+        sock.setblocking(False)
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        client = _Client(sock)
+        self.clients.append(client)
+        self._selector.register(sock, selectors.EVENT_READ, client)
+
+    def _drop(self, client: _Client) -> None:
+        if client in self.clients:
+            self.clients.remove(client)
+        try:
+            self._selector.unregister(client.sock)
+        except (KeyError, ValueError):
+            pass
+        _close_quietly(client.sock)
+
+    def _read(self, client: _Client) -> None:
+        try:
+            chunk = client.sock.recv(1 << 16)
+        except BlockingIOError:
+            return
+        except OSError:
+            chunk = b""
+        if not chunk:
+            self._drop(client)
+            return
+        client.inbuf += chunk
+        if not client.hello_done and not self._hello(client):
+            return
+        buffer, offset = client.inbuf, 0
+        while True:
+            end = _record_end(buffer, offset)
+            if end < 0:
+                break
+            record = bytes(buffer[offset:end])
+            can_id, flags = struct.unpack_from("<IB", record, 8)
+            extended = bool(flags & FLAG_EXTENDED)
+            for other in self.clients:
+                if (other is not client or other.receive_own) and other.hello_done \
+                        and _matches(other.filters, can_id, extended):
+                    other.outbuf += record
+            self.frames_forwarded += 1
+            offset = end
+        del buffer[:offset]
+
+    def _hello(self, client: _Client) -> bool:
+        line_end = client.inbuf.find(b"\n")
+        if line_end < 0:
+            if len(client.inbuf) > HELLO_LIMIT:
+                self._drop(client)
+            return False
+        try:
+            hello = json.loads(bytes(client.inbuf[:line_end]))
+            client.filters = hello.get("filters") or None
+            client.receive_own = bool(hello.get("receive_own_messages", False))
+            if hello.get("version") != PROTOCOL_VERSION:
+                raise ValueError("version")
+        except (ValueError, AttributeError, TypeError):
+            self._drop(client)
+            return False
+        del client.inbuf[:line_end + 1]
+        client.hello_done = True
+        client.outbuf += b"OK\n"
+        return True
+
+    def _flush(self, client: _Client) -> None:
+        try:
+            sent = client.sock.send(client.outbuf)
+        except BlockingIOError:
+            sent = 0
+        except OSError:
+            self._drop(client)
+            return
+        del client.outbuf[:sent]
+        want_write = bool(client.outbuf)
+        if want_write != client.writing:
+            client.writing = want_write
+            events = selectors.EVENT_READ | (selectors.EVENT_WRITE if want_write else 0)
+            self._selector.modify(client.sock, events, client)
 
 
 def serve(port: int = 0, state_file: Path | None = None, log_file: Path | None = None) -> int:
-    """Run a server until SIGINT/SIGTERM; after READY, output goes to ``log_file`` if given."""
+    """Run a hub until SIGINT/SIGTERM; after READY, output goes to ``log_file`` if given."""
     try:
         server = EmbeddedBusServer(port)
     except OSError as exc:
         print(f"embedded bus: cannot listen on {HOST}:{port}: {exc.strerror}", file=sys.stderr)
         return 1
-    stop = threading.Event()
 
     def _stop(*_):
-        stop.set()
+        server._stop.set()
 
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
-    thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.1}, daemon=True)
-    thread.start()
     if state_file is not None:
         write_state(state_file, server.url, os.getpid())
     print(READY_PREFIX + server.url, flush=True)
@@ -155,10 +291,8 @@ def serve(port: int = 0, state_file: Path | None = None, log_file: Path | None =
         os.dup2(log_fd, 2)
         os.close(log_fd)
     try:
-        while not stop.wait(0.2):
-            pass
+        server.serve_forever(0.2)
     finally:
-        server.shutdown()
         server.server_close()
         if state_file is not None:
             remove_state(state_file, os.getpid())
@@ -268,7 +402,7 @@ class EmbeddedBusProcess:
 
 
 def health_check(url: str, timeout_s: float = 3.0) -> bool:
-    """True if a client can join the bus at ``url`` (full websocket + bus handshake)."""
+    """True if a client can join the bus at ``url`` (connection and hello answered)."""
     try:
         bus = EmbeddedBusClient(url, connect_timeout_s=timeout_s)
     except EmbeddedBusDown:
@@ -278,65 +412,90 @@ def health_check(url: str, timeout_s: float = 3.0) -> bool:
 
 
 # ---------------------------------------------------------------------------------- client ----
+def parse_url(url: str) -> tuple[str, int]:
+    text = url.strip()
+    if text.startswith("tcp://"):
+        text = text[len("tcp://"):]
+    text = text.rstrip("/")
+    host, sep, port = text.rpartition(":")
+    if not sep or not port.isdigit() or "://" in text:
+        raise EmbeddedBusDown(f"embedded bus address {url!r} is not tcp://HOST:PORT")
+    return host or HOST, int(port)
+
+
 class EmbeddedBusClient(can.BusABC):
-    """A python-can bus on the embedded bus at ``url``."""
+    """A python-can bus on the embedded bus at ``url`` (tcp://127.0.0.1:PORT)."""
 
     def __init__(self, url: str, can_filters=None, receive_own_messages: bool = False,
                  connect_timeout_s: float = 5.0, **kwargs):
         self.url = url
-        config = {"receive_own_messages": receive_own_messages}
-        if can_filters:
-            config["can_filters"] = list(can_filters)
-        previous = socket.getdefaulttimeout()
-        socket.setdefaulttimeout(connect_timeout_s)
+        host, port = parse_url(url)
         try:
-            self._remote = RemoteBus(url, **config)
-        except (OSError, RemoteError, AssertionError, WebsocketClosed, ValueError) as exc:
-            raise EmbeddedBusDown(f"cannot join the embedded bus at {url}: "
-                                  f"{_describe(exc)}") from None
-        finally:
-            socket.setdefaulttimeout(previous)
-        self._remote.socket.settimeout(None)
+            self._sock = socket.create_connection((host, port), timeout=connect_timeout_s)
+            self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            hello = {"version": PROTOCOL_VERSION, "filters": list(can_filters) if can_filters else None,
+                     "receive_own_messages": bool(receive_own_messages)}
+            self._sock.sendall(json.dumps(hello).encode() + b"\n")
+            answer = b""
+            while not answer.endswith(b"\n") and len(answer) < 64:
+                chunk = self._sock.recv(1)
+                if not chunk:
+                    raise ConnectionResetError(104, "connection closed by the server")
+                answer += chunk
+            if answer != b"OK\n":
+                raise ConnectionResetError(104, "not an embedded bus server")
+        except (OSError, ValueError) as exc:
+            if hasattr(self, "_sock"):
+                _close_quietly(self._sock)
+            raise EmbeddedBusDown(f"cannot join the embedded bus at {url}: {_describe(exc)}") from None
+        self._sock.settimeout(None)
+        self._inbuf = bytearray()
+        self._offset = 0
         self.channel_info = f"embedded bus {url}"
         super().__init__(channel=url, can_filters=can_filters, **kwargs)
 
     def _recv_internal(self, timeout):
-        try:
-            msg = self._remote.recv(timeout)
-        except (WebsocketClosed, OSError, ValueError, RemoteError) as exc:
-            raise EmbeddedBusDown(f"embedded bus at {self.url} went away: {_describe(exc)}") from None
-        return msg, False
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            msg, end = decode_record(self._inbuf, self._offset)
+            if msg is not None:
+                self._offset = end
+                if self._offset > (1 << 16):
+                    del self._inbuf[:self._offset]
+                    self._offset = 0
+                return msg, True  # filtered by the hub
+            remaining = None if deadline is None else max(deadline - time.monotonic(), 0.0)
+            try:
+                ready, _, _ = select.select([self._sock], [], [], remaining)
+            except (OSError, ValueError) as exc:
+                raise EmbeddedBusDown(f"embedded bus at {self.url} went away: {_describe(exc)}") from None
+            if not ready:
+                return None, True
+            try:
+                chunk = self._sock.recv(1 << 16)
+            except OSError as exc:
+                raise EmbeddedBusDown(f"embedded bus at {self.url} went away: {_describe(exc)}") from None
+            if not chunk:
+                raise EmbeddedBusDown(f"embedded bus at {self.url} went away: connection closed by the server")
+            self._inbuf += chunk
 
     def send(self, msg: can.Message, timeout=None) -> None:
-        if not msg.timestamp:
-            msg.timestamp = time.time()
         try:
-            self._remote.send(msg)
+            self._sock.sendall(encode_record(msg))
         except (OSError, ValueError) as exc:
             raise EmbeddedBusDown(f"embedded bus at {self.url} went away: {_describe(exc)}") from None
 
     def fileno(self) -> int:
-        return self._remote.fileno()
+        return self._sock.fileno()
 
     def shutdown(self) -> None:
         if self._is_shutdown:
             return
-        ws = self._remote.remote_protocol._ws
-        try:
-            ws.close()
-            deadline = time.monotonic() + 1.0
-            while time.monotonic() < deadline and ws.wait(0.1):
-                ws.read()
-        except Exception:
-            pass
-        _close_quietly(ws.socket)
-        can.BusABC.shutdown(self._remote)  # skip RemoteBus.shutdown: it can loop forever
+        _close_quietly(self._sock)
         super().shutdown()
 
 
 def _describe(exc: BaseException) -> str:
-    if isinstance(exc, WebsocketClosed):
-        return "connection closed by the server"
     if isinstance(exc, ConnectionRefusedError):
         return "connection refused (no server on that port)"
     if isinstance(exc, socket.timeout):

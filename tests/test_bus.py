@@ -10,12 +10,11 @@ import time
 from pathlib import Path
 
 import can
-import can.interfaces.virtual
 import pytest
 
 from hil import bus as bus_module
 from hil.bus import BusError, BusSpec, interface_is_up, open_bus, parse_bus_spec
-from hil.embedded_bus import VIRTUAL_CHANNEL, EmbeddedBusClient, EmbeddedBusProcess, EmbeddedBusServer
+from hil.embedded_bus import EmbeddedBusClient, EmbeddedBusProcess, EmbeddedBusServer
 
 NODE = str(Path(__file__).with_name("bus_node.py"))
 ROOT = Path(__file__).resolve().parents[1]
@@ -56,14 +55,25 @@ def test_client_fails_within_a_second_when_the_server_is_killed(embedded_server)
     assert elapsed < 1.0
 
 
-def test_a_killed_client_releases_its_server_side_bus():
-    """SIGKILL a client while the bus is flooded: its server-side virtual bus must go away."""
+def _hub():
     server = EmbeddedBusServer()
     thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
     thread.start()
-    channels = can.interfaces.virtual.channels
+    return server
+
+
+def _wait_for(condition, timeout_s=3.0):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and not condition():
+        time.sleep(0.02)
+    return condition()
+
+
+def test_a_killed_client_is_dropped_and_its_queue_freed():
+    """SIGKILL clients while the bus is flooded: the hub drops them and keeps serving the rest."""
+    server = _hub()
     sender = EmbeddedBusClient(server.url)
-    baseline = len(channels[VIRTUAL_CHANNEL])
+    receiver = EmbeddedBusClient(server.url)
     flooding = threading.Event()
     flooding.set()
 
@@ -76,72 +86,68 @@ def test_a_killed_client_releases_its_server_side_bus():
                                     stdout=subprocess.PIPE, text=True) for _ in range(3)]
         for victim in victims:
             assert victim.stdout.readline().strip() == "READY"
-        assert len(channels[VIRTUAL_CHANNEL]) == baseline + 3
+        assert _wait_for(lambda: len(server.clients) == 5)
         flooder = threading.Thread(target=flood, daemon=True)
         flooder.start()
         time.sleep(0.3)
         for victim in victims:
             victim.send_signal(signal.SIGKILL)
             victim.wait()
-        time.sleep(0.5)
+        assert _wait_for(lambda: len(server.clients) == 2)
         flooding.clear()
         flooder.join()
-        deadline = time.monotonic() + 3.0
-        while time.monotonic() < deadline and len(channels[VIRTUAL_CHANNEL]) > baseline:
-            time.sleep(0.05)
-        assert len(channels[VIRTUAL_CHANNEL]) == baseline
-        assert len(server.clients) == 1
+        sender.send(can.Message(arbitration_id=0x7FF, is_extended_id=False, data=b"end"))
+        last = None
+        while (msg := receiver.recv(1.0)) is not None:
+            last = msg
+        assert last is not None and last.arbitration_id == 0x7FF  # the survivor got everything, in order
     finally:
         flooding.clear()
+        sender.shutdown()
+        receiver.shutdown()
+        server.shutdown()
+        server.server_close()
+
+
+def test_a_client_that_stops_reading_is_dropped_not_waited_for():
+    """A frozen node must not stall the bus: past MAX_QUEUE_BYTES of backlog the hub drops it."""
+    import hil.embedded_bus as hub
+    server = _hub()
+    old_limit, hub.MAX_QUEUE_BYTES = hub.MAX_QUEUE_BYTES, 64 << 10
+    frozen = EmbeddedBusClient(server.url)  # never reads
+    sender = EmbeddedBusClient(server.url)
+    try:
+        assert _wait_for(lambda: len(server.clients) == 2)
+        for _ in range(200_000):
+            sender.send(can.Message(arbitration_id=0x100, is_extended_id=False, data=b"\x00" * 8))
+            if len(server.clients) == 1:
+                break
+        assert _wait_for(lambda: len(server.clients) == 1)
+        sender.send(can.Message(arbitration_id=0x101, is_extended_id=False, data=b"\x00"))  # still served
+    finally:
+        hub.MAX_QUEUE_BYTES = old_limit
+        frozen.shutdown()
         sender.shutdown()
         server.shutdown()
         server.server_close()
 
 
-class _DeadClientSocket:
-    """A server-side websocket whose client is gone: sends fail, reads end once it is closed."""
-
-    protocol = "can.binary+json.v1"
-
-    def __init__(self):
-        import socket as socket_module
-        self.socket, self._peer = socket_module.socketpair()
-        self._requested = False
-
-    def wait(self, timeout=None):
-        return True
-
-    def read(self):
-        if not self._requested:
-            self._requested = True
-            return json.dumps({"type": "bus_request", "payload": {"config": {}}})
-        from can_remote.websocket import WebsocketClosed
-        while self.socket.fileno() != -1:
-            time.sleep(0.01)
-        raise WebsocketClosed(1006, "gone")
-
-    def send(self, obj):
-        if self._requested and isinstance(obj, bytearray):
-            raise BrokenPipeError(32, "Broken pipe")
-
-    def close(self, *args):
-        pass
-
-
-def test_server_releases_a_client_bus_when_sending_to_the_dead_client_fails():
-    from hil.embedded_bus import _ClientProtocol
-    config = {"interface": "virtual", "channel": "dead-client-test"}
-    protocol = _ClientProtocol(config, _DeadClientSocket())
-    channels = can.interfaces.virtual.channels
-    assert len(channels["dead-client-test"]) == 1
-    runner = threading.Thread(target=protocol.run, daemon=True)
-    runner.start()
-    other = can.Bus(interface="virtual", channel="dead-client-test")
-    other.send(can.Message(arbitration_id=0x10, is_extended_id=False, data=b"\x00"))
-    runner.join(5.0)
-    assert not runner.is_alive()
-    assert len(channels["dead-client-test"]) == 1  # only `other` is left
-    other.shutdown()
+def test_frames_keep_their_fields_across_the_hub(embedded_server):
+    sender = open_bus(f"embedded:{embedded_server.url}")
+    receiver = open_bus(f"embedded:{embedded_server.url}")
+    time.sleep(0.1)
+    sent = [can.Message(arbitration_id=0x1ABCDE0, is_extended_id=True, data=b"\x01\x02", timestamp=12.5),
+            can.Message(arbitration_id=0x7A0, is_extended_id=False, is_remote_frame=True, dlc=3),
+            can.Message(arbitration_id=0x123, is_extended_id=False, is_fd=True, bitrate_switch=True,
+                        data=bytes(range(12)))]
+    for msg in sent:
+        sender.send(msg)
+    got = [receiver.recv(1.0) for _ in sent]
+    for a, b in zip(sent, got):
+        assert b is not None and a.equals(b, timestamp_delta=None), (a, b)
+    assert got[0].timestamp == 12.5  # the sender's timestamp is kept
+    sender.shutdown()
+    receiver.shutdown()
 
 
 def test_filters_given_at_construction_take_effect(embedded_server):

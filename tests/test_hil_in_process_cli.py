@@ -34,7 +34,9 @@ def test_passive_run_draws_no_current(tmp_path):
 
 
 @pytest.mark.parametrize("args, message", [
-    (["--road", "T2"], "add --in-process"),
+    (["--road", "T2", "--mode", "warp"], "--mode must be lockstep or realtime"),
+    (["--road", "T2", "--bus", "nonsense"], "is not INTERFACE:CHANNEL"),
+    (["--road", "T2", "--bus", "socketcan:vcan9"], "vcan9"),
     (["--in-process", "--road", "T9"], "unknown road"),
     (["--in-process", "--road", "T2", "--controller", "pid"], "invalid choice"),
     (["--in-process", "--road", "T2", "--fault-corner", "XL", "--alpha", "0.5"], "unknown corner"),

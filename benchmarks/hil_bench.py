@@ -1,0 +1,104 @@
+"""HIL bench figures (prints, asserts nothing): ``python benchmarks/hil_bench.py [--quick]``.
+
+1. Lockstep on the embedded bus, T1 with the FL leak (20 s): real-time factor and frames/s.
+2. The same hub's raw rate: six processes each sending as fast as they can and receiving every
+   other's frames (frames on the bus per second), measured right after run 1; the ratio of the
+   bench's frame rate to that raw rate.
+3. Real time at 200 Hz for 60 s (ISO 8608 C, FL leak from 10 s): deadline misses, cycle jitter
+   p50/p99, and the bus load measured from its log.
+Goals (issue 6): RTF >= 2, ratio >= 0.5, bus load <= 50 % at 500 kbit/s.
+``--quick``: shorter runs (T1 6 s, real time 10 s).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+N_NODES, N_FRAMES = 6, 4000
+
+
+def node(url: str, index: int, start_at: float, out: str) -> None:
+    import can
+
+    from hil.bus import open_bus
+    bus = open_bus(f"embedded:{url}")
+    expected = (N_NODES - 1) * N_FRAMES
+    got = sent = 0
+    time.sleep(max(0.0, start_at - time.time()))
+    started = time.perf_counter()
+    while sent < N_FRAMES or got < expected:
+        if sent < N_FRAMES:
+            bus.send(can.Message(arbitration_id=0x600 + index, is_extended_id=False, data=sent.to_bytes(8, "little")))
+            sent += 1
+        while (msg := bus.recv(0.0 if sent < N_FRAMES else 1.0)) is not None:
+            got += 1
+            if got >= expected and sent >= N_FRAMES:
+                break
+        if sent >= N_FRAMES and msg is None and got < expected:
+            break
+    Path(out).write_text(json.dumps({"seconds": time.perf_counter() - started, "received": got}))
+    bus.shutdown()
+
+
+def raw_rate(url: str, tmp: Path) -> float:
+    start_at = time.time() + 2.0
+    procs = [subprocess.Popen([sys.executable, __file__, "--node", url, str(i), str(start_at), str(tmp / f"n{i}.json")])
+             for i in range(N_NODES)]
+    for p in procs:
+        p.wait(300)
+    results = [json.loads((tmp / f"n{i}.json").read_text()) for i in range(N_NODES)]
+    seconds = max(r["seconds"] for r in results)
+    lost = sum((N_NODES - 1) * N_FRAMES - r["received"] for r in results)
+    if lost:
+        print(f"  raw exchange: {lost} frames not received")
+    return N_NODES * N_FRAMES / seconds
+
+
+def hil_run(url: str, out: Path, *flags: str) -> dict:
+    done = subprocess.run([sys.executable, "-m", "hil.cli", "run", *flags, "--bus", f"embedded:{url}", "--out", str(out)],
+                          capture_output=True, text=True, cwd=ROOT)
+    if done.returncode != 0:
+        print(f"  hil run failed (exit {done.returncode}): {done.stderr.strip().splitlines()[-1:]}")
+    return json.loads((out / "metrics.json").read_text())
+
+
+def main() -> int:
+    from hil.embedded_bus import EmbeddedBusProcess
+
+    quick = "--quick" in sys.argv
+    t1_s, rt_s = ("6", "10") if quick else ("20", "60")
+    with tempfile.TemporaryDirectory() as tmp_dir, EmbeddedBusProcess(0) as server:
+        tmp = Path(tmp_dir)
+        m = hil_run(server.url, tmp / "t1", "--road", "T1", "--duration", t1_s, "--fault-corner", "FL", "--alpha", "0.5")
+        bench_rate = m["frames_logged"] / m["wall_s"]
+        raw = raw_rate(server.url, tmp)
+        print(f"lockstep, embedded bus, T1 {t1_s} s: RTF {m['rtf']:.2f}x (goal >= 2), {m['frames_logged']} frames, "
+              f"{bench_rate:.0f} frames/s on the bus, stalls {m['stalls']}, lost {m['frames_lost']}, "
+              f"E2E errors {m['e2e_errors']}")
+        print(f"embedded bus raw rate, {N_NODES} processes: {raw:.0f} frames/s; bench/raw ratio "
+              f"{bench_rate / raw:.2f} (goal >= 0.5)")
+        r = hil_run(server.url, tmp / "rt", "--road", "iso8608:C", "--duration", rt_s, "--fault-corner", "FL",
+                    "--alpha", "0.2", "--fault-time", "10" if not quick else "5", "--mode", "realtime")
+        cycles = round(float(rt_s) / 0.005)
+        print(f"real time, 200 Hz, {rt_s} s: deadline misses {r['deadline_misses']} of {4 * cycles} corner setpoints, "
+              f"jitter p50 {r['jitter_p50_ms']:.3f} ms, p99 {r['jitter_p99_ms']:.3f} ms, RTF {r['rtf']:.3f}, "
+              f"isolated {r['isolated_corner']} at {r['isolation_time_s']}")
+        print(f"measured bus load (real-time log): {r['bus_load_percent']:.2f} % worst case, "
+              f"{r['bus_load_unstuffed_percent']:.2f} % unstuffed (goal <= 50 %); lockstep log: "
+              f"{m['bus_load_percent']:.2f} %")
+    return 0
+
+
+if __name__ == "__main__":
+    if len(sys.argv) > 1 and sys.argv[1] == "--node":
+        node(sys.argv[2], int(sys.argv[3]), float(sys.argv[4]), sys.argv[5])
+        sys.exit(0)
+    sys.exit(main())
