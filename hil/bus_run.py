@@ -129,8 +129,6 @@ def run_bench(args, out: Path, settings: dict) -> tuple[int, dict]:
     codes: dict[str, int | None] = {}
     try:
         bus = _bus_for_run(args.bus, bench)
-        from hil.bus import open_bus
-        open_bus(bus).shutdown()  # a bus that cannot be opened fails here, in one line
         settings = {**settings, "bus": bus}
         ready = out / "nodes" / "logger.ready"
         ready.unlink(missing_ok=True)

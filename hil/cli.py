@@ -128,7 +128,10 @@ def _run_over_bus(args, sim) -> int:
     if not args.timeout > 0:
         raise UsageError(f"--timeout must be > 0 s, got {args.timeout}")
     try:
-        parse_bus_spec(args.bus or "auto")
+        spec = parse_bus_spec(args.bus or "auto")
+        if spec.interface != "embedded":  # (an embedded bus is started by the run if none is given)
+            from hil.bus import open_bus
+            open_bus(spec).shutdown()
     except BusError as exc:
         raise UsageError(str(exc)) from None
     out = _output_dir(args.out)
