@@ -7,7 +7,8 @@
 3. Real time at 200 Hz for 60 s (ISO 8608 C, FL leak from 10 s): deadline misses, cycle jitter
    p50/p99, and the bus load measured from its log.
 Goals (issue 6): RTF >= 2, ratio >= 0.5, bus load <= 50 % at 500 kbit/s.
-``--quick``: shorter runs (T1 6 s, real time 10 s).
+``--quick``: shorter runs (T1 6 s, real time 10 s). ``--bus SPEC`` (e.g. socketcan:vcan0 inside
+hil/uml-run): runs 1 and 3 on that bus, no raw-rate measurement (it is the embedded hub's).
 """
 
 from __future__ import annotations
@@ -49,6 +50,7 @@ def node(url: str, index: int, start_at: float, out: str) -> None:
 
 
 def raw_rate(url: str, tmp: Path) -> float:
+    """Frames/s on the hub with N_NODES processes sending N_FRAMES each and receiving all others'."""
     start_at = time.time() + 2.0
     procs = [subprocess.Popen([sys.executable, __file__, "--node", url, str(i), str(start_at), str(tmp / f"n{i}.json")])
              for i in range(N_NODES)]
@@ -62,8 +64,8 @@ def raw_rate(url: str, tmp: Path) -> float:
     return N_NODES * N_FRAMES / seconds
 
 
-def hil_run(url: str, out: Path, *flags: str) -> dict:
-    done = subprocess.run([sys.executable, "-m", "hil.cli", "run", *flags, "--bus", f"embedded:{url}", "--out", str(out)],
+def hil_run(bus: str, out: Path, *flags: str) -> dict:
+    done = subprocess.run([sys.executable, "-m", "hil.cli", "run", *flags, "--bus", bus, "--out", str(out)],
                           capture_output=True, text=True, cwd=ROOT)
     if done.returncode != 0:
         print(f"  hil run failed (exit {done.returncode}): {done.stderr.strip().splitlines()[-1:]}")
@@ -71,25 +73,31 @@ def hil_run(url: str, out: Path, *flags: str) -> dict:
 
 
 def main() -> int:
+    import contextlib
+
     from hil.embedded_bus import EmbeddedBusProcess
 
     quick = "--quick" in sys.argv
+    bus = sys.argv[sys.argv.index("--bus") + 1] if "--bus" in sys.argv else None
     t1_s, rt_s = ("6", "10") if quick else ("20", "60")
-    with tempfile.TemporaryDirectory() as tmp_dir, EmbeddedBusProcess(0) as server:
+    with tempfile.TemporaryDirectory() as tmp_dir, \
+            (contextlib.nullcontext() if bus else EmbeddedBusProcess(0)) as server:
         tmp = Path(tmp_dir)
-        m = hil_run(server.url, tmp / "t1", "--road", "T1", "--duration", t1_s, "--fault-corner", "FL", "--alpha", "0.5")
+        spec = bus or f"embedded:{server.url}"
+        m = hil_run(spec, tmp / "t1", "--road", "T1", "--duration", t1_s, "--fault-corner", "FL", "--alpha", "0.5")
         bench_rate = m["frames_logged"] / m["wall_s"]
-        raw = raw_rate(server.url, tmp)
-        print(f"lockstep, embedded bus, T1 {t1_s} s: RTF {m['rtf']:.2f}x (goal >= 2), {m['frames_logged']} frames, "
+        print(f"lockstep, {spec}, T1 {t1_s} s: RTF {m['rtf']:.2f}x (goal >= 2), {m['frames_logged']} frames, "
               f"{bench_rate:.0f} frames/s on the bus, stalls {m['stalls']}, lost {m['frames_lost']}, "
               f"E2E errors {m['e2e_errors']}")
-        print(f"embedded bus raw rate, {N_NODES} processes: {raw:.0f} frames/s; bench/raw ratio "
-              f"{bench_rate / raw:.2f} (goal >= 0.5)")
-        r = hil_run(server.url, tmp / "rt", "--road", "iso8608:C", "--duration", rt_s, "--fault-corner", "FL",
+        if not bus:
+            raw = raw_rate(server.url, tmp)
+            print(f"embedded bus raw rate, {N_NODES} processes: {raw:.0f} frames/s; bench/raw ratio "
+                  f"{bench_rate / raw:.2f} (goal >= 0.5)")
+        r = hil_run(spec, tmp / "rt", "--road", "iso8608:C", "--duration", rt_s, "--fault-corner", "FL",
                     "--alpha", "0.2", "--fault-time", "10" if not quick else "5", "--mode", "realtime")
         cycles = round(float(rt_s) / 0.005)
-        print(f"real time, 200 Hz, {rt_s} s: deadline misses {r['deadline_misses']} of {4 * cycles} corner setpoints, "
-              f"jitter p50 {r['jitter_p50_ms']:.3f} ms, p99 {r['jitter_p99_ms']:.3f} ms, RTF {r['rtf']:.3f}, "
+        print(f"real time, {spec}, 200 Hz, {rt_s} s: deadline misses {r['deadline_misses']} of {4 * cycles} corner "
+              f"setpoints, jitter p50 {r['jitter_p50_ms']:.3f} ms, p99 {r['jitter_p99_ms']:.3f} ms, RTF {r['rtf']:.3f}, "
               f"isolated {r['isolated_corner']} at {r['isolation_time_s']}")
         print(f"measured bus load (real-time log): {r['bus_load_percent']:.2f} % worst case, "
               f"{r['bus_load_unstuffed_percent']:.2f} % unstuffed (goal <= 50 %); lockstep log: "

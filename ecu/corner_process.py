@@ -77,6 +77,14 @@ class CornerNode:
         self.next_fallback_s = 0.0
         self.period_s = self.shell.codec.info("PLANT_SYNC").cycle_time_s
 
+    def _plant_gone(self) -> bool:
+        """Sensors stale: in real time after 10 periods without them; in lockstep (where the plant may
+        pause between cycles) only once the plant itself, heartbeats included, is silent."""
+        realtime = (self.inputs.sync or {}).get("TimingMode", LOCKSTEP) == REALTIME
+        if realtime:
+            return self.shell.partner_timed_out("PLANT")
+        return not self.shell.heard_recently("PLANT", PRESENCE_S)
+
     def _run_finished(self) -> bool:
         return (self.inputs.sync or {}).get("RunState") == RUN_FINISHED
 
@@ -131,7 +139,7 @@ class CornerNode:
                     if realtime or self._inputs_complete(self.ready, waited > WAIT_S) or waited > COMMAND_WAIT_S:
                         counter, self.ready = self.ready, None
                         self._step(counter)
-                elif self.has_run and shell.partner_timed_out("PLANT") and not self._run_finished():
+                elif self.has_run and self._plant_gone() and not self._run_finished():
                     now = time.monotonic()
                     if now >= self.next_fallback_s:
                         self.next_fallback_s = now + self.period_s

@@ -145,7 +145,7 @@ def run_bench(args, out: Path, settings: dict) -> tuple[int, dict]:
         bench.start("SUPERVISOR", _python("ecu.supervisor_process", *common, "--allocation", args.allocation,
                                           "--summary", str(out / "nodes" / "SUPERVISOR.json")))
         plant = bench.start("PLANT", _python("plant_sim.cli", "run", *plant_flags(args), "--bus", bus,
-                                             "--mode", args.mode, "--start-timeout", "60", "--progress",
+                                             "--mode", args.mode, "--start-timeout", "300", "--progress",
                                              "--summary", str(out / "nodes" / "PLANT.json")))
         started = time.monotonic()
         last_line = ""
