@@ -130,8 +130,7 @@ def make_corner_config(corner: str, calibration: Calibration, codec, settings: I
         raise ValueError(f"unknown controller {controller!r}; expected {', '.join(CONTROLLERS)}")
     wire = WireScales.from_codec(codec)
     d = calibration.damper
-    damper = DamperModel(d["fc_npa"], d["a1_spm"], d["a2_pm"], d["imax_a"],
-                         calibration.control["nominal_mean_current_a"])
+    damper = DamperModel.from_calibration(calibration)
     fixed = float_ctrl = None
     if controller != "passive":
         controllers = controllers if controllers is not None else lpv_controller.load_controllers(calibration)

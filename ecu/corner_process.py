@@ -17,6 +17,7 @@ from __future__ import annotations
 import sys
 import time
 
+from dbc.codec import CanCodec
 from ecu import corner_ecu
 from ecu.bus_inputs import OUTPUT_MESSAGES, SENSOR_MESSAGES, CycleInputs, previous
 from ecu.calibration import CORNERS, CalibrationError, load_calibration
@@ -58,17 +59,18 @@ class CornerNode:
         self.out_name = f"ECU_{corner}_OUT"
         listen = ("PLANT_SYNC", *SENSOR_MESSAGES, *OUTPUT_MESSAGES, "SUP_CMD", "HB_PLANT", "HB_SUPERVISOR",
                   *(f"HB_ECU_{c}" for c in CORNERS))
-        self.shell = NodeShell(f"ECU_{corner}", args.bus, listen=listen)
+        codec = CanCodec()
         try:
-            self.config = corner_ecu.make_corner_config(corner, calibration, self.shell.codec,
-                                                        load_isolation_settings(), args.controller, args.float_law)
+            self.config = corner_ecu.make_corner_config(corner, calibration, codec, load_isolation_settings(),
+                                                        args.controller, args.float_law)
         except ValueError as exc:  # e.g. controllers made from another calibration
-            self.shell.close()
             raise NodeError(str(exc)) from None
         self.state = corner_ecu.initial_state(self.config)
         self.summary_path = args.summary
         # compile the integer law now, not in the first cycle (lockstep stall guard)
         corner_ecu.corner_step(self.config, self.state, [0] * 16, [0] * 4, None)
+        # join the bus last: frames queued while starting would be answered late
+        self.shell = NodeShell(f"ECU_{corner}", args.bus, codec=codec, listen=listen)
         self.inputs = CycleInputs()
         self.own_setpoints: dict[int, int] = {}
         self.ready: int | None = None  # counter of a cycle whose sensors are complete
@@ -118,7 +120,7 @@ class CornerNode:
         self.has_run = True
         self.shell.state = STATE_RUNNING if command is not None or self.config.controller != "ftc" else STATE_DEGRADED
 
-    def _send(self, out, counter):
+    def _send(self, out, counter: int | None):
         self.shell.send(self.out_name, {"CornerMode": out.mode, "CurrentSetpoint": out.setpoint_raw,
                                         "FaultEstimate": out.fault_estimate_raw,
                                         "ResidualNorm": out.residual_norm_raw}, cycle=counter)
@@ -128,11 +130,10 @@ class CornerNode:
         try:
             while not shell.stop_requested:
                 shell.heartbeat_if_due()
-                result = shell.receive(0.002)
-                if result is not None:
+                for result in shell.receive_all(0.002):
                     counter = self.inputs.add(result.info.name, result.signals)
                     if counter is not None and self.inputs.sensors_complete(counter):
-                        self.ready, self.ready_since = counter, time.monotonic()
+                        self.ready, self.ready_since = counter, time.monotonic()  # a stale one is dropped
                 if self.ready is not None:
                     realtime = (self.inputs.sync or {}).get("TimingMode", LOCKSTEP) == REALTIME
                     waited = time.monotonic() - self.ready_since
@@ -143,9 +144,7 @@ class CornerNode:
                     now = time.monotonic()
                     if now >= self.next_fallback_s:
                         self.next_fallback_s = now + self.period_s
-                        out = corner_ecu.passive_output()
-                        shell.send(self.out_name, {"CornerMode": out.mode, "CurrentSetpoint": 0, "FaultEstimate": 0,
-                                                   "ResidualNorm": 0})
+                        self._send(corner_ecu.passive_output(), None)  # own counter sequence: no cycle
                         shell.state = STATE_DEGRADED
                 elif not self.has_run:
                     shell.state = STATE_WAITING

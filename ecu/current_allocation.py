@@ -38,6 +38,12 @@ class DamperModel:
     imax_a: float
     nominal_mean_current_a: float  # In0
 
+    @classmethod
+    def from_calibration(cls, calibration) -> "DamperModel":
+        """The MR damper of an ECU calibration (eq. 4b) with its mean nominal current In0."""
+        d = calibration.damper
+        return cls(d["fc_npa"], d["a1_spm"], d["a2_pm"], d["imax_a"], calibration.control["nominal_mean_current_a"])
+
     @property
     def compensation_max_a(self) -> float:
         """Ic_max = 2*Ic0 + In0 with Ic0 = Imax/2 - In0 (eq. 29)."""

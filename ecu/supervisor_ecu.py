@@ -88,8 +88,7 @@ def make_supervisor_config(calibration: Calibration, codec, settings: IsolationS
         raise ValueError(f"unknown allocation {allocation!r}; expected {', '.join(ALLOCATIONS)}")
     wire = WireScales.from_codec(codec)
     d = calibration.damper
-    damper = DamperModel(d["fc_npa"], d["a1_spm"], d["a2_pm"], d["imax_a"],
-                         calibration.control["nominal_mean_current_a"])
+    damper = DamperModel.from_calibration(calibration)
     design = fdi.make_design(calibration, wire.sensor_lsb)
     fx = fdi_fixed_point.design_fixed_point(design, wire.sensor_lsb, wire.current_lsb_a, d["a1_spm"], d["a2_pm"])
     return SupervisorConfig(controller, allocation, float_fdi, wire, settings, damper, dict(d), fx, design,

@@ -13,6 +13,7 @@ from __future__ import annotations
 import sys
 import time
 
+from dbc.codec import CanCodec
 from ecu import supervisor_ecu
 from ecu.bus_inputs import SENSOR_MESSAGES, OUTPUT_MESSAGES, CycleInputs, previous
 from ecu.calibration import CORNERS, CalibrationError, load_calibration
@@ -49,13 +50,15 @@ class SupervisorNode:
         except CalibrationError as exc:
             raise NodeError(str(exc)) from None
         listen = ("PLANT_SYNC", *SENSOR_MESSAGES, *OUTPUT_MESSAGES, "HB_PLANT", *(f"HB_ECU_{c}" for c in CORNERS))
-        self.shell = NodeShell("SUPERVISOR", args.bus, listen=listen)
-        self.config = supervisor_ecu.make_supervisor_config(calibration, self.shell.codec, load_isolation_settings(),
+        codec = CanCodec()
+        self.config = supervisor_ecu.make_supervisor_config(calibration, codec, load_isolation_settings(),
                                                             args.controller, args.allocation, args.float_fdi)
         self.state = supervisor_ecu.initial_state(self.config)
         self.summary_path = args.summary
         # compile the integer FDI now, not in the first cycle (the corners would run without commands)
         supervisor_ecu.supervisor_step(self.config, self.state, [0] * 16, [0] * 4, 0.0)
+        # join the bus last: frames queued while starting would be answered late
+        self.shell = NodeShell("SUPERVISOR", args.bus, codec=codec, listen=listen)
         self.inputs = CycleInputs()
         self.period_s = self.shell.codec.info("PLANT_SYNC").cycle_time_s
         self.ready: int | None = None
@@ -90,6 +93,8 @@ class SupervisorNode:
                     name = result.info.name
                     counter = self.inputs.add(name, result.signals)
                     if counter is not None and self.inputs.sensors_complete(counter):
+                        if self.ready is not None:  # every cycle gets its command, in order (corners wait for it)
+                            self._step(self.ready)
                         self.ready, self.ready_since = counter, time.monotonic()
                     if name == "PLANT_SYNC" and result.signals.get("RunState") == 0:
                         self.cycles = 0  # a new run (IDLE before the first cycle)

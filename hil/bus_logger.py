@@ -5,7 +5,12 @@
 * ``run.mcap``: one JSON channel per DBC message (``/can/<MESSAGE>``, physical signal values,
   jsonschema), one channel of raw frames (``/can/raw``: id, flags, dlc, base64 data), the DBC as
   an attachment, the run's settings as metadata. SIGINT/SIGTERM end the recording cleanly: the
-  frames still queued are drained, then the MCAP summary is written (``finish``).
+  frames still queued are drained, then the MCAP file is written and finished.
+
+While recording, a frame costs one receive and one log line; decoding and the MCAP are done at
+the end from the frames kept in memory (≈ 100 bytes a frame), so the logger keeps up with the
+bus in real time even where the machine is slow (on SocketCAN a reader that falls behind loses
+frames when its socket buffer fills, as on a real bus; the buffer is also enlarged to 8 MiB).
 
 Timestamps: ``wall`` = the Unix time of reception (as candump); ``sim`` = simulation time, for
 lockstep runs: the cycle index counted from PLANT_SYNC frames times Ts, plus 1 us per frame
@@ -100,7 +105,8 @@ class BusLogger:
         self.period_s = codec.info("PLANT_SYNC").cycle_time_s
         self.sync_id = codec.info("PLANT_SYNC").frame_id
         self.log = open(out_dir / "candump.log", "w", buffering=1 << 16)
-        self.mcap = McapRecorder(out_dir / "run.mcap", codec, settings)
+        self.mcap_path, self.settings = out_dir / "run.mcap", settings
+        self.kept: list[tuple[float, can.Message]] = []
         self.frames = 0
         self.cycle = -1
         self.last_counter = None
@@ -131,7 +137,7 @@ class BusLogger:
         t = self._timestamp(frame)
         self.log.write(format_line(t, self.channel_name, frame.arbitration_id, bytes(frame.data),
                                    frame.is_extended_id) + "\n")
-        self.mcap.add(t, frame)
+        self.kept.append((t, frame))
         self.frames += 1
 
     def run(self, ready_file: str | None = None) -> int:
@@ -151,7 +157,27 @@ class BusLogger:
 
     def close(self) -> None:
         self.log.close()
-        self.mcap.finish()
+        recorder = McapRecorder(self.mcap_path, self.codec, self.settings)
+        for t, frame in self.kept:
+            recorder.add(t, frame)
+        recorder.finish()
+
+
+def _enlarge_receive_buffer(bus, size: int = 8 << 20) -> None:
+    """A larger kernel receive buffer for a SocketCAN logger (bursts while the disk is busy)."""
+    import socket as socket_module
+
+    sock = getattr(bus, "socket", None)
+    if not isinstance(sock, socket_module.socket):
+        return
+    for option in (getattr(socket_module, "SO_RCVBUFFORCE", None), socket_module.SO_RCVBUF):
+        if option is None:
+            continue
+        try:
+            sock.setsockopt(socket_module.SOL_SOCKET, option, size)
+            return
+        except OSError:
+            continue
 
 
 def channel_name_for(spec) -> str:
@@ -170,6 +196,7 @@ def main(args) -> int:
     settings = json.loads(args.settings) if args.settings else {}
     codec = CanCodec(args.dbc) if args.dbc else CanCodec()
     bus = open_bus(spec)
+    _enlarge_receive_buffer(bus)
     logger = BusLogger(bus, codec, out, channel_name_for(spec), args.time, settings)
 
     def _stop(*_):

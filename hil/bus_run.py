@@ -179,7 +179,7 @@ def run_bench(args, out: Path, settings: dict) -> tuple[int, dict]:
         "stalls": plant_summary.get("stalls"),
         "jitter_p50_ms": plant_summary.get("jitter_p50_ms"), "jitter_p99_ms": plant_summary.get("jitter_p99_ms"),
         "rtf": plant_summary.get("rtf"), "wall_s": plant_summary.get("wall_s"),
-        "mode": args.mode, "exit_codes": codes,
+        "mode": args.mode, "bus": settings.get("bus"), "exit_codes": codes,
         "node_e2e_errors": {n: (summaries[n] or {}).get("e2e_errors") for n in senders},
     })
     metrics.update({k: settings[k] for k in ("controller", "allocation", "road") if k in settings})

@@ -145,7 +145,7 @@ def _run_over_bus(args, sim) -> int:
         raise UsageError(str(exc)) from None
     iso = (f"{data['isolated_corner']} at {data['isolation_time_s']:.3f} s" if data["isolated_corner"] else "none")
     rtf = f"{data['rtf']:.2f}x real time" if data.get("rtf") else "rtf n/a"
-    print(f"{args.controller} on {sim.road.name} over {data.get('exit_codes') and args.bus or 'auto'} ({args.mode}): "
+    print(f"{args.controller} on {sim.road.name} over {data.get('bus', args.bus or 'auto')} ({args.mode}): "
           f"roll RMS {data['roll_rms_rad']:.5g} rad, isolated {iso}, {data['frames_logged']} frames logged "
           f"({data['frames_lost']} lost), E2E errors {data['e2e_errors']}, bus load {data['bus_load_percent']:.1f} %, "
           f"{rtf} -> {out}/")

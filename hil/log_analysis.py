@@ -7,7 +7,8 @@ receivers are replayed (``dbc.codec.RxMonitor`` on the log's timestamps).
 
 Metrics (the keys of the in-process run; None where the bus does not carry the quantity):
 roll/pitch/heave-acceleration RMS from TRUTH_BODY; the isolated corner and the isolation time
-(first SUP_CMD naming a corner, at the start of its cycle); false alarms (a corner isolated other
+(first SUP_CMD naming a corner, at the start of its cycle: frames are placed in their plant cycle
+by their alive counter, see ``_cycle_of``); false alarms (a corner isolated other
 than the one whose TRUTH_FDELTA is non-zero, or before its loss starts); the fault-estimate
 error (that corner's FaultEstimate against its F_delta at the truth samples after isolation); the
 largest CurrentSetpoint; E2E errors; and the bus load measured over the log
@@ -77,7 +78,8 @@ def decode_log(lines, codec: CanCodec, source: str = "log") -> DecodedLog:
             continue
         if info.name == "PLANT_SYNC":
             cycle += 1
-        decoded.series[info.name].append((frame.timestamp_s, cycle, result.signals))
+        decoded.series[info.name].append((frame.timestamp_s, _cycle_of(info, result.signals, cycle),
+                                          result.signals))
     counts = monitor.counts
     decoded.e2e = {"e2e_errors": counts.errors, "crc_errors": counts.crc_errors,
                    "wrong_sequence": counts.wrong_sequence, "lost_frames": counts.lost_frames,
@@ -88,6 +90,22 @@ def decode_log(lines, codec: CanCodec, source: str = "log") -> DecodedLog:
     except ValueError:
         pass
     return decoded
+
+
+CYCLE_MESSAGES_PREFIXES = ("PLANT_SENSORS_", "ECU_", "SUP_CMD")
+
+
+def _cycle_of(info, signals: dict, sync_cycle: int) -> int:
+    """The plant cycle a frame belongs to.
+
+    Control frames sent once per cycle carry the cycle mod 16 in their alive counter: such a frame
+    belongs to the latest cycle with that counter (a supervisor command may be logged after the
+    next cycle's sync, the plant does not wait for it). Other frames belong to the cycle of the
+    last PLANT_SYNC before them.
+    """
+    if info.name.startswith(CYCLE_MESSAGES_PREFIXES) and "Counter" in signals and sync_cycle >= 0:
+        return sync_cycle - (sync_cycle - int(signals["Counter"])) % 16
+    return sync_cycle
 
 
 def _as_message(frame: LogFrame):

@@ -94,6 +94,18 @@ class NodeShell:
             if time.monotonic() >= deadline:
                 return None
 
+    def receive_all(self, timeout_s: float, limit: int = 256) -> list[RxResult]:
+        """The next valid frame (waiting up to ``timeout_s``) and every one already queued behind it.
+
+        A node that fell behind (busy, or just started) sees its whole backlog at once and can
+        answer the latest cycle instead of stale ones."""
+        first = self.receive(timeout_s)
+        results = []
+        while first is not None and len(results) < limit:
+            results.append(first)
+            first = self.receive(0.0)
+        return results
+
     def partner_timed_out(self, partner: str, now_s: float | None = None) -> bool:
         return self.monitor.timed_out(PARTNER_MESSAGE[partner], time.monotonic() if now_s is None else now_s)
 

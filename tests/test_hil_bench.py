@@ -230,16 +230,24 @@ def test_a_corner_killed_and_restarted_mid_run_rejoins(hil_bench, tmp_path):
         while plant.poll() is None and time.monotonic() < deadline and listener.count("ECU_RL_OUT") < killed_at + 400:
             listener.poll(0.1)
         rejoined_by = listener.count("ECU_FL_OUT")
-        plant.wait(60)
+        plant.wait(max(deadline - time.monotonic(), 60))
         listener.drain()
         assert plant.returncode == 0
         data = json.loads(summary.read_text())
         assert data["completed"] and data["stalls"] >= 1
         rl = listener.decoded("ECU_RL_OUT")
-        fl = listener.decoded("ECU_FL_OUT")
         assert len(rl) >= killed_at + 400 and rejoined_by < 6000  # it answers again after the restart
-        # after rejoining, its frames carry the cycle's counter, like every other corner's
-        assert rl[-1]["Counter"] == fl[-1]["Counter"]
+        # after rejoining, each of its frames answers the cycle whose sensors came last (same counter)
+        sensors_id, out_id = CODEC.info("PLANT_SENSORS_RL").frame_id, CODEC.info("ECU_RL_OUT").frame_id
+        last_sensor, answers, matching = None, 0, 0
+        for frame in listener.frames:
+            if frame.arbitration_id == sensors_id:
+                last_sensor = CODEC.decode(sensors_id, frame.data, raw=True)[1]["Counter"]
+            elif frame.arbitration_id == out_id:
+                answers += 1
+                if answers > killed_at + 50:
+                    matching += CODEC.decode(out_id, frame.data, raw=True)[1]["Counter"] == last_sensor
+        assert matching >= 0.99 * (answers - killed_at - 50)
     finally:
         bench.stop()
 

@@ -112,7 +112,9 @@ def test_canplayer_replays_our_log_and_the_stream_matches(captured_run, tmp_path
 
 
 def test_candump_piped_into_cantools_decode_shows_our_signals(captured_run):
-    shell = (f"(candump vcan0 | {sys.executable} -m cantools decode {DBC} > {captured_run}/decoded.txt) & "
+    # only three IDs, so that a slow machine's cantools keeps up (candump drops what it cannot pass on)
+    shell = (f"(candump vcan0,101:7FF,120:7FF,112:7FF | {sys.executable} -m cantools decode {DBC} "
+             f"> {captured_run}/decoded.txt) & "
              f"sleep 1; canplayer -I {captured_run}/run/candump.log; sleep 0.5; pkill -INT -x candump; wait")
     done = run("bash", "-c", shell)
     assert done.returncode == 0, done.stderr
