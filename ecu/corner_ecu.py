@@ -23,7 +23,7 @@ Safe outputs: ``passive_output`` (0 A, PASSIVE_FALLBACK) when the corner's senso
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -43,7 +43,7 @@ FTC_MONITORING, FTC_ISOLATED, FTC_COMPENSATING_EQ25, FTC_COMPENSATING_CONSTRAINE
 MAX_REMAINING_LOSS = 0.95  # a leak estimate never claims more than 95 % of the force lost
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class SupervisorCommand:
     """SUP_CMD in raw counts."""
 
@@ -65,6 +65,14 @@ class WireScales:
     residual_raw_range: tuple[int, int]
     force_lsb_n: float
     force_raw_range: tuple[int, int]
+
+    @property
+    def zdef_lsb_m(self) -> float:
+        return float(self.sensor_lsb[8])
+
+    @property
+    def zdefdot_lsb_mps(self) -> float:
+        return float(self.sensor_lsb[12])
 
     @classmethod
     def from_codec(cls, codec) -> "WireScales":
@@ -98,8 +106,13 @@ class CornerConfig:
     fdi: fdi_fixed_point.FixedPointFdi | None
     detect_threshold_q: int
 
+    @property
+    def residual_scale(self) -> int:
+        """ResidualNorm counts per unit of sqrt(score / threshold)."""
+        return round(1.0 / self.wire.residual_lsb)
 
-@dataclass(frozen=True)
+
+@dataclass(frozen=True, slots=True)
 class CornerState:
     law: object  # FixedPointState or LpvState
     compensation_current_a: float = 0.0  # held over the period just ended
@@ -107,7 +120,7 @@ class CornerState:
     loss_den: float = 0.0
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class CornerOutput:
     mode: int
     setpoint_raw: int
@@ -119,7 +132,6 @@ class CornerOutput:
     compensation_status: str = CompensationStatus.NONE.value
     fault_estimate_n: float = 0.0
     residual: float = 0.0  # eq. (15) residual of this corner (noise std)
-    scores: np.ndarray = field(default_factory=lambda: np.zeros(4))  # all four GLR scores
 
 
 def make_corner_config(corner: str, calibration: Calibration, codec, settings: IsolationSettings,
@@ -166,24 +178,26 @@ def residual_norm_raw(config: CornerConfig, score_q: int) -> int:
     """sqrt(score / threshold) in ResidualNorm counts, by integer square root."""
     if config.detect_threshold_q <= 0:
         return 0
-    scale = round(1.0 / config.wire.residual_lsb)
+    scale = config.residual_scale
     value = math.isqrt((int(score_q) * scale * scale) // config.detect_threshold_q)
     return int(min(value, config.wire.residual_raw_range[1]))
 
 
 def corner_step(config: CornerConfig, state: CornerState, sensors_raw: np.ndarray,
-                previous_setpoints_raw: np.ndarray, command: SupervisorCommand | None
-                ) -> tuple[CornerState, CornerOutput]:
-    """One cycle of corner ``config.corner`` (see the module docstring)."""
+                previous_setpoints_raw: np.ndarray, command: SupervisorCommand | None,
+                fdi_out: fdi_fixed_point.FdiIntegers | None = None) -> tuple[CornerState, CornerOutput]:
+    """One cycle of corner ``config.corner`` (see the module docstring).
+
+    ``fdi_out``: ``fdi_fixed_point.fdi_step`` of these same inputs, if already computed (the
+    in-process bench computes it once for the five nodes; an ECU computes its own)."""
     if config.controller == "passive":
         return state, CornerOutput(MODE_NOMINAL, 0, 0, 0)
     wire, i = config.wire, config.index
-    sensors_raw = np.asarray(sensors_raw, dtype=np.int64)
-    zdef_raw, rate_raw = int(sensors_raw[ZDEF][i]), int(sensors_raw[ZDEFDOT][i])
-    zdef, zdefdot = zdef_raw * wire.sensor_lsb[8], rate_raw * wire.sensor_lsb[12]
+    zdef_raw, rate_raw = int(sensors_raw[ZDEF.start + i]), int(sensors_raw[ZDEFDOT.start + i])
+    zdef, zdefdot = zdef_raw * wire.zdef_lsb_m, rate_raw * wire.zdefdot_lsb_mps
     i0 = config.damper.nominal_mean_current_a
     if config.fixed_law is not None:
-        comp_q15 = int(np.rint(state.compensation_current_a / i0 * 2 ** 15))
+        comp_q15 = round(state.compensation_current_a / i0 * 2 ** 15)  # half to even, as np.rint
         law, nominal_raw = lpv_fixed_point.step(config.fixed_law, state.law, zdef_raw, rate_raw, comp_q15)
         nominal = nominal_raw * wire.current_lsb_a
     else:
@@ -196,19 +210,17 @@ def corner_step(config: CornerConfig, state: CornerState, sensors_raw: np.ndarra
         isolated_here = command.isolated_corner == i + 1
     # FDI of this corner (stateless for s = 0)
     estimate_n = residual = 0.0
-    scores = np.zeros(4)
     residual_raw = 0
     loss_num, loss_den = state.loss_num, state.loss_den
     if config.fdi is not None:
-        out = fdi_fixed_point.fdi_step(config.fdi, sensors_raw, previous_setpoints_raw)
+        out = fdi_out if fdi_out is not None else fdi_fixed_point.fdi_step(config.fdi, sensors_raw,
+                                                                           previous_setpoints_raw)
         estimate_n = float(out.estimates_n[i])
         residual = float(out.residuals_q[i]) / 2.0 ** fdi_fixed_point.QE
-        scores = out.scores_q / 2.0 ** (2 * fdi_fixed_point.QE)
         residual_raw = residual_norm_raw(config, out.scores_q[i])
         if isolated_here:
             held = previous_setpoints_raw[i] * wire.current_lsb_a
-            nominal_force = float(nominal_damper_force_n(config.damper_table, np.array([zdef]),
-                                                         np.array([zdefdot]), np.array([held]))[0])
+            nominal_force = float(nominal_damper_force_n(config.damper_table, zdef, zdefdot, held))
             loss_num += estimate_n * nominal_force
             loss_den += nominal_force ** 2
     authority = 1.0
@@ -219,5 +231,5 @@ def corner_step(config: CornerConfig, state: CornerState, sensors_raw: np.ndarra
     mode = MODE_COMPENSATING if cmd.status is not CompensationStatus.NONE else MODE_NOMINAL
     output = CornerOutput(mode, setpoint_raw, to_raw(estimate_n, wire.estimate_lsb_n, wire.estimate_raw_range),
                           residual_raw, nominal, cmd.compensation_current_a, cmd.status.value, estimate_n,
-                          residual, scores)
+                          residual)
     return CornerState(law, cmd.compensation_current_a, loss_num, loss_den), output

@@ -51,7 +51,7 @@ class DamperModel:
         return 2.0 * ic0 + self.nominal_mean_current_a
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class CurrentCommand:
     total_current_a: float
     compensation_current_a: float

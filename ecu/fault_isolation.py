@@ -49,7 +49,7 @@ class IsolationSettings:
     persistence: int
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class IsolationState:
     candidate: int | None = None
     run_length: int = 0

@@ -58,7 +58,7 @@ def design_fixed_point(design: ParityDesign, sensor_lsb: np.ndarray, current_lsb
                          round(a2_pm * zdef_lsb * (1 << QV)))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class FdiIntegers:
     e_q: np.ndarray  # whitened residual, Q(QE)
     scores_q: np.ndarray  # GLR scores, Q(2*QE)

@@ -73,7 +73,7 @@ class FixedPointCorner:
         object.__setattr__(self, "_stacked", np.concatenate([top, bottom], axis=1).reshape(4, -1))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class FixedPointState:
     x: np.ndarray  # int64 holding int32 values
     w_q20: int  # u_f / In0

@@ -57,7 +57,7 @@ class SupervisorConfig:
     allocator: ConstrainedAllocator
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class SupervisorState:
     isolation: IsolationState = IsolationState()
     float_fdi: object = None
@@ -70,7 +70,7 @@ class SupervisorState:
     remaining: float = 1.0  # estimated remaining share of the isolated damper
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class SupervisorOutput:
     command: SupervisorCommand
     scores: np.ndarray  # GLR score per hypothesis (noise variances)
@@ -127,28 +127,37 @@ def shadow_compensation_a(damper: DamperModel, setpoint_a: float, force_n: float
 
 
 def supervisor_step(config: SupervisorConfig, state: SupervisorState, sensors_raw: np.ndarray,
-                    previous_setpoints_raw: np.ndarray, t_s: float) -> tuple[SupervisorState, SupervisorOutput]:
-    """One cycle (see the module docstring); ``t_s`` only labels the isolation time."""
+                    previous_setpoints_raw: np.ndarray, t_s: float,
+                    fdi_out: fdi_fixed_point.FdiIntegers | None = None) -> tuple[SupervisorState, SupervisorOutput]:
+    """One cycle (see the module docstring); ``t_s`` only labels the isolation time; ``fdi_out``
+    as in ``ecu.corner_ecu.corner_step``."""
     if config.controller != "ftc":
         return state, SupervisorOutput(idle_command(), np.zeros(4), np.zeros(4), None, None)
     wire = config.wire
     sensors_raw = np.asarray(sensors_raw, dtype=np.int64)
     previous_setpoints_raw = np.asarray(previous_setpoints_raw, dtype=np.int64)
-    measured = sensors_raw * wire.sensor_lsb
-    zdef, zdefdot = measured[ZDEF], measured[ZDEFDOT]
+    zdef, zdefdot = sensors_raw[ZDEF] * wire.sensor_lsb[ZDEF], sensors_raw[ZDEFDOT] * wire.sensor_lsb[ZDEFDOT]
     previous_currents = previous_setpoints_raw * wire.current_lsb_a
-    nominal_force = nominal_damper_force_n(config.damper_table, zdef, zdefdot, previous_currents)
     float_state = state.float_fdi
     if config.float_fdi:  # s = 0: the current of cycle k does not enter the residual
         float_state, out = fdi.fdi_step(config.design, config.settings, config.damper_table, float_state,
-                                        measured, previous_currents, previous_currents, t_s)
+                                        sensors_raw * wire.sensor_lsb, previous_currents, previous_currents, t_s)
         scores, estimates, isolation = out.scores, out.estimates_n, float_state.isolation
     else:
-        out = fdi_fixed_point.fdi_step(config.fdi, sensors_raw, previous_setpoints_raw)
+        out = fdi_out if fdi_out is not None else fdi_fixed_point.fdi_step(config.fdi, sensors_raw,
+                                                                           previous_setpoints_raw)
         scores = out.scores_q / 2.0 ** (2 * fdi_fixed_point.QE)
         estimates = out.estimates_n.astype(float)
-        isolation = isolation_step(config.settings, state.isolation, scores, t_s,
-                                   admissible_hypotheses(estimates, nominal_force))
+        admissible = None  # the gate only matters for a score above the threshold
+        if state.isolation.isolated is None and scores.max() > config.settings.detect_threshold:
+            admissible = admissible_hypotheses(
+                estimates, nominal_damper_force_n(config.damper_table, zdef, zdefdot, previous_currents))
+        isolation = isolation_step(config.settings, state.isolation, scores, t_s, admissible)
+    if isolation.isolated is None:  # monitoring: no command to compute
+        return (SupervisorState(isolation, float_state, state.loss_num, state.loss_den, np.zeros(4), state.forces_n,
+                                zdef, zdefdot, state.remaining),
+                SupervisorOutput(idle_command(), scores, estimates, None, None))
+    nominal_force = nominal_damper_force_n(config.damper_table, zdef, zdefdot, previous_currents)
     forces = np.zeros(4)
     loss_num, loss_den, remaining = state.loss_num, state.loss_den, state.remaining
     ftc_state = FTC_MONITORING

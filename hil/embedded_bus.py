@@ -50,6 +50,7 @@ PROTOCOL_VERSION = 1
 HEADER = struct.Struct("<dIBBB")
 FLAG_EXTENDED, FLAG_REMOTE, FLAG_ERROR, FLAG_FD, FLAG_BRS, FLAG_ESI = 1, 2, 4, 8, 16, 32
 MAX_QUEUE_BYTES = 64 << 20
+SHUTDOWN_DRAIN_S = 0.5
 HELLO_LIMIT = 1 << 16
 
 
@@ -489,8 +490,20 @@ class EmbeddedBusClient(can.BusABC):
         return self._sock.fileno()
 
     def shutdown(self) -> None:
+        """Leave the bus without losing what was sent: half-close, read until the hub closes (at most
+        ``SHUTDOWN_DRAIN_S``), then close. (Closing a socket with unread data makes the kernel send a
+        reset, and the hub could lose the last frames this client sent.)"""
         if self._is_shutdown:
             return
+        try:
+            self._sock.shutdown(socket.SHUT_WR)
+            deadline = time.monotonic() + SHUTDOWN_DRAIN_S
+            while (remaining := deadline - time.monotonic()) > 0:
+                ready, _, _ = select.select([self._sock], [], [], remaining)
+                if not ready or not self._sock.recv(1 << 16):
+                    break
+        except OSError:
+            pass
         _close_quietly(self._sock)
         super().shutdown()
 

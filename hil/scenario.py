@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ecu import corner_ecu, supervisor_ecu
+from ecu import corner_ecu, fdi_fixed_point, supervisor_ecu
 from ecu.calibration import CORNERS, Calibration
 from ecu.corner_ecu import CONTROLLERS
 from ecu.current_allocation import CompensationStatus
@@ -90,9 +90,12 @@ class InProcessBench:
             raw = self.sensors_raw(sample.sensors)
             setpoints = np.zeros(4, dtype=np.int64)
             reported = np.zeros(4, dtype=np.int64)
+            # the five nodes' integer FDI of this cycle has the same inputs: computed once here
+            shared = (fdi_fixed_point.fdi_step(self.supervisor.fdi, raw, previous_setpoints)
+                      if self.controller == "ftc" and not self.supervisor.float_fdi else None)
             for i, config in enumerate(self.corners):
                 corner_states[i], corner_out = corner_ecu.corner_step(config, corner_states[i], raw,
-                                                                      previous_setpoints, command)
+                                                                      previous_setpoints, command, shared)
                 setpoints[i], reported[i] = corner_out.setpoint_raw, corner_out.fault_estimate_raw
                 status_log[k, i] = corner_out.compensation_status
                 residual_log[k, i] = corner_out.residual_norm_raw * wire.residual_lsb
@@ -100,7 +103,7 @@ class InProcessBench:
                 forces_log[k] = np.array(command.compensation_force_raw) * wire.force_lsb_n
             estimates[k] = reported * wire.estimate_lsb_n
             sup_state, out = supervisor_ecu.supervisor_step(self.supervisor, sup_state, raw, previous_setpoints,
-                                                            sample.t_s)
+                                                            sample.t_s, shared)
             score_log[k] = out.scores
             setpoint_log[k] = setpoints
             command, previous_setpoints = out.command, setpoints
