@@ -237,6 +237,8 @@ def write_plots(decoded: DecodedLog, out_dir: Path) -> list[Path]:
         ax.set_ylabel(f"{c} (N)")
     axes[0].legend(loc="upper right", fontsize=7)
     axes[-1].set_xlabel("t (s)")
+    fig.suptitle("F_delta estimate of each corner's ECU (it assumes its own damper leaks;\n"
+                 "only the isolated corner's estimate is a measurement)", fontsize=9)
     save(fig, "fault_estimates.png")
     return written
 
