@@ -4,12 +4,13 @@
 Each plant cycle: gather the four sensor frames of the cycle (alive counter k mod 16), the
 other corners' setpoints and the supervisor's command of cycle k-1, step, send ECU_xx_OUT with
 the cycle's counter. In lockstep (PLANT_SYNC.TimingMode) it waits for the inputs of cycle k-1
-from partners that are present (a frame of theirs within ``PRESENCE_S``), at most ``WAIT_S`` for corners and ``COMMAND_WAIT_S`` for the supervisor;
-in real time it uses the latest it has. (In lockstep the other corners' setpoints of k-1 are on
-the bus before the plant's sensors of k, since the plant waited for them; the supervisor's
-command of k-1 is the one input the plant does not wait for.) Without the supervisor's command it runs the nominal
-law without compensation; with stale sensors (after having run) it sends the passive output
-(0 A, PASSIVE_FALLBACK) every period on its own clock. Heartbeats report missing partners.
+from partners that are present: at most ``WAIT_S`` for the other corners' setpoints (on the bus
+before the plant's sensors of k already, since the plant waited for them) and ``COMMAND_WAIT_S``
+for the supervisor's command (the one input the plant does not wait for); in real time it uses
+the latest it has. With a backlog (busy, or just started) it answers the latest cycle only.
+Without the supervisor's command it runs the nominal law without compensation; with stale
+sensors (after having run) it sends the passive output (0 A, PASSIVE_FALLBACK) every period on
+its own clock. Heartbeats report missing partners.
 """
 
 from __future__ import annotations

@@ -1,7 +1,11 @@
 """``hil``: the bench's command line.
 
+    hil run --road ... [--bus SPEC] [--mode {lockstep,realtime}] --out DIR
+                                                        one scenario on the bus: plant + five ECU processes
     hil run --in-process --road ... --controller {passive,lpv,ftc} --out DIR
                                                         one scenario, plant + ECU steps in one process
+    hil log --bus SPEC --out DIR [--time {wall,sim}]    record the bus: candump.log + run.mcap
+    hil analyze LOG [--dbc PATH] [--out DIR]            metrics and plots from a candump log
     hil paper --in-process [--out DIR]                  the paper's T1/T2 study, table and figures
     hil busload [--dbc PATH] [--bitrate 500000] [LOG]   bus load from the DBC schedule or a candump log
     hil bus serve [--port N]                            run an embedded bus in the foreground
