@@ -34,6 +34,7 @@ class CycleInputs:
         self.last_sensor_counter: int | None = None
         self.sync: dict[str, int] | None = None  # the last PLANT_SYNC's signals
         self.sync_cycle: int | None = None  # cycle number of the last PLANT_SYNC (its counter unwrapped)
+        self.held_at_sync: dict[int, dict[int, int]] = {}  # counter -> latest setpoints when its sync came
 
     def add(self, name: str, signals: dict) -> int | None:
         """Store one decoded frame (raw signals); returns the counter of a sensor frame, else None."""
@@ -64,6 +65,7 @@ class CycleInputs:
             else:
                 self.sync_cycle += (counter - self.sync["Counter"]) % COUNTER_MODULO or COUNTER_MODULO
             self.sync = {k: int(v) for k, v in signals.items()}
+            self.held_at_sync[counter] = dict(self.latest_setpoint)
         return None
 
     def sensors_complete(self, counter: int) -> bool:
@@ -89,6 +91,16 @@ class CycleInputs:
             elif fallback:
                 values[i] = self.latest_setpoint.get(i, 0)
         return values, valid
+
+    def held_setpoints(self, counter: int) -> np.ndarray:
+        """The currents the plant held over the period before cycle ``counter``: each corner's latest
+        setpoint received before that cycle's PLANT_SYNC (the plant takes the latest that reached it
+        by its deadline, then sends the sync; all nodes see the bus in one order). In lockstep these
+        are the setpoints of cycle k-1; in real time a late one is replaced by the one before it."""
+        held = self.held_at_sync.get(counter)
+        if held is None:
+            return self.setpoints_of(previous(counter))[0]
+        return np.array([held.get(i, 0) for i in range(4)], dtype=np.int64)
 
     def estimates_of(self, counter: int) -> np.ndarray:
         got = self.estimates.get(counter, {})

@@ -73,7 +73,6 @@ class CornerNode:
         # join the bus last: frames queued while starting would be answered late
         self.shell = NodeShell(f"ECU_{corner}", args.bus, codec=codec, listen=listen)
         self.inputs = CycleInputs()
-        self.own_setpoints: dict[int, int] = {}
         self.ready: int | None = None  # counter of a cycle whose sensors are complete
         self.ready_since = 0.0
         self.has_run = False
@@ -107,8 +106,7 @@ class CornerNode:
 
     def _step(self, counter: int) -> None:
         prev = previous(counter)
-        setpoints, _ = self.inputs.setpoints_of(prev)
-        setpoints[self.index] = self.own_setpoints.get(prev, self.inputs.latest_setpoint.get(self.index, 0))
+        setpoints = self.inputs.held_setpoints(counter)
         realtime = (self.inputs.sync or {}).get("TimingMode", LOCKSTEP) == REALTIME
         command = self.inputs.commands.get(prev)
         if command is None and realtime and not self.shell.partner_timed_out("SUPERVISOR"):
@@ -116,7 +114,6 @@ class CornerNode:
         self.state, out = corner_ecu.corner_step(self.config, self.state, self.inputs.sensor_vector(counter),
                                                  setpoints, command)
         self._send(out, counter)
-        self.own_setpoints[counter] = out.setpoint_raw
         self.inputs.latest_setpoint[self.index] = out.setpoint_raw
         self.has_run = True
         self.shell.state = STATE_RUNNING if command is not None or self.config.controller != "ftc" else STATE_DEGRADED

@@ -71,7 +71,8 @@ class SupervisorNode:
         return all(i in got or not self.shell.message_recent(OUTPUT_MESSAGES[i], PRESENCE_S) for i in range(4))
 
     def _step(self, counter: int) -> None:
-        prev, valid = self.inputs.setpoints_of(previous(counter))
+        _, valid = self.inputs.setpoints_of(previous(counter))
+        prev = self.inputs.held_setpoints(counter)
         cycle = self.inputs.sync_cycle if self.inputs.sync_cycle is not None else self.cycles
         t_s = cycle * self.period_s  # labels the isolation time
         self.state, out = supervisor_ecu.supervisor_step(self.config, self.state, self.inputs.sensor_vector(counter),

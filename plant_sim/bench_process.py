@@ -99,7 +99,8 @@ class PlantNode:
             if shell.stop_requested:
                 break
             remaining = deadline_s - time.monotonic()
-            # nothing (more) to wait for: still take what has arrived (a corner rejoining)
+            # nothing (more) to wait for, or the deadline passed: still take what has arrived (a late
+            # setpoint, a corner rejoining), so that "latest before the sync" is the same for every node
             result = shell.receive(min(remaining, 0.05) if waiting and remaining > 0 else 0.0)
             if result is None and (not waiting or remaining <= 0):
                 break
