@@ -21,11 +21,9 @@ import numpy as np
 
 from ecu import corner_ecu, fdi_fixed_point, supervisor_ecu
 from ecu.calibration import CORNERS, Calibration
-from ecu.corner_ecu import CONTROLLERS
 from ecu.current_allocation import CompensationStatus
 from ecu.fault_isolation import IsolationSettings
 from ecu.lpv_controller import load_controllers
-from ecu.supervisor_ecu import ALLOCATIONS
 from hil.in_process import sensor_quantiser
 from plant_sim import dynamics
 from plant_sim.simulation import PlantSimulation
@@ -50,10 +48,7 @@ class InProcessBench:
 
     def __init__(self, calibration: Calibration, codec, settings: IsolationSettings, controller: str,
                  float_fdi: bool = False, allocation: str = "paper", float_law: bool = False):
-        if controller not in CONTROLLERS:
-            raise ValueError(f"unknown controller {controller!r}; expected {', '.join(CONTROLLERS)}")
-        if allocation not in ALLOCATIONS:
-            raise ValueError(f"unknown allocation {allocation!r}; expected {', '.join(ALLOCATIONS)}")
+        # (controller and allocation are checked by the node configs below)
         self.controller, self.allocation = controller, allocation
         controllers = load_controllers(calibration) if controller != "passive" else None
         self.corners = [corner_ecu.make_corner_config(c, calibration, codec, settings, controller, float_law,
