@@ -50,6 +50,17 @@ def load_database(path: str | Path | None = None) -> cantools.database.can.Datab
     return database
 
 
+def value_table(database, message: str, signal: str) -> dict[str, int]:
+    """A signal's VAL_ table as {name: raw value}, so that no enum value is written in Python."""
+    try:
+        choices = database.get_message_by_name(message).get_signal_by_name(signal).choices
+    except KeyError:
+        raise CodecError(f"DBC has no signal {message}.{signal}") from None
+    if not choices:
+        raise CodecError(f"DBC signal {message}.{signal} has no value table")
+    return {str(name): int(raw) for raw, name in choices.items()}
+
+
 def _attribute(message, name: str):
     """A DBC message attribute's value (ENUM attributes as their text), or None."""
     dbc = message.dbc

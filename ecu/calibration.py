@@ -40,6 +40,7 @@ class Calibration:
     control: dict
     lpv_design: dict
     source: str
+    chassis: dict = None  # [chassis]: the chassis-level supervisor law (ecu.chassis_control)
 
     @property
     def ts_s(self) -> float:
@@ -74,6 +75,6 @@ def load_calibration(path: str | Path | None = None) -> Calibration:
         raise CalibrationError(f"calibration {path} is malformed: {exc}") from None
     try:
         return Calibration(data["vehicle"], data["damper"], data["control"], data["lpv_design"],
-                           str(path))
+                           str(path), data["chassis"])
     except KeyError as exc:
         raise CalibrationError(f"calibration {path} lacks section [{exc.args[0]}]") from None

@@ -14,6 +14,9 @@ Per cycle, for corner i:
   remaining share when the constrained allocation is in use;
 * its own fault estimate F_hat_i and the GLR score of its hypothesis from the integer parity FDI
   (s = 0, eq. 14-18, ``ecu.fdi_fixed_point``) on the same bus data every node has;
+* with the chassis law (SUP_CMD FtcState CHASSIS_CONTROL) the command is the whole MR force of
+  this damper at full authority instead: the current is F*coth(v)/fc within 0..Imax
+  (``ecu.chassis_control``), the LPV state runs on as the fallback;
 * ECU_xx_OUT: CornerMode, CurrentSetpoint, FaultEstimate and ResidualNorm =
   sqrt(score_i / detection threshold) (>= 1: the hypothesis is above the threshold).
 
@@ -23,23 +26,27 @@ Safe outputs: ``passive_output`` (0 A, PASSIVE_FALLBACK) when the corner's senso
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
+from dbc.codec import load_database, value_table
 from ecu import fdi, fdi_fixed_point, lpv_controller, lpv_fixed_point
 from ecu.calibration import CORNERS, Calibration
-from ecu.current_allocation import CompensationStatus, DamperModel, allocate_current
+from ecu.current_allocation import CompensationStatus, DamperModel, allocate_current, chassis_current_a, held_currents
 from ecu.fault_isolation import IsolationSettings, nominal_damper_force_n
 
 CONTROLLERS = ("passive", "lpv", "ftc")
 ZDEF, ZDEFDOT = fdi.ZDEF, fdi.ZDEFDOT
 SENSOR_SIGNALS = ("AccSprung", "AccUnsprung", "SuspDeflection", "SuspDeflectionRate")
 
-# CornerMode values (the DBC's VAL_ table)
-MODE_INIT, MODE_NOMINAL, MODE_COMPENSATING, MODE_PASSIVE_FALLBACK = 0, 1, 2, 3
-# FtcState values of SUP_CMD (the DBC's VAL_ table)
-FTC_MONITORING, FTC_ISOLATED, FTC_COMPENSATING_EQ25, FTC_COMPENSATING_CONSTRAINED = 0, 1, 2, 3
+# CornerMode and FtcState values: the DBC's VAL_ tables
+_CORNER_MODE = value_table(load_database(), "ECU_FL_OUT", "CornerMode")
+_FTC_STATE = value_table(load_database(), "SUP_CMD", "FtcState")
+MODE_INIT, MODE_NOMINAL, MODE_COMPENSATING, MODE_PASSIVE_FALLBACK, MODE_CHASSIS = (
+    _CORNER_MODE[n] for n in ("INIT", "NOMINAL", "COMPENSATING", "PASSIVE_FALLBACK", "CHASSIS_CONTROL"))
+FTC_MONITORING, FTC_ISOLATED, FTC_COMPENSATING_EQ25, FTC_COMPENSATING_CONSTRAINED, FTC_CHASSIS = (
+    _FTC_STATE[n] for n in ("MONITORING", "ISOLATED", "COMPENSATING", "COMPENSATING_CONSTRAINED", "CHASSIS_CONTROL"))
 MAX_REMAINING_LOSS = 0.95  # a leak estimate never claims more than 95 % of the force lost
 
 
@@ -118,6 +125,9 @@ class CornerState:
     compensation_current_a: float = 0.0  # held over the period just ended
     loss_num: float = 0.0  # running loss-ratio estimate while this corner is isolated
     loss_den: float = 0.0
+    # the four dampers' currents at the last sample, modelled from the setpoints on the bus
+    # (ecu.current_allocation.held_currents: with the calibration's current lag, not the setpoints)
+    held_currents_a: np.ndarray = field(default_factory=lambda: np.zeros(4))
 
 
 @dataclass(frozen=True, slots=True)
@@ -208,21 +218,30 @@ def corner_step(config: CornerConfig, state: CornerState, sensors_raw: np.ndarra
     if command is not None:
         force = command.compensation_force_raw[i] * wire.force_lsb_n
         isolated_here = command.isolated_corner == i + 1
+    held_a, held_raw = held_currents(config.damper.lag, state.held_currents_a, previous_setpoints_raw,
+                                     wire.current_lsb_a, wire.current_raw_max)
     # FDI of this corner (stateless for s = 0)
     estimate_n = residual = 0.0
     residual_raw = 0
     loss_num, loss_den = state.loss_num, state.loss_den
     if config.fdi is not None:
-        out = fdi_out if fdi_out is not None else fdi_fixed_point.fdi_step(config.fdi, sensors_raw,
-                                                                           previous_setpoints_raw)
+        out = fdi_out if fdi_out is not None else fdi_fixed_point.fdi_step(config.fdi, sensors_raw, held_raw)
         estimate_n = float(out.estimates_n[i])
         residual = float(out.residuals_q[i]) / 2.0 ** fdi_fixed_point.QE
         residual_raw = residual_norm_raw(config, out.scores_q[i])
         if isolated_here:
-            held = previous_setpoints_raw[i] * wire.current_lsb_a
-            nominal_force = float(nominal_damper_force_n(config.damper_table, zdef, zdefdot, held))
+            nominal_force = float(nominal_damper_force_n(config.damper_table, zdef, zdefdot, held_a[i]))
             loss_num += estimate_n * nominal_force
             loss_den += nominal_force ** 2
+    if command is not None and command.ftc_state == FTC_CHASSIS:
+        # the chassis law asks for the whole MR force (full authority); the LPV keeps its state
+        # running as the fallback should the command go stale
+        total = chassis_current_a(config.damper, force, zdef, zdefdot, held_a[i])
+        setpoint_raw = to_raw(total, wire.current_lsb_a, (0, wire.current_raw_max))
+        output = CornerOutput(MODE_CHASSIS, setpoint_raw,
+                              to_raw(estimate_n, wire.estimate_lsb_n, wire.estimate_raw_range), residual_raw, nominal,
+                              total - nominal, CompensationStatus.NONE.value, estimate_n, residual)
+        return CornerState(law, 0.0, loss_num, loss_den, held_a), output
     authority = 1.0
     if isolated_here and command.ftc_state == FTC_COMPENSATING_CONSTRAINED and loss_den > 0:
         authority = 1.0 - min(max(loss_num / loss_den, 0.0), MAX_REMAINING_LOSS)
@@ -232,4 +251,4 @@ def corner_step(config: CornerConfig, state: CornerState, sensors_raw: np.ndarra
     output = CornerOutput(mode, setpoint_raw, to_raw(estimate_n, wire.estimate_lsb_n, wire.estimate_raw_range),
                           residual_raw, nominal, cmd.compensation_current_a, cmd.status.value, estimate_n,
                           residual)
-    return CornerState(law, cmd.compensation_current_a, loss_num, loss_den), output
+    return CornerState(law, cmd.compensation_current_a, loss_num, loss_den, held_a), output

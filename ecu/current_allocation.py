@@ -22,6 +22,8 @@ import enum
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 
 class CompensationStatus(enum.Enum):
     NONE = "none"  # no compensation requested
@@ -31,18 +33,56 @@ class CompensationStatus(enum.Enum):
 
 
 @dataclass(frozen=True)
+class CurrentLag:
+    """First-order lag of an MR damper's current behind its setpoint (coil and driver), per ECU period.
+
+    Over a period with setpoint S, starting from the actual current I0:
+    I(t) = S + (I0 - S) exp(-t/tau); at the period's end S + (I0 - S) * decay, decay = exp(-Ts/tau);
+    its mean over the period S + (I0 - S) * start_share, start_share = (tau/Ts)(1 - decay).
+    tau = 0: no lag (decay = start_share = 0), the current is the setpoint.
+    """
+
+    decay: float = 0.0
+    start_share: float = 0.0
+
+    @classmethod
+    def from_time_constant(cls, tau_s: float, ts_s: float) -> "CurrentLag":
+        if not (math.isfinite(tau_s) and tau_s >= 0.0):
+            raise ValueError(f"current time constant must be >= 0 s, got {tau_s}")
+        if tau_s == 0.0:
+            return cls()
+        decay = math.exp(-ts_s / tau_s)
+        return cls(decay, tau_s / ts_s * (1.0 - decay))
+
+    def next_current(self, actual_a, setpoint_a):
+        """The current at the end of a period held at ``setpoint_a`` (scalars or arrays)."""
+        return setpoint_a + (actual_a - setpoint_a) * self.decay
+
+    def mean_current(self, actual_a, setpoint_a):
+        return setpoint_a + (actual_a - setpoint_a) * self.start_share
+
+    def setpoint_for_mean(self, actual_a: float, mean_a: float, imax_a: float) -> float:
+        """The setpoint (0..Imax) whose period mean is closest to ``mean_a`` (current overdrive)."""
+        setpoint = (mean_a - self.start_share * actual_a) / (1.0 - self.start_share)
+        return min(max(setpoint, 0.0), imax_a)
+
+
+@dataclass(frozen=True)
 class DamperModel:
     fc_npa: float
     a1_spm: float
     a2_pm: float
     imax_a: float
     nominal_mean_current_a: float  # In0
+    lag: CurrentLag = CurrentLag()  # the current's lag behind its setpoint (none by default)
 
     @classmethod
     def from_calibration(cls, calibration) -> "DamperModel":
-        """The MR damper of an ECU calibration (eq. 4b) with its mean nominal current In0."""
+        """The MR damper of an ECU calibration (eq. 4b) with its mean nominal current In0 and current lag."""
         d = calibration.damper
-        return cls(d["fc_npa"], d["a1_spm"], d["a2_pm"], d["imax_a"], calibration.control["nominal_mean_current_a"])
+        lag = CurrentLag.from_time_constant(float(d.get("current_time_constant_s", 0.0)), calibration.ts_s)
+        return cls(d["fc_npa"], d["a1_spm"], d["a2_pm"], d["imax_a"], calibration.control["nominal_mean_current_a"],
+                   lag)
 
     @property
     def compensation_max_a(self) -> float:
@@ -91,3 +131,34 @@ def allocate_current(damper: DamperModel, nominal_current_a: float, compensation
     tanh_v = math.tanh(damper.a1_spm * zdefdot_mps + damper.a2_pm * zdef_m)
     delivered = compensation * authority * damper.fc_npa * tanh_v
     return CurrentCommand(nominal + compensation, compensation, requested, delivered, status)
+
+
+def chassis_current_a(damper: DamperModel, force_n: float, zdef_m: float, zdefdot_mps: float,
+                      actual_current_a: float = 0.0) -> float:
+    """The setpoint for a chassis-law MR force request (full authority), within 0..Imax.
+
+    The period's mean current is to be F*coth(v)/fc; with a current lag (``damper.lag``) the
+    setpoint overdrives from the damper's actual current ``actual_current_a`` to get that mean.
+    A request the damper cannot make this period (the wrong sign for its motion, or v = 0) asks
+    for a mean of 0 A: the least force of that sign, never a negative current (semi-activeness).
+    """
+    mean = inverse_mr_current_a(damper, force_n, zdef_m, zdefdot_mps)
+    if not math.isfinite(mean) or mean <= 0.0:
+        mean = 0.0
+    return damper.lag.setpoint_for_mean(actual_current_a, min(mean, damper.imax_a), damper.imax_a)
+
+
+def held_currents(lag: CurrentLag, actual_before_a: np.ndarray, setpoints_raw: np.ndarray, current_lsb_a: float,
+                  current_raw_max: int) -> tuple[np.ndarray, np.ndarray]:
+    """The four dampers' currents at t_k, as the ECUs model them from the setpoints of k-1 on the bus.
+
+    ``actual_before_a``: the modelled currents at t_k-1. Returns (currents A, the same in setpoint
+    counts for the integer FDI). Without a lag they are the setpoints of k-1, counts unchanged;
+    every node runs this same arithmetic on the same bus data, so all agree to the bit.
+    """
+    setpoints_raw = np.asarray(setpoints_raw, dtype=np.int64)
+    setpoints_a = setpoints_raw * current_lsb_a
+    if lag.decay == 0.0:
+        return setpoints_a, setpoints_raw
+    actual = lag.next_current(np.asarray(actual_before_a, dtype=float), setpoints_a)
+    return actual, np.clip(np.rint(actual / current_lsb_a), 0, current_raw_max).astype(np.int64)

@@ -24,22 +24,24 @@ k-1 from the setpoint each corner sent and the force it had asked of it
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from ecu import fdi, fdi_fixed_point
+from ecu import chassis_control, fdi, fdi_fixed_point
 from ecu.calibration import CORNERS, Calibration
 from ecu.constrained_allocation import ConstrainedAllocator
-from ecu.corner_ecu import (CONTROLLERS, FTC_COMPENSATING_CONSTRAINED, FTC_COMPENSATING_EQ25, FTC_MONITORING,
-                            MAX_REMAINING_LOSS, ZDEF, ZDEFDOT, SupervisorCommand, WireScales, to_raw)
-from ecu.current_allocation import DamperModel, inverse_mr_current_a
+from ecu.corner_ecu import (CONTROLLERS, FTC_CHASSIS, FTC_COMPENSATING_CONSTRAINED, FTC_COMPENSATING_EQ25,
+                            FTC_MONITORING, MAX_REMAINING_LOSS, ZDEF, ZDEFDOT, SupervisorCommand, WireScales, to_raw)
+from ecu.current_allocation import DamperModel, held_currents, inverse_mr_current_a
 from ecu.fault_isolation import IsolationSettings, IsolationState, admissible_hypotheses, isolation_step, \
     nominal_damper_force_n
 from ecu.reallocation import compensation_forces_n, compensation_matrix_from
 
-ALLOCATIONS = ("paper", "constrained")  # eq. (25) on the healthy dampers / ecu.constrained_allocation
+# eq. (25) on the healthy dampers / ecu.constrained_allocation / ecu.chassis_control (body control + leak)
+ALLOCATIONS = ("paper", "constrained", "chassis")
 
 
 @dataclass(frozen=True)
@@ -55,6 +57,7 @@ class SupervisorConfig:
     design: object  # float parity design (float_fdi)
     realloc: np.ndarray
     allocator: ConstrainedAllocator
+    chassis: chassis_control.ChassisDesign | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -68,6 +71,9 @@ class SupervisorState:
     zdef_m: np.ndarray = field(default_factory=lambda: np.zeros(4))  # sensors of k-1
     zdefdot_mps: np.ndarray = field(default_factory=lambda: np.zeros(4))
     remaining: float = 1.0  # estimated remaining share of the isolated damper
+    chassis: chassis_control.ChassisState | None = None
+    # the dampers' currents at the last sample, modelled from the setpoints (ecu.current_allocation.held_currents)
+    held_currents_a: np.ndarray = field(default_factory=lambda: np.zeros(4))
 
 
 @dataclass(frozen=True, slots=True)
@@ -91,13 +97,16 @@ def make_supervisor_config(calibration: Calibration, codec, settings: IsolationS
     damper = DamperModel.from_calibration(calibration)
     design = fdi.make_design(calibration, wire.sensor_lsb)
     fx = fdi_fixed_point.design_fixed_point(design, wire.sensor_lsb, wire.current_lsb_a, d["a1_spm"], d["a2_pm"])
+    chassis = (chassis_control.make_design(calibration)
+               if allocation == "chassis" and controller == "ftc" else None)
     return SupervisorConfig(controller, allocation, float_fdi, wire, settings, damper, dict(d), fx, design,
                             compensation_matrix_from(calibration),
-                            ConstrainedAllocator(calibration.vehicle, d, damper.nominal_mean_current_a))
+                            ConstrainedAllocator(calibration.vehicle, d, damper.nominal_mean_current_a), chassis)
 
 
 def initial_state(config: SupervisorConfig) -> SupervisorState:
-    return SupervisorState(float_fdi=fdi.initial_state(config.design) if config.float_fdi else None)
+    return SupervisorState(float_fdi=fdi.initial_state(config.design) if config.float_fdi else None,
+                           chassis=chassis_control.initial_state() if config.chassis is not None else None)
 
 
 def idle_command() -> SupervisorCommand:
@@ -138,34 +147,35 @@ def supervisor_step(config: SupervisorConfig, state: SupervisorState, sensors_ra
     previous_setpoints_raw = np.asarray(previous_setpoints_raw, dtype=np.int64)
     zdef, zdefdot = sensors_raw[ZDEF] * wire.sensor_lsb[ZDEF], sensors_raw[ZDEFDOT] * wire.sensor_lsb[ZDEFDOT]
     previous_currents = previous_setpoints_raw * wire.current_lsb_a
+    held_a, held_raw = held_currents(config.damper.lag, state.held_currents_a, previous_setpoints_raw,
+                                     wire.current_lsb_a, wire.current_raw_max)
     float_state = state.float_fdi
     if config.float_fdi:  # s = 0: the current of cycle k does not enter the residual
         float_state, out = fdi.fdi_step(config.design, config.settings, config.damper_table, float_state,
-                                        sensors_raw * wire.sensor_lsb, previous_currents, previous_currents, t_s)
+                                        sensors_raw * wire.sensor_lsb, held_a, held_a, t_s)
         scores, estimates, isolation = out.scores, out.estimates_n, float_state.isolation
     else:
-        out = fdi_out if fdi_out is not None else fdi_fixed_point.fdi_step(config.fdi, sensors_raw,
-                                                                           previous_setpoints_raw)
+        out = fdi_out if fdi_out is not None else fdi_fixed_point.fdi_step(config.fdi, sensors_raw, held_raw)
         scores = out.scores_q / 2.0 ** (2 * fdi_fixed_point.QE)
         estimates = out.estimates_n.astype(float)
         admissible = None  # the gate only matters for a score above the threshold
         if state.isolation.isolated is None and scores.max() > config.settings.detect_threshold:
             admissible = admissible_hypotheses(
-                estimates, nominal_damper_force_n(config.damper_table, zdef, zdefdot, previous_currents))
+                estimates, nominal_damper_force_n(config.damper_table, zdef, zdefdot, held_a))
         isolation = isolation_step(config.settings, state.isolation, scores, t_s, admissible)
+    if config.chassis is not None:
+        return _chassis_cycle(config, state, isolation, float_state, sensors_raw * wire.sensor_lsb, zdef, zdefdot,
+                              held_a, scores, estimates)
     if isolation.isolated is None:  # monitoring: no command to compute
         return (SupervisorState(isolation, float_state, state.loss_num, state.loss_den, np.zeros(4), state.forces_n,
-                                zdef, zdefdot, state.remaining),
+                                zdef, zdefdot, state.remaining, held_currents_a=held_a),
                 SupervisorOutput(idle_command(), scores, estimates, None, None))
-    nominal_force = nominal_damper_force_n(config.damper_table, zdef, zdefdot, previous_currents)
     forces = np.zeros(4)
-    loss_num, loss_den, remaining = state.loss_num, state.loss_den, state.remaining
     ftc_state = FTC_MONITORING
     if isolation.isolated is not None:
         c = CORNERS.index(isolation.isolated)
-        loss_num += estimates[c] * nominal_force[c]
-        loss_den += nominal_force[c] ** 2
-        remaining = 1.0 - min(max(loss_num / loss_den, 0.0), MAX_REMAINING_LOSS) if loss_den > 0 else 1.0
+        loss_num, loss_den, remaining = _loss_ratio_update(config.damper_table, state, c, estimates[c], zdef, zdefdot,
+                                                           held_a)
         if config.allocation == "paper":
             ftc_state = FTC_COMPENSATING_EQ25
             forces = compensation_forces_n(config.realloc, isolation.isolated, estimates[c])
@@ -189,5 +199,40 @@ def supervisor_step(config: SupervisorConfig, state: SupervisorState, sensors_ra
                                 forces_raw)
     new_state = SupervisorState(isolation, float_state, loss_num, loss_den,
                                 np.array(forces_raw, dtype=float) * wire.force_lsb_n, state.forces_n,
-                                zdef, zdefdot, remaining)
+                                zdef, zdefdot, remaining, held_currents_a=held_a)
     return new_state, SupervisorOutput(command, scores, estimates, isolation.isolated, isolation.isolated_at_s)
+
+
+def _loss_ratio_update(damper_table: dict, state: SupervisorState, c: int, estimate_n: float, zdef, zdefdot,
+                       held_currents_a) -> tuple[float, float, float]:
+    """Running least-squares loss ratio of the isolated damper: (num, den, remaining share alpha)."""
+    nominal_force = nominal_damper_force_n(damper_table, zdef, zdefdot, held_currents_a)
+    loss_num = state.loss_num + estimate_n * nominal_force[c]
+    loss_den = state.loss_den + nominal_force[c] ** 2
+    remaining = 1.0 - min(max(loss_num / loss_den, 0.0), MAX_REMAINING_LOSS) if loss_den > 0 else 1.0
+    return loss_num, loss_den, remaining
+
+
+def _chassis_cycle(config: SupervisorConfig, state: SupervisorState, isolation, float_state, sensors, zdef, zdefdot,
+                   held_currents_a, scores, estimates) -> tuple[SupervisorState, SupervisorOutput]:
+    # held_currents_a: the dampers' modelled currents at t_k
+    """The chassis law (``ecu.chassis_control``) every cycle; an isolated leak enters as its F_hat and alpha."""
+    wire = config.wire
+    alpha, lost = np.ones(4), np.zeros(4)
+    loss_num, loss_den, remaining = state.loss_num, state.loss_den, state.remaining
+    isolated_code = 0
+    if isolation.isolated is not None:
+        c = CORNERS.index(isolation.isolated)
+        loss_num, loss_den, remaining = _loss_ratio_update(config.damper_table, state, c, estimates[c], zdef, zdefdot,
+                                                           held_currents_a)
+        alpha[c], lost[c] = remaining, estimates[c]
+        isolated_code = c + 1
+    chassis_state, out = chassis_control.chassis_step(config.chassis, state.chassis, sensors, held_currents_a, alpha,
+                                                      lost)
+    forces_raw = tuple(to_raw(f, wire.force_lsb_n, wire.force_raw_range) for f in out.command_n)
+    sent_n = np.array(forces_raw, dtype=float) * wire.force_lsb_n
+    chassis_state = dataclasses.replace(chassis_state, command_n=sent_n)
+    new_state = SupervisorState(isolation, float_state, loss_num, loss_den, sent_n, state.forces_n, zdef, zdefdot,
+                                remaining, chassis_state, held_currents_a)
+    return new_state, SupervisorOutput(SupervisorCommand(FTC_CHASSIS, isolated_code, forces_raw), scores, estimates,
+                                       isolation.isolated, isolation.isolated_at_s)

@@ -30,7 +30,7 @@ def parse_args(argv):
     parser = OneLineParser(prog="ecu-supervisor", description=__doc__.splitlines()[0])
     parser.add_argument("--bus", default=None, help="bus spec (socketcan:vcan0, embedded[:PORT], auto)")
     parser.add_argument("--controller", default="ftc", help="passive, lpv or ftc (default ftc; only ftc compensates)")
-    parser.add_argument("--allocation", default="paper", help="paper (eq. 25) or constrained")
+    parser.add_argument("--allocation", default="paper", help="paper (eq. 25), constrained or chassis (body control + leak)")
     parser.add_argument("--float-fdi", action="store_true", help="float parity FDI (reference) instead of integers")
     parser.add_argument("--calibration", default=None, help="ECU calibration TOML (default ecu/calibration.toml)")
     parser.add_argument("--summary", default=None, metavar="FILE.json", help="write the node's counters here at exit")
@@ -51,8 +51,11 @@ class SupervisorNode:
             raise NodeError(str(exc)) from None
         listen = ("PLANT_SYNC", *SENSOR_MESSAGES, *OUTPUT_MESSAGES, "HB_PLANT", *(f"HB_ECU_{c}" for c in CORNERS))
         codec = CanCodec()
-        self.config = supervisor_ecu.make_supervisor_config(calibration, codec, load_isolation_settings(),
-                                                            args.controller, args.allocation, args.float_fdi)
+        try:
+            self.config = supervisor_ecu.make_supervisor_config(calibration, codec, load_isolation_settings(),
+                                                                args.controller, args.allocation, args.float_fdi)
+        except CalibrationError as exc:
+            raise NodeError(str(exc)) from None
         self.state = supervisor_ecu.initial_state(self.config)
         self.summary_path = args.summary
         # compile the integer FDI now, not in the first cycle (the corners would run without commands)

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from dbc.codec import CanCodec, CodecError
+from ecu.supervisor_ecu import ALLOCATIONS
 from ecu.calibration import CalibrationError, load_calibration
 from ecu.lpv_controller import ControllerFileError
 from plant_sim.cli import add_scenario_arguments, simulation_from_args
@@ -262,9 +263,10 @@ def build_parser() -> argparse.ArgumentParser:
     add_scenario_arguments(run)
     run.add_argument("--controller", choices=("passive", "lpv", "ftc"), default="ftc",
                      help="passive (0 A), lpv (no FTC) or ftc (LPV + FDI + compensation); default ftc")
-    run.add_argument("--allocation", choices=("paper", "constrained"), default="paper",
-                     help="compensation: eq. (25) on the healthy dampers (paper, default) or bounded "
-                          "least squares over all four (constrained)")
+    run.add_argument("--allocation", choices=ALLOCATIONS, default="paper",
+                     help="compensation: eq. (25) on the healthy dampers (paper, default), bounded "
+                          "least squares over all four (constrained), or the chassis law: body-motion "
+                          "control + leak compensation over all four, every cycle (chassis)")
     run.add_argument("--in-process", action="store_true", help="step plant and ECUs in this process")
     run.add_argument("--bus", default=None, help="over the bus: auto (default), embedded[:PORT], socketcan:vcan0, ...")
     run.add_argument("--mode", default="lockstep", help="over the bus: lockstep (default) or realtime")

@@ -2,7 +2,9 @@
 
 Configurations: passive with the fault, LPV without FTC with the fault, LPV + FTC with the fault
 (eq. 25, the paper's scheme), LPV + FTC with the constrained allocation over all four dampers
-(ecu/constrained_allocation.py), LPV without fault. Roll RMS is normalised by the passive run with the same fault.
+(ecu/constrained_allocation.py), the chassis law (ecu/chassis_control.py) with the fault, LPV
+without fault, the chassis law without fault. Roll RMS is normalised by the passive run with the
+same fault (the fault-free rows too, as the paper's Fig. 6 compares them).
 """
 
 from __future__ import annotations
@@ -21,40 +23,45 @@ from plant_sim.roads import road_from_spec
 from plant_sim.simulation import PlantSimulation
 
 TESTS = {"T1": (20.0, LeakFault("FL", 0.5, 0.0)), "T2": (6.0, LeakFault("FL", 0.2, 1.5))}
-CONFIGS = ("passive", "lpv", "ftc", "ftc_constrained", "lpv_fault_free")
+CONFIGS = ("passive", "lpv", "ftc", "ftc_constrained", "ftc_chassis", "lpv_fault_free", "chassis_fault_free")
+FAULT_FREE = {"lpv_fault_free": "lpv", "chassis_fault_free": "ftc_chassis"}  # config -> bench, without the leak
 PAPER_NORMALISED_ROLL = {"T1": {"lpv": 0.78, "ftc": 0.18}, "T2": {"lpv": 0.75, "ftc": 0.57, "lpv_fault_free": 0.80}}
 
 
 def run_study(calibration, codec, settings, speed_kmh: float = 30.0):
     benches = {c: InProcessBench(calibration, codec, settings, c) for c in ("passive", "lpv", "ftc")}
     benches["ftc_constrained"] = InProcessBench(calibration, codec, settings, "ftc", allocation="constrained")
+    benches["ftc_chassis"] = InProcessBench(calibration, codec, settings, "ftc", allocation="chassis")
     results, tables = {}, {}
     for test, (duration, fault) in TESTS.items():
         results[test], tables[test] = {}, {}
         for config in CONFIGS:
-            controller = "lpv" if config == "lpv_fault_free" else config
-            run_fault = LeakFault() if config == "lpv_fault_free" else fault
+            bench = FAULT_FREE.get(config, config)
+            run_fault = LeakFault() if config in FAULT_FREE else fault
             road = road_from_spec(test, speed_kmh, 3.67, None, 0)
             sim = PlantSimulation(road, duration, fault=run_fault)
-            result = benches[controller].run(sim)
+            result = benches[bench].run(sim)
             results[test][config] = metrics(sim, result)
             tables[test][config] = result
-        passive = results[test]["passive"]["roll_rms_rad"]
+        passive = results[test]["passive"]
         for config in CONFIGS:
-            results[test][config]["roll_rms_normalised"] = results[test][config]["roll_rms_rad"] / passive
+            for key in ("roll_rms_rad", "heave_acc_rms_mps2", "tyre_force_rms_n"):
+                name = key.rsplit("_", 1)[0] + "_normalised"
+                results[test][config][name] = results[test][config][key] / passive[key]
     return results, tables
 
 
 def format_table(results) -> str:
-    lines = ["normalised roll RMS (passive with the same fault = 1)",
-             f"{'test':<5}{'config':<16}{'ours':>8}{'paper':>8}   isolation        F_hat error"]
+    lines = ["RMS normalised by the passive suspension with the same fault (= 1)",
+             f"{'test':<5}{'config':<20}{'roll':>7}{'paper':>7}{'heave':>7}{'tyre':>7}   isolation        F_hat error"]
     for test, by_config in results.items():
         for config, m in by_config.items():
             paper = PAPER_NORMALISED_ROLL.get(test, {}).get(config)
             iso = (f"{m['isolated_corner']} at {m['isolation_time_s']:.3f} s" if m["isolated_corner"] else "-")
             err = f"{m['fault_estimate_rel_rms_error']:.3%}" if m["fault_estimate_rel_rms_error"] is not None else "-"
-            lines.append(f"{test:<5}{config:<16}{m['roll_rms_normalised']:>8.3f}"
-                         f"{(f'{paper:.2f}' if paper is not None else '-'):>8}   {iso:<16} {err}")
+            lines.append(f"{test:<5}{config:<20}{m['roll_rms_normalised']:>7.3f}"
+                         f"{(f'{paper:.2f}' if paper is not None else '-'):>7}{m['heave_acc_rms_normalised']:>7.3f}"
+                         f"{m['tyre_force_rms_normalised']:>7.3f}   {iso:<16} {err}")
     return "\n".join(lines)
 
 
@@ -109,7 +116,7 @@ def write_figures(out_dir: Path, results, tables) -> list[Path]:
         written.append(_save(fig, out_dir / f"fig{fig_no}_roll_{test}.png"))
 
     fig, ax = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
-    for config in ("lpv", "ftc", "ftc_constrained"):
+    for config in ("lpv", "ftc", "ftc_constrained", "ftc_chassis"):
         ax[0].plot(time_s, t1[config].table[:, dynamics.OUT_FORCE + fr], lw=0.8, label=config)
         ax[1].plot(time_s, t1[config].table[:, dynamics.OUT_CURRENT + fr], lw=0.8, label=config)
     ax[0].set_ylabel("F_sa2 (N)")

@@ -21,7 +21,7 @@ import numpy as np
 
 from ecu import corner_ecu, fdi_fixed_point, supervisor_ecu
 from ecu.calibration import CORNERS, Calibration
-from ecu.current_allocation import CompensationStatus
+from ecu.current_allocation import CompensationStatus, held_currents
 from ecu.fault_isolation import IsolationSettings
 from ecu.lpv_controller import load_controllers
 from hil.in_process import sensor_quantiser
@@ -78,6 +78,7 @@ class InProcessBench:
         corner_states = [corner_ecu.initial_state(c) for c in self.corners]
         sup_state = supervisor_ecu.initial_state(self.supervisor)
         previous_setpoints = np.zeros(4, dtype=np.int64)
+        held_a = np.zeros(4)  # the dampers' currents as the ECUs model them (current lag)
         command = None  # SUP_CMD of the previous cycle (none before the first)
         wire = self.wire
         out = None
@@ -86,7 +87,9 @@ class InProcessBench:
             setpoints = np.zeros(4, dtype=np.int64)
             reported = np.zeros(4, dtype=np.int64)
             # the five nodes' integer FDI of this cycle has the same inputs: computed once here
-            shared = (fdi_fixed_point.fdi_step(self.supervisor.fdi, raw, previous_setpoints)
+            held_a, held_raw = held_currents(self.supervisor.damper.lag, held_a, previous_setpoints,
+                                             wire.current_lsb_a, wire.current_raw_max)
+            shared = (fdi_fixed_point.fdi_step(self.supervisor.fdi, raw, held_raw)
                       if self.controller == "ftc" and not self.supervisor.float_fdi else None)
             for i, config in enumerate(self.corners):
                 corner_states[i], corner_out = corner_ecu.corner_step(config, corner_states[i], raw,

@@ -31,7 +31,8 @@ P_KT = 13
 P_MUS = 17
 P_PITCH_ARM = 21
 P_ROLL_ARM = 25
-N_PACKED = 29
+P_TAU = 29  # MR current time constant (s), 0 = the current follows its setpoint at once
+N_PACKED = 30
 
 # Layout of the output vector produced once per sample by ``evaluate_outputs``.
 # The 16 entries from OUT_SENSORS are the sensor set: 8 accelerometers (the paper's y_f), then
@@ -90,6 +91,7 @@ def pack_parameters(params: VehicleParameters) -> np.ndarray:
     pitch_arm, roll_arm = params.corner_lever_arms_m()
     packed[P_PITCH_ARM:P_PITCH_ARM + 4] = pitch_arm
     packed[P_ROLL_ARM:P_ROLL_ARM + 4] = roll_arm
+    packed[P_TAU] = params.damper_tau_s
     return packed
 
 
@@ -144,12 +146,15 @@ def continuous_derivative(x, currents_a, alpha, zr_m, p):
 
 @numba.njit(cache=True)
 def rk4_advance(x, currents_a, alpha_after_onset, onset_step, road_half_m, first_step, n_steps,
-                step_s, p):
-    """Advance x in place by ``n_steps`` classic RK4 steps of ``step_s`` with the currents held (ZOH).
+                step_s, p, damper_currents_a):
+    """Advance x in place by ``n_steps`` classic RK4 steps of ``step_s`` with the setpoints held (ZOH).
 
     ``road_half_m`` holds the road height per corner on a grid of step_s/2 for the whole run: row
     2*k is the start of global internal step k, row 2*k + 1 its midpoint. Internal steps with a
     global index >= ``onset_step`` use ``alpha_after_onset``; earlier ones are healthy (alpha = 1).
+    ``damper_currents_a`` (in/out): each damper's actual current; with p[P_TAU] = tau > 0 it
+    follows the setpoint as a first-order lag, I(t) = I_set + (I_0 - I_set) exp(-t/tau), evaluated
+    exactly at each RK4 stage; with tau = 0 it is the setpoint.
     """
     k1 = np.empty(N_STATES)
     k2 = np.empty(N_STATES)
@@ -159,24 +164,38 @@ def rk4_advance(x, currents_a, alpha_after_onset, onset_step, road_half_m, first
     force = np.empty(4)
     healthy = np.ones(4)
     half = 0.5 * step_s
+    tau = p[P_TAU]
+    c0 = np.empty(4)
+    c_mid = np.empty(4)
+    c1 = np.empty(4)
+    decay_half = np.exp(-half / tau) if tau > 0.0 else 0.0
+    for i in range(4):
+        c0[i] = damper_currents_a[i] if tau > 0.0 else currents_a[i]
     for s in range(n_steps):
         k = first_step + s
         alpha = alpha_after_onset if k >= onset_step else healthy
         zr0 = road_half_m[2 * k]
         zr_mid = road_half_m[2 * k + 1]
         zr1 = road_half_m[2 * k + 2]
-        derivative_into(x, currents_a, alpha, zr0, p, k1, force)
+        for i in range(4):
+            c_mid[i] = currents_a[i] + (c0[i] - currents_a[i]) * decay_half
+            c1[i] = currents_a[i] + (c_mid[i] - currents_a[i]) * decay_half
+        derivative_into(x, c0, alpha, zr0, p, k1, force)
         for j in range(N_STATES):
             tmp[j] = x[j] + half * k1[j]
-        derivative_into(tmp, currents_a, alpha, zr_mid, p, k2, force)
+        derivative_into(tmp, c_mid, alpha, zr_mid, p, k2, force)
         for j in range(N_STATES):
             tmp[j] = x[j] + half * k2[j]
-        derivative_into(tmp, currents_a, alpha, zr_mid, p, k3, force)
+        derivative_into(tmp, c_mid, alpha, zr_mid, p, k3, force)
         for j in range(N_STATES):
             tmp[j] = x[j] + step_s * k3[j]
-        derivative_into(tmp, currents_a, alpha, zr1, p, k4, force)
+        derivative_into(tmp, c1, alpha, zr1, p, k4, force)
         for j in range(N_STATES):
             x[j] += step_s / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
+        for i in range(4):
+            c0[i] = c1[i]
+    for i in range(4):
+        damper_currents_a[i] = c0[i]
 
 
 @numba.njit(cache=True)
@@ -215,6 +234,6 @@ def warm_up() -> None:
     x = np.zeros(N_STATES)
     road = np.zeros((3, 4))
     ones = np.ones(4)
-    rk4_advance(x, ones, ones, 0, road, 0, 1, 1e-3, packed)
+    rk4_advance(x, ones, ones, 0, road, 0, 1, 1e-3, packed, ones.copy())
     evaluate_outputs(x, ones, ones, road[0], packed, np.empty(N_OUTPUTS))
     continuous_derivative(x, ones, ones, road[0], packed)

@@ -8,7 +8,9 @@ state is explicit and passed in and out of ``step``. Timing (section "Timing" of
   (default 10, i.e. 0.5 ms: the MR knee tanh(a1*zdot_def) is steep, see the accuracy test);
 * a sample at t_k = k*Ts is computed from x(t_k), the road at t_k and the currents held over the
   period that ends at t_k: the sensors are read before the ECUs' new setpoint takes effect;
-* the fault switches on at the first internal step that starts at or after the onset time.
+* the fault switches on at the first internal step that starts at or after the onset time;
+* with ``damper_tau_s`` > 0 each damper's current follows its setpoint as a first-order lag (MR
+  coil and driver), continuous across periods; 0 (default) = the current is the setpoint.
 """
 
 from __future__ import annotations
@@ -60,7 +62,9 @@ class PlantState:
 
     x: np.ndarray  # the 14 states of eq. (11)
     period: int  # k: the state is x(k*Ts)
-    currents_a: np.ndarray = field(default_factory=lambda: np.zeros(4))  # held over the last period
+    # each damper's actual current at this time: the setpoint held over the last period, or with an
+    # MR time constant (damper_tau_s > 0) where its first-order lag towards it has got to
+    currents_a: np.ndarray = field(default_factory=lambda: np.zeros(4))
 
 
 @dataclass(frozen=True)
@@ -144,10 +148,11 @@ class PlantSimulation:
             raise SimulationError(f"the run ends at period {self.n_periods}")
         currents = self.clip_currents(currents_a)
         x = state.x.copy()
+        damper_currents = np.array(state.currents_a, dtype=float)
         dynamics.rk4_advance(x, currents, self._alpha_after, self._onset_step, self._road_half_m,
                              state.period * self.substeps, self.substeps, self.internal_step_s,
-                             self._packed)
-        new_state = PlantState(x=x, period=state.period + 1, currents_a=currents)
+                             self._packed, damper_currents)
+        new_state = PlantState(x=x, period=state.period + 1, currents_a=damper_currents)
         return new_state, self.sample(new_state)
 
 

@@ -47,6 +47,7 @@ class VehicleParameters:
     a1_spm: float = 37.8  # eq. (4b), s/m
     a2_pm: float = 22.1  # eq. (4b), 1/m
     imax_a: float = 6.0  # damper current saturation (0..imax)
+    damper_tau_s: float = 0.0  # MR current time constant: first-order lag of each damper's current (0 = none)
 
     def __post_init__(self) -> None:
         for field in dataclasses.fields(self):
@@ -59,7 +60,7 @@ class VehicleParameters:
         for name in positive:
             if getattr(self, name) <= 0.0:
                 raise ParameterError(f"plant parameter {name} must be > 0, got {getattr(self, name)}")
-        for name in ("b1_nspm", "fc_npa", "a1_spm"):
+        for name in ("b1_nspm", "fc_npa", "a1_spm", "damper_tau_s"):
             if getattr(self, name) < 0.0:
                 raise ParameterError(f"plant parameter {name} must be >= 0, got {getattr(self, name)}")
 

@@ -97,6 +97,25 @@ def test_the_in_process_run_is_the_bus_run_frame_for_frame(t2_run):
         assert [d["CurrentSetpoint"] for d in decoded] == result.setpoints_raw[:sim.n_periods, i].tolist()
 
 
+def test_the_chassis_law_over_the_bus_is_the_in_process_run_frame_for_frame(hil_bench):
+    """--allocation chassis: every corner's setpoint and every SUP_CMD equal the in-process bench's."""
+    run = hil_bench.run("--road", "T2", "--fault-corner", "FL", "--alpha", "0.2", "--fault-time", "1.5",
+                        "--allocation", "chassis")
+    assert run.returncode == 0, run.stderr
+    sim = PlantSimulation(road_from_spec("T2", 30.0, 3.67, None, 0), 6.0, fault=LeakFault("FL", 0.2, 1.5))
+    result = InProcessBench(load_calibration(), CODEC, load_isolation_settings(), "ftc", allocation="chassis").run(sim)
+    sequences = payloads_by_sender(run.log_lines)
+    for i, corner in enumerate(("FL", "FR", "RL", "RR")):
+        frames = sequences[f"ECU_{corner}_OUT"][:sim.n_periods]
+        decoded = [CODEC.decode(CODEC.info(f"ECU_{corner}_OUT").frame_id, data, raw=True)[1] for data in frames]
+        assert [d["CurrentSetpoint"] for d in decoded] == result.setpoints_raw[:sim.n_periods, i].tolist()
+    message = CODEC.database.get_message_by_name("SUP_CMD")
+    states = {str(message.decode(data)["FtcState"]) for data in sequences["SUP_CMD"]}
+    assert states == {"CHASSIS_CONTROL"}
+    assert run.metrics["isolated_corner"] == result.isolated_corner == "FL"
+    assert run.metrics["frames_lost"] == 0 and run.metrics["e2e_errors"] == 0
+
+
 @pytest.mark.parametrize("corner", ["FL", "FR", "RL", "RR"])
 def test_isolation_picks_the_leaking_corner(hil_bench, corner):
     run = hil_bench.run("--road", "T2", "--duration", "3", "--fault-corner", corner, "--alpha", "0.2",

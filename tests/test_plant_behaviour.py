@@ -143,3 +143,23 @@ def test_sensors_are_the_truth_without_noise():
 def test_bad_fault_definitions_are_refused(corner, alpha, onset):
     with pytest.raises(FaultError):
         LeakFault(corner, alpha, onset)
+
+
+def test_mr_current_lags_its_setpoint_with_the_damper_time_constant(flat_road):
+    """damper_tau_s: first-order lag of each damper's current; 0 (default) = the setpoint at once."""
+    tau = 0.015
+    lagged = PlantSimulation(flat_road, 0.1, VehicleParameters(damper_tau_s=tau))
+    state = lagged.initial_state()
+    currents = []
+    for _ in range(4):
+        state, sample = lagged.step(state, [6.0, 0.0, 3.0, 6.0])
+        currents.append(sample.truth[dynamics.OUT_CURRENT:dynamics.OUT_CURRENT + 4].copy())
+    for k, measured in enumerate(currents, start=1):
+        expected = np.array([6.0, 0.0, 3.0, 6.0]) * (1.0 - np.exp(-k * 0.005 / tau))
+        np.testing.assert_allclose(measured, expected, rtol=1e-12)
+    state, sample = lagged.step(state, [0.0] * 4)  # and back down, continuous across periods
+    np.testing.assert_allclose(sample.truth[dynamics.OUT_CURRENT], currents[-1][0] * np.exp(-0.005 / tau))
+    immediate = PlantSimulation(flat_road, 0.1)
+    state, sample = immediate.step(immediate.initial_state(), [6.0, 0.0, 3.0, 6.0])
+    np.testing.assert_array_equal(sample.truth[dynamics.OUT_CURRENT:dynamics.OUT_CURRENT + 4], [6.0, 0.0, 3.0, 6.0])
+

@@ -1,0 +1,232 @@
+"""Choose the chassis law's weights on a training set that excludes the paper's T1 and T2.
+
+    python benchmarks/chassis_tuning.py [--rounds N] [--out DIR]    search from ecu/calibration.toml's [chassis]
+    python benchmarks/chassis_tuning.py --evaluate                    only print the current gains' figures
+    python benchmarks/chassis_tuning.py --tradeoff --out DIR          the trade-off figure (training and test sets)
+
+Training set (in process, the ECU step functions as on the bus; every figure / passive with the
+same fault): ISO 8608 B and C roads (seeds 11..14, 30 and 60 km/h), bump sets other than T2
+(other heights, lengths, spacings, speeds and left/right dephasing), a chirp other than T1
+(3 cm, 0.5-6 Hz, 45 km/h), fault-free and with leaks at every corner (alpha 0.2-0.5, onsets 0-1 s).
+
+Written cost (roll first, heave acceleration and tyre force as constraints with a margin below the
+goals 1.25x and 1.10x):
+
+    J = mean(roll) + 4 * mean(max(0, heave - 1.22)) + 8 * mean(max(0, tyre - 1.08))
+
+Search: coordinate search on the logarithm of each cost weight and filter time constant (x0.5 /
+x2, then x0.7 / x1.4), keeping a change only when J falls. The test set (T1, T2, fault-free T2) is printed beside, never
+used by the search. Prints figures; asserts nothing; writes nothing unless --out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from dbc.codec import CanCodec  # noqa: E402
+from ecu import chassis_control  # noqa: E402
+from ecu.calibration import load_calibration  # noqa: E402
+from ecu.fdi_thresholds import load_isolation_settings  # noqa: E402
+from hil.scenario import InProcessBench, metrics  # noqa: E402
+from plant_sim.leak_fault import LeakFault  # noqa: E402
+from plant_sim.roads import BumpsRoad, ChirpRoad, Iso8608Road, road_from_spec  # noqa: E402
+from plant_sim.simulation import PlantSimulation  # noqa: E402
+
+KMH = 1 / 3.6
+WHEELBASE_M = 3.67
+WEIGHTS = ("roll_weight", "roll_rate_weight", "pitch_rate_weight", "heave_rate_weight", "heave_acc_weight",
+           "roll_acc_weight", "pitch_acc_weight", "tyre_force_weight", "force_weight")
+HEAVE_LIMIT, TYRE_LIMIT = 1.22, 1.08  # the goals' 1.25x and 1.10x less a margin for unseen roads
+ESTIMATOR = ("road_time_constant_s", "body_rate_highpass_s", "body_attitude_highpass_s")
+
+
+@dataclasses.dataclass(frozen=True)
+class ShiftedBumps(BumpsRoad):
+    """Bumps whose right track is shifted by ``shift_m`` (T2: half a wheelbase)."""
+
+    shift_m: float = 1.0
+
+    def heights_m(self, t_s):
+        t = np.asarray(t_s, dtype=float)
+        left, right = self._track(0.0), self._track(self.shift_m)
+        delay = self.wheelbase_m / self.speed_mps
+        return np.stack([left(t), right(t), left(t - delay), right(t - delay)], axis=1)
+
+
+def iso(road_class, kmh, seed, duration):
+    return Iso8608Road(road_class, kmh * KMH, WHEELBASE_M, kmh * KMH * duration + WHEELBASE_M + 10.0, seed)
+
+
+def training_set():
+    """(name, road, duration s, fault) - none of them T1 or T2."""
+    return [
+        ("isoC 30 seed11 ff", iso("C", 30, 11, 6.0), 6.0, LeakFault()),
+        ("isoC 60 seed12 RL0.3@1", iso("C", 60, 12, 6.0), 6.0, LeakFault("RL", 0.3, 1.0)),
+        ("isoB 60 seed13 ff", iso("B", 60, 13, 6.0), 6.0, LeakFault()),
+        ("isoC 30 seed14 FR0.5@0", iso("C", 30, 14, 6.0), 6.0, LeakFault("FR", 0.5, 0.0)),
+        ("bumps 4cm/1.5m/8m 40kmh shift1.0 FR0.3@1",
+         ShiftedBumps(40 * KMH, WHEELBASE_M, 0.04, 1.5, 8.0, 3.0, 5, "bumpsA", 6.0, 1.0), 5.0,
+         LeakFault("FR", 0.3, 1.0)),
+        ("bumps 6cm/0.8m/5m 20kmh shift2.5 ff",
+         ShiftedBumps(20 * KMH, WHEELBASE_M, 0.06, 0.8, 5.0, 2.0, 4, "bumpsB", 6.0, 2.5), 5.0, LeakFault()),
+        ("bumps 5cm/1.2m/7m 25kmh shift1.5 RR0.2@0.5",
+         ShiftedBumps(25 * KMH, WHEELBASE_M, 0.05, 1.2, 7.0, 2.0, 4, "bumpsC", 6.0, 1.5), 5.0,
+         LeakFault("RR", 0.2, 0.5)),
+        ("chirp 3cm 0.5-6Hz 45kmh RR0.4@0",
+         ChirpRoad(45 * KMH, WHEELBASE_M, 0.03, 0.5, 6.0, 10.0, "chirpA", 10.0), 10.0, LeakFault("RR", 0.4, 0.0)),
+    ]
+
+
+def test_set():
+    return [("T1 FL0.5@0", road_from_spec("T1", 30.0, WHEELBASE_M, None, 0), 20.0, LeakFault("FL", 0.5, 0.0)),
+            ("T2 FL0.2@1.5", road_from_spec("T2", 30.0, WHEELBASE_M, None, 0), 6.0, LeakFault("FL", 0.2, 1.5)),
+            ("T2 fault-free", road_from_spec("T2", 30.0, WHEELBASE_M, None, 0), 6.0, LeakFault())]
+
+
+class Evaluator:
+    """Runs scenarios with the chassis law for given gains; passive references cached."""
+
+    def __init__(self):
+        self.calibration = load_calibration()
+        self.codec = CanCodec()
+        settings = load_isolation_settings()
+        self.bench = InProcessBench(self.calibration, self.codec, settings, "ftc", allocation="chassis")
+        self.passive = InProcessBench(self.calibration, self.codec, settings, "passive")
+        self._passive_cache = {}
+
+    def set_gains(self, gains: dict) -> None:
+        calibration = dataclasses.replace(self.calibration, chassis=dict(self.calibration.chassis, **gains))
+        design = chassis_control.make_design(calibration)
+        self.bench.supervisor = dataclasses.replace(self.bench.supervisor, chassis=design)
+
+    def run(self, scenario) -> dict:
+        name, road, duration, fault = scenario
+        if name not in self._passive_cache:
+            sim = PlantSimulation(road, duration, fault=fault)
+            self._passive_cache[name] = metrics(sim, self.passive.run(sim))
+        sim = PlantSimulation(road, duration, fault=fault)
+        m = metrics(sim, self.bench.run(sim))
+        p = self._passive_cache[name]
+        return {"roll": m["roll_rms_rad"] / p["roll_rms_rad"], "heave": m["heave_acc_rms_mps2"] / p["heave_acc_rms_mps2"],
+                "tyre": m["tyre_force_rms_n"] / p["tyre_force_rms_n"], "isolated": m["isolated_corner"],
+                "fault": fault.corner, "false_alarm": m["false_alarms"]}
+
+
+def cost(rows: list[dict]) -> float:
+    roll = np.mean([r["roll"] for r in rows])
+    heave = np.mean([max(0.0, r["heave"] - HEAVE_LIMIT) for r in rows])
+    tyre = np.mean([max(0.0, r["tyre"] - TYRE_LIMIT) for r in rows])
+    return float(roll + 4.0 * heave + 8.0 * tyre)
+
+
+def evaluate(ev: Evaluator, gains: dict, scenarios) -> tuple[float, list[dict]]:
+    ev.set_gains(gains)
+    rows = [ev.run(s) for s in scenarios]
+    return cost(rows), rows
+
+
+def print_rows(title, scenarios, rows):
+    print(title)
+    for (name, *_), r in zip(scenarios, rows):
+        print(f"  {name:<44} roll {r['roll']:.3f}  heave {r['heave']:.3f}  tyre {r['tyre']:.3f}  "
+              f"isolated {r['isolated'] or '-'} (leak {r['fault'] or '-'})")
+
+
+def search(ev: Evaluator, gains: dict, rounds: int) -> dict:
+    train = training_set()
+    best, _ = evaluate(ev, gains, train)
+    print(f"start J = {best:.4f}")
+    for factors in [(0.5, 2.0)] * rounds + [(0.7, 1.4)] * rounds:
+        for key in WEIGHTS + ESTIMATOR:
+            for factor in factors:
+                trial = dict(gains)
+                trial[key] = gains[key] * factor if gains[key] > 0 else (0.1 if factor > 1 else 0.0)
+                j, _ = evaluate(ev, trial, train)
+                if j < best - 1e-4:
+                    best, gains = j, trial
+                    print(f"  {key} -> {trial[key]:.4g}: J = {j:.4f}", flush=True)
+                    break
+    return gains
+
+
+def tradeoff(ev: Evaluator, gains: dict, out: Path) -> None:
+    """Roll vs heave acceleration vs tyre force as the comfort weights scale (figure)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scales = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0)
+    sets = {"training": training_set(), "test (T1, T2, T2 fault-free)": test_set()}
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    table = {}
+    for (label, scenarios), marker in zip(sets.items(), ("o", "s")):
+        points = []
+        for s in scales:
+            trial = dict(gains, heave_acc_weight=gains["heave_acc_weight"] * s,
+                         tyre_force_weight=gains["tyre_force_weight"] * s)
+            _, rows = evaluate(ev, trial, scenarios)
+            points.append([np.mean([r[k] for r in rows]) for k in ("roll", "heave", "tyre")])
+        points = np.array(points)
+        table[label] = {str(s): dict(zip(("roll", "heave", "tyre"), p.tolist())) for s, p in zip(scales, points)}
+        axes[0].plot(points[:, 1], points[:, 0], marker=marker, label=label)
+        axes[1].plot(points[:, 2], points[:, 0], marker=marker, label=label)
+        for s, p in zip(scales, points):
+            axes[0].annotate(f"x{s:g}", (p[1], p[0]), fontsize=7)
+    axes[0].set_xlabel("heave acceleration RMS / passive")
+    axes[1].set_xlabel("tyre force RMS / passive")
+    for ax in axes:
+        ax.set_ylabel("roll RMS / passive")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    axes[0].axvline(1.25, color="grey", lw=0.8, ls="--")
+    axes[1].axvline(1.10, color="grey", lw=0.8, ls="--")
+    fig.suptitle("Chassis law: trade-off as the heave-acceleration and tyre-force weights scale (x1 = calibration)")
+    fig.tight_layout()
+    out.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out / "chassis_tradeoff.png", dpi=110)
+    (out / "chassis_tradeoff.json").write_text(json.dumps(table, indent=1))
+    print(f"wrote {out / 'chassis_tradeoff.png'}")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rounds", type=int, default=1)
+    parser.add_argument("--evaluate", action="store_true", help="only print the figures of the current gains")
+    parser.add_argument("--tradeoff", action="store_true", help="write the trade-off figure to --out")
+    parser.add_argument("--out", default=None, metavar="DIR")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="start from this [chassis] value instead of the calibration's")
+    parser.add_argument("--training-only", action="store_true", help="do not print the test set")
+    args = parser.parse_args(argv)
+    ev = Evaluator()
+    gains = {k: ev.calibration.chassis[k] for k in WEIGHTS + ESTIMATOR}
+    for item in args.set:
+        key, _, value = item.partition("=")
+        if key not in ev.calibration.chassis:
+            parser.error(f"unknown [chassis] key {key!r}")
+        gains[key] = float(value)
+    if args.tradeoff:
+        tradeoff(ev, gains, Path(args.out or "chassis_out"))
+        return 0
+    if not args.evaluate:
+        gains = search(ev, gains, args.rounds)
+        print("chosen weights:", json.dumps(gains))
+    sets = [("training set", training_set())]
+    if not args.training_only:
+        sets.append(("test set (not used by the search)", test_set()))
+    for title, scenarios in sets:
+        j, rows = evaluate(ev, gains, scenarios)
+        print_rows(f"{title}: J = {j:.4f}", scenarios, rows)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,309 @@
+"""Chassis-level supervisor law: body-motion control and leak compensation over four semi-active dampers.
+
+Beyond the paper (its eq. 25 only restores a leaking damper's lost loads): the supervisor chooses
+every damper's MR force each cycle so that the whole car's motion is best controlled, the leak
+included, within what each semi-active damper can deliver. Three pure pieces:
+
+* **Estimator** (``estimate_state``), from the 16 sensors the supervisor already receives:
+  - each wheel's tyre force algebraically from its force balance (eq. 1d-4: F_t = k_s z_def +
+    F_sa - m_us zdd_us, with the held current and, once isolated, the leak's F_hat taken off),
+    hence the road height under it;
+  - body heave, roll and pitch rates by momentum: the suspension's impulse on the body over a
+    period is the tyres' impulse plus the wheels' momentum change, and the tyre force is smooth,
+    so the trapezoid rule holds where integrating the sprung accelerometers does not (the MR
+    force swings by up to +-3.6 kN inside a period when a damper at 6 A crosses its knee);
+    heave, roll and pitch by the trapezoid rule on the rates; both integrators leaky (first-order
+    high-pass, ``body_rate_highpass_s``, ``body_attitude_highpass_s``): nothing on the car
+    measures an absolute level, so drift is traded for a low-frequency loss;
+  - unsprung positions and rates from the body corners and the measured z_def, zdot_def.
+  A model-based Kalman filter was tried first and dropped: at 0..6 A bang-bang currents the MR
+  force inside a period is far from its sample-time value, and its roll-rate estimate correlated
+  0.84-0.91 with the truth in closed loop (this estimator: 0.998, open loop on ISO C with 0/6 A).
+* **Cost** (``ChassisDesign``): discrete LQR on the 7-DOF model (eq. 11-13, ``ecu.vehicle_model``)
+  augmented with the road as a leaky random walk (ISO 8608 waviness 2 is white road velocity);
+  stage cost on body rates, body accelerations, tyre forces (road holding) and the MR forces, on
+  the scales of COST_SCALES; P from the discrete algebraic Riccati equation (cross term:
+  accelerations depend on the force).
+* **Law** (``chassis_step``): a one-step constrained MPC. The command of cycle k reaches the
+  dampers at k+1 (the bus's one cycle of latency), so the supervisor first predicts x(k+1) with
+  the forces it knows the corners apply over [t_k, t_k+1) (its own previous command, turned into
+  currents exactly as the corners do), then minimises stage cost + x(k+2)' P x(k+2) over the four
+  MR forces inside their semi-active intervals (each damper: current 0..Imax times
+  alpha_j*fc*tanh(v_j) at the predicted motion; the leaking damper at its estimated remaining
+  share alpha_j, its lost passive force a known disturbance). A 4-variable box QP, solved by a
+  fixed number of coordinate-descent sweeps started from the clipped unconstrained (LQR)
+  solution: bounded time, no branch on convergence.
+
+The command carries, per corner, the MR force the damper is to produce at full authority
+(``F / alpha``): the corner divides by fc*tanh(v) of its own fresh measurement and clips the
+current to 0..Imax (``ecu.current_allocation.chassis_current_a``), so a force whose sign the
+damper cannot make this period becomes 0 A, never a negative current. Weights and filter
+constants are calibration data (``[chassis]`` in ``ecu/calibration.toml``), chosen on a training
+set that excludes T1 and T2 (``benchmarks/chassis_tuning.py``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import solve_discrete_are
+
+from ecu.calibration import Calibration, CalibrationError
+from ecu.current_allocation import DamperModel, chassis_current_a
+from ecu.vehicle_model import continuous_vehicle, discretise
+
+N_X = 14  # vehicle states (eq. 11)
+N_AUG = N_X + 4  # + road height per wheel
+# state indices (eq. 11 order)
+Z_SC, Z_US, ROLL, PITCH = 0, slice(1, 5), 5, 6
+Z_SC_RATE, Z_US_RATE, ROLL_RATE, PITCH_RATE = 7, slice(8, 12), 12, 13
+ROAD = slice(N_X, N_AUG)
+BODY = [Z_SC, ROLL, PITCH]  # heave, roll, pitch
+BODY_RATE = [Z_SC_RATE, ROLL_RATE, PITCH_RATE]
+# sensor vector layout (the DBC's order): acc_s x4, acc_us x4, z_def x4, zdot_def x4
+ACC_S, ACC_US, ZDEF, ZDEFDOT = slice(0, 4), slice(4, 8), slice(8, 12), slice(12, 16)
+# normalising scales of the cost outputs (a weight of 1 costs one scale unit squared)
+COST_SCALES = {"roll": 0.005, "roll_rate": 0.05, "pitch_rate": 0.05, "heave_rate": 0.05, "heave_acc": 1.0,
+               "roll_acc": 1.0, "pitch_acc": 1.0, "tyre": 1000.0, "force": 1000.0}
+WEIGHT_KEYS = ("roll_weight", "roll_rate_weight", "pitch_rate_weight", "heave_rate_weight", "heave_acc_weight",
+               "roll_acc_weight", "pitch_acc_weight", "tyre_force_weight", "force_weight")
+GAIN_KEYS = WEIGHT_KEYS + ("road_time_constant_s", "body_rate_highpass_s", "body_attitude_highpass_s", "qp_sweeps")
+
+
+@dataclass(frozen=True)
+class ChassisGains:
+    """The ``[chassis]`` calibration table: cost weights (dimensionless, on COST_SCALES) and filter constants."""
+
+    roll_weight: float
+    roll_rate_weight: float
+    pitch_rate_weight: float
+    heave_rate_weight: float
+    heave_acc_weight: float
+    roll_acc_weight: float
+    pitch_acc_weight: float
+    tyre_force_weight: float
+    force_weight: float
+    road_time_constant_s: float
+    body_rate_highpass_s: float
+    body_attitude_highpass_s: float
+    qp_sweeps: int
+
+    @classmethod
+    def from_table(cls, table: dict | None) -> "ChassisGains":
+        if not isinstance(table, dict):
+            raise CalibrationError("calibration lacks section [chassis]")
+        missing = [k for k in GAIN_KEYS if k not in table]
+        if missing:
+            raise CalibrationError(f"calibration [chassis] lacks {', '.join(missing)}")
+        values = {}
+        for key in GAIN_KEYS:
+            value = table[key]
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0:
+                raise CalibrationError(f"calibration [chassis] {key} must be a number >= 0, got {value!r}")
+            values[key] = int(value) if key == "qp_sweeps" else float(value)
+        for key in ("road_time_constant_s", "body_rate_highpass_s", "body_attitude_highpass_s"):
+            if values[key] <= 0:
+                raise CalibrationError(f"calibration [chassis] {key} must be > 0")
+        if values["qp_sweeps"] < 1:
+            raise CalibrationError("calibration [chassis] qp_sweeps must be >= 1")
+        return cls(**values)
+
+
+@dataclass(frozen=True)
+class ChassisDesign:
+    """Matrices of the estimator and the law, built once from the ECU calibration."""
+
+    gains: ChassisGains
+    damper: DamperModel
+    ts_s: float
+    b1_nspm: float
+    b2_npm: float
+    ks_npm: np.ndarray  # per corner
+    kt_npm: float
+    mus_kg: np.ndarray  # per corner
+    corner_map: np.ndarray  # 4x3: corner sprung position per [heave, roll, pitch] (eq. 5)
+    body_loads: np.ndarray  # 3x4: heave force, roll and pitch moments per N of suspension force (eq. 1a-1c)
+    momentum_inverse: np.ndarray  # 3x3: (J - body_loads diag(m_us) corner_map)^-1
+    rate_leak: float  # per-period factor of the body-rate integrator
+    attitude_leak: float
+    F: np.ndarray  # 18x18 augmented transition (road: leaky random walk)
+    G: np.ndarray  # 18x4 per A of rho1*I (MR force / fc)
+    Gf: np.ndarray  # 18x4 per N of lost force
+    zdef_rows: np.ndarray  # 4x18: z_def per corner
+    zdefdot_rows: np.ndarray  # 4x18
+    H: np.ndarray  # 4x4 QP Hessian R + G'PG
+    K_state: np.ndarray  # 4x18: unconstrained u = -(K_state x + K_input d)
+    K_input: np.ndarray  # 4x18
+    P: np.ndarray  # 18x18 cost-to-go
+
+
+@dataclass(frozen=True, slots=True)
+class ChassisState:
+    body_rate: np.ndarray  # heave (m/s), roll, pitch (rad/s) at t_k-1
+    body_attitude: np.ndarray  # heave (m), roll, pitch (rad) at t_k-1
+    tyre_force_n: np.ndarray  # per corner at t_k-1
+    zdefdot_mps: np.ndarray  # per corner at t_k-1
+    command_n: np.ndarray  # full-authority MR force commanded last cycle (applied over [t_k, t_k+1))
+
+
+@dataclass(frozen=True, slots=True)
+class ChassisOutput:
+    command_n: np.ndarray  # per corner: MR force at full authority for cycle k+1 (SUP_CMD)
+    x_estimate: np.ndarray  # augmented state at t_k
+    delivered_force_n: np.ndarray  # the MR force the optimum asks of each damper (alpha included)
+
+
+def _output_map(cal: Calibration, model) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Cost outputs z = Cz X + Dz u (continuous-time accelerations, u in A of rho1*I)."""
+    kt = cal.vehicle["kt_npm"]
+    rows_c, rows_d, names = [], [], []
+
+    def add(name, c_row, d_row):
+        rows_c.append(c_row / COST_SCALES[name])
+        rows_d.append(d_row / COST_SCALES[name])
+        names.append(name)
+
+    zero_d = np.zeros(4)
+    for name, index in (("roll", ROLL), ("roll_rate", ROLL_RATE), ("pitch_rate", PITCH_RATE),
+                        ("heave_rate", Z_SC_RATE)):
+        row = np.zeros(N_AUG)
+        row[index] = 1.0
+        add(name, row, zero_d)
+    for name, index in (("heave_acc", Z_SC_RATE), ("roll_acc", ROLL_RATE), ("pitch_acc", PITCH_RATE)):
+        row = np.zeros(N_AUG)
+        row[:N_X] = model.A[index]
+        row[ROAD] = model.B_road[index]
+        add(name, row, model.B_current[index])
+    for i in range(4):
+        row = np.zeros(N_AUG)
+        row[1 + i], row[N_X + i] = kt, -kt  # tyre force kt*(z_us - z_r)
+        add("tyre", row, zero_d)
+    for i in range(4):
+        d_row = np.zeros(4)
+        d_row[i] = cal.damper["fc_npa"]
+        add("force", np.zeros(N_AUG), d_row)
+    return np.array(rows_c), np.array(rows_d), names
+
+
+def make_design(calibration: Calibration) -> ChassisDesign:
+    """Estimator constants and the LQR cost-to-go from the ECU calibration and its ``[chassis]`` table."""
+    gains = ChassisGains.from_table(calibration.chassis)
+    ts = calibration.ts_s
+    v, d = calibration.vehicle, calibration.damper
+    model = continuous_vehicle(calibration)
+    dv = discretise(model, ts)
+    lam = float(np.exp(-ts / gains.road_time_constant_s))
+    F = np.zeros((N_AUG, N_AUG))
+    F[:N_X, :N_X] = dv.A
+    F[:N_X, ROAD] = dv.Br0 + lam * dv.Br1
+    F[ROAD, ROAD] = lam * np.eye(4)
+    G = np.vstack([dv.Bi, np.zeros((4, 4))])
+    Gf = np.vstack([dv.Bf, np.zeros((4, 4))])
+    cz, dz, names = _output_map(calibration, model)
+    weight_of = {"roll": gains.roll_weight, "roll_rate": gains.roll_rate_weight, "pitch_rate": gains.pitch_rate_weight,
+                 "heave_rate": gains.heave_rate_weight, "heave_acc": gains.heave_acc_weight,
+                 "roll_acc": gains.roll_acc_weight, "pitch_acc": gains.pitch_acc_weight,
+                 "tyre": gains.tyre_force_weight, "force": gains.force_weight}
+    wz = np.diag([weight_of[n] for n in names])
+    Q = cz.T @ wz @ cz
+    N = cz.T @ wz @ dz
+    R = dz.T @ wz @ dz + 1e-9 * np.eye(4)
+    P = solve_discrete_are(F, G, Q + 1e-12 * np.eye(N_AUG), R, s=N)
+    H = R + G.T @ P @ G
+    h_inv = np.linalg.inv(H)
+    corner_map = np.column_stack([np.ones(4), [-v["tf_m"], v["tf_m"], -v["tr_m"], v["tr_m"]],
+                                  [v["lf_m"], v["lf_m"], -v["lr_m"], -v["lr_m"]]])
+    mus = np.array([v["mus_front_kg"]] * 2 + [v["mus_rear_kg"]] * 2)
+    return ChassisDesign(
+        gains, DamperModel.from_calibration(calibration), ts, d["b1_nspm"], d["b2_npm"],
+        np.array([v["ks_front_npm"]] * 2 + [v["ks_rear_npm"]] * 2), v["kt_npm"], mus, corner_map, -corner_map.T,
+        np.linalg.inv(np.diag([v["ms_kg"], v["ixx_kgm2"], v["iyy_kgm2"]]) + corner_map.T @ np.diag(mus) @ corner_map),
+        float(np.exp(-ts / gains.body_rate_highpass_s)),
+        float(np.exp(-ts / gains.body_attitude_highpass_s)), F, G, Gf,
+        np.hstack([dv.C[ZDEF], np.zeros((4, 4))]), np.hstack([dv.C[ZDEFDOT], np.zeros((4, 4))]),
+        H, h_inv @ (N.T + G.T @ P @ F), h_inv @ (G.T @ P), P)
+
+
+def initial_state() -> ChassisState:
+    return ChassisState(np.zeros(3), np.zeros(3), np.zeros(4), np.zeros(4), np.zeros(4))
+
+
+def rho1(design: ChassisDesign, zdef_m, zdefdot_mps) -> np.ndarray:
+    """tanh(a1*zdot_def + a2*z_def) per corner (eq. 4b)."""
+    d = design.damper
+    return np.tanh(d.a1_spm * np.asarray(zdefdot_mps) + d.a2_pm * np.asarray(zdef_m))
+
+
+def estimate_state(design: ChassisDesign, state: ChassisState, sensors: np.ndarray, held_currents_a: np.ndarray,
+                   lost_force_n: np.ndarray, r1: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Augmented state at t_k; the new body rates, attitude and tyre forces (module docstring).
+
+    Body rates by momentum: over [t_k-1, t_k] the suspension's impulse on the body is the tyres'
+    impulse plus the wheels' momentum change (eq. 1d), J dv = B (int F_t dt + m_us d zdot_us),
+    with zdot_us = C v - zdot_def. The tyre force is smooth (no MR knee in it), so the trapezoid
+    rule is accurate where integrating the body accelerations is not (measured on ISO C with
+    0/6 A currents: per-period roll-rate increment error 4.7e-5 rad/s against 1.5e-3 by the
+    accelerometers' trapezoid, whose error comes from the MR force swinging inside the period).
+    """
+    zdef, zdefdot = sensors[ZDEF], sensors[ZDEFDOT]
+    damper_force = (design.b1_nspm * zdefdot + design.b2_npm * zdef + design.damper.fc_npa * r1 * held_currents_a
+                    - lost_force_n)
+    tyre_force = design.ks_npm * zdef + damper_force - design.mus_kg * sensors[ACC_US]  # eq. (1d)
+    impulse = 0.5 * design.ts_s * (state.tyre_force_n + tyre_force) - design.mus_kg * (zdefdot - state.zdefdot_mps)
+    rate = design.rate_leak * state.body_rate + design.momentum_inverse @ (design.body_loads @ impulse)
+    attitude = design.attitude_leak * state.body_attitude + 0.5 * design.ts_s * (state.body_rate + rate)
+    corner_pos, corner_vel = design.corner_map @ attitude, design.corner_map @ rate
+    x = np.empty(N_AUG)
+    x[BODY], x[BODY_RATE] = attitude, rate
+    x[Z_US] = corner_pos - zdef
+    x[Z_US_RATE] = corner_vel - zdefdot
+    x[ROAD] = x[Z_US] - tyre_force / design.kt_npm
+    return x, rate, attitude, tyre_force
+
+
+def box_qp(H: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, start: np.ndarray, sweeps: int) -> np.ndarray:
+    """min 1/2 u'Hu + g'u, lo <= u <= hi: cyclic coordinate descent, exact clipped 1-D steps, fixed sweeps."""
+    u = np.minimum(np.maximum(start, lo), hi)
+    diag = np.diag(H)
+    for _ in range(sweeps):
+        for j in range(4):
+            u[j] = min(max(u[j] - (H[j] @ u + g[j]) / diag[j], lo[j]), hi[j])
+    return u
+
+
+def chassis_step(design: ChassisDesign, state: ChassisState, sensors: np.ndarray, held_currents_a: np.ndarray,
+                 alpha: np.ndarray, lost_force_n: np.ndarray) -> tuple[ChassisState, ChassisOutput]:
+    """One supervisor cycle k (module docstring).
+
+    ``sensors``: the 16 sensors of cycle k (physical units); ``held_currents_a``: the dampers'
+    currents at t_k (the setpoints of k-1, or with a current lag ``current_allocation.held_currents``);
+    ``alpha``: estimated remaining share of each damper (1 = healthy); ``lost_force_n``: F_hat of an
+    isolated leak at t_k (0 elsewhere).
+    """
+    d = design.damper
+    zdef, zdefdot = sensors[ZDEF], sensors[ZDEFDOT]
+    r1 = rho1(design, zdef, zdefdot)
+    x_now, rate, attitude, tyre_force = estimate_state(design, state, sensors, held_currents_a, lost_force_n, r1)
+    # forces over [t_k, t_k+1): the corners turn last cycle's command into setpoints with rho1(t_k)
+    # (and, with a current lag, overdrive from the current they hold): the mean current follows
+    setpoints_now = np.array([chassis_current_a(d, state.command_n[j], zdef[j], zdefdot[j], held_currents_a[j])
+                              for j in range(4)])
+    u_now = r1 * d.lag.mean_current(held_currents_a, setpoints_now)
+    passive_now = design.b1_nspm * zdefdot + design.b2_npm * zdef
+    lost_now = (1.0 - alpha) * (passive_now + d.fc_npa * u_now)
+    x_next = design.F @ x_now + design.G @ u_now + design.Gf @ lost_now
+    # decision for [t_k+1, t_k+2): MR force per damper inside its semi-active interval, the mean
+    # current reachable from the current at t_k+1 (0..Imax without a lag)
+    zdef_next, zdefdot_next = design.zdef_rows @ x_next, design.zdefdot_rows @ x_next
+    r1_next = rho1(design, zdef_next, zdefdot_next)
+    start = d.lag.start_share * d.lag.next_current(held_currents_a, setpoints_now)
+    a, b = alpha * r1_next * start, alpha * r1_next * (start + (1.0 - d.lag.start_share) * d.imax_a)
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    lost_next = (1.0 - alpha) * (design.b1_nspm * zdefdot_next + design.b2_npm * zdef_next)
+    u_free = -(design.K_state @ x_next + design.K_input @ (design.Gf @ lost_next))
+    u = box_qp(design.H, -design.H @ u_free, lo, hi, u_free, design.gains.qp_sweeps)
+    delivered = d.fc_npa * u
+    command = np.where(alpha > 0, delivered / np.where(alpha > 0, alpha, 1.0), 0.0)
+    return (ChassisState(rate, attitude, tyre_force, zdefdot.copy(), command),
+            ChassisOutput(command, x_now, delivered))

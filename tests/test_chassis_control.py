@@ -1,0 +1,137 @@
+"""The chassis-level supervisor law (ecu/chassis_control.py) and its corner side."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+from scipy.optimize import minimize
+
+from dbc.codec import CanCodec
+from ecu import chassis_control, corner_ecu, supervisor_ecu
+from ecu.calibration import CalibrationError, load_calibration
+from ecu.current_allocation import DamperModel, chassis_current_a
+from ecu.fdi_thresholds import load_isolation_settings
+from hil.scenario import InProcessBench, metrics
+from plant_sim import dynamics
+from plant_sim.leak_fault import LeakFault
+from plant_sim.roads import road_from_spec
+from plant_sim.simulation import PlantSimulation
+
+CALIBRATION = load_calibration()
+CODEC = CanCodec()
+DESIGN = chassis_control.make_design(CALIBRATION)
+DAMPER = DamperModel.from_calibration(CALIBRATION)
+
+
+def test_box_qp_reaches_the_bounded_optimum():
+    rng = np.random.default_rng(3)
+    worst = 0.0
+    for _ in range(100):
+        u_free = rng.normal(0.0, 3.0, 4)
+        lo = np.minimum(0.0, rng.normal(0.0, 2.0, 4))
+        hi = lo + rng.uniform(0.0, 4.0, 4)
+        g = -DESIGN.H @ u_free
+        u = chassis_control.box_qp(DESIGN.H, g, lo, hi, u_free, DESIGN.gains.qp_sweeps)
+        assert np.all(u >= lo - 1e-12) and np.all(u <= hi + 1e-12)
+        cost = lambda x: 0.5 * x @ DESIGN.H @ x + g @ x
+        best = minimize(cost, np.clip(u_free, lo, hi), jac=lambda x: DESIGN.H @ x + g, method="L-BFGS-B",
+                        bounds=list(zip(lo, hi)), options={"ftol": 1e-15, "gtol": 1e-12}).fun
+        scale = abs(cost(np.zeros(4)) - cost(u_free)) + 1e-12
+        worst = max(worst, (cost(u) - best) / scale)
+    assert worst < 0.01
+
+
+def test_the_estimator_tracks_body_rates_and_road_under_bang_bang_currents():
+    """Open loop on ISO C with currents switching between 0 and 6 A: what the law is fed."""
+    sim = PlantSimulation(road_from_spec("iso8608:C", 30.0, 3.67, 6.0, 5), 6.0)
+    lsb = supervisor_ecu.WireScales.from_codec(CODEC).sensor_lsb
+    rng = np.random.default_rng(0)
+    state, chassis = sim.initial_state(), chassis_control.initial_state()
+    sample, held, current = sim.sample(state), np.zeros(4), np.zeros(4)
+    estimates, truth = [], []
+    for k in range(sim.n_periods):
+        sensors = np.rint(sample.sensors / lsb) * lsb
+        if k % 4 == 0:
+            current = rng.choice([0.0, 6.0], size=4)
+        r1 = chassis_control.rho1(DESIGN, sensors[8:12], sensors[12:16])
+        chassis = dataclasses.replace(chassis, command_n=DAMPER.fc_npa * r1 * current)  # the corners apply `current`
+        chassis, out = chassis_control.chassis_step(DESIGN, chassis, sensors, held, np.ones(4), np.zeros(4))
+        estimates.append(out.x_estimate)
+        truth.append(np.concatenate([state.x, sim.road_at_period(k)]))
+        state, sample = sim.step(state, current)
+        held = current
+    estimates, truth = np.array(estimates)[400:], np.array(truth)[400:]  # after the high-pass settles
+    for index in (chassis_control.Z_SC_RATE, chassis_control.ROLL_RATE, chassis_control.PITCH_RATE):
+        assert np.corrcoef(estimates[:, index], truth[:, index])[0, 1] > 0.95
+    tyre_true = truth[:, 1:5] - truth[:, chassis_control.ROAD]
+    tyre_est = estimates[:, 1:5] - estimates[:, chassis_control.ROAD]
+    assert np.sqrt(np.mean((tyre_est - tyre_true) ** 2)) < 0.05 * np.sqrt(np.mean(tyre_true ** 2))
+
+
+def test_a_chassis_force_the_damper_cannot_make_gives_zero_current():
+    zdef, rate = 0.0, 0.1  # extension: the MR force is positive
+    per_amp = DAMPER.fc_npa * np.tanh(DAMPER.a1_spm * rate)
+    assert chassis_current_a(DAMPER, 2.0 * per_amp, zdef, rate) == pytest.approx(2.0)
+    assert chassis_current_a(DAMPER, -500.0, zdef, rate) == 0.0  # the wrong sign: 0 A, not negative
+    assert chassis_current_a(DAMPER, 50 * per_amp, zdef, rate) == DAMPER.imax_a
+    assert chassis_current_a(DAMPER, 300.0, 0.0, 0.0) == 0.0  # no motion: no MR force to be had
+
+
+def test_a_corner_under_chassis_control_sets_the_whole_current():
+    settings = load_isolation_settings()
+    config = corner_ecu.make_corner_config("FR", CALIBRATION, CODEC, settings, "ftc")
+    wire = config.wire
+    sensors = np.zeros(16, dtype=np.int64)
+    sensors[12 + 1] = round(0.1 / wire.zdefdot_lsb_mps)  # FR extending at 0.1 m/s
+    per_amp = DAMPER.fc_npa * np.tanh(DAMPER.a1_spm * sensors[13] * wire.zdefdot_lsb_mps)
+    force_raw = round(3.0 * per_amp / wire.force_lsb_n)
+    command = corner_ecu.SupervisorCommand(corner_ecu.FTC_CHASSIS, 0, (0, force_raw, 0, 0))
+    _, out = corner_ecu.corner_step(config, corner_ecu.initial_state(config), sensors, np.zeros(4, np.int64), command)
+    assert out.mode == corner_ecu.MODE_CHASSIS
+    assert out.setpoint_raw * wire.current_lsb_a == pytest.approx(3.0, abs=0.02)
+    wrong_sign = corner_ecu.SupervisorCommand(corner_ecu.FTC_CHASSIS, 0, (0, -force_raw, 0, 0))
+    _, out = corner_ecu.corner_step(config, corner_ecu.initial_state(config), sensors, np.zeros(4, np.int64),
+                                    wrong_sign)
+    assert out.setpoint_raw == 0
+
+
+def test_sup_cmd_states_decode_by_their_dbc_names():
+    for state, name in ((corner_ecu.FTC_CHASSIS, "CHASSIS_CONTROL"),
+                        (corner_ecu.FTC_COMPENSATING_CONSTRAINED, "COMPENSATING_CONSTRAINED"),
+                        (corner_ecu.FTC_COMPENSATING_EQ25, "COMPENSATING")):
+        message = CODEC.database.get_message_by_name("SUP_CMD")
+        data = message.encode({"CRC": 0, "Counter": 0, "FtcState": state, "IsolatedCorner": 1, "CompForceFL": 0,
+                               "CompForceFR": 0, "CompForceRL": 0, "CompForceRR": 0})
+        assert str(message.decode(data)["FtcState"]) == name
+
+
+def test_the_supervisor_asks_only_for_forces_inside_the_semi_active_intervals():
+    """Every chassis command, as the corner turns it into current, lies in 0..Imax (run on ISO C)."""
+    sim = PlantSimulation(road_from_spec("iso8608:C", 60.0, 3.67, 3.0, 8), 3.0, fault=LeakFault("RR", 0.4, 1.0))
+    result = InProcessBench(CALIBRATION, CODEC, load_isolation_settings(), "ftc", allocation="chassis").run(sim)
+    currents = result.table[:, dynamics.OUT_CURRENT:dynamics.OUT_CURRENT + 4]
+    assert currents.min() >= 0.0 and currents.max() <= DAMPER.imax_a
+    assert (currents > 0.5).mean() > 0.05  # it does act
+    assert result.isolated_corner == "RR"
+
+
+def test_chassis_law_reduces_roll_on_a_held_out_road_without_fault():
+    sim = PlantSimulation(road_from_spec("iso8608:C", 30.0, 3.67, 6.0, 21), 6.0)
+    codec, settings = CODEC, load_isolation_settings()
+    chassis = metrics(sim, InProcessBench(CALIBRATION, codec, settings, "ftc", allocation="chassis").run(sim))
+    passive = metrics(sim, InProcessBench(CALIBRATION, codec, settings, "passive").run(sim))
+    assert chassis["roll_rms_rad"] < 0.95 * passive["roll_rms_rad"]
+    assert chassis["heave_acc_rms_mps2"] < 1.25 * passive["heave_acc_rms_mps2"]
+    assert chassis["isolated_corner"] is None
+
+
+@pytest.mark.parametrize("key, value, message", [("roll_rate_weight", -1.0, "must be a number >= 0"),
+                                                  ("qp_sweeps", 0, "qp_sweeps must be >= 1"),
+                                                  ("body_rate_highpass_s", "abc", "must be a number")])
+def test_bad_chassis_calibration_is_one_clear_error(key, value, message):
+    bad = dataclasses.replace(CALIBRATION, chassis=dict(CALIBRATION.chassis, **{key: value}))
+    with pytest.raises(CalibrationError, match=message):
+        chassis_control.make_design(bad)
+    missing = dataclasses.replace(CALIBRATION, chassis={k: v for k, v in CALIBRATION.chassis.items() if k != key})
+    with pytest.raises(CalibrationError, match=f"lacks {key}"):
+        chassis_control.make_design(missing)
