@@ -6,8 +6,9 @@ Every figure is RMS / the passive suspension (0 A) on the same road with the sam
 the plant changes: the passive reference runs with the same --plant-param set):
 * the test set: T1 (FL alpha 0.5 from 0 s), T2 (FL alpha 0.2 from 1.5 s), T2 fault-free;
 * ISO 8608 C at 30 and 60 km/h (seed 3, unseen by the tuning), fault-free and with an FL leak;
-* each with the MR current lag (damper_tau_s = 0.015) and with the calibration off the truth
-  (plant ms_kg = 2235, kt_npm = 210000; the ECUs keep Table I);
+* each with the MR current lag (plant damper_tau_s = 0.015, the ECU calibration's
+  current_time_constant_s = 0.015), the test set also with ECUs unaware of the lag, and with the
+  calibration off the truth (plant ms_kg = 2235, kt_npm = 210000; the ECUs keep Table I);
 * T2 with the leak at each corner;
 and the isolation (corner, delay after onset, false alarms) and the F_hat error.
 Prints a table; asserts nothing.
@@ -16,6 +17,7 @@ Prints a table; asserts nothing.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -31,7 +33,11 @@ from plant_sim.roads import road_from_spec  # noqa: E402
 from plant_sim.simulation import PlantSimulation  # noqa: E402
 from plant_sim.vehicle_parameters import VehicleParameters  # noqa: E402
 
-PLANTS = {"nominal": {}, "tau 15 ms": {"damper_tau_s": 0.015}, "ms 2235, kt 210k": {"ms_kg": 2235.0, "kt_npm": 210000.0}}
+# plant overrides, the ECU calibration's [damper] overrides
+PLANTS = {"nominal": ({}, {}),
+          "tau 15 ms": ({"damper_tau_s": 0.015}, {"current_time_constant_s": 0.015}),
+          "tau 15 ms, ECUs unaware": ({"damper_tau_s": 0.015}, {}),
+          "ms 2235, kt 210k": ({"ms_kg": 2235.0, "kt_npm": 210000.0}, {})}
 
 
 def scenarios():
@@ -69,13 +75,16 @@ def main(argv=None) -> int:
     parser.add_argument("--json", default=None, metavar="FILE")
     args = parser.parse_args(argv)
     calibration, codec, settings = load_calibration(), CanCodec(), load_isolation_settings()
-    bench = InProcessBench(calibration, codec, settings, "ftc", allocation=args.allocation)
     passive = InProcessBench(calibration, codec, settings, "passive")
     table = {}
     print(f"allocation {args.allocation}: RMS / passive with the same fault and plant")
     print(f"{'plant':<18}{'scenario':<28}{'roll':>7}{'heave':>7}{'tyre':>7}   isolation (delay)   F_hat err")
-    for plant_name, plant in PLANTS.items():
+    for plant_name, (plant, ecu_damper) in PLANTS.items():
+        ecu = dataclasses.replace(calibration, damper=dict(calibration.damper, **ecu_damper))
+        bench = InProcessBench(ecu, codec, settings, "ftc", allocation=args.allocation)
         rows = scenarios() + (corner_scenarios() if plant_name == "nominal" else [])
+        if "unaware" in plant_name:
+            rows = rows[:3]
         for name, *scenario in rows:
             r = run(bench, passive, *scenario, plant)
             table[f"{plant_name} | {name}"] = r

@@ -9,9 +9,10 @@ included, within what each semi-active damper can deliver. Three pure pieces:
     F_sa - m_us zdd_us, with the held current and, once isolated, the leak's F_hat taken off),
     hence the road height under it;
   - body heave, roll and pitch rates by momentum: the suspension's impulse on the body over a
-    period is the tyres' impulse plus the wheels' momentum change, and the tyre force is smooth,
-    so the trapezoid rule holds where integrating the sprung accelerometers does not (the MR
-    force swings by up to +-3.6 kN inside a period when a damper at 6 A crosses its knee);
+    period is the tyres' impulse plus the wheels' momentum change, and the tyre loads are smooth
+    and, at the samples, measured (sprung and unsprung accelerometers, no damper model), so the
+    trapezoid rule holds where integrating the sprung accelerometers does not (the MR force
+    swings by up to +-3.6 kN inside a period when a damper at 6 A crosses its knee);
     heave, roll and pitch by the trapezoid rule on the rates; both integrators leaky (first-order
     high-pass, ``body_rate_highpass_s``, ``body_attitude_highpass_s``): nothing on the car
     measures an absolute level, so drift is traded for a low-frequency loss;
@@ -34,10 +35,14 @@ included, within what each semi-active damper can deliver. Three pure pieces:
   fixed number of coordinate-descent sweeps started from the clipped unconstrained (LQR)
   solution: bounded time, no branch on convergence.
 
-The command carries, per corner, the MR force the damper is to produce at full authority
+The command carries, per corner, the MR force of the chosen setpoint at full authority
 (``F / alpha``): the corner divides by fc*tanh(v) of its own fresh measurement and clips the
 current to 0..Imax (``ecu.current_allocation.chassis_current_a``), so a force whose sign the
-damper cannot make this period becomes 0 A, never a negative current. Weights and filter
+damper cannot make this period becomes 0 A, never a negative current. With an MR current lag
+in the calibration (``current_time_constant_s``) the law's model carries each damper's current
+as a state (the mean force over a period mixes the current reached and the new setpoint), the
+dampers' currents are modelled from the setpoints on the bus (``current_allocation.held_currents``)
+for the estimator and the FDI alike. Weights and filter
 constants are calibration data (``[chassis]`` in ``ecu/calibration.toml``), chosen on a training
 set that excludes T1 and T2 (``benchmarks/chassis_tuning.py``).
 """
@@ -68,7 +73,8 @@ COST_SCALES = {"roll": 0.005, "roll_rate": 0.05, "pitch_rate": 0.05, "heave_rate
                "roll_acc": 1.0, "pitch_acc": 1.0, "tyre": 1000.0, "force": 1000.0}
 WEIGHT_KEYS = ("roll_weight", "roll_rate_weight", "pitch_rate_weight", "heave_rate_weight", "heave_acc_weight",
                "roll_acc_weight", "pitch_acc_weight", "tyre_force_weight", "force_weight")
-GAIN_KEYS = WEIGHT_KEYS + ("road_time_constant_s", "body_rate_highpass_s", "body_attitude_highpass_s", "qp_sweeps")
+GAIN_KEYS = WEIGHT_KEYS + ("road_time_constant_s", "body_rate_highpass_s", "body_attitude_highpass_s", "rho1_floor",
+                           "qp_sweeps")
 
 
 @dataclass(frozen=True)
@@ -87,6 +93,7 @@ class ChassisGains:
     road_time_constant_s: float
     body_rate_highpass_s: float
     body_attitude_highpass_s: float
+    rho1_floor: float  # the corners size currents with |tanh(v)| >= this (current_allocation.chassis_current_a)
     qp_sweeps: int
 
     @classmethod
@@ -105,6 +112,8 @@ class ChassisGains:
         for key in ("road_time_constant_s", "body_rate_highpass_s", "body_attitude_highpass_s"):
             if values[key] <= 0:
                 raise CalibrationError(f"calibration [chassis] {key} must be > 0")
+        if values["rho1_floor"] >= 1.0:
+            raise CalibrationError("calibration [chassis] rho1_floor must be < 1")
         if values["qp_sweeps"] < 1:
             raise CalibrationError("calibration [chassis] qp_sweeps must be >= 1")
         return cls(**values)
@@ -124,6 +133,7 @@ class ChassisDesign:
     mus_kg: np.ndarray  # per corner
     corner_map: np.ndarray  # 4x3: corner sprung position per [heave, roll, pitch] (eq. 5)
     body_loads: np.ndarray  # 3x4: heave force, roll and pitch moments per N of suspension force (eq. 1a-1c)
+    inertia_from_corners: np.ndarray  # 3x4: J times the least-squares body accelerations from the corners'
     momentum_inverse: np.ndarray  # 3x3: (J - body_loads diag(m_us) corner_map)^-1
     rate_leak: float  # per-period factor of the body-rate integrator
     attitude_leak: float
@@ -132,17 +142,17 @@ class ChassisDesign:
     Gf: np.ndarray  # 18x4 per N of lost force
     zdef_rows: np.ndarray  # 4x18: z_def per corner
     zdefdot_rows: np.ndarray  # 4x18
-    H: np.ndarray  # 4x4 QP Hessian R + G'PG
-    K_state: np.ndarray  # 4x18: unconstrained u = -(K_state x + K_input d)
-    K_input: np.ndarray  # 4x18
-    P: np.ndarray  # 18x18 cost-to-go
+    H: np.ndarray  # 4x4 QP Hessian R + G'PG (of the law's model, current lag included)
+    K_state: np.ndarray  # 4x22: unconstrained v = -(K_state [x; w] + K_input [d; 0])
+    K_input: np.ndarray  # 4x22
+    P: np.ndarray  # 22x22 cost-to-go
 
 
 @dataclass(frozen=True, slots=True)
 class ChassisState:
     body_rate: np.ndarray  # heave (m/s), roll, pitch (rad/s) at t_k-1
     body_attitude: np.ndarray  # heave (m), roll, pitch (rad) at t_k-1
-    tyre_force_n: np.ndarray  # per corner at t_k-1
+    tyre_loads: np.ndarray  # the tyre forces' heave force, roll and pitch moments at t_k-1
     zdefdot_mps: np.ndarray  # per corner at t_k-1
     command_n: np.ndarray  # full-authority MR force commanded last cycle (applied over [t_k, t_k+1))
 
@@ -151,7 +161,7 @@ class ChassisState:
 class ChassisOutput:
     command_n: np.ndarray  # per corner: MR force at full authority for cycle k+1 (SUP_CMD)
     x_estimate: np.ndarray  # augmented state at t_k
-    delivered_force_n: np.ndarray  # the MR force the optimum asks of each damper (alpha included)
+    delivered_force_n: np.ndarray  # the MR force of the setpoint the optimum asks of each damper (alpha included)
 
 
 def _output_map(cal: Calibration, model) -> tuple[np.ndarray, np.ndarray, list[str]]:
@@ -206,27 +216,41 @@ def make_design(calibration: Calibration) -> ChassisDesign:
                  "roll_acc": gains.roll_acc_weight, "pitch_acc": gains.pitch_acc_weight,
                  "tyre": gains.tyre_force_weight, "force": gains.force_weight}
     wz = np.diag([weight_of[n] for n in names])
+    # the law's model also carries the MR current lag (ECU calibration): per corner the mean force
+    # over a period is s*w + (1 - s)*v, w the force-equivalent current at the period's start,
+    # v the setpoint's, and w+ = e*w + (1 - e)*v (ecu.current_allocation.CurrentLag; rho1 taken
+    # constant over the lag); without a lag s = e = 0 and the w states drop out
+    damper = DamperModel.from_calibration(calibration)
+    share, decay = damper.lag.start_share, damper.lag.decay
+    n = N_AUG + 4
+    F_lag = np.zeros((n, n))
+    F_lag[:N_AUG, :N_AUG] = F
+    F_lag[:N_AUG, N_AUG:] = share * G
+    F_lag[N_AUG:, N_AUG:] = decay * np.eye(4)
+    G_lag = np.vstack([(1.0 - share) * G, (1.0 - decay) * np.eye(4)])
+    cz, dz = np.hstack([cz, share * dz]), (1.0 - share) * dz
     Q = cz.T @ wz @ cz
     N = cz.T @ wz @ dz
     R = dz.T @ wz @ dz + 1e-9 * np.eye(4)
-    P = solve_discrete_are(F, G, Q + 1e-12 * np.eye(N_AUG), R, s=N)
-    H = R + G.T @ P @ G
+    P = solve_discrete_are(F_lag, G_lag, Q + 1e-12 * np.eye(n), R, s=N)
+    H = R + G_lag.T @ P @ G_lag
     h_inv = np.linalg.inv(H)
     corner_map = np.column_stack([np.ones(4), [-v["tf_m"], v["tf_m"], -v["tr_m"], v["tr_m"]],
                                   [v["lf_m"], v["lf_m"], -v["lr_m"], -v["lr_m"]]])
     mus = np.array([v["mus_front_kg"]] * 2 + [v["mus_rear_kg"]] * 2)
+    inertia = np.diag([v["ms_kg"], v["ixx_kgm2"], v["iyy_kgm2"]])
     return ChassisDesign(
-        gains, DamperModel.from_calibration(calibration), ts, d["b1_nspm"], d["b2_npm"],
+        gains, damper, ts, d["b1_nspm"], d["b2_npm"],
         np.array([v["ks_front_npm"]] * 2 + [v["ks_rear_npm"]] * 2), v["kt_npm"], mus, corner_map, -corner_map.T,
-        np.linalg.inv(np.diag([v["ms_kg"], v["ixx_kgm2"], v["iyy_kgm2"]]) + corner_map.T @ np.diag(mus) @ corner_map),
+        inertia @ np.linalg.pinv(corner_map), np.linalg.inv(inertia + corner_map.T @ np.diag(mus) @ corner_map),
         float(np.exp(-ts / gains.body_rate_highpass_s)),
         float(np.exp(-ts / gains.body_attitude_highpass_s)), F, G, Gf,
         np.hstack([dv.C[ZDEF], np.zeros((4, 4))]), np.hstack([dv.C[ZDEFDOT], np.zeros((4, 4))]),
-        H, h_inv @ (N.T + G.T @ P @ F), h_inv @ (G.T @ P), P)
+        H, h_inv @ (N.T + G_lag.T @ P @ F_lag), h_inv @ (G_lag.T @ P), P)
 
 
 def initial_state() -> ChassisState:
-    return ChassisState(np.zeros(3), np.zeros(3), np.zeros(4), np.zeros(4), np.zeros(4))
+    return ChassisState(np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(4), np.zeros(4))
 
 
 def rho1(design: ChassisDesign, zdef_m, zdefdot_mps) -> np.ndarray:
@@ -237,29 +261,36 @@ def rho1(design: ChassisDesign, zdef_m, zdefdot_mps) -> np.ndarray:
 
 def estimate_state(design: ChassisDesign, state: ChassisState, sensors: np.ndarray, held_currents_a: np.ndarray,
                    lost_force_n: np.ndarray, r1: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Augmented state at t_k; the new body rates, attitude and tyre forces (module docstring).
+    """Augmented state at t_k; the new body rates, attitude and tyre loads (module docstring).
 
     Body rates by momentum: over [t_k-1, t_k] the suspension's impulse on the body is the tyres'
-    impulse plus the wheels' momentum change (eq. 1d), J dv = B (int F_t dt + m_us d zdot_us),
-    with zdot_us = C v - zdot_def. The tyre force is smooth (no MR knee in it), so the trapezoid
-    rule is accurate where integrating the body accelerations is not (measured on ISO C with
-    0/6 A currents: per-period roll-rate increment error 4.7e-5 rad/s against 1.5e-3 by the
-    accelerometers' trapezoid, whose error comes from the MR force swinging inside the period).
+    impulse plus the wheels' momentum change (eq. 1a-1d), J dv = B (int F_t dt + m_us d zdot_us),
+    zdot_us = C v - zdot_def. At a sample B F_t = J a_body - B (m_us zdd_us), all measured (the
+    sprung accelerometers by least squares over eq. 5's arms, the unsprung ones): no damper model,
+    so neither a calibration error nor a leak not yet isolated enters the integral. The tyre loads
+    are smooth (no MR knee in them), so the trapezoid rule is accurate where integrating the body
+    accelerations is not (measured on ISO C with 0/6 A currents: per-period roll-rate increment
+    error 4.7e-5 rad/s against 1.5e-3 by the accelerometers' trapezoid; the MR force swings inside
+    the period, and the wheels' momentum term carries that swing exactly).
     """
     zdef, zdefdot = sensors[ZDEF], sensors[ZDEFDOT]
-    damper_force = (design.b1_nspm * zdefdot + design.b2_npm * zdef + design.damper.fc_npa * r1 * held_currents_a
-                    - lost_force_n)
-    tyre_force = design.ks_npm * zdef + damper_force - design.mus_kg * sensors[ACC_US]  # eq. (1d)
-    impulse = 0.5 * design.ts_s * (state.tyre_force_n + tyre_force) - design.mus_kg * (zdefdot - state.zdefdot_mps)
-    rate = design.rate_leak * state.body_rate + design.momentum_inverse @ (design.body_loads @ impulse)
+    wheel_inertia = design.mus_kg * sensors[ACC_US]
+    tyre_loads = design.inertia_from_corners @ sensors[ACC_S] - design.body_loads @ wheel_inertia
+    impulse = 0.5 * design.ts_s * (state.tyre_loads + tyre_loads) - design.body_loads @ (
+        design.mus_kg * (zdefdot - state.zdefdot_mps))
+    rate = design.rate_leak * state.body_rate + design.momentum_inverse @ impulse
     attitude = design.attitude_leak * state.body_attitude + 0.5 * design.ts_s * (state.body_rate + rate)
     corner_pos, corner_vel = design.corner_map @ attitude, design.corner_map @ rate
+    # each tyre's force needs the damper model (eq. 1d-4: F_t = k_s z_def + F_sa - m_us zdd_us)
+    damper_force = (design.b1_nspm * zdefdot + design.b2_npm * zdef + design.damper.fc_npa * r1 * held_currents_a
+                    - lost_force_n)
+    tyre_force = design.ks_npm * zdef + damper_force - wheel_inertia
     x = np.empty(N_AUG)
     x[BODY], x[BODY_RATE] = attitude, rate
     x[Z_US] = corner_pos - zdef
     x[Z_US_RATE] = corner_vel - zdefdot
     x[ROAD] = x[Z_US] - tyre_force / design.kt_npm
-    return x, rate, attitude, tyre_force
+    return x, rate, attitude, tyre_loads
 
 
 def box_qp(H: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, start: np.ndarray, sweeps: int) -> np.ndarray:
@@ -284,26 +315,29 @@ def chassis_step(design: ChassisDesign, state: ChassisState, sensors: np.ndarray
     d = design.damper
     zdef, zdefdot = sensors[ZDEF], sensors[ZDEFDOT]
     r1 = rho1(design, zdef, zdefdot)
-    x_now, rate, attitude, tyre_force = estimate_state(design, state, sensors, held_currents_a, lost_force_n, r1)
-    # forces over [t_k, t_k+1): the corners turn last cycle's command into setpoints with rho1(t_k)
-    # (and, with a current lag, overdrive from the current they hold): the mean current follows
-    setpoints_now = np.array([chassis_current_a(d, state.command_n[j], zdef[j], zdefdot[j], held_currents_a[j])
-                              for j in range(4)])
+    x_now, rate, attitude, tyre_loads = estimate_state(design, state, sensors, held_currents_a, lost_force_n, r1)
+    # forces over [t_k, t_k+1): the corners turn last cycle's command into setpoints with rho1(t_k);
+    # with a current lag the mean current over the period follows from the current at t_k
+    floor = design.gains.rho1_floor
+    setpoints_now = np.array([chassis_current_a(d, state.command_n[j], zdef[j], zdefdot[j], floor) for j in range(4)])
     u_now = r1 * d.lag.mean_current(held_currents_a, setpoints_now)
     passive_now = design.b1_nspm * zdefdot + design.b2_npm * zdef
     lost_now = (1.0 - alpha) * (passive_now + d.fc_npa * u_now)
     x_next = design.F @ x_now + design.G @ u_now + design.Gf @ lost_now
-    # decision for [t_k+1, t_k+2): MR force per damper inside its semi-active interval, the mean
-    # current reachable from the current at t_k+1 (0..Imax without a lag)
+    # decision for [t_k+1, t_k+2): each damper's setpoint inside its semi-active interval (0..Imax
+    # times alpha*fc*tanh(v) at the predicted motion); with a lag the mean force also carries the
+    # current reached at t_k+1
     zdef_next, zdefdot_next = design.zdef_rows @ x_next, design.zdefdot_rows @ x_next
     r1_next = rho1(design, zdef_next, zdefdot_next)
-    start = d.lag.start_share * d.lag.next_current(held_currents_a, setpoints_now)
-    a, b = alpha * r1_next * start, alpha * r1_next * (start + (1.0 - d.lag.start_share) * d.imax_a)
+    w_next = alpha * r1_next * d.lag.next_current(held_currents_a, setpoints_now)  # force-equivalent current
+    a, b = np.zeros(4), alpha * r1_next * d.imax_a  # the setpoint's, 0..Imax
     lo, hi = np.minimum(a, b), np.maximum(a, b)
     lost_next = (1.0 - alpha) * (design.b1_nspm * zdefdot_next + design.b2_npm * zdef_next)
-    u_free = -(design.K_state @ x_next + design.K_input @ (design.Gf @ lost_next))
-    u = box_qp(design.H, -design.H @ u_free, lo, hi, u_free, design.gains.qp_sweeps)
-    delivered = d.fc_npa * u
+    state_lag = np.concatenate([x_next, w_next])
+    disturbance = np.concatenate([design.Gf @ lost_next, np.zeros(4)])
+    v_free = -(design.K_state @ state_lag + design.K_input @ disturbance)
+    v = box_qp(design.H, -design.H @ v_free, lo, hi, v_free, design.gains.qp_sweeps)
+    delivered = d.fc_npa * v  # the MR force of each damper's setpoint at the predicted motion
     command = np.where(alpha > 0, delivered / np.where(alpha > 0, alpha, 1.0), 0.0)
-    return (ChassisState(rate, attitude, tyre_force, zdefdot.copy(), command),
+    return (ChassisState(rate, attitude, tyre_loads, zdefdot.copy(), command),
             ChassisOutput(command, x_now, delivered))

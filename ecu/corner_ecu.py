@@ -33,7 +33,9 @@ import numpy as np
 from dbc.codec import load_database, value_table
 from ecu import fdi, fdi_fixed_point, lpv_controller, lpv_fixed_point
 from ecu.calibration import CORNERS, Calibration
-from ecu.current_allocation import CompensationStatus, DamperModel, allocate_current, chassis_current_a, held_currents
+from ecu.chassis_control import ChassisGains
+from ecu.current_allocation import (CompensationStatus, DamperModel, allocate_current, chassis_current_a,
+                                    held_currents)
 from ecu.fault_isolation import IsolationSettings, nominal_damper_force_n
 
 CONTROLLERS = ("passive", "lpv", "ftc")
@@ -112,6 +114,7 @@ class CornerConfig:
     float_law_ctrl: lpv_controller.LpvCornerController | None
     fdi: fdi_fixed_point.FixedPointFdi | None
     detect_threshold_q: int
+    chassis_rho1_floor: float = 0.0  # [chassis] rho1_floor: how a chassis-law force request becomes current
 
     @property
     def residual_scale(self) -> int:
@@ -167,8 +170,9 @@ def make_corner_config(corner: str, calibration: Calibration, codec, settings: I
                                                 d["a1_spm"], d["a2_pm"])
     threshold = settings.detect_threshold
     threshold_q = fdi_fixed_point.score_threshold_q(threshold) if math.isfinite(threshold) else 0
+    floor = ChassisGains.from_table(calibration.chassis).rho1_floor if controller == "ftc" else 0.0
     return CornerConfig(corner, CORNERS.index(corner), controller, float_law, wire, damper, dict(d),
-                        fixed, float_ctrl, fx, threshold_q)
+                        fixed, float_ctrl, fx, threshold_q, floor)
 
 
 def initial_state(config: CornerConfig) -> CornerState:
@@ -236,7 +240,7 @@ def corner_step(config: CornerConfig, state: CornerState, sensors_raw: np.ndarra
     if command is not None and command.ftc_state == FTC_CHASSIS:
         # the chassis law asks for the whole MR force (full authority); the LPV keeps its state
         # running as the fallback should the command go stale
-        total = chassis_current_a(config.damper, force, zdef, zdefdot, held_a[i])
+        total = chassis_current_a(config.damper, force, zdef, zdefdot, config.chassis_rho1_floor)
         setpoint_raw = to_raw(total, wire.current_lsb_a, (0, wire.current_raw_max))
         output = CornerOutput(MODE_CHASSIS, setpoint_raw,
                               to_raw(estimate_n, wire.estimate_lsb_n, wire.estimate_raw_range), residual_raw, nominal,

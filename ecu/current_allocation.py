@@ -61,10 +61,6 @@ class CurrentLag:
     def mean_current(self, actual_a, setpoint_a):
         return setpoint_a + (actual_a - setpoint_a) * self.start_share
 
-    def setpoint_for_mean(self, actual_a: float, mean_a: float, imax_a: float) -> float:
-        """The setpoint (0..Imax) whose period mean is closest to ``mean_a`` (current overdrive)."""
-        setpoint = (mean_a - self.start_share * actual_a) / (1.0 - self.start_share)
-        return min(max(setpoint, 0.0), imax_a)
 
 
 @dataclass(frozen=True)
@@ -134,18 +130,28 @@ def allocate_current(damper: DamperModel, nominal_current_a: float, compensation
 
 
 def chassis_current_a(damper: DamperModel, force_n: float, zdef_m: float, zdefdot_mps: float,
-                      actual_current_a: float = 0.0) -> float:
-    """The setpoint for a chassis-law MR force request (full authority), within 0..Imax.
+                      rho1_floor: float = 0.0) -> float:
+    """The setpoint for a chassis-law MR force request (full authority): F*coth(v)/fc within 0..Imax.
 
-    The period's mean current is to be F*coth(v)/fc; with a current lag (``damper.lag``) the
-    setpoint overdrives from the damper's actual current ``actual_current_a`` to get that mean.
-    A request the damper cannot make this period (the wrong sign for its motion, or v = 0) asks
-    for a mean of 0 A: the least force of that sign, never a negative current (semi-activeness).
+    A request the damper cannot make this period (the wrong sign for its motion, or v = 0) gives
+    0 A: the least force of that sign, never a negative current (semi-activeness). Near the MR
+    knee (|tanh(v)| < ``rho1_floor``) the current is sized as if |tanh(v)| were the floor: there
+    the velocity is about to cross zero and a current of up to Imax for a small force at the
+    sample would make a large one a moment later (and the FDI's noise, which grows with the
+    current times the quantised slope of tanh, with it). With a current lag the law plans the
+    setpoints knowing it (``ecu.chassis_control``); the corner does not overdrive: with the lag's
+    mean share (0.85 at tau = 15 ms) an overdrive amplifies every error of the predicted motion
+    by 1/(1 - 0.85), and measured it doubled the training cost.
     """
-    mean = inverse_mr_current_a(damper, force_n, zdef_m, zdefdot_mps)
-    if not math.isfinite(mean) or mean <= 0.0:
-        mean = 0.0
-    return damper.lag.setpoint_for_mean(actual_current_a, min(mean, damper.imax_a), damper.imax_a)
+    tanh_v = math.tanh(damper.a1_spm * zdefdot_mps + damper.a2_pm * zdef_m)
+    if tanh_v == 0.0:
+        return 0.0
+    if abs(tanh_v) < rho1_floor:
+        tanh_v = math.copysign(rho1_floor, tanh_v)
+    current = force_n / (damper.fc_npa * tanh_v)
+    if current <= 0.0:
+        return 0.0
+    return min(current, damper.imax_a)
 
 
 def held_currents(lag: CurrentLag, actual_before_a: np.ndarray, setpoints_raw: np.ndarray, current_lsb_a: float,

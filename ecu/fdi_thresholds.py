@@ -2,7 +2,10 @@
 
 Runs the in-process bench (fixed-point LPV corners, integer FDI on DBC-quantised sensors, the
 run time of the ECUs) over fault-free roads
-(ISO 8608 A, B, C with two seeds each, T1, T2), and sets
+(ISO 8608 A, B, C with two seeds each, T1, T2), with every supervisor law whose currents the FDI
+sees without a fault (the LPV corners alone: ``paper`` and ``constrained`` only act once a leak is
+isolated; ``chassis`` acts on every cycle, with currents up to Imax, which raises the fault-free
+scores: the residual's noise is the quantised slope of tanh(v) times the current), and sets
     detect_threshold = SAFETY * the largest GLR score seen,
     separation_ratio = sqrt(smallest noise-free true/best-wrong score ratio of the design),
     persistence = PERSISTENCE cycles,
@@ -23,6 +26,7 @@ PERSISTENCE = 3
 FAULT_FREE_RUNS = [("iso8608:A", 10.0, 3), ("iso8608:A", 10.0, 4), ("iso8608:B", 10.0, 3),
                    ("iso8608:B", 10.0, 4), ("iso8608:C", 10.0, 3), ("iso8608:C", 10.0, 4),
                    ("T1", 20.0, 0), ("T2", 6.0, 0)]
+FAULT_FREE_LAWS = ("paper", "chassis")  # LPV corners alone (paper, constrained), and the chassis law
 
 
 def pure_fault_separation(design) -> float:
@@ -50,11 +54,12 @@ def derive(calibration, codec) -> dict:
     from plant_sim.simulation import PlantSimulation
 
     never = IsolationSettings(float("inf"), float("inf"), 1 << 30)
-    bench = InProcessBench(calibration, codec, never, "ftc")
     stats = {}
-    for road, duration, seed in FAULT_FREE_RUNS:
-        sim = PlantSimulation(road_from_spec(road, 30.0, 3.67, duration, seed), duration)
-        stats[f"{road} seed {seed}"] = float(bench.run(sim).scores.max())
+    for allocation in FAULT_FREE_LAWS:
+        bench = InProcessBench(calibration, codec, never, "ftc", allocation=allocation)
+        for road, duration, seed in FAULT_FREE_RUNS:
+            sim = PlantSimulation(road_from_spec(road, 30.0, 3.67, duration, seed), duration)
+            stats[f"{allocation}: {road} seed {seed}"] = float(bench.run(sim).scores.max())
     worst = max(stats.values())
     design = fdi.make_design(calibration, sensor_quantiser(codec).lsb)
     return {"detect_threshold": SAFETY * worst,

@@ -135,3 +135,29 @@ def test_bad_chassis_calibration_is_one_clear_error(key, value, message):
     missing = dataclasses.replace(CALIBRATION, chassis={k: v for k, v in CALIBRATION.chassis.items() if k != key})
     with pytest.raises(CalibrationError, match=f"lacks {key}"):
         chassis_control.make_design(missing)
+
+
+def test_a_known_current_lag_keeps_the_fdi_quiet_and_the_currents_modelled():
+    """Plant with a 15 ms MR current lag: ECUs that model it (current_time_constant_s) raise no false
+    alarm on a fault-free road, where ECUs that take the setpoints as the currents do."""
+    road = road_from_spec("iso8608:C", 30.0, 3.67, 6.0, 11)
+    from plant_sim.vehicle_parameters import VehicleParameters
+    outcomes = {}
+    for ecu_tau in (0.0, 0.015):
+        calibration = dataclasses.replace(CALIBRATION, damper=dict(CALIBRATION.damper, current_time_constant_s=ecu_tau))
+        sim = PlantSimulation(road, 6.0, VehicleParameters(damper_tau_s=0.015))
+        bench = InProcessBench(calibration, CODEC, load_isolation_settings(), "ftc", allocation="chassis")
+        outcomes[ecu_tau] = bench.run(sim).isolated_corner
+    assert outcomes[0.015] is None
+    assert outcomes[0.0] is not None  # the unmodelled lag looks like a leak
+
+
+def test_held_currents_follow_the_lag_and_are_the_setpoints_without_one():
+    from ecu.current_allocation import CurrentLag, held_currents
+    setpoints = np.array([0, 2000, 1000, 500])
+    currents, raw = held_currents(CurrentLag(), np.array([1.0, 1.0, 1.0, 1.0]), setpoints, 0.003, 2000)
+    np.testing.assert_array_equal(raw, setpoints)
+    lag = CurrentLag.from_time_constant(0.015, 0.005)
+    currents, raw = held_currents(lag, np.zeros(4), setpoints, 0.003, 2000)
+    np.testing.assert_allclose(currents, setpoints * 0.003 * (1 - np.exp(-1 / 3)))
+    np.testing.assert_array_equal(raw, np.rint(currents / 0.003))
