@@ -2,7 +2,7 @@
 
 Runs the in-process bench (fixed-point LPV corners, integer FDI on DBC-quantised sensors, the
 run time of the ECUs) over fault-free roads
-(ISO 8608 A, B, C with two seeds each, T1, T2), with every supervisor law whose currents the FDI
+(ISO 8608 A, B, C with two seeds each), with every supervisor law whose currents the FDI
 sees without a fault (the LPV corners alone: ``paper`` and ``constrained`` only act once a leak is
 isolated; ``chassis`` acts on every cycle, with currents up to Imax, which raises the fault-free
 scores: the residual's noise is the quantised slope of tanh(v) times the current), and sets
@@ -23,9 +23,11 @@ import numpy as np
 FDI_CALIBRATION_PATH = Path(__file__).with_name("fdi_calibration.json")
 SAFETY = 2.0
 PERSISTENCE = 3
+# T1 and T2 are the test set of the chassis law's tuning, which derives its candidates' thresholds
+# the same way: they are not among these runs (with T1 and T2 fault-free added, the LPV's largest
+# score was T1's 295, below the chassis law's on ISO C)
 FAULT_FREE_RUNS = [("iso8608:A", 10.0, 3), ("iso8608:A", 10.0, 4), ("iso8608:B", 10.0, 3),
-                   ("iso8608:B", 10.0, 4), ("iso8608:C", 10.0, 3), ("iso8608:C", 10.0, 4),
-                   ("T1", 20.0, 0), ("T2", 6.0, 0)]
+                   ("iso8608:B", 10.0, 4), ("iso8608:C", 10.0, 3), ("iso8608:C", 10.0, 4)]
 FAULT_FREE_LAWS = ("paper", "chassis")  # LPV corners alone (paper, constrained), and the chassis law
 
 
@@ -45,21 +47,29 @@ def load_isolation_settings(path: Path | None = None):
     return IsolationSettings(data["detect_threshold"], data["separation_ratio"], data["persistence"])
 
 
-def derive(calibration, codec) -> dict:
-    from ecu import fdi
+def fault_free_scores(calibration, codec, allocation: str) -> dict:
+    """Largest GLR score of each fault-free run with one supervisor law (nothing isolated)."""
     from ecu.fault_isolation import IsolationSettings
-    from hil.in_process import sensor_quantiser
     from hil.scenario import InProcessBench
     from plant_sim.roads import road_from_spec
     from plant_sim.simulation import PlantSimulation
 
     never = IsolationSettings(float("inf"), float("inf"), 1 << 30)
+    bench = InProcessBench(calibration, codec, never, "ftc", allocation=allocation)
+    stats = {}
+    for road, duration, seed in FAULT_FREE_RUNS:
+        sim = PlantSimulation(road_from_spec(road, 30.0, 3.67, duration, seed), duration)
+        stats[f"{allocation}: {road} seed {seed}"] = float(bench.run(sim).scores.max())
+    return stats
+
+
+def derive(calibration, codec) -> dict:
+    from ecu import fdi
+    from hil.in_process import sensor_quantiser
+
     stats = {}
     for allocation in FAULT_FREE_LAWS:
-        bench = InProcessBench(calibration, codec, never, "ftc", allocation=allocation)
-        for road, duration, seed in FAULT_FREE_RUNS:
-            sim = PlantSimulation(road_from_spec(road, 30.0, 3.67, duration, seed), duration)
-            stats[f"{allocation}: {road} seed {seed}"] = float(bench.run(sim).scores.max())
+        stats.update(fault_free_scores(calibration, codec, allocation))
     worst = max(stats.values())
     design = fdi.make_design(calibration, sensor_quantiser(codec).lsb)
     return {"detect_threshold": SAFETY * worst,
