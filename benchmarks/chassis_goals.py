@@ -5,7 +5,8 @@
 Every figure is RMS / the passive suspension (0 A) on the same road with the same fault (also
 the plant changes: the passive reference runs with the same --plant-param set):
 * the test set: T1 (FL alpha 0.5 from 0 s), T2 (FL alpha 0.2 from 1.5 s), T2 fault-free;
-* ISO 8608 C at 30 and 60 km/h (seed 3, unseen by the tuning), fault-free and with an FL leak;
+* ISO 8608 C at 30 and 60 km/h (seed 7: neither in the training set nor in the threshold runs),
+  fault-free and with an FL leak;
 * each with the MR current lag (plant damper_tau_s = 0.015, the ECU calibration's
   current_time_constant_s = 0.015), the test set also with ECUs unaware of the lag, and with the
   calibration off the truth (plant ms_kg = 2235, kt_npm = 210000; the ECUs keep Table I);
@@ -34,6 +35,7 @@ from plant_sim.simulation import PlantSimulation  # noqa: E402
 from plant_sim.vehicle_parameters import VehicleParameters  # noqa: E402
 
 # plant overrides, the ECU calibration's [damper] overrides
+ISO_SEED = 7
 PLANTS = {"nominal": ({}, {}),
           "tau 15 ms": ({"damper_tau_s": 0.015}, {"current_time_constant_s": 0.015}),
           "tau 15 ms, ECUs unaware": ({"damper_tau_s": 0.015}, {}),
@@ -55,7 +57,7 @@ def corner_scenarios():
 
 
 def run(bench, passive, spec, kmh, duration, fault, plant):
-    road = road_from_spec(spec, kmh, 3.67, duration, 3)
+    road = road_from_spec(spec, kmh, 3.67, duration, ISO_SEED)
     params = VehicleParameters().with_overrides(plant)
     law = metrics(sim := PlantSimulation(road, duration, params, fault), bench.run(sim))
     ref = metrics(sim := PlantSimulation(road, duration, params, fault), passive.run(sim))

@@ -16,15 +16,16 @@ from plant_sim.simulation import PlantSimulation
 
 def main():
     calibration, codec, settings = load_calibration(), CanCodec(), load_isolation_settings()
-    for controller in ("passive", "lpv", "ftc"):
-        bench = InProcessBench(calibration, codec, settings, controller)
+    for controller, allocation in (("passive", "paper"), ("lpv", "paper"), ("ftc", "paper"), ("ftc", "chassis")):
+        bench = InProcessBench(calibration, codec, settings, controller, allocation=allocation)
         best = float("inf")
         for _ in range(3):
             sim = PlantSimulation(road_from_spec("T1", 30.0, 3.67, None, 0), 20.0, fault=LeakFault("FL", 0.5, 0.0))
             started = time.perf_counter()
             bench.run(sim)
             best = min(best, time.perf_counter() - started)
-        print(f"T1 20 s, {controller:<8}: {20.0 / best:6.1f}x real time ({best / 4000 * 1e6:.0f} us per 5 ms cycle)"
+        label = controller if controller != "ftc" else f"ftc ({allocation})"
+        print(f"T1 20 s, {label:<14}: {20.0 / best:6.1f}x real time ({best / 4000 * 1e6:.0f} us per 5 ms cycle)"
               + ("   target >= 50x" if controller == "ftc" else ""))
 
 
