@@ -40,7 +40,7 @@ class Calibration:
     control: dict
     lpv_design: dict
     source: str
-    chassis: dict = None  # [chassis]: the chassis-level supervisor law (ecu.chassis_control)
+    chassis: dict | None = None  # [chassis]: the chassis-level supervisor law (ecu.chassis_control)
 
     @property
     def ts_s(self) -> float:
