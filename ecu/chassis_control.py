@@ -145,7 +145,6 @@ class ChassisDesign:
     H: np.ndarray  # 4x4 QP Hessian R + G'PG (of the law's model, current lag included)
     K_state: np.ndarray  # 4x22: unconstrained v = -(K_state [x; w] + K_input [d; 0])
     K_input: np.ndarray  # 4x22
-    P: np.ndarray  # 22x22 cost-to-go
 
 
 @dataclass(frozen=True, slots=True)
@@ -161,7 +160,6 @@ class ChassisState:
 class ChassisOutput:
     command_n: np.ndarray  # per corner: MR force at full authority for cycle k+1 (SUP_CMD)
     x_estimate: np.ndarray  # augmented state at t_k
-    delivered_force_n: np.ndarray  # the MR force of the setpoint the optimum asks of each damper (alpha included)
 
 
 def _output_map(cal: Calibration, model) -> tuple[np.ndarray, np.ndarray, list[str]]:
@@ -246,7 +244,7 @@ def make_design(calibration: Calibration) -> ChassisDesign:
         float(np.exp(-ts / gains.body_rate_highpass_s)),
         float(np.exp(-ts / gains.body_attitude_highpass_s)), F, G, Gf,
         np.hstack([dv.C[ZDEF], np.zeros((4, 4))]), np.hstack([dv.C[ZDEFDOT], np.zeros((4, 4))]),
-        H, h_inv @ (N.T + G_lag.T @ P @ F_lag), h_inv @ (G_lag.T @ P), P)
+        H, h_inv @ (N.T + G_lag.T @ P @ F_lag), h_inv @ (G_lag.T @ P))
 
 
 def initial_state() -> ChassisState:
@@ -338,6 +336,6 @@ def chassis_step(design: ChassisDesign, state: ChassisState, sensors: np.ndarray
     v_free = -(design.K_state @ state_lag + design.K_input @ disturbance)
     v = box_qp(design.H, -design.H @ v_free, lo, hi, v_free, design.gains.qp_sweeps)
     delivered = d.fc_npa * v  # the MR force of each damper's setpoint at the predicted motion
-    command = np.where(alpha > 0, delivered / np.where(alpha > 0, alpha, 1.0), 0.0)
+    command = np.where(alpha > 0, delivered / np.where(alpha > 0, alpha, 1.0), 0.0)  # at full authority
     return (ChassisState(rate, attitude, tyre_loads, zdefdot.copy(), command),
-            ChassisOutput(command, x_now, delivered))
+            ChassisOutput(command, x_now))
