@@ -5,9 +5,10 @@
     python benchmarks/chassis_tuning.py --tradeoff --out DIR          the trade-off figure (training and test sets)
 
 Training set (in process, the ECU step functions as on the bus; every figure / passive with the
-same fault): ISO 8608 B and C roads (seeds 11..14, 30 and 60 km/h), bump sets other than T2
-(other heights, lengths, spacings, speeds and left/right dephasing), a chirp other than T1
-(3 cm, 0.5-6 Hz, 45 km/h), fault-free and with leaks at every corner (alpha 0.2-0.5, onsets 0-1 s).
+same fault): ISO 8608 B and C roads (seeds 11..15, 30, 40 and 60 km/h), bump sets other than T2
+(other heights, lengths, spacings, speeds and left/right dephasing), two chirps other than T1
+(3 cm, 0.5-6 Hz, 45 km/h; 4 cm, 0.7-7 Hz, 35 km/h), fault-free and with leaks at every corner but
+FL (alpha 0.2-0.5, onsets 0-1 s); two runs of 18-20 s, as long as the estimator's drift.
 
 Each candidate runs with its own isolation threshold, derived as ``python -m ecu.fdi_thresholds``
 does (the law's currents set the FDI's fault-free noise). Written cost (roll first, heave acceleration and tyre force as constraints with a margin below the
@@ -49,7 +50,7 @@ WEIGHTS = ("roll_weight", "roll_rate_weight", "pitch_rate_weight", "heave_rate_w
 # the goals' 1.25x and 1.10x less a margin for unseen roads (with 1.22 / 1.08 the unseen seed 7 of
 # ISO C at 30 km/h reached 1.33 / 1.17)
 HEAVE_LIMIT, TYRE_LIMIT = 1.15, 1.05
-ESTIMATOR = ("road_time_constant_s", "body_rate_highpass_s", "body_attitude_highpass_s")
+ESTIMATOR = ("road_time_constant_s", "body_rate_highpass_s", "body_attitude_blend_s")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,6 +87,12 @@ def training_set():
          LeakFault("RR", 0.2, 0.5)),
         ("chirp 3cm 0.5-6Hz 45kmh RR0.4@0",
          ChirpRoad(45 * KMH, WHEELBASE_M, 0.03, 0.5, 6.0, 10.0, "chirpA", 10.0), 10.0, LeakFault("RR", 0.4, 0.0)),
+        # runs as long as the estimator's drift: its integrators random-walk on the sensors'
+        # quantisation (measured: body_rate_highpass_s 16 s instead of 8 s took this chirp's roll
+        # from 0.46 to 0.81 while the short runs above moved by less than 0.05, bar chirpA's 0.13)
+        ("chirp 4cm 0.7-7Hz 35kmh FR0.5@0 18s",
+         ChirpRoad(35 * KMH, WHEELBASE_M, 0.04, 0.7, 7.0, 18.0, "chirpB", 18.0), 18.0, LeakFault("FR", 0.5, 0.0)),
+        ("isoC 40 seed15 RR0.4@0 20s", iso("C", 40, 15, 20.0), 20.0, LeakFault("RR", 0.4, 0.0)),
     ]
 
 

@@ -13,9 +13,15 @@ included, within what each semi-active damper can deliver. Three pure pieces:
     and, at the samples, measured (sprung and unsprung accelerometers, no damper model), so the
     trapezoid rule holds where integrating the sprung accelerometers does not (the MR force
     swings by up to +-3.6 kN inside a period when a damper at 6 A crosses its knee);
-    heave, roll and pitch by the trapezoid rule on the rates; both integrators leaky (first-order
-    high-pass, ``body_rate_highpass_s``, ``body_attitude_highpass_s``): nothing on the car
-    measures an absolute level, so drift is traded for a low-frequency loss;
+    the rate integrator leaky (first-order high-pass, ``body_rate_highpass_s``): the sensors'
+    quantisation makes the integral a random walk (measured open loop on T1 with 0/6 A currents:
+    roll-rate error 1e-4 rad/s mean with exact sensors, up to 7e-4 with the DBC's resolution);
+  - heave, roll and pitch by a complementary filter (time constant ``body_attitude_blend_s``):
+    above 1/tau the trapezoid integral of the rates, below it the body's attitude over the road
+    plane, z_s - z_r = z_def + F_t / k_t at each corner by least squares over eq. 5's arms. Nothing
+    on the car measures an absolute level; the level over the road is what a semi-active damper
+    changes at low frequency (its rectified force jacks a corner up or down: on T1 with the FL
+    leak, a mean roll of 3.9 mrad that the earlier leak-to-zero integrator could not see);
   - unsprung positions and rates from the body corners and the measured z_def, zdot_def.
   A model-based Kalman filter was tried first and dropped: at 0..6 A bang-bang currents the MR
   force inside a period is far from its sample-time value, and its roll-rate estimate correlated
@@ -73,7 +79,7 @@ COST_SCALES = {"roll": 0.005, "roll_rate": 0.05, "pitch_rate": 0.05, "heave_rate
                "roll_acc": 1.0, "pitch_acc": 1.0, "tyre": 1000.0, "force": 1000.0}
 WEIGHT_KEYS = ("roll_weight", "roll_rate_weight", "pitch_rate_weight", "heave_rate_weight", "heave_acc_weight",
                "roll_acc_weight", "pitch_acc_weight", "tyre_force_weight", "force_weight")
-GAIN_KEYS = WEIGHT_KEYS + ("road_time_constant_s", "body_rate_highpass_s", "body_attitude_highpass_s", "rho1_floor",
+GAIN_KEYS = WEIGHT_KEYS + ("road_time_constant_s", "body_rate_highpass_s", "body_attitude_blend_s", "rho1_floor",
                            "qp_sweeps")
 
 
@@ -92,7 +98,7 @@ class ChassisGains:
     force_weight: float
     road_time_constant_s: float
     body_rate_highpass_s: float
-    body_attitude_highpass_s: float
+    body_attitude_blend_s: float
     rho1_floor: float  # the corners size currents with |tanh(v)| >= this (current_allocation.chassis_current_a)
     qp_sweeps: int
 
@@ -109,7 +115,7 @@ class ChassisGains:
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0:
                 raise CalibrationError(f"calibration [chassis] {key} must be a number >= 0, got {value!r}")
             values[key] = int(value) if key == "qp_sweeps" else float(value)
-        for key in ("road_time_constant_s", "body_rate_highpass_s", "body_attitude_highpass_s"):
+        for key in ("road_time_constant_s", "body_rate_highpass_s", "body_attitude_blend_s"):
             if values[key] <= 0:
                 raise CalibrationError(f"calibration [chassis] {key} must be > 0")
         if values["rho1_floor"] >= 1.0:
@@ -134,9 +140,10 @@ class ChassisDesign:
     corner_map: np.ndarray  # 4x3: corner sprung position per [heave, roll, pitch] (eq. 5)
     body_loads: np.ndarray  # 3x4: heave force, roll and pitch moments per N of suspension force (eq. 1a-1c)
     inertia_from_corners: np.ndarray  # 3x4: J times the least-squares body accelerations from the corners'
+    attitude_from_corners: np.ndarray  # 3x4: least-squares heave, roll, pitch from the four corners' heights
     momentum_inverse: np.ndarray  # 3x3: (J - body_loads diag(m_us) corner_map)^-1
     rate_leak: float  # per-period factor of the body-rate integrator
-    attitude_leak: float
+    attitude_blend: float
     F: np.ndarray  # 18x18 augmented transition (road: leaky random walk)
     G: np.ndarray  # 18x4 per A of rho1*I (MR force / fc)
     Gf: np.ndarray  # 18x4 per N of lost force
@@ -240,9 +247,9 @@ def make_design(calibration: Calibration) -> ChassisDesign:
     return ChassisDesign(
         gains, damper, ts, d["b1_nspm"], d["b2_npm"],
         np.array([v["ks_front_npm"]] * 2 + [v["ks_rear_npm"]] * 2), v["kt_npm"], mus, corner_map, -corner_map.T,
-        inertia @ np.linalg.pinv(corner_map), np.linalg.inv(inertia + corner_map.T @ np.diag(mus) @ corner_map),
+        inertia @ np.linalg.pinv(corner_map), np.linalg.pinv(corner_map), np.linalg.inv(inertia + corner_map.T @ np.diag(mus) @ corner_map),
         float(np.exp(-ts / gains.body_rate_highpass_s)),
-        float(np.exp(-ts / gains.body_attitude_highpass_s)), F, G, Gf,
+        float(np.exp(-ts / gains.body_attitude_blend_s)), F, G, Gf,
         np.hstack([dv.C[ZDEF], np.zeros((4, 4))]), np.hstack([dv.C[ZDEFDOT], np.zeros((4, 4))]),
         H, h_inv @ (N.T + G_lag.T @ P @ F_lag), h_inv @ (G_lag.T @ P))
 
@@ -277,12 +284,17 @@ def estimate_state(design: ChassisDesign, state: ChassisState, sensors: np.ndarr
     impulse = 0.5 * design.ts_s * (state.tyre_loads + tyre_loads) - design.body_loads @ (
         design.mus_kg * (zdefdot - state.zdefdot_mps))
     rate = design.rate_leak * state.body_rate + design.momentum_inverse @ impulse
-    attitude = design.attitude_leak * state.body_attitude + 0.5 * design.ts_s * (state.body_rate + rate)
-    corner_pos, corner_vel = design.corner_map @ attitude, design.corner_map @ rate
     # each tyre's force needs the damper model (eq. 1d-4: F_t = k_s z_def + F_sa - m_us zdd_us)
     damper_force = (design.b1_nspm * zdefdot + design.b2_npm * zdef + design.damper.fc_npa * r1 * held_currents_a
                     - lost_force_n)
     tyre_force = design.ks_npm * zdef + damper_force - wheel_inertia
+    # complementary filter: the rates' integral above 1/tau, below it the body's attitude over the
+    # road plane, z_s - z_r = z_def + F_t / k_t at each corner (the mean level an MR damper's
+    # rectified force sets, which no inertial sensor sees)
+    over_road = design.attitude_from_corners @ (zdef + tyre_force / design.kt_npm)
+    attitude = (design.attitude_blend * (state.body_attitude + 0.5 * design.ts_s * (state.body_rate + rate))
+                + (1.0 - design.attitude_blend) * over_road)
+    corner_pos, corner_vel = design.corner_map @ attitude, design.corner_map @ rate
     x = np.empty(N_AUG)
     x[BODY], x[BODY_RATE] = attitude, rate
     x[Z_US] = corner_pos - zdef

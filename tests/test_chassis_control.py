@@ -14,7 +14,7 @@ from ecu.fdi_thresholds import load_isolation_settings
 from hil.scenario import InProcessBench, metrics
 from plant_sim import dynamics
 from plant_sim.leak_fault import LeakFault
-from plant_sim.roads import road_from_spec
+from plant_sim.roads import ChirpRoad, road_from_spec
 from plant_sim.simulation import PlantSimulation
 
 CALIBRATION = load_calibration()
@@ -66,6 +66,37 @@ def test_the_estimator_tracks_body_rates_and_road_under_bang_bang_currents():
     tyre_true = truth[:, 1:5] - truth[:, chassis_control.ROAD]
     tyre_est = estimates[:, 1:5] - estimates[:, chassis_control.ROAD]
     assert np.sqrt(np.mean((tyre_est - tyre_true) ** 2)) < 0.05 * np.sqrt(np.mean(tyre_true ** 2))
+
+
+def test_the_estimator_sees_the_roll_a_rectified_damper_force_jacks_up():
+    """Left dampers hard in compression only, on a road without roll: their mean force lifts the
+    left side, a roll over the road that no accelerometer sees (its mean rate is zero). The
+    complementary filter recovers it from z_def + F_t / k_t (measured: its mean within 13 %;
+    leaking towards level, as the estimator did before, 41 % off after 8 s)."""
+    sim = PlantSimulation(ChirpRoad(40 / 3.6, 3.67, 0.03, 1.0, 5.0, 8.0, "chirp", 8.0), 8.0)
+    lsb = supervisor_ecu.WireScales.from_codec(CODEC).sensor_lsb
+    left = np.array([True, False, True, False])
+    mean_error = {}
+    for name, design in (("calibration", DESIGN),
+                         ("blend towards level", dataclasses.replace(DESIGN, attitude_from_corners=0 * DESIGN.attitude_from_corners))):
+        state, chassis = sim.initial_state(), chassis_control.initial_state()
+        sample, held = sim.sample(state), np.zeros(4)
+        estimated, true = [], []
+        for _ in range(sim.n_periods):
+            sensors = np.rint(sample.sensors / lsb) * lsb
+            current = np.where(left & (sensors[12:16] < 0), 6.0, 0.0)
+            r1 = chassis_control.rho1(design, sensors[8:12], sensors[12:16])
+            chassis = dataclasses.replace(chassis, command_n=DAMPER.fc_npa * r1 * current)
+            chassis, out = chassis_control.chassis_step(design, chassis, sensors, held, np.ones(4), np.zeros(4))
+            estimated.append(out.x_estimate[chassis_control.ROLL])
+            true.append(state.x[chassis_control.ROLL])
+            state, sample = sim.step(state, current)
+            held = current
+        estimated, true = np.array(estimated)[400:], np.array(true)[400:]
+        assert abs(true.mean()) > 0.8 * np.sqrt(np.mean(true ** 2))  # the roll is mostly its mean
+        mean_error[name] = abs(estimated.mean() - true.mean()) / abs(true.mean())
+    assert mean_error["calibration"] < 0.2
+    assert mean_error["blend towards level"] > 2 * mean_error["calibration"]  # the earlier leak towards zero: 41 %
 
 
 def test_a_chassis_force_the_damper_cannot_make_gives_zero_current():
