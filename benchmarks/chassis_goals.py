@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dbc.codec import CanCodec  # noqa: E402
 from ecu.calibration import load_calibration  # noqa: E402
-from ecu.fdi_thresholds import load_isolation_settings  # noqa: E402
+from ecu.fdi_calibration import load_isolation_settings  # noqa: E402
 from hil.scenario import InProcessBench, metrics  # noqa: E402
 from plant_sim.leak_fault import LeakFault  # noqa: E402
 from plant_sim.roads import road_from_spec  # noqa: E402

@@ -9,7 +9,7 @@ same fault): ISO 8608 B and C roads (seeds 11..14, 30 and 60 km/h), bump sets ot
 (other heights, lengths, spacings, speeds and left/right dephasing), a chirp other than T1
 (3 cm, 0.5-6 Hz, 45 km/h), fault-free and with leaks at every corner (alpha 0.2-0.5, onsets 0-1 s).
 
-Each candidate runs with its own isolation threshold, derived as ``python -m ecu.fdi_thresholds``
+Each candidate runs with its own isolation threshold, derived as ``python -m hil.fdi_thresholds``
 does (the law's currents set the FDI's fault-free noise). Written cost (roll first, heave acceleration and tyre force as constraints with a margin below the
 goals 1.25x and 1.10x):
 
@@ -35,8 +35,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from dbc.codec import CanCodec  # noqa: E402
 from ecu import chassis_control  # noqa: E402
 from ecu.calibration import load_calibration  # noqa: E402
-from ecu import fdi_thresholds  # noqa: E402
-from ecu.fdi_thresholds import load_isolation_settings  # noqa: E402
+from hil import fdi_thresholds  # noqa: E402
+from ecu.fdi_calibration import load_isolation_settings  # noqa: E402
 from hil.scenario import InProcessBench, metrics  # noqa: E402
 from plant_sim.leak_fault import LeakFault  # noqa: E402
 from plant_sim.roads import BumpsRoad, ChirpRoad, Iso8608Road, road_from_spec  # noqa: E402
@@ -108,7 +108,7 @@ class Evaluator:
         self._passive_cache = {}
 
     def set_gains(self, gains: dict) -> None:
-        """The candidate's law, and its isolation threshold derived as ``python -m ecu.fdi_thresholds``
+        """The candidate's law, and its isolation threshold derived as ``python -m hil.fdi_thresholds``
         does (SAFETY x the largest fault-free score, the LPV's and this law's): a law whose currents
         raise the FDI's noise pays for it in later isolation."""
         calibration = dataclasses.replace(self.calibration, chassis=dict(self.calibration.chassis, **gains))

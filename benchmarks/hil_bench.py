@@ -29,7 +29,7 @@ N_NODES, N_FRAMES = 6, 4000
 def node(url: str, index: int, start_at: float, out: str) -> None:
     import can
 
-    from hil.bus import open_bus
+    from dbc.bus import open_bus
     bus = open_bus(f"embedded:{url}")
     expected = (N_NODES - 1) * N_FRAMES
     got = sent = 0
@@ -75,7 +75,7 @@ def hil_run(bus: str, out: Path, *flags: str) -> dict:
 def main() -> int:
     import contextlib
 
-    from hil.embedded_bus import EmbeddedBusProcess
+    from dbc.embedded_bus import EmbeddedBusProcess
 
     quick = "--quick" in sys.argv
     bus = sys.argv[sys.argv.index("--bus") + 1] if "--bus" in sys.argv else None

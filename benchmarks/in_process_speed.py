@@ -7,7 +7,7 @@ import time
 
 from dbc.codec import CanCodec
 from ecu.calibration import load_calibration
-from ecu.fdi_thresholds import load_isolation_settings
+from ecu.fdi_calibration import load_isolation_settings
 from hil.scenario import InProcessBench
 from plant_sim.leak_fault import LeakFault
 from plant_sim.roads import road_from_spec

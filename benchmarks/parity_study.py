@@ -16,7 +16,8 @@ from ecu import parity_space
 from ecu.calibration import load_calibration
 from ecu.lpv_controller import load_controllers
 from ecu.vehicle_model import continuous_vehicle, discretise
-from hil.in_process import lpv_corners, sensor_quantiser
+from dbc.codec import sensor_quantiser  # noqa: E402
+from hil.in_process import lpv_corners
 from plant_sim.roads import road_from_spec
 from plant_sim.simulation import PlantSimulation
 

@@ -19,9 +19,11 @@ import enum
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import can
 import cantools
+import numpy as np
 from cantools.autosar.end_to_end import compute_profile2_crc
 
 DEFAULT_DBC_PATH = Path(__file__).with_name("suspension.dbc")
@@ -251,6 +253,21 @@ class CanCodec:
         if info.e2e_data_id is None:
             return True
         return compute_profile2_crc(bytes(data[:info.length]), info.e2e_data_id) == data[0]
+
+
+def sensor_quantiser(codec) -> Callable[[np.ndarray], np.ndarray]:
+    """Sensor values as the ECUs decode them from the bus: DBC resolution (round half to even,
+    as the codec's encode) and range (saturated)."""
+    groups = ("AccSprung", "AccUnsprung", "SuspDeflection", "SuspDeflectionRate")
+    lsb = np.repeat([codec.signal_scale("PLANT_SENSORS_FL", g)[0] for g in groups], 4)
+    low = np.repeat([codec.signal_range("PLANT_SENSORS_FL", g)[0] for g in groups], 4)
+    high = np.repeat([codec.signal_range("PLANT_SENSORS_FL", g)[1] for g in groups], 4)
+
+    def quantise(sensors: np.ndarray) -> np.ndarray:
+        return np.rint(np.clip(sensors, low, high) / lsb) * lsb
+
+    quantise.lsb = lsb
+    return quantise
 
 
 @dataclass

@@ -22,14 +22,13 @@ from dbc.codec import CanCodec
 from ecu import corner_ecu
 from ecu.bus_inputs import OUTPUT_MESSAGES, SENSOR_MESSAGES, CycleInputs, previous
 from ecu.calibration import CORNERS, CalibrationError, load_calibration
-from hil.node_runtime import (STATE_DEGRADED, STATE_RUNNING, STATE_WAITING, NodeError, NodeShell, OneLineParser,
-                              run_node)
+from ecu.fdi_calibration import load_isolation_settings
+from dbc.node_runtime import (LOCKSTEP, REALTIME, RUN_FINISHED, STATE_DEGRADED, STATE_RUNNING, STATE_WAITING,
+                              NodeError, NodeShell, OneLineParser, run_node)
 
 PRESENCE_S = 0.5  # a partner counts as present if a control frame of it arrived this recently
 WAIT_S = 0.02  # lockstep: longest wait for another corner's setpoint of k-1 (causally there already)
 COMMAND_WAIT_S = 0.1  # lockstep: longest wait for the supervisor's command of k-1
-LOCKSTEP, REALTIME = 0, 1  # PLANT_SYNC.TimingMode
-RUN_FINISHED = 2  # PLANT_SYNC.RunState
 
 
 def parse_args(argv):
@@ -51,7 +50,6 @@ class CornerNode:
             raise NodeError(f"unknown corner {args.corner!r}; expected one of {', '.join(CORNERS)}")
         if args.controller not in corner_ecu.CONTROLLERS:
             raise NodeError(f"unknown controller {args.controller!r}; expected {', '.join(corner_ecu.CONTROLLERS)}")
-        from ecu.fdi_thresholds import load_isolation_settings
         try:
             calibration = load_calibration(args.calibration)
         except CalibrationError as exc:

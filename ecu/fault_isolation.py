@@ -5,7 +5,7 @@ energy in noise variances that a fault at each corner alone explains). A corner 
 when its score is above ``detect_threshold`` and exceeds the runner-up by ``separation_ratio``
 for ``persistence`` consecutive cycles; the decision then latches (a leak does not heal) and its
 time is the cycle at which it is made. Thresholds come from fault-free runs
-(``python -m ecu.fdi_thresholds``), not from a scenario with a fault.
+(``python -m hil.fdi_thresholds``), not from a scenario with a fault.
 
 Physical consistency: a leak removes a share of the damper force (eq. 7: F_delta = (1 - alpha)
 F_sa), so hypothesis i is admissible only while its estimate implies a loss ratio

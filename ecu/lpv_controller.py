@@ -24,6 +24,7 @@ import numpy as np
 
 from ecu.calibration import Calibration, QuarterCar
 from ecu.lpv_design_model import SchedulingBox
+from ecu.synthesis import design_fingerprint
 
 CONTROLLERS_PATH = Path(__file__).with_name("lpv_controllers.json")
 FILTER_LIMIT = 5.0  # |u_f| <= 5*In0: tanh(5) = 1 - 9e-5
@@ -62,8 +63,6 @@ class LpvState:
 
 def load_controllers(calibration: Calibration, path: str | Path | None = None) -> dict[str, LpvCornerController]:
     """The stored controllers of every corner, checked against the calibration they were made from."""
-    from ecu.synthesis import design_fingerprint
-
     path = Path(path) if path is not None else CONTROLLERS_PATH
     try:
         data = json.loads(path.read_text())

@@ -17,13 +17,13 @@ from dbc.codec import CanCodec
 from ecu import supervisor_ecu
 from ecu.bus_inputs import SENSOR_MESSAGES, OUTPUT_MESSAGES, CycleInputs, previous
 from ecu.calibration import CORNERS, CalibrationError, load_calibration
+from ecu.fdi_calibration import FdiCalibrationError, load_isolation_settings
 from ecu.corner_ecu import CONTROLLERS
-from hil.node_runtime import STATE_DEGRADED, STATE_RUNNING, STATE_WAITING, NodeError, NodeShell, OneLineParser, \
-    run_node
+from dbc.node_runtime import (LOCKSTEP, REALTIME, RUN_IDLE, STATE_DEGRADED, STATE_RUNNING, STATE_WAITING, NodeError,
+                              NodeShell, OneLineParser, run_node)
 
 PRESENCE_S = 0.5
 WAIT_S = 0.02  # the corners' setpoints of k-1 precede the sensors of k (the plant waited for them)
-REALTIME = 1
 
 
 def parse_args(argv):
@@ -44,7 +44,6 @@ class SupervisorNode:
         if args.allocation not in supervisor_ecu.ALLOCATIONS:
             raise NodeError(f"unknown allocation {args.allocation!r}; expected "
                             f"{', '.join(supervisor_ecu.ALLOCATIONS)}")
-        from ecu.fdi_thresholds import load_isolation_settings
         try:
             calibration = load_calibration(args.calibration)
         except CalibrationError as exc:
@@ -54,7 +53,7 @@ class SupervisorNode:
         try:
             self.config = supervisor_ecu.make_supervisor_config(calibration, codec, load_isolation_settings(),
                                                                 args.controller, args.allocation, args.float_fdi)
-        except CalibrationError as exc:
+        except (CalibrationError, FdiCalibrationError) as exc:
             raise NodeError(str(exc)) from None
         self.state = supervisor_ecu.initial_state(self.config)
         self.summary_path = args.summary
@@ -100,10 +99,10 @@ class SupervisorNode:
                         if self.ready is not None:  # every cycle gets its command, in order (corners wait for it)
                             self._step(self.ready)
                         self.ready, self.ready_since = counter, time.monotonic()
-                    if name == "PLANT_SYNC" and result.signals.get("RunState") == 0:
+                    if name == "PLANT_SYNC" and result.signals.get("RunState") == RUN_IDLE:
                         self.cycles = 0  # a new run (IDLE before the first cycle)
                 if self.ready is not None:
-                    realtime = (self.inputs.sync or {}).get("TimingMode", 0) == REALTIME
+                    realtime = (self.inputs.sync or {}).get("TimingMode", LOCKSTEP) == REALTIME
                     if realtime or self._inputs_complete(self.ready) or time.monotonic() - self.ready_since > WAIT_S:
                         counter, self.ready = self.ready, None
                         self._step(counter)

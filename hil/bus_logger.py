@@ -29,6 +29,7 @@ from pathlib import Path
 
 import can
 
+from dbc.bus import open_bus, parse_bus_spec
 from dbc.codec import CanCodec, CodecError
 from hil.candump_log import format_line
 
@@ -189,7 +190,6 @@ def channel_name_for(spec) -> str:
 
 def main(args) -> int:
     """``hil log`` (arguments parsed by ``hil.cli``)."""
-    from hil.bus import open_bus, parse_bus_spec
 
     out = Path(args.out)
     spec = parse_bus_spec(args.bus)

@@ -19,6 +19,11 @@ import time
 from pathlib import Path
 
 from ecu.calibration import CORNERS
+from dbc.bus import BusError, embedded_url, parse_bus_spec
+from dbc.codec import CanCodec
+from dbc.embedded_bus import EmbeddedBusProcess
+from dbc.node_runtime import write_json_atomic
+from hil.log_analysis import analyze_file, format_report, write_plots
 
 STOP_TIMEOUT_S = 10.0
 
@@ -88,7 +93,6 @@ class Bench:
 
 
 def _bus_for_run(spec_text: str | None, bench: Bench) -> str:
-    from hil.bus import BusError, embedded_url, parse_bus_spec
 
     spec = parse_bus_spec(spec_text or "auto")
     if spec.interface != "embedded":
@@ -97,7 +101,6 @@ def _bus_for_run(spec_text: str | None, bench: Bench) -> str:
         try:
             return f"embedded:{embedded_url(None)}"
         except BusError:
-            from hil.embedded_bus import EmbeddedBusProcess
             bench.server = EmbeddedBusProcess(0)
             return f"embedded:{bench.server.url}"
     return f"embedded:{spec.channel}"
@@ -122,8 +125,6 @@ def _read_json(path: Path) -> dict | None:
 
 def run_bench(args, out: Path, settings: dict) -> tuple[int, dict]:
     """Run the bench; returns (exit code, metrics)."""
-    from dbc.codec import CanCodec
-    from hil.log_analysis import analyze_file, format_report, write_plots
 
     bench = Bench(out)
     codes: dict[str, int | None] = {}
@@ -184,7 +185,6 @@ def run_bench(args, out: Path, settings: dict) -> tuple[int, dict]:
     })
     metrics.update({k: settings[k] for k in ("controller", "allocation", "road") if k in settings})
     plots = write_plots(decoded, out)
-    from hil.node_runtime import write_json_atomic
     write_json_atomic(str(out / "metrics.json"), metrics)
     (out / "report.md").write_text(format_report(metrics, settings, plots))
     failed = {n: c for n, c in codes.items() if c not in (0, None)}

@@ -27,19 +27,28 @@ from pathlib import Path
 
 import numpy as np
 
+from dbc.bus import BusError, open_bus, parse_bus_spec
 from dbc.codec import CanCodec, CodecError
-from ecu.supervisor_ecu import ALLOCATIONS
+from dbc.embedded_bus import (EmbeddedBusDown, EmbeddedBusProcess, default_state_file, health_check,
+                              read_state, remove_state, serve)
 from ecu.calibration import CalibrationError, load_calibration
+from ecu.fdi_calibration import FdiCalibrationError, load_isolation_settings
 from ecu.lpv_controller import ControllerFileError
+from ecu.supervisor_ecu import ALLOCATIONS
+from hil import busload
+from hil.bus_logger import main as log_main
+from hil.bus_run import BenchError, run_bench
+from hil.candump_log import LogFormatError, read_log
+from hil.log_analysis import analyze_file, format_report, write_plots
+from hil.paper import format_table, run_study, write_study
+from hil.scenario import InProcessBench, metrics
+from plant_sim import dynamics
 from plant_sim.cli import add_scenario_arguments, simulation_from_args
 from plant_sim.leak_fault import FaultError
 from plant_sim.roads import RoadError
 from plant_sim.simulation import SimulationError
+from plant_sim.trace_csv import write_trace_csv
 from plant_sim.vehicle_parameters import ParameterError
-from hil import busload
-from hil.candump_log import LogFormatError, read_log
-from hil.embedded_bus import (EmbeddedBusDown, EmbeddedBusProcess, default_state_file, health_check,
-                              read_state, remove_state, serve)
 
 PROG = "hil"
 EXIT_USAGE = 2
@@ -91,10 +100,6 @@ def _write_json(path: Path, data) -> None:
 
 
 def _cmd_run(args) -> int:
-    from ecu.fdi_thresholds import load_isolation_settings
-    from hil.scenario import InProcessBench, metrics
-    from plant_sim import dynamics
-    from plant_sim.trace_csv import write_trace_csv
 
     sim = simulation_from_args(args)
     if not args.in_process:
@@ -125,8 +130,6 @@ def _cmd_run(args) -> int:
 
 
 def _run_over_bus(args, sim) -> int:
-    from hil.bus import BusError, parse_bus_spec
-    from hil.bus_run import BenchError, run_bench
 
     if args.mode not in ("lockstep", "realtime"):
         raise UsageError(f"--mode must be lockstep or realtime, got {args.mode!r}")
@@ -135,7 +138,6 @@ def _run_over_bus(args, sim) -> int:
     try:
         spec = parse_bus_spec(args.bus or "auto")
         if spec.interface != "embedded":  # (an embedded bus is started by the run if none is given)
-            from hil.bus import open_bus
             open_bus(spec).shutdown()
     except BusError as exc:
         raise UsageError(str(exc)) from None
@@ -158,8 +160,6 @@ def _run_over_bus(args, sim) -> int:
 
 
 def _cmd_log(args) -> int:
-    from hil.bus import BusError
-    from hil.bus_logger import main as log_main
 
     if args.time not in ("sim", "wall"):
         raise UsageError(f"--time must be sim or wall, got {args.time!r}")
@@ -172,7 +172,6 @@ def _cmd_log(args) -> int:
 
 
 def _cmd_analyze(args) -> int:
-    from hil.log_analysis import analyze_file, format_report, write_plots
 
     codec = CanCodec(args.dbc) if args.dbc else CanCodec()
     path = Path(args.log)
@@ -198,8 +197,6 @@ def _cmd_analyze(args) -> int:
 
 
 def _cmd_paper(args) -> int:
-    from ecu.fdi_thresholds import load_isolation_settings
-    from hil.paper import format_table, run_study, write_study
 
     if not args.in_process:
         raise UsageError("hil paper over the bus is not available yet; add --in-process")
@@ -317,7 +314,7 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
         return args.handler(args)
     except (UsageError, CodecError, LogFormatError, EmbeddedBusDown, ParameterError, FaultError,
-            RoadError, SimulationError, CalibrationError, ControllerFileError) as exc:
+            RoadError, SimulationError, CalibrationError, ControllerFileError, FdiCalibrationError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except BrokenPipeError:  # output piped into head & co.: not an error

@@ -10,6 +10,8 @@ from typing import Callable
 
 import numpy as np
 
+from dbc.codec import sensor_quantiser
+from ecu import lpv_controller, lpv_fixed_point
 from plant_sim import dynamics
 from plant_sim.simulation import PlantSimulation
 
@@ -32,8 +34,6 @@ def run_closed_loop(sim: PlantSimulation, currents_of: Callable[[np.ndarray], np
 
 def lpv_corners(controllers: dict) -> Callable[[np.ndarray], np.ndarray]:
     """Four LPV corner controllers (FL, FR, RL, RR) as a sensors -> currents function."""
-    from ecu import lpv_controller
-
     order = ("FL", "FR", "RL", "RR")
     states = {c: lpv_controller.initial_state(controllers[c]) for c in order}
     currents = np.zeros(4)
@@ -58,8 +58,6 @@ def lpv_fixed_point_corners(fixed: dict, codec) -> Callable[[np.ndarray], np.nda
     Sensor values are quantised to the raw CAN integers as the codec would (DBC factor,
     round half to even, saturated to the signal's range); the raw current is scaled back.
     """
-    from ecu import lpv_fixed_point
-
     order = ("FL", "FR", "RL", "RR")
     quantise = sensor_quantiser(codec)
     current_factor, _ = codec.signal_scale("ECU_FL_OUT", "CurrentSetpoint")
@@ -76,19 +74,3 @@ def lpv_fixed_point_corners(fixed: dict, codec) -> Callable[[np.ndarray], np.nda
         return currents
 
     return step
-
-
-def sensor_quantiser(codec) -> Callable[[np.ndarray], np.ndarray]:
-    """Sensor values as the ECUs decode them from the bus: DBC resolution (round half to even,
-    as the codec's encode) and range (saturated)."""
-    groups = ("AccSprung", "AccUnsprung", "SuspDeflection", "SuspDeflectionRate")
-    lsb = np.repeat([codec.signal_scale("PLANT_SENSORS_FL", g)[0] for g in groups], 4)
-    low = np.repeat([codec.signal_range("PLANT_SENSORS_FL", g)[0] for g in groups], 4)
-    high = np.repeat([codec.signal_range("PLANT_SENSORS_FL", g)[1] for g in groups], 4)
-
-    def quantise(sensors: np.ndarray) -> np.ndarray:
-        return np.rint(np.clip(sensors, low, high) / lsb) * lsb
-
-    quantise.lsb = lsb
-    return quantise
-

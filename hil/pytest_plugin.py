@@ -18,6 +18,8 @@ from pathlib import Path
 
 import pytest
 
+from dbc.embedded_bus import EmbeddedBusProcess
+
 
 def pytest_addoption(parser):
     parser.addoption("--hil-bus", default=None, metavar="SPEC",
@@ -87,7 +89,6 @@ def hil_bus(request):
     if spec:
         yield spec
         return
-    from hil.embedded_bus import EmbeddedBusProcess
 
     server = EmbeddedBusProcess(0)
     try:

@@ -6,7 +6,7 @@ at cycle k the plant's sensors at DBC resolution, the setpoints of cycle k-1 and
 supervisor's command of cycle k-1 go to the corners; the sensors, the setpoints of k-1 and the
 corners' outputs of cycle k go to the supervisor, whose command the corners apply at k+1. The
 lockstep bus bench (``hil.bus_run``) reproduces this run frame for frame. The isolation
-thresholds are derived from it (``ecu.fdi_thresholds``).
+thresholds are derived from it (``hil.fdi_thresholds``).
 
 Controllers: ``passive`` (0 A), ``lpv`` (nominal LPV, no FDI/FTC), ``ftc`` (LPV + FDI + compensation).
 The FDI runs in integers on the raw CAN values (``ecu.fdi_fixed_point``) unless ``float_fdi``.
@@ -24,7 +24,7 @@ from ecu.calibration import CORNERS, Calibration
 from ecu.current_allocation import CompensationStatus, held_currents
 from ecu.fault_isolation import IsolationSettings
 from ecu.lpv_controller import load_controllers
-from hil.in_process import sensor_quantiser
+from dbc.codec import sensor_quantiser
 from plant_sim import dynamics
 from plant_sim.simulation import PlantSimulation
 

@@ -21,6 +21,9 @@ import time
 
 import numpy as np
 
+from dbc.codec import sensor_quantiser
+from dbc.node_runtime import (LOCKSTEP, REALTIME, RUN_FINISHED, RUN_RUNNING, STATE_RUNNING, NodeShell,
+                              write_json_atomic)
 from plant_sim import dynamics
 from plant_sim.simulation import PlantSimulation
 
@@ -28,8 +31,6 @@ CORNERS = ("FL", "FR", "RL", "RR")
 SENSOR_SIGNALS = ("AccSprung", "AccUnsprung", "SuspDeflection", "SuspDeflectionRate")
 ECU_NODES = ("ECU_FL", "ECU_FR", "ECU_RL", "ECU_RR", "SUPERVISOR")
 PRESENCE_S = 0.5
-RUN_IDLE, RUN_RUNNING, RUN_FINISHED = 0, 1, 2  # PLANT_SYNC.RunState
-LOCKSTEP, REALTIME = 0, 1  # PLANT_SYNC.TimingMode
 MODES = {"lockstep": LOCKSTEP, "realtime": REALTIME}
 
 
@@ -46,9 +47,6 @@ def truth_frames(truth: np.ndarray) -> dict[str, dict[str, float]]:
 class PlantNode:
     def __init__(self, sim: PlantSimulation, bus_spec: str | None, mode: str, stall_timeout_s: float,
                  start_timeout_s: float, progress: bool = False):
-        from hil.in_process import sensor_quantiser
-        from hil.node_runtime import NodeShell
-
         listen = (*(f"ECU_{c}_OUT" for c in CORNERS), *(f"HB_{n}" for n in ECU_NODES))
         self.shell = NodeShell("PLANT", bus_spec, listen=listen)
         self.sim, self.mode = sim, MODES[mode]
@@ -139,7 +137,6 @@ class PlantNode:
         dynamics.warm_up()
         if not self._wait_for_partners():
             return {"interrupted": True}
-        from hil.node_runtime import STATE_RUNNING
         shell.state = STATE_RUNNING
         state = sim.initial_state()
         sample = sim.sample(state)
@@ -188,5 +185,4 @@ class PlantNode:
 
 
 def write_summary(path: str, data: dict) -> None:
-    from hil.node_runtime import write_json_atomic
     write_json_atomic(path, data)

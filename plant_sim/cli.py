@@ -14,7 +14,9 @@ import time
 
 import numpy as np
 
+from dbc.node_runtime import NodeError
 from plant_sim import dynamics
+from plant_sim.bench_process import MODES, PlantNode, write_summary
 from plant_sim.leak_fault import FaultError, LeakFault
 from plant_sim.roads import RoadError, road_from_spec
 from plant_sim.simulation import (SENSOR_GROUPS, PlantSimulation, SensorNoise, SimulationError,
@@ -112,9 +114,6 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from hil.node_runtime import NodeError
-    from plant_sim.bench_process import MODES, PlantNode, write_summary
-
     sim = simulation_from_args(args)
     if args.mode not in MODES:
         raise UsageError(f"--mode must be one of {', '.join(MODES)}, got {args.mode!r}")

@@ -10,8 +10,8 @@ import time
 
 import can
 
-from hil.bus import BusError, open_bus
-from hil.embedded_bus import EmbeddedBusDown
+from dbc.bus import BusError, open_bus
+from dbc.embedded_bus import EmbeddedBusDown
 
 BASE_ID = 0x600
 

@@ -12,9 +12,9 @@ from pathlib import Path
 import can
 import pytest
 
-from hil import bus as bus_module
-from hil.bus import BusError, BusSpec, interface_is_up, open_bus, parse_bus_spec
-from hil.embedded_bus import EmbeddedBusClient, EmbeddedBusProcess, EmbeddedBusServer
+from dbc import bus as bus_module
+from dbc.bus import BusError, BusSpec, interface_is_up, open_bus, parse_bus_spec
+from dbc.embedded_bus import EmbeddedBusClient, EmbeddedBusProcess, EmbeddedBusServer
 
 NODE = str(Path(__file__).with_name("bus_node.py"))
 ROOT = Path(__file__).resolve().parents[1]
@@ -111,7 +111,7 @@ def test_a_killed_client_is_dropped_and_its_queue_freed():
 
 def test_a_client_that_stops_reading_is_dropped_not_waited_for():
     """A frozen node must not stall the bus: past MAX_QUEUE_BYTES of backlog the hub drops it."""
-    import hil.embedded_bus as hub
+    import dbc.embedded_bus as hub
     server = _hub()
     old_limit, hub.MAX_QUEUE_BYTES = hub.MAX_QUEUE_BYTES, 64 << 10
     frozen = EmbeddedBusClient(server.url)  # never reads

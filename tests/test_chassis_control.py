@@ -10,7 +10,7 @@ from dbc.codec import CanCodec
 from ecu import chassis_control, corner_ecu, supervisor_ecu
 from ecu.calibration import CalibrationError, load_calibration
 from ecu.current_allocation import DamperModel, chassis_current_a
-from ecu.fdi_thresholds import load_isolation_settings
+from ecu.fdi_calibration import load_isolation_settings
 from hil.scenario import InProcessBench, metrics
 from plant_sim import dynamics
 from plant_sim.leak_fault import LeakFault

@@ -8,7 +8,7 @@ from dbc.codec import CanCodec
 from ecu.calibration import load_calibration
 from ecu.constrained_allocation import (LOAD_WEIGHTS, RIDGE, SWEEPS, ConstrainedAllocator,
                                         achievable_intervals, allocate_forces)
-from ecu.fdi_thresholds import load_isolation_settings
+from ecu.fdi_calibration import load_isolation_settings
 from ecu.reallocation import body_load_matrix
 from hil.scenario import InProcessBench, metrics
 from plant_sim.leak_fault import LeakFault

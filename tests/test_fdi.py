@@ -9,9 +9,10 @@ from dbc.codec import CanCodec
 from ecu import fdi, parity_space
 from ecu.calibration import CORNERS, load_calibration
 from ecu.fault_isolation import IsolationSettings, IsolationState, isolation_step
-from ecu.fdi_thresholds import FDI_CALIBRATION_PATH, derive, load_isolation_settings
+from ecu.fdi_calibration import FDI_CALIBRATION_PATH, load_isolation_settings
+from hil.fdi_thresholds import derive
 from ecu.vehicle_model import continuous_vehicle, discretise
-from hil.in_process import sensor_quantiser
+from dbc.codec import sensor_quantiser
 from hil.scenario import InProcessBench
 from plant_sim import dynamics as d
 from plant_sim.leak_fault import LeakFault

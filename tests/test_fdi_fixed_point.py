@@ -6,9 +6,9 @@ import pytest
 from dbc.codec import CanCodec
 from ecu import fdi, fdi_fixed_point as ff, parity_space
 from ecu.calibration import load_calibration
-from ecu.fdi_thresholds import load_isolation_settings
+from ecu.fdi_calibration import load_isolation_settings
 from ecu.vehicle_model import continuous_vehicle, discretise
-from hil.in_process import sensor_quantiser
+from dbc.codec import sensor_quantiser
 from hil.scenario import InProcessBench, metrics
 from plant_sim import dynamics as d
 from plant_sim.leak_fault import LeakFault

@@ -15,7 +15,7 @@ import pytest
 
 from dbc.codec import CanCodec
 from ecu.calibration import load_calibration
-from ecu.fdi_thresholds import load_isolation_settings
+from ecu.fdi_calibration import load_isolation_settings
 from hil.candump_log import read_log
 from hil.scenario import InProcessBench, metrics as in_process_metrics
 from plant_sim.leak_fault import LeakFault
@@ -171,7 +171,7 @@ def test_hil_analyze_alone_reproduces_the_runs_metrics(t2_run, tmp_path):
 
 def _frames_until(bus_spec, done, timeout_s=120.0):
     """Frames on the bus until ``done(frames)`` is true (or the timeout)."""
-    from hil.bus import open_bus
+    from dbc.bus import open_bus
     bus = open_bus(bus_spec)
     frames = []
     deadline = time.monotonic() + timeout_s
@@ -273,7 +273,7 @@ def test_a_corner_killed_and_restarted_mid_run_rejoins(hil_bench, tmp_path):
 
 class _Listener:
     def __init__(self, spec):
-        from hil.bus import open_bus
+        from dbc.bus import open_bus
         self.bus = open_bus(spec)
         self.frames = []
 

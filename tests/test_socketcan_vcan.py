@@ -17,7 +17,7 @@ import can
 import pytest
 
 from dbc.codec import CanCodec
-from hil.bus import interface_is_up, open_bus
+from dbc.bus import interface_is_up, open_bus
 from hil.candump_log import read_log
 
 ROOT = Path(__file__).resolve().parents[1]

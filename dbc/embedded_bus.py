@@ -21,7 +21,7 @@ This replaced python-can-remote's websocket server (one thread per client and di
 this machine's two cores it used about 0.25 ms of CPU per forwarded frame, a third of the bench's
 CPU, and capped the lockstep bench near 1x real time (measured with ``benchmarks/hil_bench.py``).
 
-Run a hub in the foreground with ``python -m hil.embedded_bus [--port N]``; it prints
+Run a hub in the foreground with ``python -m dbc.embedded_bus [--port N]``; it prints
 ``READY tcp://127.0.0.1:PORT`` once it accepts clients.
 """
 
@@ -343,7 +343,7 @@ class EmbeddedBusProcess:
 
     def __init__(self, port: int = 0, state_file: Path | None = None, detach: bool = False,
                  start_timeout_s: float = 10.0):
-        cmd = [sys.executable, "-m", "hil.embedded_bus", "--port", str(port)]
+        cmd = [sys.executable, "-m", "dbc.embedded_bus", "--port", str(port)]
         if state_file is not None:
             cmd += ["--state-file", str(state_file)]
         if detach:
@@ -519,7 +519,7 @@ def _describe(exc: BaseException) -> str:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m hil.embedded_bus",
+    parser = argparse.ArgumentParser(prog="python -m dbc.embedded_bus",
                                      description="Serve the embedded CAN bus on 127.0.0.1.")
     parser.add_argument("--port", type=int, default=0, help="TCP port (default: a free one)")
     parser.add_argument("--state-file", type=Path, default=None,

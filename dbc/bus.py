@@ -19,7 +19,7 @@ from pathlib import Path
 
 import can
 
-from hil.embedded_bus import STATE_ENV, EmbeddedBusClient, EmbeddedBusDown, default_state_file, read_state
+from dbc.embedded_bus import STATE_ENV, EmbeddedBusClient, EmbeddedBusDown, default_state_file, read_state
 
 AUTO_VCAN = "vcan0"
 ARPHRD_CAN = 280

@@ -16,15 +16,22 @@ import time
 
 import can
 
-from dbc.codec import CanCodec, CodecError, RxMonitor, RxResult
-from hil.bus import BusError, open_bus
-from hil.embedded_bus import EmbeddedBusDown
+from dbc.codec import CanCodec, CodecError, RxMonitor, RxResult, load_database, value_table
+from dbc.bus import BusError, open_bus
+from dbc.embedded_bus import EmbeddedBusDown
 
 NODES = ("PLANT", "ECU_FL", "ECU_FR", "ECU_RL", "ECU_RR", "SUPERVISOR")  # TimeoutMask bit order
 PARTNER_MESSAGE = {"PLANT": "PLANT_SYNC", "ECU_FL": "ECU_FL_OUT", "ECU_FR": "ECU_FR_OUT",
                    "ECU_RL": "ECU_RL_OUT", "ECU_RR": "ECU_RR_OUT", "SUPERVISOR": "SUP_CMD"}
-# NodeState values (the DBC's VAL_ table)
-STATE_INIT, STATE_WAITING, STATE_RUNNING, STATE_DEGRADED, STATE_STOPPING = 0, 1, 2, 3, 4
+# the wire's enums, by name from the DBC's VAL_ tables (no value is written here)
+_DATABASE = load_database()
+_NODE_STATE = value_table(_DATABASE, "HB_PLANT", "NodeState")
+STATE_INIT, STATE_WAITING, STATE_RUNNING, STATE_DEGRADED, STATE_STOPPING = (
+    _NODE_STATE[name] for name in ("INIT", "WAITING", "RUNNING", "DEGRADED", "STOPPING"))
+_RUN_STATE = value_table(_DATABASE, "PLANT_SYNC", "RunState")
+RUN_IDLE, RUN_RUNNING, RUN_FINISHED = (_RUN_STATE[name] for name in ("IDLE", "RUNNING", "FINISHED"))
+_TIMING_MODE = value_table(_DATABASE, "PLANT_SYNC", "TimingMode")
+LOCKSTEP, REALTIME = _TIMING_MODE["LOCKSTEP"], _TIMING_MODE["REALTIME"]
 
 
 class NodeError(Exception):

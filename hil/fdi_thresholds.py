@@ -1,4 +1,4 @@
-"""Derive the isolation thresholds from fault-free runs: ``python -m ecu.fdi_thresholds``.
+"""Derive the isolation thresholds from fault-free runs: ``python -m hil.fdi_thresholds``.
 
 Runs the in-process bench (fixed-point LPV corners, integer FDI on DBC-quantised sensors, the
 run time of the ECUs) over fault-free roads
@@ -9,7 +9,8 @@ scores: the residual's noise is the quantised slope of tanh(v) times the current
     detect_threshold = SAFETY * the largest GLR score seen,
     separation_ratio = sqrt(smallest noise-free true/best-wrong score ratio of the design),
     persistence = PERSISTENCE cycles,
-written to ``ecu/fdi_calibration.json`` with the statistics they came from.
+written to ``ecu/fdi_calibration.json`` with the statistics they came from (the ECUs read it with
+``ecu.fdi_calibration``).
 """
 
 from __future__ import annotations
@@ -20,7 +21,15 @@ from pathlib import Path
 
 import numpy as np
 
-FDI_CALIBRATION_PATH = Path(__file__).with_name("fdi_calibration.json")
+from dbc.codec import CanCodec, sensor_quantiser
+from ecu import fdi
+from ecu.calibration import load_calibration
+from ecu.fault_isolation import IsolationSettings
+from ecu.fdi_calibration import FDI_CALIBRATION_PATH
+from hil.scenario import InProcessBench
+from plant_sim.roads import road_from_spec
+from plant_sim.simulation import PlantSimulation
+
 SAFETY = 2.0
 PERSISTENCE = 3
 # T1 and T2 are the test set of the chassis law's tuning, which derives its candidates' thresholds
@@ -41,19 +50,8 @@ def pure_fault_separation(design) -> float:
     return float(min(ratios))
 
 
-def load_isolation_settings(path: Path | None = None):
-    from ecu.fault_isolation import IsolationSettings
-    data = json.loads(Path(path or FDI_CALIBRATION_PATH).read_text())
-    return IsolationSettings(data["detect_threshold"], data["separation_ratio"], data["persistence"])
-
-
 def fault_free_scores(calibration, codec, allocation: str) -> dict:
     """Largest GLR score of each fault-free run with one supervisor law (nothing isolated)."""
-    from ecu.fault_isolation import IsolationSettings
-    from hil.scenario import InProcessBench
-    from plant_sim.roads import road_from_spec
-    from plant_sim.simulation import PlantSimulation
-
     never = IsolationSettings(float("inf"), float("inf"), 1 << 30)
     bench = InProcessBench(calibration, codec, never, "ftc", allocation=allocation)
     stats = {}
@@ -64,9 +62,6 @@ def fault_free_scores(calibration, codec, allocation: str) -> dict:
 
 
 def derive(calibration, codec) -> dict:
-    from ecu import fdi
-    from hil.in_process import sensor_quantiser
-
     stats = {}
     for allocation in FAULT_FREE_LAWS:
         stats.update(fault_free_scores(calibration, codec, allocation))
@@ -77,13 +72,10 @@ def derive(calibration, codec) -> dict:
             "persistence": PERSISTENCE,
             "derived_from": {"max_fault_free_score": stats, "safety_factor": SAFETY,
                              "pure_fault_separation": pure_fault_separation(design)},
-            "generated_by": "python -m ecu.fdi_thresholds"}
+            "generated_by": "python -m hil.fdi_thresholds"}
 
 
 def main(argv=None) -> int:
-    from dbc.codec import CanCodec
-    from ecu.calibration import load_calibration
-
     out = Path(argv[0]) if argv else FDI_CALIBRATION_PATH
     data = derive(load_calibration(), CanCodec())
     out.write_text(json.dumps(data, indent=1) + "\n")
