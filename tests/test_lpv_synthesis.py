@@ -81,15 +81,29 @@ def test_lpv_step_keeps_the_nominal_current_in_its_band():
 
 
 def test_the_stored_file_equals_a_fresh_synthesis(tmp_path):
+    """Step 1 (the optimal bounds) is reproduced exactly. Step 2 fixes the bounds at the first
+    margin of 5 / 10 / 20 % at which the solver certifies the conditioning problem, else keeps
+    step 1's solution, and there the solver's version decides (measured on the same calibration:
+    the stored file keeps step 1 at FL and FR and has 5 % at RL and RR; cvxpy 1.9.3 + Clarabel
+    0.11.1 certified 5 % at FL; cvxpy 1.8.1 + Clarabel 0.11.1 and cvxpy 1.9.3 + Clarabel 0.10.0 kept
+    step 1 at RL and RR): a corner whose margin agrees must give the stored controllers."""
     pytest.importorskip("cvxpy")
-    from ecu.synthesis import main
+    from ecu.synthesis import GAMMA_MARGIN, main
     out = tmp_path / "fresh.json"
     assert main(["--out", str(out)]) == 0
     fresh = json.loads(out.read_text())
+    ladder = [1.0] + [1.0 + GAMMA_MARGIN * m for m in (1, 2, 4)]
+    agreeing = 0
     for corner in CORNERS:
         a, b = STORED["corners"][corner], fresh["corners"][corner]
         assert a["fingerprint"] == b["fingerprint"]
-        np.testing.assert_allclose(a["gamma"], b["gamma"], rtol=1e-3)
+        np.testing.assert_allclose(a["gamma_opt"], b["gamma_opt"], rtol=1e-3)
+        margins = [np.array(c["gamma"]) / np.array(c["gamma_opt"]) for c in (a, b)]
+        for m in margins:
+            assert any(np.allclose(m, step, rtol=1e-6) for step in ladder)
+        if not np.allclose(margins[0], margins[1], rtol=1e-6):
+            continue
+        agreeing += 1
         for ka, kb in zip(a["controllers"], b["controllers"]):  # compare I/O behaviour, not coordinates
             for f_hz in (0.3, 1.3, 5.0, 20.0, 80.0):
                 z = np.exp(2j * np.pi * f_hz * CALIBRATION.ts_s)
@@ -97,3 +111,4 @@ def test_the_stored_file_equals_a_fresh_synthesis(tmp_path):
                                                              np.array(k["B"])) + np.array(k["D"])
                           for k in (ka, kb))
                 np.testing.assert_allclose(ga, gb, rtol=1e-2, atol=1e-3 * np.abs(ga).max())
+    assert agreeing >= 2  # the solvers measured disagreed at two corners at most
