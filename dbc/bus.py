@@ -6,22 +6,22 @@ Specs (``--bus``):
                          ``hil bus start``
     embedded:URL|PORT    the embedded bus at tcp://127.0.0.1:PORT (or the given URL)
     auto                 socketcan:vcan0 if vcan0 exists and is up, else embedded
-    (none)               python-can's own configuration (~/.canrc, can.ini, CAN_INTERFACE/CAN_CHANNEL)
+    config, (none)       python-can's own configuration (~/.canrc, can.ini, CAN_INTERFACE/CAN_CHANNEL)
 Errors come as ``BusError`` with a one-line message.
 """
 
 from __future__ import annotations
 
 import errno
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import can
 
-from dbc.embedded_bus import STATE_ENV, EmbeddedBusClient, EmbeddedBusDown, default_state_file, read_state
+from dbc.embedded_bus import EmbeddedBusClient, EmbeddedBusDown
 
 AUTO_VCAN = "vcan0"
+PYTHON_CAN_CONFIGURATION = "config"  # the spec of python-can's own configuration
 ARPHRD_CAN = 280
 IFF_UP = 0x1
 
@@ -43,7 +43,7 @@ class BusSpec:
 
 def parse_bus_spec(text: str | None) -> BusSpec:
     """Parse a ``--bus`` value (``auto`` is resolved here, against this machine)."""
-    if text is None or text.strip() == "":
+    if text is None or text.strip() in ("", PYTHON_CAN_CONFIGURATION):
         return BusSpec(None, None)
     text = text.strip()
     if text == "auto":
@@ -52,7 +52,7 @@ def parse_bus_spec(text: str | None) -> BusSpec:
     if interface == "embedded":
         return BusSpec("embedded", channel or None)
     if not sep or not channel:
-        raise BusError(f"bus spec {text!r} is not INTERFACE:CHANNEL, embedded[:PORT] or auto")
+        raise BusError(f"bus spec {text!r} is not INTERFACE:CHANNEL, embedded[:PORT], auto or config")
     if interface not in can.VALID_INTERFACES:
         raise BusError(f"unknown python-can interface {interface!r} in bus spec {text!r}")
     return BusSpec(interface, channel)
@@ -75,29 +75,13 @@ def resolve_auto() -> BusSpec:
     return BusSpec("embedded", None)
 
 
-def embedded_url(channel: str | None) -> str:
-    """URL of the embedded bus named by an ``embedded[:...]`` spec."""
-    if channel:
-        if channel.isdigit():
-            return f"tcp://127.0.0.1:{channel}"
-        return channel if "://" in channel else f"tcp://{channel}"
-    if os.environ.get(STATE_ENV):
-        return os.environ[STATE_ENV]
-    state = read_state(default_state_file())
-    if state is None:
-        raise BusError("no embedded bus is running: start one with 'hil bus start' "
-                       f"(or set {STATE_ENV}, or use 'hil run', which starts its own)")
-    return state["url"]
-
-
 def open_bus(spec: str | BusSpec | None, *, can_filters=None,
              receive_own_messages: bool = False) -> can.BusABC:
     """Open the bus named by ``spec``; filters are applied at construction."""
     bus_spec = spec if isinstance(spec, BusSpec) else parse_bus_spec(spec)
     if bus_spec.interface == "embedded":
-        url = embedded_url(bus_spec.channel)
         try:
-            return EmbeddedBusClient(url, can_filters=can_filters,
+            return EmbeddedBusClient(bus_spec.channel, can_filters=can_filters,
                                      receive_own_messages=receive_own_messages)
         except EmbeddedBusDown as exc:
             raise BusError(str(exc)) from None

@@ -424,11 +424,33 @@ def parse_url(url: str) -> tuple[str, int]:
     return host or HOST, int(port)
 
 
-class EmbeddedBusClient(can.BusABC):
-    """A python-can bus on the embedded bus at ``url`` (tcp://127.0.0.1:PORT)."""
+def embedded_url(channel: str | None) -> str:
+    """URL of the embedded bus named by a channel: tcp://HOST:PORT, HOST:PORT or PORT; none: the
+    bus in ``$FTC_EMBEDDED_BUS``, else the one ``hil bus start`` recorded."""
+    if channel:
+        channel = str(channel)
+        if channel.isdigit():
+            return f"tcp://127.0.0.1:{channel}"
+        return channel if "://" in channel else f"tcp://{channel}"
+    if os.environ.get(STATE_ENV):
+        return os.environ[STATE_ENV]
+    state = read_state(default_state_file())
+    if state is None:
+        raise EmbeddedBusDown("no embedded bus is running: start one with 'hil bus start' "
+                              f"(or set {STATE_ENV}, or use 'hil run', which starts its own)")
+    return state["url"]
 
-    def __init__(self, url: str, can_filters=None, receive_own_messages: bool = False,
+
+class EmbeddedBusClient(can.BusABC):
+    """A python-can bus on the embedded bus at ``channel`` (see ``embedded_url``).
+
+    Registered as python-can's interface ``embedded`` (pyproject entry point), so
+    ``can.Bus(interface="embedded", channel="tcp://127.0.0.1:PORT")``, ``python -m can.logger -i
+    embedded -c ...``, ``python -m can.viewer`` and ``cantools monitor -b embedded`` join a bench."""
+
+    def __init__(self, channel: str | None = None, can_filters=None, receive_own_messages: bool = False,
                  connect_timeout_s: float = 5.0, **kwargs):
+        url = embedded_url(channel)
         self.url = url
         host, port = parse_url(url)
         try:

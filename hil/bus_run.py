@@ -18,10 +18,12 @@ import sys
 import time
 from pathlib import Path
 
+import can
+
 from ecu.calibration import CORNERS
-from dbc.bus import BusError, embedded_url, parse_bus_spec
+from dbc.bus import PYTHON_CAN_CONFIGURATION, BusError, parse_bus_spec
 from dbc.codec import CanCodec
-from dbc.embedded_bus import EmbeddedBusProcess
+from dbc.embedded_bus import EmbeddedBusDown, EmbeddedBusProcess, embedded_url
 from dbc.node_runtime import write_json_atomic
 from hil.log_analysis import analyze_file, format_report, write_plots
 
@@ -92,18 +94,31 @@ class Bench:
             self.server = None
 
 
-def _bus_for_run(spec_text: str | None, bench: Bench) -> str:
-
+def bus_for_run(spec_text: str | None, bench: Bench) -> str:
+    """The bus spec the nodes get. No ``--bus``: python-can's own configuration if it names an
+    interface, else ``auto``; ``auto``: vcan0 if it is up, else a private embedded bus the run
+    starts (never a hub some other run or checkout started); ``embedded`` joins the one named
+    by ``$FTC_EMBEDDED_BUS`` or recorded by ``hil bus start``."""
+    if spec_text is None and python_can_configured():
+        return PYTHON_CAN_CONFIGURATION
     spec = parse_bus_spec(spec_text or "auto")
     if spec.interface != "embedded":
         return str(spec)
-    if spec.channel is None:
-        try:
-            return f"embedded:{embedded_url(None)}"
-        except BusError:
-            bench.server = EmbeddedBusProcess(0)
-            return f"embedded:{bench.server.url}"
-    return f"embedded:{spec.channel}"
+    if spec.channel is None and (spec_text or "auto").strip() == "auto":
+        bench.server = EmbeddedBusProcess(0)
+        return f"embedded:{bench.server.url}"
+    try:
+        return f"embedded:{embedded_url(spec.channel)}"
+    except EmbeddedBusDown as exc:
+        raise BusError(str(exc)) from None
+
+
+def python_can_configured() -> bool:
+    """Whether python-can's configuration (~/.canrc, can.ini, CAN_INTERFACE) names an interface."""
+    try:
+        return bool(can.util.load_config().get("interface"))
+    except can.CanError:
+        return False
 
 
 def _wait_file(path: Path, process: subprocess.Popen, timeout_s: float, what: str) -> None:
@@ -129,7 +144,7 @@ def run_bench(args, out: Path, settings: dict) -> tuple[int, dict]:
     bench = Bench(out)
     codes: dict[str, int | None] = {}
     try:
-        bus = _bus_for_run(args.bus, bench)
+        bus = bus_for_run(args.bus, bench)
         settings = {**settings, "bus": bus}
         ready = out / "nodes" / "logger.ready"
         ready.unlink(missing_ok=True)

@@ -12,9 +12,10 @@ from pathlib import Path
 import can
 import pytest
 
-from dbc import bus as bus_module
+from dbc import embedded_bus as hub_module
 from dbc.bus import BusError, BusSpec, interface_is_up, open_bus, parse_bus_spec
 from dbc.embedded_bus import EmbeddedBusClient, EmbeddedBusProcess, EmbeddedBusServer
+from hil.bus_run import Bench, bus_for_run
 
 NODE = str(Path(__file__).with_name("bus_node.py"))
 ROOT = Path(__file__).resolve().parents[1]
@@ -183,7 +184,7 @@ def test_joining_a_missing_server_is_a_clear_error():
 
 def test_embedded_without_a_running_server_says_how_to_start_one(monkeypatch, tmp_path):
     monkeypatch.delenv("FTC_EMBEDDED_BUS", raising=False)
-    monkeypatch.setattr(bus_module, "default_state_file", lambda: tmp_path / "none.json")
+    monkeypatch.setattr(hub_module, "default_state_file", lambda: tmp_path / "none.json")
     with pytest.raises(BusError, match="hil bus start"):
         open_bus("embedded")
 
@@ -222,6 +223,62 @@ def test_no_spec_honours_python_can_configuration(monkeypatch):
     bus = open_bus(None)
     assert bus.channel_info == "Virtual bus channel from-env"
     bus.shutdown()
+
+
+def test_python_can_opens_the_embedded_bus_as_its_interface_embedded(embedded_server):
+    """The pyproject entry point (group can.interface): can.Bus knows the embedded bus."""
+    bus = can.Bus(interface="embedded", channel=embedded_server.url)
+    sender = open_bus(f"embedded:{embedded_server.url}")
+    time.sleep(0.1)
+    sender.send(can.Message(arbitration_id=0x123, is_extended_id=False, data=b"\x05\x06"))
+    got = bus.recv(2.0)
+    assert isinstance(bus, EmbeddedBusClient)
+    assert got is not None and got.arbitration_id == 0x123 and bytes(got.data) == b"\x05\x06"
+    bus.shutdown()
+    sender.shutdown()
+
+
+def test_can_logger_joins_and_records_a_running_bus(embedded_server, tmp_path):
+    log = tmp_path / "recorded.log"
+    logger = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "embedded", "-c", embedded_server.url,
+                               "-f", str(log)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        lines = []
+        while not any(line.startswith("Can Logger") for line in lines):  # printed once the bus is open
+            line = logger.stdout.readline()
+            assert line, f"can.logger ended: {''.join(lines)}"
+            lines.append(line)
+        sender = open_bus(f"embedded:{embedded_server.url}")
+        sent = [can.Message(arbitration_id=0x100 + i, is_extended_id=False, data=bytes([i, 0xAA])) for i in range(5)]
+        for msg in sent:
+            sender.send(msg)
+        sender.shutdown()
+        time.sleep(0.5)
+    finally:
+        logger.send_signal(signal.SIGINT)
+        logger.wait(10)
+    recorded = [m for m in can.LogReader(str(log))]
+    assert [(m.arbitration_id, bytes(m.data)) for m in recorded] == [(m.arbitration_id, bytes(m.data)) for m in sent]
+
+
+def test_hil_run_without_a_bus_honours_python_can_configuration(monkeypatch, tmp_path):
+    monkeypatch.setenv("CAN_INTERFACE", "virtual")
+    monkeypatch.setenv("CAN_CHANNEL", "bench")
+    assert parse_bus_spec(bus_for_run(None, Bench(tmp_path))) == BusSpec(None, None)
+
+
+@pytest.mark.skipif(interface_is_up("vcan0"), reason="vcan0 is up on this machine")
+def test_hil_run_auto_never_joins_a_hub_it_did_not_start(embedded_server, monkeypatch, tmp_path):
+    monkeypatch.delenv("CAN_INTERFACE", raising=False)
+    monkeypatch.setenv("FTC_EMBEDDED_BUS", embedded_server.url)  # another run's hub
+    bench = Bench(tmp_path)
+    try:
+        spec = bus_for_run(None, bench)
+        assert bench.server is not None and spec == f"embedded:{bench.server.url}"
+        assert bench.server.url != embedded_server.url
+        assert bus_for_run("embedded", Bench(tmp_path)) == f"embedded:{embedded_server.url}"  # named: joined
+    finally:
+        bench.stop()
 
 
 def run_vcan_up(*args, as_user=None):
