@@ -39,7 +39,7 @@ from hil import busload
 from hil.bus_logger import main as log_main
 from hil.bus_run import BenchError, run_bench
 from hil.candump_log import LogFormatError, read_log
-from hil.log_analysis import analyze_file, format_report, write_plots
+from hil.log_analysis import LogContentError, analyze_file, format_report, write_plots
 from hil.paper import format_table, run_study, write_study
 from hil.scenario import InProcessBench, metrics
 from plant_sim import dynamics
@@ -314,7 +314,8 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
         return args.handler(args)
     except (UsageError, CodecError, LogFormatError, EmbeddedBusDown, ParameterError, FaultError,
-            RoadError, SimulationError, CalibrationError, ControllerFileError, FdiCalibrationError) as exc:
+            RoadError, SimulationError, CalibrationError, ControllerFileError, FdiCalibrationError,
+            LogContentError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except BrokenPipeError:  # output piped into head & co.: not an error

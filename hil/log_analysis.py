@@ -21,6 +21,7 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import can
 import numpy as np
 
 from dbc.codec import CanCodec, CodecError, RxMonitor
@@ -29,6 +30,10 @@ from hil.busload import measured_load
 from hil.candump_log import LogFrame, read_log
 
 TRUTH_MESSAGES = ("TRUTH_BODY", "TRUTH_FDELTA", "TRUTH_DAMPER_FORCE")
+
+
+class LogContentError(ValueError):
+    """A well-formed log that holds nothing to analyse; the message is one line for the user."""
 
 
 @dataclass
@@ -76,6 +81,8 @@ def decode_log(lines, codec: CanCodec, source: str = "log") -> DecodedLog:
         except CodecError:
             decoded.unknown_ids += 1
             continue
+        if not result.valid:  # the receivers reject it too (E2E): counted, not believed
+            continue
         if info.name == "PLANT_SYNC":
             cycle += 1
         decoded.series[info.name].append((frame.timestamp_s, _cycle_of(info, result.signals, cycle),
@@ -109,8 +116,6 @@ def _cycle_of(info, signals: dict, sync_cycle: int) -> int:
 
 
 def _as_message(frame: LogFrame):
-    import can
-
     return can.Message(arbitration_id=frame.can_id, is_extended_id=frame.is_extended, data=frame.data,
                        timestamp=frame.timestamp_s)
 
@@ -134,8 +139,9 @@ def metrics_from_log(decoded: DecodedLog, period_s: float) -> dict:
             onset_s = float(truth_k[np.argmax(np.abs(fdelta[:, faulty]) > 0)] * period_s)
     iso = decoded.values("SUP_CMD", "IsolatedCorner")
     isolated = isolation_time = None
-    if iso.size and (iso > 0).any():
-        first = int(np.argmax(iso > 0))
+    names_a_corner = (iso >= 1) & (iso <= len(CORNERS))  # (a value outside the VAL_ table names none)
+    if names_a_corner.any():
+        first = int(np.argmax(names_a_corner))
         isolated = CORNERS[int(iso[first]) - 1]
         isolation_time = float(decoded.cycles("SUP_CMD")[first] * period_s)
     false_alarms = 0
@@ -259,7 +265,12 @@ def format_report(metrics: dict, settings: dict | None = None, plots=()) -> str:
 
 
 def analyze_file(path: Path, codec: CanCodec) -> tuple[DecodedLog, dict]:
+    """Decode and measure a log; a log with no valid frame of the DBC is a LogContentError."""
     with open(path, encoding="ascii", errors="strict") as handle:
         decoded = decode_log(handle, codec, source=str(path))
+    if not decoded.series:
+        what = ("has no frames" if decoded.frames == 0
+                else f"has {decoded.frames} frames, none of them a valid frame of {codec.dbc_path.name}")
+        raise LogContentError(f"{path} {what}: nothing to analyse")
     period = codec.info("PLANT_SYNC").cycle_time_s
     return decoded, metrics_from_log(decoded, period)

@@ -1,5 +1,6 @@
 """candump log lines of every kind, and bus load from the DBC schedule and from logs."""
 
+import json
 import re
 import subprocess
 import sys
@@ -142,3 +143,39 @@ def test_busload_cli_errors_are_one_line(tmp_path, args, content, message):
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and message in lines[0] and "Traceback" not in result.stderr
+
+
+def _bench_like_log(cycles: int) -> list[str]:
+    """PLANT_SYNC and SUP_CMD frames of ``cycles`` cycles, E2E-protected as the nodes send them."""
+    lines = []
+    for k in range(cycles):
+        for name, signals in (("PLANT_SYNC", {"RunState": 1, "TimingMode": 0}),
+                              ("SUP_CMD", {"FtcState": 0, "IsolatedCorner": 0, "CompForceFL": 0, "CompForceFR": 0,
+                                           "CompForceRL": 0, "CompForceRR": 0})):
+            frame = CODEC.encode(name, signals, raw=True, cycle=k)
+            lines.append(format_line(k * 0.005, "vcan0", frame.arbitration_id, bytes(frame.data)))
+    return lines
+
+
+def test_analyze_survives_a_foreign_frame_and_does_not_believe_it(tmp_path):
+    """A SUP_CMD with foreign content (its IsolatedCorner field reads 6, no corner; its CRC is
+    wrong): one line in a log never tracebacks, and is not taken as an isolation."""
+    lines = _bench_like_log(40)
+    lines.insert(41, "(0.100000) vcan0 120#0102030405060708")
+    log = tmp_path / "candump.log"
+    log.write_text("\n".join(lines) + "\n")
+    result = hil("analyze", str(log), "--out", str(tmp_path / "out"))
+    assert result.returncode == 0, result.stderr
+    assert "Traceback" not in result.stderr
+    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert metrics["isolated_corner"] is None and metrics["false_alarms"] == 0
+    assert metrics["e2e_errors"] >= 1
+
+
+@pytest.mark.parametrize("content", ["(0.000000) vcan0 7FF#00\n(0.005000) vcan0 7FE#0011\n", ""])
+def test_analyze_of_a_log_without_a_frame_of_the_dbc_says_so_and_fails(tmp_path, content):
+    log = tmp_path / "foreign.log"
+    log.write_text(content)
+    result = hil("analyze", str(log), "--out", str(tmp_path / "out"))
+    assert result.returncode != 0
+    assert "nothing to analyse" in result.stderr and len(result.stderr.strip().splitlines()) == 1
