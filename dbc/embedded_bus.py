@@ -21,7 +21,7 @@ This replaced python-can-remote's websocket server (one thread per client and di
 this machine's two cores it used about 0.25 ms of CPU per forwarded frame, a third of the bench's
 CPU, and capped the lockstep bench near 1x real time (measured with ``benchmarks/hil_bench.py``).
 
-Run a hub in the foreground with ``python -m hil.embedded_bus [--port N]``; it prints
+Run a hub in the foreground with ``python -m dbc.embedded_bus [--port N]``; it prints
 ``READY tcp://127.0.0.1:PORT`` once it accepts clients.
 """
 
@@ -343,7 +343,7 @@ class EmbeddedBusProcess:
 
     def __init__(self, port: int = 0, state_file: Path | None = None, detach: bool = False,
                  start_timeout_s: float = 10.0):
-        cmd = [sys.executable, "-m", "hil.embedded_bus", "--port", str(port)]
+        cmd = [sys.executable, "-m", "dbc.embedded_bus", "--port", str(port)]
         if state_file is not None:
             cmd += ["--state-file", str(state_file)]
         if detach:
@@ -424,11 +424,33 @@ def parse_url(url: str) -> tuple[str, int]:
     return host or HOST, int(port)
 
 
-class EmbeddedBusClient(can.BusABC):
-    """A python-can bus on the embedded bus at ``url`` (tcp://127.0.0.1:PORT)."""
+def embedded_url(channel: str | None) -> str:
+    """URL of the embedded bus named by a channel: tcp://HOST:PORT, HOST:PORT or PORT; none: the
+    bus in ``$FTC_EMBEDDED_BUS``, else the one ``hil bus start`` recorded."""
+    if channel:
+        channel = str(channel)
+        if channel.isdigit():
+            return f"tcp://127.0.0.1:{channel}"
+        return channel if "://" in channel else f"tcp://{channel}"
+    if os.environ.get(STATE_ENV):
+        return os.environ[STATE_ENV]
+    state = read_state(default_state_file())
+    if state is None:
+        raise EmbeddedBusDown("no embedded bus is running: start one with 'hil bus start' "
+                              f"(or set {STATE_ENV}, or use 'hil run', which starts its own)")
+    return state["url"]
 
-    def __init__(self, url: str, can_filters=None, receive_own_messages: bool = False,
+
+class EmbeddedBusClient(can.BusABC):
+    """A python-can bus on the embedded bus at ``channel`` (see ``embedded_url``).
+
+    Registered as python-can's interface ``embedded`` (pyproject entry point), so
+    ``can.Bus(interface="embedded", channel="tcp://127.0.0.1:PORT")``, ``python -m can.logger -i
+    embedded -c ...``, ``python -m can.viewer`` and ``cantools monitor -b embedded`` join a bench."""
+
+    def __init__(self, channel: str | None = None, can_filters=None, receive_own_messages: bool = False,
                  connect_timeout_s: float = 5.0, **kwargs):
+        url = embedded_url(channel)
         self.url = url
         host, port = parse_url(url)
         try:
@@ -519,7 +541,7 @@ def _describe(exc: BaseException) -> str:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m hil.embedded_bus",
+    parser = argparse.ArgumentParser(prog="python -m dbc.embedded_bus",
                                      description="Serve the embedded CAN bus on 127.0.0.1.")
     parser.add_argument("--port", type=int, default=0, help="TCP port (default: a free one)")
     parser.add_argument("--state-file", type=Path, default=None,
