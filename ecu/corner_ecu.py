@@ -36,7 +36,7 @@ from ecu.calibration import CORNERS, Calibration
 from ecu.chassis_control import ChassisGains
 from ecu.current_allocation import (CompensationStatus, DamperModel, allocate_current, chassis_current_a,
                                     held_currents)
-from ecu.fault_isolation import IsolationSettings, nominal_damper_force_n
+from ecu.fault_isolation import IsolationSettings, loss_ratio_step, nominal_damper_force_n, remaining_share
 
 CONTROLLERS = ("passive", "lpv", "ftc")
 ZDEF, ZDEFDOT = fdi.ZDEF, fdi.ZDEFDOT
@@ -49,7 +49,6 @@ MODE_INIT, MODE_NOMINAL, MODE_COMPENSATING, MODE_PASSIVE_FALLBACK, MODE_CHASSIS 
     _CORNER_MODE[n] for n in ("INIT", "NOMINAL", "COMPENSATING", "PASSIVE_FALLBACK", "CHASSIS_CONTROL"))
 FTC_MONITORING, FTC_ISOLATED, FTC_COMPENSATING_EQ25, FTC_COMPENSATING_CONSTRAINED, FTC_CHASSIS = (
     _FTC_STATE[n] for n in ("MONITORING", "ISOLATED", "COMPENSATING", "COMPENSATING_CONSTRAINED", "CHASSIS_CONTROL"))
-MAX_REMAINING_LOSS = 0.95  # a leak estimate never claims more than 95 % of the force lost
 
 
 @dataclass(frozen=True, slots=True)
@@ -235,8 +234,7 @@ def corner_step(config: CornerConfig, state: CornerState, sensors_raw: np.ndarra
         residual_raw = residual_norm_raw(config, out.scores_q[i])
         if isolated_here:
             nominal_force = float(nominal_damper_force_n(config.damper_table, zdef, zdefdot, held_a[i]))
-            loss_num += estimate_n * nominal_force
-            loss_den += nominal_force ** 2
+            loss_num, loss_den = loss_ratio_step(loss_num, loss_den, estimate_n, nominal_force)
     if command is not None and command.ftc_state == FTC_CHASSIS:
         # the chassis law asks for the whole MR force (full authority); the LPV keeps its state
         # running as the fallback should the command go stale
@@ -247,8 +245,8 @@ def corner_step(config: CornerConfig, state: CornerState, sensors_raw: np.ndarra
                               total - nominal, CompensationStatus.NONE.value, estimate_n, residual)
         return CornerState(law, 0.0, loss_num, loss_den, held_a), output
     authority = 1.0
-    if isolated_here and command.ftc_state == FTC_COMPENSATING_CONSTRAINED and loss_den > 0:
-        authority = 1.0 - min(max(loss_num / loss_den, 0.0), MAX_REMAINING_LOSS)
+    if isolated_here and command.ftc_state == FTC_COMPENSATING_CONSTRAINED:
+        authority = remaining_share(loss_num, loss_den)
     cmd = allocate_current(config.damper, nominal, force, zdef, zdefdot, authority)
     setpoint_raw = to_raw(cmd.total_current_a, wire.current_lsb_a, (0, wire.current_raw_max))
     mode = MODE_COMPENSATING if cmd.status is not CompensationStatus.NONE else MODE_NOMINAL

@@ -42,6 +42,22 @@ def nominal_damper_force_n(damper: dict, zdef_m: np.ndarray, zdefdot_mps: np.nda
             + held_current_a * damper["fc_npa"] * np.tanh(v))
 
 
+MAX_REMAINING_LOSS = 0.95  # a leak estimate never claims more than 95 % of the force lost
+
+
+def loss_ratio_step(loss_num: float, loss_den: float, estimate_n: float, nominal_force_n: float) -> tuple[float, float]:
+    """One sample of the isolated damper's running least-squares loss ratio (eq. 7:
+    F_delta = (1 - alpha) F_sa): num += F_hat F_nominal, den += F_nominal^2. Corner and supervisor
+    both run it, from the first cycle the corners know of the isolation (the cycle after the
+    supervisor isolates), so their estimates agree sample for sample."""
+    return loss_num + estimate_n * nominal_force_n, loss_den + nominal_force_n ** 2
+
+
+def remaining_share(loss_num: float, loss_den: float) -> float:
+    """alpha of the isolated damper from its loss ratio (1 before any sample)."""
+    return 1.0 - min(max(loss_num / loss_den, 0.0), MAX_REMAINING_LOSS) if loss_den > 0 else 1.0
+
+
 @dataclass(frozen=True)
 class IsolationSettings:
     detect_threshold: float

@@ -34,10 +34,10 @@ from ecu import chassis_control, fdi, fdi_fixed_point
 from ecu.calibration import CORNERS, Calibration
 from ecu.constrained_allocation import ConstrainedAllocator
 from ecu.corner_ecu import (CONTROLLERS, FTC_CHASSIS, FTC_COMPENSATING_CONSTRAINED, FTC_COMPENSATING_EQ25,
-                            FTC_MONITORING, MAX_REMAINING_LOSS, ZDEF, ZDEFDOT, SupervisorCommand, WireScales, to_raw)
+                            FTC_MONITORING, ZDEF, ZDEFDOT, SupervisorCommand, WireScales, to_raw)
 from ecu.current_allocation import DamperModel, held_currents, inverse_mr_current_a
 from ecu.fault_isolation import IsolationSettings, IsolationState, admissible_hypotheses, isolation_step, \
-    nominal_damper_force_n
+    loss_ratio_step, nominal_damper_force_n, remaining_share
 from ecu.reallocation import compensation_forces_n, compensation_matrix_from
 
 # eq. (25) on the healthy dampers / ecu.constrained_allocation / ecu.chassis_control (body control + leak)
@@ -205,12 +205,13 @@ def supervisor_step(config: SupervisorConfig, state: SupervisorState, sensors_ra
 
 def _loss_ratio_update(damper_table: dict, state: SupervisorState, c: int, estimate_n: float, zdef, zdefdot,
                        held_currents_a) -> tuple[float, float, float]:
-    """Running least-squares loss ratio of the isolated damper: (num, den, remaining share alpha)."""
-    nominal_force = nominal_damper_force_n(damper_table, zdef, zdefdot, held_currents_a)
-    loss_num = state.loss_num + estimate_n * nominal_force[c]
-    loss_den = state.loss_den + nominal_force[c] ** 2
-    remaining = 1.0 - min(max(loss_num / loss_den, 0.0), MAX_REMAINING_LOSS) if loss_den > 0 else 1.0
-    return loss_num, loss_den, remaining
+    """The isolated damper's loss ratio as its corner runs it (``fault_isolation.loss_ratio_step``,
+    from the cycle after the isolation, when SUP_CMD names it): (num, den, remaining share alpha)."""
+    loss_num, loss_den = state.loss_num, state.loss_den
+    if state.isolation.isolated is not None:  # isolated before this cycle: the corner knows it now
+        nominal_force = nominal_damper_force_n(damper_table, zdef, zdefdot, held_currents_a)
+        loss_num, loss_den = loss_ratio_step(loss_num, loss_den, estimate_n, float(nominal_force[c]))
+    return loss_num, loss_den, remaining_share(loss_num, loss_den)
 
 
 def _chassis_cycle(config: SupervisorConfig, state: SupervisorState, isolation, float_state, sensors, zdef, zdefdot,

@@ -5,6 +5,7 @@ import pytest
 from scipy.optimize import lsq_linear
 
 from dbc.codec import CanCodec
+from ecu import corner_ecu, supervisor_ecu
 from ecu.calibration import load_calibration
 from ecu.constrained_allocation import (LOAD_WEIGHTS, RIDGE, SWEEPS, ConstrainedAllocator,
                                         achievable_intervals, allocate_forces)
@@ -71,3 +72,28 @@ def test_constrained_allocation_beats_eq_25_on_t1_and_asks_for_what_can_be_deliv
 def test_unknown_allocation_is_refused():
     with pytest.raises(ValueError, match="unknown allocation"):
         InProcessBench(CALIBRATION, CanCodec(), load_isolation_settings(), "ftc", allocation="magic")
+
+
+@pytest.mark.parametrize("allocation", ["constrained", "chassis"])
+def test_corner_and_supervisor_estimate_the_loss_ratio_sample_for_sample(allocation):
+    """One estimator (fault_isolation.loss_ratio_step), one start: the cycle SUP_CMD first names the
+    isolated corner. The corner's and the supervisor's running sums agree on every cycle."""
+    bench = InProcessBench(CALIBRATION, CanCodec(), load_isolation_settings(), "ftc", allocation=allocation)
+    sim = PlantSimulation(road_from_spec("T1", 30.0, 3.67, 3.0, 0), 3.0, fault=LeakFault("FL", 0.5, 0.0))
+    corners = [corner_ecu.initial_state(c) for c in bench.corners]
+    sup = supervisor_ecu.initial_state(bench.supervisor)
+    state = sim.initial_state()
+    sample = sim.sample(state)
+    previous, command, compared = np.zeros(4, dtype=np.int64), None, 0
+    for _ in range(sim.n_periods):
+        raw = bench.sensors_raw(sample.sensors)
+        setpoints = np.zeros(4, dtype=np.int64)
+        for i, config in enumerate(bench.corners):
+            corners[i], out = corner_ecu.corner_step(config, corners[i], raw, previous, command)
+            setpoints[i] = out.setpoint_raw
+        sup, sup_out = supervisor_ecu.supervisor_step(bench.supervisor, sup, raw, previous, sample.t_s)
+        assert (corners[0].loss_num, corners[0].loss_den) == (sup.loss_num, sup.loss_den)
+        compared += sup.loss_den > 0
+        command, previous = sup_out.command, setpoints
+        state, sample = sim.step(state, setpoints * bench.wire.current_lsb_a)
+    assert sup_out.isolated_corner == "FL" and compared > 500

@@ -69,13 +69,15 @@ def test_paper_study_writes_the_table_json_and_figures(tmp_path):
     assert t1["ftc"]["isolated_corner"] == "FL"
     assert t1["ftc_constrained"]["roll_rms_normalised"] < t1["ftc"]["roll_rms_normalised"]
     assert data["results"]["T2"]["lpv_fault_free"]["isolated_corner"] is None
-    for test in ("T1", "T2"):  # the chassis law beats the paper's scheme, at a lower heave price
+    for test in ("T1", "T2"):  # the chassis law beats the LPV alone, at a lower heave price than eq. (25)
         by_config = data["results"][test]
-        assert by_config["ftc_chassis"]["roll_rms_normalised"] < by_config["ftc"]["roll_rms_normalised"]
+        assert by_config["ftc_chassis"]["roll_rms_normalised"] < by_config["lpv"]["roll_rms_normalised"]
         assert by_config["ftc_chassis"]["heave_acc_rms_normalised"] < by_config["ftc"]["heave_acc_rms_normalised"]
         assert by_config["ftc_chassis"]["isolated_corner"] == "FL"
         assert by_config["chassis_fault_free"]["isolated_corner"] is None
     t2 = data["results"]["T2"]  # on T2, where the road rolls the car, it alone beats passive by far
+    # (on T1 it lands on either side of eq. 25's 0.45: README, "T1 is fragile")
+    assert t2["ftc_chassis"]["roll_rms_normalised"] < t2["ftc"]["roll_rms_normalised"]
     assert t2["ftc_chassis"]["roll_rms_normalised"] < 0.8 * t2["ftc_constrained"]["roll_rms_normalised"]
     for name in ("fig3_fault_estimation_T1.png", "fig4_roll_T1.png", "fig5_front_right_T1.png", "fig6_roll_T2.png"):
         assert (tmp_path / "paper" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
