@@ -9,7 +9,7 @@ from dbc.codec import CanCodec
 from ecu import fdi, parity_space
 from ecu.calibration import CORNERS, load_calibration
 from ecu.fault_isolation import IsolationSettings, IsolationState, isolation_step
-from ecu.fdi_calibration import FDI_CALIBRATION_PATH, load_isolation_settings
+from ecu.fdi_calibration import FDI_CALIBRATION_PATH, FdiCalibrationError, load_isolation_settings
 from hil.fdi_thresholds import derive
 from ecu.vehicle_model import continuous_vehicle, discretise
 from dbc.codec import sensor_quantiser
@@ -127,3 +127,19 @@ def test_calibration_mismatch_raises_no_alarm_and_the_leak_is_still_found(overri
     leaking = PlantSimulation(road, 6.0, params=params, fault=LeakFault("FL", 0.2, 1.5))
     m = metrics(leaking, bench.run(leaking))
     assert m["isolated_corner"] == "FL" and m["isolation_time_s"] <= 1.6
+
+
+@pytest.mark.parametrize("content, message", [
+    (None, "cannot read"),
+    ("{", "is not JSON"),
+    ("[1, 2]", "must hold a JSON object"),
+    ('{"detect_threshold": NaN, "separation_ratio": 1.7, "persistence": 3}', "detect_threshold must be a number > 0"),
+    ('{"detect_threshold": 10, "persistence": 3}', "separation_ratio must be a number > 0"),
+    ('{"detect_threshold": 10, "separation_ratio": 1.7, "persistence": 2.5}', "whole number of cycles"),
+])
+def test_a_damaged_fdi_calibration_is_one_clear_error(tmp_path, content, message):
+    path = tmp_path / "fdi_calibration.json"
+    if content is not None:
+        path.write_text(content)
+    with pytest.raises(FdiCalibrationError, match=message):
+        load_isolation_settings(path)
