@@ -21,7 +21,8 @@ included, within what each semi-active damper can deliver. Three pure pieces:
     plane, z_s - z_r = z_def + F_t / k_t at each corner by least squares over eq. 5's arms. Nothing
     on the car measures an absolute level; the level over the road is what a semi-active damper
     changes at low frequency (its rectified force jacks a corner up or down: on T1 with the FL
-    leak, a mean roll of 3.9 mrad that the earlier leak-to-zero integrator could not see);
+    leak the earlier estimator, leaking the attitude towards level, was 1.8 mrad off on average
+    against a roll of 2.6 mrad RMS);
   - unsprung positions and rates from the body corners and the measured z_def, zdot_def.
   A model-based Kalman filter was tried first and dropped: at 0..6 A bang-bang currents the MR
   force inside a period is far from its sample-time value, and its roll-rate estimate correlated
@@ -242,12 +243,13 @@ def make_design(calibration: Calibration) -> ChassisDesign:
     h_inv = np.linalg.inv(H)
     corner_map = np.column_stack([np.ones(4), [-v["tf_m"], v["tf_m"], -v["tr_m"], v["tr_m"]],
                                   [v["lf_m"], v["lf_m"], -v["lr_m"], -v["lr_m"]]])
+    corner_pinv = np.linalg.pinv(corner_map)
     mus = np.array([v["mus_front_kg"]] * 2 + [v["mus_rear_kg"]] * 2)
     inertia = np.diag([v["ms_kg"], v["ixx_kgm2"], v["iyy_kgm2"]])
     return ChassisDesign(
         gains, damper, ts, d["b1_nspm"], d["b2_npm"],
         np.array([v["ks_front_npm"]] * 2 + [v["ks_rear_npm"]] * 2), v["kt_npm"], mus, corner_map, -corner_map.T,
-        inertia @ np.linalg.pinv(corner_map), np.linalg.pinv(corner_map), np.linalg.inv(inertia + corner_map.T @ np.diag(mus) @ corner_map),
+        inertia @ corner_pinv, corner_pinv, np.linalg.inv(inertia + corner_map.T @ np.diag(mus) @ corner_map),
         float(np.exp(-ts / gains.body_rate_highpass_s)),
         float(np.exp(-ts / gains.body_attitude_blend_s)), F, G, Gf,
         np.hstack([dv.C[ZDEF], np.zeros((4, 4))]), np.hstack([dv.C[ZDEFDOT], np.zeros((4, 4))]),

@@ -77,8 +77,8 @@ def test_the_estimator_sees_the_roll_a_rectified_damper_force_jacks_up():
     lsb = supervisor_ecu.WireScales.from_codec(CODEC).sensor_lsb
     left = np.array([True, False, True, False])
     mean_error = {}
-    for name, design in (("calibration", DESIGN),
-                         ("blend towards level", dataclasses.replace(DESIGN, attitude_from_corners=0 * DESIGN.attitude_from_corners))):
+    towards_level = dataclasses.replace(DESIGN, attitude_from_corners=np.zeros_like(DESIGN.attitude_from_corners))
+    for name, design in (("calibration", DESIGN), ("blend towards level", towards_level)):
         state, chassis = sim.initial_state(), chassis_control.initial_state()
         sample, held = sim.sample(state), np.zeros(4)
         estimated, true = [], []
