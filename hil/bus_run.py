@@ -26,6 +26,7 @@ from dbc.codec import CanCodec
 from dbc.embedded_bus import EmbeddedBusDown, EmbeddedBusProcess, embedded_url
 from dbc.node_runtime import write_json_atomic
 from hil.log_analysis import analyze_file, format_report, write_plots
+from hil.reference import normalised, verdict
 
 STOP_TIMEOUT_S = 10.0
 
@@ -138,8 +139,9 @@ def _read_json(path: Path) -> dict | None:
         return None
 
 
-def run_bench(args, out: Path, settings: dict) -> tuple[int, dict]:
-    """Run the bench; returns (exit code, metrics)."""
+def run_bench(args, out: Path, settings: dict, reference: dict | None = None) -> tuple[int, dict]:
+    """Run the bench; returns (exit code, metrics). ``reference``: the passive run's metrics of the
+    same scenario (``hil.reference``), to normalise the figures by."""
 
     bench = Bench(out)
     codes: dict[str, int | None] = {}
@@ -199,6 +201,9 @@ def run_bench(args, out: Path, settings: dict) -> tuple[int, dict]:
         "node_e2e_errors": {n: (summaries[n] or {}).get("e2e_errors") for n in senders},
     })
     metrics.update({k: settings[k] for k in ("controller", "allocation", "road") if k in settings})
+    if reference is not None:
+        metrics.update(normalised(metrics, reference))
+        metrics["verdict"] = verdict(metrics)
     plots = write_plots(decoded, out)
     write_json_atomic(str(out / "metrics.json"), metrics)
     (out / "report.md").write_text(format_report(metrics, settings, plots))

@@ -41,6 +41,7 @@ from hil.bus_run import BenchError, run_bench
 from hil.candump_log import LogFormatError, read_log
 from hil.log_analysis import LogContentError, analyze_file, format_report, write_plots
 from hil.paper import format_table, run_study, write_study
+from hil.reference import normalised, passive_reference, verdict
 from hil.scenario import InProcessBench, metrics
 from plant_sim import dynamics
 from plant_sim.cli import add_scenario_arguments, simulation_from_args
@@ -105,12 +106,14 @@ def _cmd_run(args) -> int:
     if not args.in_process:
         return _run_over_bus(args, sim)
     out = _output_dir(args.out)
-    bench = InProcessBench(load_calibration(), CanCodec(), load_isolation_settings(), args.controller,
-                           allocation=args.allocation)
+    calibration, codec, settings = load_calibration(), CanCodec(), load_isolation_settings()
+    bench = InProcessBench(calibration, codec, settings, args.controller, allocation=args.allocation)
     result = bench.run(sim)
     data = metrics(sim, result)
-    data.update(controller=args.controller, allocation=args.allocation, road=sim.road.name, fault_corner=sim.fault.corner,
-                alpha=sim.fault.alpha, fault_time_s=sim.fault.onset_s, mode="in-process")
+    data.update(normalised(data, passive_reference(sim, calibration, codec, settings)))
+    data.update(verdict=verdict(data), controller=args.controller, allocation=args.allocation, road=sim.road.name,
+                fault_corner=sim.fault.corner, alpha=sim.fault.alpha, fault_time_s=sim.fault.onset_s,
+                mode="in-process")
     names = dynamics.output_names()
     keep = ["heave_m", "roll_rad", "pitch_rad", "heave_acc_mps2"] + [
         f"{p}_{c}{u}" for p, u in (("current", "_a"), ("force", "_n"), ("fdelta", "_n"), ("tyre_force", "_n"))
@@ -123,8 +126,8 @@ def _cmd_run(args) -> int:
     write_trace_csv(str(out / "trace.csv"), np.arange(sim.n_periods + 1) * sim.ecu_period_s, columns)
     _write_json(out / "metrics.json", data)
     iso = (f"{data['isolated_corner']} at {data['isolation_time_s']:.3f} s" if data["isolated_corner"] else "none")
-    print(f"{args.controller} on {sim.road.name}, {sim.duration_s:g} s: roll RMS {data['roll_rms_rad']:.5g} rad, "
-          f"heave acc RMS {data['heave_acc_rms_mps2']:.4g} m/s^2, isolated {iso}, "
+    print(f"{args.controller} on {sim.road.name}, {sim.duration_s:g} s: {data['verdict']}; roll RMS "
+          f"{data['roll_rms_rad']:.5g} rad, heave acc RMS {data['heave_acc_rms_mps2']:.4g} m/s^2, isolated {iso}, "
           f"{sim.duration_s / data['wall_s']:.0f}x real time -> {out}/metrics.json")
     return 0
 
@@ -146,14 +149,16 @@ def _run_over_bus(args, sim) -> int:
                 "duration_s": sim.duration_s, "speed_kmh": args.speed, "fault_corner": sim.fault.corner,
                 "alpha": sim.fault.alpha, "fault_time_s": sim.fault.onset_s, "seed": args.seed,
                 "plant_param": " ".join(args.plant_param), "mode": args.mode, "float_law": args.float_law}
+    calibration, codec = load_calibration(), CanCodec()
+    reference = passive_reference(sim, calibration, codec, load_isolation_settings())
     try:
-        code, data = run_bench(args, out, settings)
+        code, data = run_bench(args, out, settings, reference)
     except (BenchError, BusError) as exc:
         raise UsageError(str(exc)) from None
     iso = (f"{data['isolated_corner']} at {data['isolation_time_s']:.3f} s" if data["isolated_corner"] else "none")
     rtf = f"{data['rtf']:.2f}x real time" if data.get("rtf") else "rtf n/a"
     print(f"{args.controller} on {sim.road.name} over {data.get('bus', args.bus or 'auto')} ({args.mode}): "
-          f"roll RMS {data['roll_rms_rad']:.5g} rad, isolated {iso}, {data['frames_logged']} frames logged "
+          f"{data['verdict']}; roll RMS {data['roll_rms_rad']:.5g} rad, isolated {iso}, {data['frames_logged']} frames logged "
           f"({data['frames_lost']} lost), E2E errors {data['e2e_errors']}, bus load {data['bus_load_percent']:.1f} %, "
           f"{rtf} -> {out}/")
     return code

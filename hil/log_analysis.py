@@ -251,6 +251,15 @@ def write_plots(decoded: DecodedLog, out_dir: Path) -> list[Path]:
 
 def format_report(metrics: dict, settings: dict | None = None, plots=()) -> str:
     lines = ["# HIL run report", ""]
+    ratios = [(label, metrics[key]) for key, label in (
+        ("roll_rms_normalised", "roll"), ("pitch_rms_normalised", "pitch"),
+        ("heave_acc_rms_normalised", "heave acceleration"), ("tyre_force_rms_normalised", "tyre force"))
+        if metrics.get(key) is not None]
+    if ratios:  # the figures a reader wants first: against the passive suspension on the same scenario
+        lines += [f"**{metrics['verdict']}**" if metrics.get("verdict") else "", "",
+                  "| RMS / passive (same road, fault, plant) | ratio |", "| --- | --- |"]
+        lines += [f"| {label} | {value:.3f} |" for label, value in ratios]
+        lines.append("")
     if settings:
         lines += ["## Settings", "", "| setting | value |", "| --- | --- |"]
         lines += [f"| {k} | {v} |" for k, v in settings.items()]

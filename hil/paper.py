@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ecu.calibration import CORNERS
+from hil.reference import normalised
 from hil.scenario import InProcessBench, metrics
 from plant_sim import dynamics
 from plant_sim.leak_fault import LeakFault
@@ -45,9 +46,7 @@ def run_study(calibration, codec, settings, speed_kmh: float = 30.0):
             tables[test][config] = result
         passive = results[test]["passive"]
         for config in CONFIGS:
-            for key in ("roll_rms_rad", "heave_acc_rms_mps2", "tyre_force_rms_n"):
-                name = key.rsplit("_", 1)[0] + "_normalised"
-                results[test][config][name] = results[test][config][key] / passive[key]
+            results[test][config].update(normalised(results[test][config], passive))
     return results, tables
 
 

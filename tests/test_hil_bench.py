@@ -61,6 +61,11 @@ def test_t2_over_the_bus_reproduces_the_in_process_run(t2_run):
     assert bus["frames_lost"] == 0 and bus["frames_sent"] == bus["frames_logged"] > 10000
     assert bus["e2e_errors"] == 0 and bus["stalls"] == 0
     assert bus["sim_s"] == pytest.approx(6.0)
+    passive = in_process("T2", 6.0, LeakFault("FL", 0.2, 1.5), "passive")
+    assert bus["roll_rms_normalised"] == pytest.approx(bus["roll_rms_rad"] / passive["roll_rms_rad"])
+    assert bus["tyre_force_rms_normalised"] is None  # (no tyre force on the bus)
+    report = (t2_run.out / "report.md").read_text().splitlines()
+    assert report[2] == f"**{bus['verdict']}**" and "worse than passive" in bus["verdict"]  # eq. (25) on T2
 
 
 def test_t1_over_the_bus_reproduces_the_in_process_run(hil_bench):

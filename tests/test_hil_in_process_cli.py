@@ -24,6 +24,10 @@ def test_run_writes_metrics_and_isolates_the_leak(tmp_path):
     assert 1.5 <= metrics["isolation_time_s"] <= 1.6
     assert metrics["fault_estimate_rel_rms_error"] < 0.10
     assert (tmp_path / "r" / "trace.csv").read_text().startswith("t,heave_m,roll_rad")
+    # against the passive run of the same scenario (measured: roll 0.875, heave acceleration 1.25)
+    assert 0.5 < metrics["roll_rms_normalised"] < 0.98 and metrics["heave_acc_rms_normalised"] > 1.0
+    assert metrics["verdict"].startswith(f"roll {metrics['roll_rms_normalised']:.2f}x passive: better than passive")
+    assert metrics["verdict"] in result.stdout
 
 
 def test_passive_run_draws_no_current(tmp_path):
@@ -31,6 +35,7 @@ def test_passive_run_draws_no_current(tmp_path):
     assert result.returncode == 0, result.stderr
     metrics = json.loads((tmp_path / "p" / "metrics.json").read_text())
     assert metrics["max_current_a"] == 0.0 and metrics["isolated_corner"] is None
+    assert metrics["roll_rms_normalised"] == 1.0 and "as passive" in metrics["verdict"]
 
 
 @pytest.mark.parametrize("args, message", [

@@ -1,0 +1,43 @@
+"""The passive reference of a run, and the run's figures normalised to it.
+
+A suspension engineer's first question of any run is "better or worse than no control?": the
+same scenario (road, duration, fault, plant parameters, sensor noise) runs in process with 0 A on
+every damper (well under a second), and each RMS of the run is divided by the passive one, as in
+the paper's normalised figures and ``hil paper``.
+"""
+
+from __future__ import annotations
+
+from hil.scenario import InProcessBench, metrics
+from plant_sim.simulation import PlantSimulation
+
+# metric -> (normalised key, what a reader calls it)
+NORMALISED = {"roll_rms_rad": ("roll_rms_normalised", "roll"),
+              "pitch_rms_rad": ("pitch_rms_normalised", "pitch"),
+              "heave_acc_rms_mps2": ("heave_acc_rms_normalised", "heave acceleration"),
+              "tyre_force_rms_n": ("tyre_force_rms_normalised", "tyre force")}
+
+
+def passive_reference(sim: PlantSimulation, calibration, codec, settings) -> dict:
+    """Metrics of the same scenario in process with the passive dampers (0 A)."""
+    return metrics(sim, InProcessBench(calibration, codec, settings, "passive").run(sim))
+
+
+def normalised(run: dict, reference: dict) -> dict:
+    """Each RMS of ``run`` over the reference's (None where either is missing or the reference is 0)."""
+    out = {}
+    for key, (name, _) in NORMALISED.items():
+        value, ref = run.get(key), reference.get(key)
+        out[name] = value / ref if value is not None and ref else None
+    return out
+
+
+def verdict(ratios: dict) -> str:
+    """One line: roll against passive first (the paper's figure of merit), then its price."""
+    roll = ratios.get("roll_rms_normalised")
+    if roll is None:
+        return "no roll figure: nothing to compare with passive"
+    judgement = "better than passive" if roll < 0.98 else "worse than passive" if roll > 1.02 else "as passive"
+    prices = [f"{label} {ratios[name]:.2f}x" for key, (name, label) in NORMALISED.items()
+              if key != "roll_rms_rad" and ratios.get(name) is not None]
+    return f"roll {roll:.2f}x passive: {judgement}" + (f" ({', '.join(prices)})" if prices else "")
