@@ -13,8 +13,10 @@ bus in real time even where the machine is slow (on SocketCAN a reader that fall
 frames when its socket buffer fills, as on a real bus; the buffer is also enlarged to 8 MiB).
 
 Timestamps: ``wall`` = the Unix time of reception (as candump); ``sim`` = simulation time, for
-lockstep runs: the cycle index counted from PLANT_SYNC frames times Ts, plus 1 us per frame
-within a cycle so the log stays strictly increasing.
+lockstep runs: the logger's start, a whole Unix second (``time_origin_unix_s`` in the MCAP's
+settings), plus the cycle index counted from PLANT_SYNC frames times Ts, plus 1 us per frame
+within a cycle so the log stays strictly increasing. Epoch-based as candump's, so the can-utils
+chain (log2asc, asc2log, canplayer) takes a lockstep log as it takes a recorded one.
 """
 
 from __future__ import annotations
@@ -112,6 +114,9 @@ class BusLogger:
         self.cycle = -1
         self.last_counter = None
         self.last_t = -FRAME_STEP_S
+        self.origin_s = 0 if time_base == "wall" else int(time.time())  # sim time's Unix origin
+        if time_base != "wall":
+            self.settings = {**settings, "time_origin_unix_s": self.origin_s}
         self.stop_requested = False
 
     def _timestamp(self, frame: can.Message) -> float:
@@ -135,7 +140,7 @@ class BusLogger:
         return t
 
     def record(self, frame: can.Message) -> None:
-        t = self._timestamp(frame)
+        t = self.origin_s + self._timestamp(frame)
         self.log.write(format_line(t, self.channel_name, frame.arbitration_id, bytes(frame.data),
                                    frame.is_extended_id) + "\n")
         self.kept.append((t, frame))

@@ -132,9 +132,10 @@ def read_log(lines: Iterable[str], source: str = "log") -> Iterator[LogFrame]:
 
 def format_line(timestamp_s: float, channel: str, can_id: int, data: bytes,
                 is_extended: bool = False) -> str:
-    """A classic data frame as ``candump -L`` writes it (6 decimals, uppercase hex)."""
+    """A classic data frame as ``candump -L`` writes it: ``(%010lu.%06lu)``, uppercase hex."""
     ident = f"{can_id:08X}" if is_extended else f"{can_id:03X}"
-    return f"({timestamp_s:.6f}) {channel} {ident}#{data.hex().upper()}"
+    seconds, micros = divmod(round(timestamp_s * 1_000_000), 1_000_000)
+    return f"({seconds:010d}.{micros:06d}) {channel} {ident}#{data.hex().upper()}"
 
 
 def write_log(handle: TextIO, frames: Iterable[tuple[float, str, int, bytes, bool]]) -> int:

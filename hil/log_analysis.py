@@ -40,6 +40,7 @@ class LogContentError(ValueError):
 class DecodedLog:
     series: dict = field(default_factory=lambda: defaultdict(list))  # message -> [(t, cycle, signals)]
     frames: int = 0
+    start_s: float = 0.0  # timestamp of the first frame
     unknown_ids: int = 0
     skipped_other: int = 0  # FD, remote and error frames
     e2e: dict = field(default_factory=dict)
@@ -48,7 +49,8 @@ class DecodedLog:
     channels: set = field(default_factory=set)
 
     def times(self, name: str) -> np.ndarray:
-        return np.array([t for t, _, _ in self.series.get(name, [])])
+        """Seconds from the log's first frame (a log's timestamps are Unix times)."""
+        return np.array([t - self.start_s for t, _, _ in self.series.get(name, [])])
 
     def cycles(self, name: str) -> np.ndarray:
         """Plant cycle of each frame: PLANT_SYNC frames seen before it, minus one."""
@@ -65,6 +67,8 @@ def decode_log(lines, codec: CanCodec, source: str = "log") -> DecodedLog:
     kept: list[LogFrame] = []
     cycle = -1
     for frame in read_log(lines, source):
+        if decoded.frames == 0:
+            decoded.start_s = frame.timestamp_s
         decoded.frames += 1
         decoded.channels.add(frame.channel)
         kept.append(frame)

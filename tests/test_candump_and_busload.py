@@ -55,9 +55,10 @@ def test_malformed_lines_are_reported_with_their_number(line, reason):
 
 
 def test_our_line_format_is_byte_exact_candump_l():
-    assert format_line(12.5, "vcan0", 0x101, bytes([0x2E, 0xF0, 0xFF])) == "(12.500000) vcan0 101#2EF0FF"
-    assert format_line(1.0, "can0", 0x1ABCDEF, b"", is_extended=True) == "(1.000000) can0 01ABCDEF#"
-    for line in ("(12.500000) vcan0 101#2EF0FF", "(1.000000) can0 01ABCDEF#"):
+    assert format_line(12.5, "vcan0", 0x101, bytes([0x2E, 0xF0, 0xFF])) == "(0000000012.500000) vcan0 101#2EF0FF"
+    assert format_line(1.0, "can0", 0x1ABCDEF, b"", is_extended=True) == "(0000000001.000000) can0 01ABCDEF#"
+    assert format_line(1765883104.000001, "vcan0", 0x80, b"\x01") == "(1765883104.000001) vcan0 080#01"
+    for line in ("(0000000012.500000) vcan0 101#2EF0FF", "(1436509052.249713) can0 01ABCDEF#"):
         frame = parse_line(line)
         assert format_line(frame.timestamp_s, frame.channel, frame.can_id, frame.data,
                            frame.is_extended) == line

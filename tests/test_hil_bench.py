@@ -4,6 +4,7 @@ They run on the embedded bus by default, or on the bus given by --hil-bus (socke
 """
 
 import json
+import shutil
 import subprocess
 import sys
 import time
@@ -160,6 +161,24 @@ def test_logs_decode_with_cantools_python_can_and_mcap(t2_run):
     assert counts[topics["/can/ECU_FL_OUT"]] == len(payloads_by_sender(t2_run.log_lines)["ECU_FL_OUT"])
     assert attachments[0].name == "suspension.dbc" and attachments[0].data == DBC.read_bytes()
     assert metadata["run_settings"]["road"] == "T2"
+
+
+@pytest.mark.skipif(shutil.which("log2asc") is None or shutil.which("asc2log") is None,
+                    reason="can-utils (log2asc, asc2log) not installed")
+def test_can_utils_round_trip_a_lockstep_log(t2_run, tmp_path):
+    """Lockstep timestamps are the run's Unix start + simulation time: log2asc writes one header and
+    asc2log gives back every frame at the same time from the start (it dates the file itself)."""
+    log = t2_run.out / "candump.log"
+    channel = log.read_text().split(maxsplit=2)[1]
+    asc = subprocess.run(["log2asc", "-I", str(log), channel], capture_output=True, text=True, check=True).stdout
+    assert sum(line.startswith("date ") for line in asc.splitlines()) == 1
+    back = tmp_path / "back.log"
+    subprocess.run(["asc2log", "-I", "/dev/stdin", "-O", str(back)], input=asc, capture_output=True, text=True,
+                   check=True)
+    original, returned = list(read_log(log.read_text().splitlines())), list(read_log(back.read_text().splitlines()))
+    assert [(f.can_id, f.data) for f in returned] == [(f.can_id, f.data) for f in original]
+    start_a, start_b = original[0].timestamp_s, returned[0].timestamp_s
+    assert max(abs((a.timestamp_s - start_a) - (b.timestamp_s - start_b)) for a, b in zip(original, returned)) < 2e-6
 
 
 def test_hil_analyze_alone_reproduces_the_runs_metrics(t2_run, tmp_path):
