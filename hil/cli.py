@@ -5,7 +5,7 @@
     hil run --in-process --road ... --controller {passive,lpv,ftc} --out DIR
                                                         one scenario, plant + ECU steps in one process
     hil log --bus SPEC --out DIR [--time {wall,sim}]    record the bus: candump.log + run.mcap
-    hil analyze LOG [--dbc PATH] [--out DIR]            metrics and plots from a candump log
+    hil analyze LOG [--dbc PATH] [--out DIR] [--bitrate B]  metrics and plots from a candump log
     hil paper --in-process [--out DIR]                  the paper's T1/T2 study, table and figures
     hil busload [--dbc PATH] [--bitrate 500000] [LOG]   bus load from the DBC schedule or a candump log
     hil bus serve [--port N]                            run an embedded bus in the foreground
@@ -182,8 +182,10 @@ def _cmd_analyze(args) -> int:
     path = Path(args.log)
     if not path.is_file():
         raise UsageError(f"{args.log}: no such log file")
+    if args.bitrate <= 0:
+        raise UsageError(f"--bitrate must be > 0, got {args.bitrate}")
     try:
-        decoded, data = analyze_file(path, codec)
+        decoded, data = analyze_file(path, codec, args.bitrate)
     except UnicodeDecodeError:
         raise UsageError(f"{args.log} is not a text candump log") from None
     print(f"{path}: {decoded.frames} frames on {', '.join(sorted(decoded.channels)) or '-'}; "
@@ -289,6 +291,8 @@ def build_parser() -> argparse.ArgumentParser:
     analyze.add_argument("log", help="candump -L / -l log (ours or can-utils')")
     analyze.add_argument("--dbc", default=None, help="DBC file (default: the project's)")
     analyze.add_argument("--out", default=None, metavar="DIR", help="write metrics.json, report.md, plots here")
+    analyze.add_argument("--bitrate", type=int, default=busload.DEFAULT_BITRATE,
+                         help="bit/s of the bus, for the bus load (default 500000)")
     analyze.set_defaults(handler=_cmd_analyze)
     paper = sub.add_parser("paper", help="the paper's T1/T2 study: table, paper.json, figures")
     paper.add_argument("--in-process", action="store_true", help="step plant and ECUs in this process")

@@ -26,7 +26,7 @@ import numpy as np
 
 from dbc.codec import CanCodec, CodecError, RxMonitor
 from ecu.calibration import CORNERS
-from hil.busload import measured_load
+from hil.busload import DEFAULT_BITRATE, measured_load
 from hil.candump_log import LogFrame, read_log
 
 TRUTH_MESSAGES = ("TRUTH_BODY", "TRUTH_FDELTA", "TRUTH_DAMPER_FORCE")
@@ -60,7 +60,7 @@ class DecodedLog:
         return np.array([s[signal] for _, _, s in self.series.get(name, [])], dtype=float)
 
 
-def decode_log(lines, codec: CanCodec, source: str = "log") -> DecodedLog:
+def decode_log(lines, codec: CanCodec, source: str = "log", bitrate: int = DEFAULT_BITRATE) -> DecodedLog:
     """Decode every frame of a log (raises LogFormatError with the line number of a bad line)."""
     decoded = DecodedLog()
     monitor = RxMonitor(codec)
@@ -96,7 +96,7 @@ def decode_log(lines, codec: CanCodec, source: str = "log") -> DecodedLog:
                    "wrong_sequence": counts.wrong_sequence, "lost_frames": counts.lost_frames,
                    "repeated": counts.repeated}
     try:
-        report = measured_load(kept, codec, source=source)
+        report = measured_load(kept, codec, bitrate, source=source)
         decoded.load_percent, decoded.load_unstuffed_percent = report.worst_percent, report.unstuffed_percent
     except ValueError:
         pass
@@ -277,10 +277,10 @@ def format_report(metrics: dict, settings: dict | None = None, plots=()) -> str:
     return "\n".join(lines) + "\n"
 
 
-def analyze_file(path: Path, codec: CanCodec) -> tuple[DecodedLog, dict]:
+def analyze_file(path: Path, codec: CanCodec, bitrate: int = DEFAULT_BITRATE) -> tuple[DecodedLog, dict]:
     """Decode and measure a log; a log with no valid frame of the DBC is a LogContentError."""
     with open(path, encoding="ascii", errors="strict") as handle:
-        decoded = decode_log(handle, codec, source=str(path))
+        decoded = decode_log(handle, codec, source=str(path), bitrate=bitrate)
     if not decoded.series:
         what = ("has no frames" if decoded.frames == 0
                 else f"has {decoded.frames} frames, none of them a valid frame of {codec.dbc_path.name}")

@@ -180,3 +180,16 @@ def test_analyze_of_a_log_without_a_frame_of_the_dbc_says_so_and_fails(tmp_path,
     result = hil("analyze", str(log), "--out", str(tmp_path / "out"))
     assert result.returncode != 0
     assert "nothing to analyse" in result.stderr and len(result.stderr.strip().splitlines()) == 1
+
+
+def test_analyze_measures_the_load_at_the_given_bitrate(tmp_path):
+    log = tmp_path / "candump.log"
+    log.write_text("\n".join(_bench_like_log(40)) + "\n")
+    loads = {}
+    for bitrate in (500_000, 250_000):
+        out = tmp_path / str(bitrate)
+        assert hil("analyze", str(log), "--bitrate", str(bitrate), "--out", str(out)).returncode == 0
+        loads[bitrate] = json.loads((out / "metrics.json").read_text())["bus_load_percent"]
+    assert loads[250_000] == pytest.approx(2 * loads[500_000])
+    bad = hil("analyze", str(log), "--bitrate", "-5")
+    assert bad.returncode == 2 and "--bitrate must be > 0" in bad.stderr
