@@ -272,7 +272,10 @@ def build_parser() -> argparse.ArgumentParser:
                           "least squares over all four (constrained), or the chassis law: body-motion "
                           "control + leak compensation over all four, every cycle (chassis)")
     run.add_argument("--in-process", action="store_true", help="step plant and ECUs in this process")
-    run.add_argument("--bus", default=None, help="over the bus: auto (default), embedded[:PORT], socketcan:vcan0, ...")
+    run.add_argument("--bus", default=None,
+                     help="over the bus: auto, embedded[:PORT], socketcan:vcan0, config (python-can's configuration), "
+                          "...; default: config if it names an interface, else auto (a private embedded bus "
+                          "where vcan0 is absent)")
     run.add_argument("--mode", default="lockstep", help="over the bus: lockstep (default) or realtime")
     run.add_argument("--float", dest="float_law", action="store_true", help="corners run the float LPV law")
     run.add_argument("--timeout", type=float, default=900.0, metavar="S", help="give up after S of wall clock")
