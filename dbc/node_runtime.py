@@ -10,6 +10,8 @@ loop and closes the bus.
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import signal
 import sys
 import time
@@ -171,9 +173,6 @@ class NodeShell:
 
 
 def write_json_atomic(path: str, data: dict) -> None:
-    import json
-    import os
-
     tmp = f"{path}.tmp"
     with open(tmp, "w") as handle:
         json.dump(data, handle, indent=1)

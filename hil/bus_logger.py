@@ -25,6 +25,7 @@ import base64
 import json
 import os
 import signal
+import socket as socket_module
 import sys
 import time
 from pathlib import Path
@@ -171,8 +172,6 @@ class BusLogger:
 
 def _enlarge_receive_buffer(bus, size: int = 8 << 20) -> None:
     """A larger kernel receive buffer for a SocketCAN logger (bursts while the disk is busy)."""
-    import socket as socket_module
-
     sock = getattr(bus, "socket", None)
     if not isinstance(sock, socket_module.socket):
         return

@@ -12,6 +12,7 @@ import os
 import sys
 import time
 
+import can
 import numpy as np
 
 from dbc.node_runtime import NodeError
@@ -126,7 +127,6 @@ def _cmd_run(args: argparse.Namespace) -> int:
         node = PlantNode(sim, args.bus, args.mode, args.stall_timeout or 1.0, args.start_timeout, args.progress)
     except NodeError as exc:
         raise UsageError(str(exc)) from None
-    import can
     try:
         summary = node.run()
     except TimeoutError as exc:
