@@ -71,13 +71,14 @@ def test_the_estimator_tracks_body_rates_and_road_under_bang_bang_currents():
 def test_the_estimator_sees_the_roll_a_rectified_damper_force_jacks_up():
     """Left dampers hard in compression only, on a road without roll: their mean force lifts the
     left side, a roll over the road that no accelerometer sees (its mean rate is zero). The
-    complementary filter recovers it from z_def + F_t / k_t (measured: its mean within 13 %;
-    leaking towards level, as the estimator did before, 41 % off after 8 s)."""
+    complementary filter recovers it from z_def + F_t / k_t (measured: its mean within 14 %;
+    leaking towards level with 11.2 s, as the estimator did before, 41 % off after 8 s)."""
     sim = PlantSimulation(ChirpRoad(40 / 3.6, 3.67, 0.03, 1.0, 5.0, 8.0, "chirp", 8.0), 8.0)
     lsb = supervisor_ecu.WireScales.from_codec(CODEC).sensor_lsb
     left = np.array([True, False, True, False])
     mean_error = {}
-    towards_level = dataclasses.replace(DESIGN, attitude_from_corners=np.zeros_like(DESIGN.attitude_from_corners))
+    towards_level = dataclasses.replace(DESIGN, attitude_from_corners=np.zeros_like(DESIGN.attitude_from_corners),
+                                        attitude_blend=float(np.exp(-DESIGN.ts_s / 11.2)))  # the earlier estimator
     for name, design in (("calibration", DESIGN), ("blend towards level", towards_level)):
         state, chassis = sim.initial_state(), chassis_control.initial_state()
         sample, held = sim.sample(state), np.zeros(4)
@@ -96,7 +97,7 @@ def test_the_estimator_sees_the_roll_a_rectified_damper_force_jacks_up():
         assert abs(true.mean()) > 0.8 * np.sqrt(np.mean(true ** 2))  # the roll is mostly its mean
         mean_error[name] = abs(estimated.mean() - true.mean()) / abs(true.mean())
     assert mean_error["calibration"] < 0.2
-    assert mean_error["blend towards level"] > 2 * mean_error["calibration"]  # the earlier leak towards zero: 41 %
+    assert mean_error["blend towards level"] > 2 * mean_error["calibration"]
 
 
 def test_a_chassis_force_the_damper_cannot_make_gives_zero_current():
