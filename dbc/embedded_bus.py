@@ -446,7 +446,7 @@ class EmbeddedBusClient(can.BusABC):
 
     Registered as python-can's interface ``embedded`` (pyproject entry point), so
     ``can.Bus(interface="embedded", channel="tcp://127.0.0.1:PORT")``, ``python -m can.logger -i
-    embedded -c ...``, ``python -m can.viewer`` and ``cantools monitor -b embedded`` join a bench."""
+    embedded -c ...``, ``python -m can.viewer`` and ``cantools monitor -i embedded`` join a bench."""
 
     def __init__(self, channel: str | None = None, can_filters=None, receive_own_messages: bool = False,
                  connect_timeout_s: float = 5.0, **kwargs):
