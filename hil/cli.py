@@ -101,7 +101,6 @@ def _write_json(path: Path, data) -> None:
 
 
 def _cmd_run(args) -> int:
-
     sim = simulation_from_args(args)
     if not args.in_process:
         return _run_over_bus(args, sim)
@@ -133,7 +132,6 @@ def _cmd_run(args) -> int:
 
 
 def _run_over_bus(args, sim) -> int:
-
     if args.mode not in ("lockstep", "realtime"):
         raise UsageError(f"--mode must be lockstep or realtime, got {args.mode!r}")
     if not args.timeout > 0:
@@ -158,14 +156,13 @@ def _run_over_bus(args, sim) -> int:
     iso = (f"{data['isolated_corner']} at {data['isolation_time_s']:.3f} s" if data["isolated_corner"] else "none")
     rtf = f"{data['rtf']:.2f}x real time" if data.get("rtf") else "rtf n/a"
     print(f"{args.controller} on {sim.road.name} over {data.get('bus', args.bus or 'auto')} ({args.mode}): "
-          f"{data['verdict']}; roll RMS {data['roll_rms_rad']:.5g} rad, isolated {iso}, {data['frames_logged']} frames logged "
-          f"({data['frames_lost']} lost), E2E errors {data['e2e_errors']}, bus load {data['bus_load_percent']:.1f} %, "
-          f"{rtf} -> {out}/")
+          f"{data['verdict']}; roll RMS {data['roll_rms_rad']:.5g} rad, isolated {iso}, "
+          f"{data['frames_logged']} frames logged ({data['frames_lost']} lost), E2E errors {data['e2e_errors']}, "
+          f"bus load {data['bus_load_percent']:.1f} %, {rtf} -> {out}/")
     return code
 
 
 def _cmd_log(args) -> int:
-
     if args.time not in ("sim", "wall"):
         raise UsageError(f"--time must be sim or wall, got {args.time!r}")
     out = _output_dir(args.out)
@@ -177,7 +174,6 @@ def _cmd_log(args) -> int:
 
 
 def _cmd_analyze(args) -> int:
-
     codec = CanCodec(args.dbc) if args.dbc else CanCodec()
     path = Path(args.log)
     if not path.is_file():
@@ -204,7 +200,6 @@ def _cmd_analyze(args) -> int:
 
 
 def _cmd_paper(args) -> int:
-
     if not args.in_process:
         raise UsageError("hil paper over the bus is not available yet; add --in-process")
     out = _output_dir(args.out)
