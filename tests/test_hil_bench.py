@@ -170,11 +170,10 @@ def test_can_utils_round_trip_a_lockstep_log(t2_run, tmp_path):
     asc2log gives back every frame at the same time from the start (it dates the file itself)."""
     log = t2_run.out / "candump.log"
     channel = log.read_text().split(maxsplit=2)[1]
-    asc = subprocess.run(["log2asc", "-I", str(log), channel], capture_output=True, text=True, check=True).stdout
-    assert sum(line.startswith("date ") for line in asc.splitlines()) == 1
-    back = tmp_path / "back.log"
-    subprocess.run(["asc2log", "-I", "/dev/stdin", "-O", str(back)], input=asc, capture_output=True, text=True,
-                   check=True)
+    asc, back = tmp_path / "run.asc", tmp_path / "back.log"
+    subprocess.run(["log2asc", "-I", str(log), "-O", str(asc), channel], capture_output=True, text=True, check=True)
+    assert sum(line.startswith("date ") for line in asc.read_text().splitlines()) == 1
+    subprocess.run(["asc2log", "-I", str(asc), "-O", str(back)], capture_output=True, text=True, check=True)
     original, returned = list(read_log(log.read_text().splitlines())), list(read_log(back.read_text().splitlines()))
     assert [(f.can_id, f.data) for f in returned] == [(f.can_id, f.data) for f in original]
     start_a, start_b = original[0].timestamp_s, returned[0].timestamp_s
