@@ -109,15 +109,14 @@ class BusLogger:
         self.period_s = codec.info("PLANT_SYNC").cycle_time_s
         self.sync_id = codec.info("PLANT_SYNC").frame_id
         self.log = open(out_dir / "candump.log", "w", buffering=1 << 16)
-        self.mcap_path, self.settings = out_dir / "run.mcap", settings
+        self.origin_s = 0 if time_base == "wall" else int(time.time())  # sim time's Unix origin
+        self.mcap_path = out_dir / "run.mcap"
+        self.settings = settings if time_base == "wall" else {**settings, "time_origin_unix_s": self.origin_s}
         self.kept: list[tuple[float, can.Message]] = []
         self.frames = 0
         self.cycle = -1
         self.last_counter = None
         self.last_t = -FRAME_STEP_S
-        self.origin_s = 0 if time_base == "wall" else int(time.time())  # sim time's Unix origin
-        if time_base != "wall":
-            self.settings = {**settings, "time_origin_unix_s": self.origin_s}
         self.stop_requested = False
 
     def _timestamp(self, frame: can.Message) -> float:

@@ -28,6 +28,7 @@ from dbc.codec import CanCodec, CodecError, RxMonitor
 from ecu.calibration import CORNERS
 from hil.busload import DEFAULT_BITRATE, measured_load
 from hil.candump_log import LogFrame, read_log
+from hil.reference import NORMALISED
 
 TRUTH_MESSAGES = ("TRUTH_BODY", "TRUTH_FDELTA", "TRUTH_DAMPER_FORCE")
 
@@ -255,10 +256,7 @@ def write_plots(decoded: DecodedLog, out_dir: Path) -> list[Path]:
 
 def format_report(metrics: dict, settings: dict | None = None, plots=()) -> str:
     lines = ["# HIL run report", ""]
-    ratios = [(label, metrics[key]) for key, label in (
-        ("roll_rms_normalised", "roll"), ("pitch_rms_normalised", "pitch"),
-        ("heave_acc_rms_normalised", "heave acceleration"), ("tyre_force_rms_normalised", "tyre force"))
-        if metrics.get(key) is not None]
+    ratios = [(label, metrics[name]) for name, label in NORMALISED.values() if metrics.get(name) is not None]
     if ratios:  # the figures a reader wants first: against the passive suspension on the same scenario
         lines += [f"**{metrics['verdict']}**" if metrics.get("verdict") else "", "",
                   "| RMS / passive (same road, fault, plant) | ratio |", "| --- | --- |"]
