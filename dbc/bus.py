@@ -5,22 +5,31 @@ Specs (``--bus``):
     embedded             the embedded bus: ``$FTC_EMBEDDED_BUS`` if set, else the one recorded by
                          ``hil bus start``
     embedded:URL|PORT    the embedded bus at tcp://127.0.0.1:PORT (or the given URL)
-    auto                 socketcan:vcan0 if vcan0 exists and is up, else embedded
+    auto                 socketcan:vcan0 if vcan0 and vcan1 (the bench network) exist and are up,
+                         else embedded
     config, (none)       python-can's own configuration (~/.canrc, can.ini, CAN_INTERFACE/CAN_CHANNEL)
 Errors come as ``BusError`` with a one-line message.
+
+The DBC names two networks (message attribute ``Network``): the ECUs' bus, which ``--bus``
+names, and the bench's instrumentation bus (truth frames). Unless given (``--bench-bus``), the
+second one is derived from the first (``network_spec``): the next interface of the same kind
+(``vcan0`` -> ``vcan1``, ``can0`` -> ``can1``; a name without a number gets ``-bench``), or on
+the embedded bus the same hub's network ``/bench``.
 """
 
 from __future__ import annotations
 
 import errno
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
 import can
 
-from dbc.embedded_bus import EmbeddedBusClient, EmbeddedBusDown
+from dbc.embedded_bus import EmbeddedBusClient, EmbeddedBusDown, embedded_url, network_url
 
 AUTO_VCAN = "vcan0"
+AUTO_BENCH_VCAN = "vcan1"  # the bench network's bus beside it (network_spec)
 PYTHON_CAN_CONFIGURATION = "config"  # the spec of python-can's own configuration
 ARPHRD_CAN = 280
 IFF_UP = 0x1
@@ -70,9 +79,36 @@ def interface_is_up(name: str) -> bool:
 
 
 def resolve_auto() -> BusSpec:
-    if interface_is_up(AUTO_VCAN):
+    if interface_is_up(AUTO_VCAN) and interface_is_up(AUTO_BENCH_VCAN):
         return BusSpec("socketcan", AUTO_VCAN)
     return BusSpec("embedded", None)
+
+
+def network_spec(spec: str | BusSpec | None, index: int, network: str) -> BusSpec:
+    """The bus of the DBC's network number ``index`` (``network`` its name) beside the ECUs' bus
+    ``spec`` (index 0: ``spec`` itself); see the module docstring."""
+    bus_spec = spec if isinstance(spec, BusSpec) else parse_bus_spec(spec)
+    if index == 0:
+        return bus_spec
+    suffix = network.lower()
+    if bus_spec.interface == "embedded":
+        try:
+            return BusSpec("embedded", network_url(embedded_url(bus_spec.channel), suffix))
+        except EmbeddedBusDown as exc:
+            raise BusError(str(exc)) from None
+    interface, channel = bus_spec.interface, bus_spec.channel
+    if interface is None:
+        try:
+            config = can.util.load_config()
+        except can.CanError as exc:
+            raise BusError(f"python-can's configuration: {exc}") from None
+        interface, channel = config.get("interface"), config.get("channel")
+        if not interface or channel is None:
+            raise BusError(f"cannot derive the {network} network's bus from python-can's configuration "
+                           "(it names no interface and channel): give it with --bench-bus")
+    match = re.fullmatch(r"(.*?)(\d+)", str(channel))
+    derived = f"{match.group(1)}{int(match.group(2)) + index}" if match else f"{channel}-{suffix}"
+    return BusSpec(interface, derived)
 
 
 def open_bus(spec: str | BusSpec | None, *, can_filters=None,

@@ -28,6 +28,7 @@ from cantools.autosar.end_to_end import compute_profile2_crc
 
 DEFAULT_DBC_PATH = Path(__file__).with_name("suspension.dbc")
 E2E_SIGNALS = ("CRC", "Counter")
+NETWORK_ATTRIBUTE = "Network"  # message attribute: the bus a message travels on (ENUM, first = the ECUs')
 TIMEOUT_PERIODS = 10
 
 
@@ -74,6 +75,22 @@ def _attribute(message, name: str):
     return attr.value
 
 
+def _networks(database) -> tuple[str, ...]:
+    """The Network attribute's values in definition order (the default first); one unnamed bus
+    (``("Ecu",)``) for a DBC without the attribute."""
+    definitions = database.dbc.attribute_definitions if database.dbc is not None else {}
+    definition = definitions.get(NETWORK_ATTRIBUTE)
+    if definition is None:
+        return ("Ecu",)
+    if definition.type_name != "ENUM" or not definition.choices:
+        raise CodecError(f"DBC attribute {NETWORK_ATTRIBUTE} must be an ENUM of network names")
+    names = tuple(str(c) for c in definition.choices)
+    default = definition.default_value
+    if default in names and default != names[0]:
+        names = (default, *(n for n in names if n != default))
+    return names
+
+
 @dataclass(frozen=True)
 class MessageInfo:
     """What the rest of the code may know about a message, all read from the DBC."""
@@ -85,6 +102,7 @@ class MessageInfo:
     cycle_time_s: float | None
     senders: tuple[str, ...]
     e2e_data_id: int | None  # None: not E2E protected
+    network: str  # the DBC's Network attribute: the bus it travels on (CanCodec.networks())
 
 
 class E2EStatus(enum.Enum):
@@ -103,6 +121,7 @@ class CanCodec:
         self.dbc_path = Path(dbc_path) if dbc_path is not None else DEFAULT_DBC_PATH
         self._by_name = {}
         self._by_id = {}
+        self.network_names = _networks(self.database)
         for message in self.database.messages:
             data_id = None
             if _attribute(message, "E2EProfile") == "P02":
@@ -114,7 +133,8 @@ class CanCodec:
             cycle_ms = message.cycle_time
             info = MessageInfo(message.name, message.frame_id, message.is_extended_frame,
                                message.length, cycle_ms / 1000.0 if cycle_ms else None,
-                               tuple(message.senders), data_id)
+                               tuple(message.senders), data_id,
+                               _attribute(message, NETWORK_ATTRIBUTE) or self.network_names[0])
             self._by_name[message.name] = (message, info)
             self._by_id[(message.frame_id, message.is_extended_frame)] = (message, info)
         self._tx_counters: dict[str, int] = {}
@@ -124,8 +144,13 @@ class CanCodec:
     def info(self, name: str) -> MessageInfo:
         return self._entry(name)[1]
 
-    def messages(self) -> list[MessageInfo]:
-        return [info for _, info in self._by_name.values()]
+    def messages(self, network: str | None = None) -> list[MessageInfo]:
+        """Every message, or those of one network."""
+        return [info for _, info in self._by_name.values() if network is None or info.network == network]
+
+    def networks(self) -> tuple[str, ...]:
+        """The buses of the DBC (its Network attribute's values), the ECUs' own first."""
+        return self.network_names
 
     def signal_names(self, name: str) -> list[str]:
         """Signals the caller provides (E2E signals excluded for protected messages)."""

@@ -7,8 +7,13 @@ so all receivers see one common order (a frame sent after receiving another is s
 everywhere). Filters (python-can ``can_filters``) are given at construction and applied in the
 hub, so a node is not woken by frames it does not listen to.
 
+One hub carries several buses (networks), like a CAN interface card with several channels: a
+client names its network in the URL's path (``tcp://127.0.0.1:PORT/bench``; none: the default
+network) and hears only the frames sent on it.
+
 Wire protocol (ours; version 1): the client sends one JSON line ``{"version": 1, "filters": [...],
-"receive_own_messages": bool}``, the hub answers ``OK\\n``; then both sides exchange records of
+"receive_own_messages": bool, "network": name}`` (``network`` optional, default ""), the hub
+answers ``OK\\n``; then both sides exchange records of
 a 15-byte little-endian header (timestamp f64 s, arbitration id u32, flags u8: 1 extended,
 2 remote, 4 error, 8 FD, 16 BRS, 32 ESI, DLC u8, data length u8) and the data bytes. One
 thread and one ``selectors`` loop serve all clients; what a client cannot take at once is
@@ -121,6 +126,7 @@ class _Client:
         self.hello_done = False
         self.filters = None
         self.receive_own = False
+        self.network = ""
         self.writing = False
 
 
@@ -228,7 +234,7 @@ class EmbeddedBusServer:
             extended = bool(flags & FLAG_EXTENDED)
             for other in self.clients:
                 if (other is not client or other.receive_own) and other.hello_done \
-                        and _matches(other.filters, can_id, extended):
+                        and other.network == client.network and _matches(other.filters, can_id, extended):
                     other.outbuf += record
             self.frames_forwarded += 1
             offset = end
@@ -244,6 +250,7 @@ class EmbeddedBusServer:
             hello = json.loads(bytes(client.inbuf[:line_end]))
             client.filters = hello.get("filters") or None
             client.receive_own = bool(hello.get("receive_own_messages", False))
+            client.network = str(hello.get("network") or "")
             if hello.get("version") != PROTOCOL_VERSION:
                 raise ValueError("version")
         except (ValueError, AttributeError, TypeError):
@@ -413,23 +420,30 @@ def health_check(url: str, timeout_s: float = 3.0) -> bool:
 
 
 # ---------------------------------------------------------------------------------- client ----
-def parse_url(url: str) -> tuple[str, int]:
+def parse_url(url: str) -> tuple[str, int, str]:
+    """(host, port, network) of ``tcp://HOST:PORT[/NETWORK]`` (network "" = the default one)."""
     text = url.strip()
     if text.startswith("tcp://"):
         text = text[len("tcp://"):]
-    text = text.rstrip("/")
-    host, sep, port = text.rpartition(":")
-    if not sep or not port.isdigit() or "://" in text:
-        raise EmbeddedBusDown(f"embedded bus address {url!r} is not tcp://HOST:PORT")
-    return host or HOST, int(port)
+    address, _, network = text.partition("/")
+    host, sep, port = address.rpartition(":")
+    if not sep or not port.isdigit() or "://" in text or "/" in network.strip("/"):
+        raise EmbeddedBusDown(f"embedded bus address {url!r} is not tcp://HOST:PORT[/NETWORK]")
+    return host or HOST, int(port), network.strip("/")
+
+
+def network_url(url: str, network: str) -> str:
+    """The URL of another network on the same hub (``network`` "" = the default one)."""
+    host, port, _ = parse_url(url)
+    return f"tcp://{host}:{port}" + (f"/{network}" if network else "")
 
 
 def embedded_url(channel: str | None) -> str:
-    """URL of the embedded bus named by a channel: tcp://HOST:PORT, HOST:PORT or PORT; none: the
-    bus in ``$FTC_EMBEDDED_BUS``, else the one ``hil bus start`` recorded."""
+    """URL of the embedded bus named by a channel: tcp://HOST:PORT, HOST:PORT or PORT, each with an
+    optional /NETWORK; none: the bus in ``$FTC_EMBEDDED_BUS``, else the one ``hil bus start`` recorded."""
     if channel:
         channel = str(channel)
-        if channel.isdigit():
+        if channel.partition("/")[0].isdigit():
             return f"tcp://127.0.0.1:{channel}"
         return channel if "://" in channel else f"tcp://{channel}"
     if os.environ.get(STATE_ENV):
@@ -452,12 +466,12 @@ class EmbeddedBusClient(can.BusABC):
                  connect_timeout_s: float = 5.0, **kwargs):
         url = embedded_url(channel)
         self.url = url
-        host, port = parse_url(url)
+        host, port, network = parse_url(url)
         try:
             self._sock = socket.create_connection((host, port), timeout=connect_timeout_s)
             self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             hello = {"version": PROTOCOL_VERSION, "filters": list(can_filters) if can_filters else None,
-                     "receive_own_messages": bool(receive_own_messages)}
+                     "receive_own_messages": bool(receive_own_messages), "network": network}
             self._sock.sendall(json.dumps(hello).encode() + b"\n")
             answer = b""
             while not answer.endswith(b"\n") and len(answer) < 64:

@@ -19,7 +19,7 @@ import time
 import can
 
 from dbc.codec import CanCodec, CodecError, RxMonitor, RxResult, load_database, value_table
-from dbc.bus import BusError, open_bus
+from dbc.bus import BusError, network_spec, open_bus
 from dbc.embedded_bus import EmbeddedBusDown
 
 NODES = ("PLANT", "ECU_FL", "ECU_FR", "ECU_RL", "ECU_RR", "SUPERVISOR")  # TimeoutMask bit order
@@ -48,10 +48,15 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 class NodeShell:
-    """Bus, codec and receive bookkeeping of one node (``node`` is its DBC node name)."""
+    """Bus, codec and receive bookkeeping of one node (``node`` is its DBC node name).
+
+    The node joins the ECUs' network (``bus_spec``) and receives there; ``other_networks`` names
+    further DBC networks it sends on (the plant's truth frames on the bench network): each gets
+    the given spec, or None for the one derived from ``bus_spec`` (``dbc.bus.network_spec``).
+    ``send`` puts each message on its own network's bus (the DBC's Network attribute)."""
 
     def __init__(self, node: str, bus_spec: str | None, codec: CanCodec | None = None,
-                 listen: tuple[str, ...] | None = None):
+                 listen: tuple[str, ...] | None = None, other_networks: dict[str, str | None] | None = None):
         if node not in NODES:
             raise NodeError(f"unknown node {node!r}")
         self.node = node
@@ -62,10 +67,23 @@ class NodeShell:
         if listen is not None:
             filters = [{"can_id": self.codec.info(name).frame_id, "can_mask": 0x7FF, "extended": False}
                        for name in listen]
+        networks = self.codec.networks()
+        self.buses: dict[str, can.BusABC] = {}
         try:
-            self.bus = open_bus(bus_spec, can_filters=filters)
+            self.bus = self.buses[networks[0]] = open_bus(bus_spec, can_filters=filters)
+            for network, spec in (other_networks or {}).items():
+                if network not in networks[1:]:
+                    raise NodeError(f"the DBC names no network {network!r} besides {networks[0]!r}")
+                derived = spec if spec is not None else network_spec(bus_spec, networks.index(network), network)
+                # a send-only join: it listens to nothing
+                self.buses[network] = open_bus(derived, can_filters=[{"can_id": 0, "can_mask": 0x7FF,
+                                                                       "extended": True}])
         except BusError as exc:
+            self._shutdown_buses()
             raise NodeError(str(exc)) from None
+        except NodeError:
+            self._shutdown_buses()
+            raise
         self.heartbeat_name = f"HB_{node}"
         self.heartbeat_period_s = self.codec.info(self.heartbeat_name).cycle_time_s or 0.1
         self._next_heartbeat_s = 0.0
@@ -138,8 +156,12 @@ class NodeShell:
 
     # -- send -------------------------------------------------------------------------------
     def send(self, name: str, signals: dict, *, cycle: int | None = None, raw: bool = True) -> can.Message:
+        network = self.codec.info(name).network
+        bus = self.buses.get(network)
+        if bus is None:
+            raise NodeError(f"{name} travels on the {network} network, which {self.node} has not joined")
         frame = self.codec.encode(name, signals, raw=raw, saturate=True, cycle=cycle)
-        self.bus.send(frame)
+        bus.send(frame)
         self.frames_sent += 1
         return frame
 
@@ -164,12 +186,17 @@ class NodeShell:
             self.heartbeat_if_due()
         except (can.CanError, CodecError, OSError):
             pass
-        try:
-            self.bus.shutdown()
-        except (can.CanError, OSError):
-            pass
+        self._shutdown_buses()
         if summary_path:
             write_json_atomic(summary_path, self.summary())
+
+
+    def _shutdown_buses(self) -> None:
+        for bus in getattr(self, "buses", {}).values():
+            try:
+                bus.shutdown()
+            except (can.CanError, OSError):
+                pass
 
 
 def write_json_atomic(path: str, data: dict) -> None:

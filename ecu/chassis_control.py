@@ -142,6 +142,8 @@ class ChassisDesign:
     body_loads: np.ndarray  # 3x4: heave force, roll and pitch moments per N of suspension force (eq. 1a-1c)
     inertia_from_corners: np.ndarray  # 3x4: J times the least-squares body accelerations from the corners'
     attitude_from_corners: np.ndarray  # 3x4: least-squares heave, roll, pitch from the four corners' heights
+    tyre_from_body_loads: np.ndarray  # 4x3: the least-norm tyre forces of given body loads, -M (M'M)^-1
+    tyre_warp: np.ndarray  # 4x4: projector on the warp mode (tyre forces with no body load), I - M (M'M)^-1 M'
     momentum_inverse: np.ndarray  # 3x3: (J - body_loads diag(m_us) corner_map)^-1
     rate_leak: float  # per-period factor of the body-rate integrator
     attitude_blend: float
@@ -244,12 +246,13 @@ def make_design(calibration: Calibration) -> ChassisDesign:
     corner_map = np.column_stack([np.ones(4), [-v["tf_m"], v["tf_m"], -v["tr_m"], v["tr_m"]],
                                   [v["lf_m"], v["lf_m"], -v["lr_m"], -v["lr_m"]]])
     corner_pinv = np.linalg.pinv(corner_map)
+    least_norm = corner_map @ np.linalg.inv(corner_map.T @ corner_map)
     mus = np.array([v["mus_front_kg"]] * 2 + [v["mus_rear_kg"]] * 2)
     inertia = np.diag([v["ms_kg"], v["ixx_kgm2"], v["iyy_kgm2"]])
     return ChassisDesign(
         gains, damper, ts, d["b1_nspm"], d["b2_npm"],
         np.array([v["ks_front_npm"]] * 2 + [v["ks_rear_npm"]] * 2), v["kt_npm"], mus, corner_map, -corner_map.T,
-        inertia @ corner_pinv, corner_pinv, np.linalg.inv(inertia + corner_map.T @ np.diag(mus) @ corner_map),
+        inertia @ corner_pinv, corner_pinv, -least_norm, np.eye(4) - least_norm @ corner_map.T, np.linalg.inv(inertia + corner_map.T @ np.diag(mus) @ corner_map),
         float(np.exp(-ts / gains.body_rate_highpass_s)),
         float(np.exp(-ts / gains.body_attitude_blend_s)), F, G, Gf,
         np.hstack([dv.C[ZDEF], np.zeros((4, 4))]), np.hstack([dv.C[ZDEFDOT], np.zeros((4, 4))]),
@@ -286,10 +289,15 @@ def estimate_state(design: ChassisDesign, state: ChassisState, sensors: np.ndarr
     impulse = 0.5 * design.ts_s * (state.tyre_loads + tyre_loads) - design.body_loads @ (
         design.mus_kg * (zdefdot - state.zdefdot_mps))
     rate = design.rate_leak * state.body_rate + design.momentum_inverse @ impulse
-    # each tyre's force needs the damper model (eq. 1d-4: F_t = k_s z_def + F_sa - m_us zdd_us)
+    # each tyre's force: its body loads (heave force, roll and pitch moments) are measured by the
+    # inertial sensors above (no damper model); only the warp mode, which loads no body axis, needs
+    # the damper model (eq. 1d-4: F_t = k_s z_def + F_sa - m_us zdd_us), whose mean error over a
+    # bang-bang period (MR model, F_hat of a leak) otherwise enters the body's level over the road
+    # (measured on T1 with the FL leak: mean roll estimated -2.4 mrad against +3.6 mrad true)
     damper_force = (design.b1_nspm * zdefdot + design.b2_npm * zdef + design.damper.fc_npa * r1 * held_currents_a
                     - lost_force_n)
-    tyre_force = design.ks_npm * zdef + damper_force - wheel_inertia
+    tyre_force = (design.tyre_from_body_loads @ tyre_loads
+                  + design.tyre_warp @ (design.ks_npm * zdef + damper_force - wheel_inertia))
     # complementary filter: the rates' integral above 1/tau, below it the body's attitude over the
     # road plane, z_s - z_r = z_def + F_t / k_t at each corner (the mean level an MR damper's
     # rectified force sets, which no inertial sensor sees)

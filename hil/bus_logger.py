@@ -1,7 +1,13 @@
-"""``hil log``: record every frame on the bus to a candump log and an MCAP file (the bench's candump).
+"""``hil log``: record every frame on the bench's buses to a candump log and an MCAP file (its candump).
+
+The DBC names two networks: the ECUs' bus (``--bus``) and the bench's instrumentation bus with
+the truth frames (``--bench-bus``, default derived from ``--bus``: ``dbc.bus.network_spec``).
+Both go into one log, each line under its own interface name, as ``candump -L vcan0 vcan1``
+writes them (``emb0`` / ``emb1`` for the embedded bus's two networks).
 
 * ``candump.log``: can-utils ``-L`` lines, in the order the frames arrive (the bus order seen by
-  one receiver), written by ``hil.candump_log.format_line``;
+  one receiver; the ECUs' bus is read first when both have frames waiting), written by
+  ``hil.candump_log.format_line``;
 * ``run.mcap``: one JSON channel per DBC message (``/can/<MESSAGE>``, physical signal values,
   jsonschema), one channel of raw frames (``/can/raw``: id, flags, dlc, base64 data), the DBC as
   an attachment, the run's settings as metadata. SIGINT/SIGTERM end the recording cleanly: the
@@ -14,8 +20,9 @@ frames when its socket buffer fills, as on a real bus; the buffer is also enlarg
 
 Timestamps: ``wall`` = the Unix time of reception (as candump); ``sim`` = simulation time, for
 lockstep runs: the logger's start, a whole Unix second (``time_origin_unix_s`` in the MCAP's
-settings), plus the cycle index counted from PLANT_SYNC frames times Ts, plus 1 us per frame
-within a cycle so the log stays strictly increasing. Epoch-based as candump's, so the can-utils
+settings), plus the cycle index counted from PLANT_SYNC frames times Ts (on the bench network:
+the cycle TRUTH_SYNC carries, since the two buses' frames may reach the logger in either order),
+plus 1 us per frame within a cycle so the log stays strictly increasing. Epoch-based as candump's, so the can-utils
 chain (log2asc, asc2log, canplayer) takes a lockstep log as it takes a recorded one.
 """
 
@@ -24,6 +31,7 @@ from __future__ import annotations
 import base64
 import json
 import os
+import select
 import signal
 import socket as socket_module
 import sys
@@ -32,7 +40,7 @@ from pathlib import Path
 
 import can
 
-from dbc.bus import open_bus, parse_bus_spec
+from dbc.bus import BusSpec, network_spec, open_bus, parse_bus_spec
 from dbc.codec import CanCodec, CodecError
 from hil.candump_log import format_line
 
@@ -102,12 +110,16 @@ class McapRecorder:
 
 
 class BusLogger:
-    def __init__(self, bus, codec: CanCodec, out_dir: Path, channel_name: str, time_base: str, settings: dict):
-        self.bus, self.codec = bus, codec
-        self.channel_name = channel_name
+    """``buses``: (bus, interface name in the log) per DBC network, the ECUs' first."""
+
+    def __init__(self, buses: list[tuple[can.BusABC, str]], codec: CanCodec, out_dir: Path, time_base: str,
+                 settings: dict):
+        self.buses, self.codec = buses, codec
         self.time_base = time_base
         self.period_s = codec.info("PLANT_SYNC").cycle_time_s
         self.sync_id = codec.info("PLANT_SYNC").frame_id
+        self.truth_sync_id = codec.info("TRUTH_SYNC").frame_id
+        self.truth_cycle_modulo = codec.signal_raw_range("TRUTH_SYNC", "Cycle")[1] + 1
         self.log = open(out_dir / "candump.log", "w", buffering=1 << 16)
         self.origin_s = 0 if time_base == "wall" else int(time.time())  # sim time's Unix origin
         self.mcap_path = out_dir / "run.mcap"
@@ -115,33 +127,59 @@ class BusLogger:
         self.kept: list[tuple[float, can.Message]] = []
         self.frames = 0
         self.cycle = -1
+        self.bench_cycle = -1
         self.last_counter = None
         self.last_t = -FRAME_STEP_S
         self.stop_requested = False
 
-    def _timestamp(self, frame: can.Message) -> float:
+    def _counter(self, frame: can.Message, signal: str) -> int | None:
+        try:
+            return int(self.codec.decode(frame.arbitration_id, frame.data, raw=True)[1][signal])
+        except (CodecError, KeyError):
+            return None
+
+    def _timestamp(self, frame: can.Message, network: int) -> float:
         if self.time_base == "wall":
             return time.time()
-        if frame.arbitration_id == self.sync_id and not frame.is_extended_id:
-            try:
-                counter = int(self.codec.decode(frame.arbitration_id, frame.data, raw=True)[1]["Counter"])
-            except CodecError:
-                counter = None
-        else:
-            counter = None
-        if counter is not None:
-            step = 1 if self.last_counter is None else ((counter - self.last_counter) & 0xF or 16)
-            self.cycle = counter if self.last_counter is None else self.cycle + step
-            self.last_counter = counter
-            t = max(self.cycle * self.period_s, self.last_t + FRAME_STEP_S)
-        else:
-            t = self.last_t + FRAME_STEP_S
+        cycle_t = None
+        if network == 0 and frame.arbitration_id == self.sync_id and not frame.is_extended_id:
+            counter = self._counter(frame, "Counter")
+            if counter is not None:
+                step = 1 if self.last_counter is None else ((counter - self.last_counter) & 0xF or 16)
+                self.cycle = counter if self.last_counter is None else self.cycle + step
+                self.last_counter = counter
+                cycle_t = self.cycle * self.period_s
+        elif network > 0 and frame.arbitration_id == self.truth_sync_id and not frame.is_extended_id:
+            value = self._counter(frame, "Cycle")
+            if value is not None:  # the cycle nearest the ECU bus's, modulo the signal's range
+                m = self.truth_cycle_modulo
+                self.bench_cycle = value + m * round((max(self.cycle, 0) - value) / m)
+        if network > 0 and self.bench_cycle >= 0:
+            cycle_t = self.bench_cycle * self.period_s
+        t = max(cycle_t, self.last_t + FRAME_STEP_S) if cycle_t is not None else self.last_t + FRAME_STEP_S
         self.last_t = t
         return t
 
-    def record(self, frame: can.Message) -> None:
-        t = self.origin_s + self._timestamp(frame)
-        self.log.write(format_line(t, self.channel_name, frame.arbitration_id, bytes(frame.data),
+    def _next(self, timeout_s: float) -> tuple[can.Message, int] | None:
+        """The next frame of any network (the ECUs' bus first) and its network's index."""
+        for index, (bus, _) in enumerate(self.buses):
+            frame = bus.recv(0.0)
+            if frame is not None:
+                return frame, index
+        try:
+            select.select([bus for bus, _ in self.buses], [], [], timeout_s)
+        except (OSError, ValueError, NotImplementedError):  # a bus without a file descriptor
+            frame = self.buses[0][0].recv(timeout_s / len(self.buses))
+            return (frame, 0) if frame is not None else None
+        for index, (bus, _) in enumerate(self.buses):
+            frame = bus.recv(0.0)
+            if frame is not None:
+                return frame, index
+        return None
+
+    def record(self, frame: can.Message, network: int = 0) -> None:
+        t = self.origin_s + self._timestamp(frame, network)
+        self.log.write(format_line(t, self.buses[network][1], frame.arbitration_id, bytes(frame.data),
                                    frame.is_extended_id) + "\n")
         self.kept.append((t, frame))
         self.frames += 1
@@ -150,14 +188,14 @@ class BusLogger:
         if ready_file:
             Path(ready_file).write_text("ready\n")
         while not self.stop_requested:
-            frame = self.bus.recv(0.1)
-            if frame is not None:
-                self.record(frame)
+            received = self._next(0.1)
+            if received is not None:
+                self.record(*received)
         deadline = time.monotonic() + DRAIN_S
         while time.monotonic() < deadline:
-            frame = self.bus.recv(0.05)
-            if frame is not None:
-                self.record(frame)
+            received = self._next(0.05)
+            if received is not None:
+                self.record(*received)
                 deadline = time.monotonic() + DRAIN_S
         return self.frames
 
@@ -184,11 +222,12 @@ def _enlarge_receive_buffer(bus, size: int = 8 << 20) -> None:
             continue
 
 
-def channel_name_for(spec) -> str:
-    """The interface name written in the log: the SocketCAN interface, or ``emb0`` for the embedded bus."""
+def channel_name_for(spec: BusSpec, index: int = 0) -> str:
+    """The interface name written in the log: the SocketCAN interface, or ``emb0``, ``emb1``, ...
+    for the embedded bus's networks."""
     if spec.interface == "socketcan" and spec.channel:
         return spec.channel
-    return "emb0"
+    return f"emb{index}"
 
 
 def main(args) -> int:
@@ -198,9 +237,19 @@ def main(args) -> int:
     spec = parse_bus_spec(args.bus)
     settings = json.loads(args.settings) if args.settings else {}
     codec = CanCodec(args.dbc) if args.dbc else CanCodec()
-    bus = open_bus(spec)
-    _enlarge_receive_buffer(bus)
-    logger = BusLogger(bus, codec, out, channel_name_for(spec), args.time, settings)
+    specs = [spec]
+    for index, network in enumerate(codec.networks()[1:], start=1):
+        specs.append(parse_bus_spec(args.bench_bus) if args.bench_bus else network_spec(spec, index, network))
+    buses: list[tuple[can.BusABC, str]] = []
+    try:
+        for index, bus_spec in enumerate(specs):
+            bus = open_bus(bus_spec)
+            _enlarge_receive_buffer(bus)
+            buses.append((bus, channel_name_for(bus_spec, index)))
+    except Exception:
+        _shutdown(buses)
+        raise
+    logger = BusLogger(buses, codec, out, args.time, settings)
 
     def _stop(*_):
         logger.stop_requested = True
@@ -211,13 +260,19 @@ def main(args) -> int:
         count = logger.run(args.ready_file)
     finally:
         logger.close()
-        try:
-            bus.shutdown()
-        except (can.CanError, OSError):
-            pass
+        _shutdown(buses)
     if args.summary:
         tmp = f"{args.summary}.tmp"
         Path(tmp).write_text(json.dumps({"frames_logged": count}) + "\n")
         os.replace(tmp, args.summary)
-    print(f"hil log: {count} frames -> {out}/candump.log, {out}/run.mcap", file=sys.stderr)
+    names = " + ".join(name for _, name in buses)
+    print(f"hil log: {count} frames ({names}) -> {out}/candump.log, {out}/run.mcap", file=sys.stderr)
     return 0
+
+
+def _shutdown(buses) -> None:
+    for bus, _ in buses:
+        try:
+            bus.shutdown()
+        except (can.CanError, OSError):
+            pass

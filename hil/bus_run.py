@@ -21,7 +21,7 @@ from pathlib import Path
 import can
 
 from ecu.calibration import CORNERS
-from dbc.bus import PYTHON_CAN_CONFIGURATION, BusError, parse_bus_spec
+from dbc.bus import PYTHON_CAN_CONFIGURATION, BusError, network_spec, parse_bus_spec
 from dbc.codec import CanCodec
 from dbc.embedded_bus import EmbeddedBusDown, EmbeddedBusProcess, embedded_url
 from dbc.node_runtime import write_json_atomic
@@ -114,6 +114,13 @@ def bus_for_run(spec_text: str | None, bench: Bench) -> str:
         raise BusError(str(exc)) from None
 
 
+def bench_bus_for_run(bus: str) -> str:
+    """The bench network's bus beside the ECUs' ``bus`` (``dbc.bus.network_spec``), as a spec."""
+    networks = CanCodec().networks()
+    spec = network_spec(bus, 1, networks[1])
+    return f"embedded:{spec.channel}" if spec.interface == "embedded" else str(spec)
+
+
 def python_can_configured() -> bool:
     """Whether python-can's configuration (~/.canrc, can.ini, CAN_INTERFACE) names an interface."""
     try:
@@ -147,10 +154,12 @@ def run_bench(args, out: Path, settings: dict, reference: dict | None = None) ->
     codes: dict[str, int | None] = {}
     try:
         bus = bus_for_run(args.bus, bench)
-        settings = {**settings, "bus": bus}
+        bench_bus = args.bench_bus or bench_bus_for_run(bus)
+        settings = {**settings, "bus": bus, "bench_bus": bench_bus}
         ready = out / "nodes" / "logger.ready"
         ready.unlink(missing_ok=True)
-        logger = bench.start("logger", _python("hil.cli", "log", "--bus", bus, "--out", str(out),
+        logger = bench.start("logger", _python("hil.cli", "log", "--bus", bus, "--bench-bus", bench_bus,
+                                               "--out", str(out),
                                                "--time", "sim" if args.mode == "lockstep" else "wall",
                                                "--settings", json.dumps(settings), "--ready-file", str(ready),
                                                "--summary", str(out / "nodes" / "logger.json")))
@@ -163,6 +172,7 @@ def run_bench(args, out: Path, settings: dict, reference: dict | None = None) ->
         bench.start("SUPERVISOR", _python("ecu.supervisor_process", *common, "--allocation", args.allocation,
                                           "--summary", str(out / "nodes" / "SUPERVISOR.json")))
         plant = bench.start("PLANT", _python("plant_sim.cli", "run", *plant_flags(args), "--bus", bus,
+                                             "--bench-bus", bench_bus,
                                              "--mode", args.mode, "--start-timeout", "300", "--progress",
                                              "--summary", str(out / "nodes" / "PLANT.json")))
         started = time.monotonic()

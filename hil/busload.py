@@ -4,6 +4,9 @@ Bits per frame as can-utils' canbusload counts them (n = data bytes):
     worst case (every stuff bit):  55 + 10*n standard, 80 + 10*n extended;
     without stuffing (``-i``):     47 + 8*n standard,  67 + 8*n extended.
 CAN FD frames are counted with the same formulas at the nominal bit rate (an upper bound for BRS).
+Each DBC network (message attribute ``Network``) is a bus of its own: the schedule is reported
+per network, a log per channel (interface name); the goal (<= 50 % worst case) is the ECUs'
+network's.
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ class LoadReport:
     source: str
     duration_s: float | None = None  # measured reports
     skipped: int = 0  # frames left out (error frames); unknown IDs are rows of their own
+    has_goal: bool = True  # the load goal applies (the ECUs' network)
 
     def percent(self, bits_per_s: float) -> float:
         return 100.0 * bits_per_s / self.bitrate
@@ -62,10 +66,13 @@ class LoadReport:
         return self.percent(sum(r.worst_bits_per_s for r in self.rows if r.protected))
 
 
-def schedule_load(codec: CanCodec, bitrate: int = DEFAULT_BITRATE) -> tuple[LoadReport, list[str]]:
-    """Load of every cyclic DBC message at its GenMsgCycleTime; also the names without a cycle."""
+def schedule_load(codec: CanCodec, bitrate: int = DEFAULT_BITRATE,
+                  network: str | None = None) -> tuple[LoadReport, list[str]]:
+    """Load of every cyclic DBC message of ``network`` (default: the ECUs') at its GenMsgCycleTime;
+    also the names without a cycle."""
+    network = network or codec.networks()[0]
     rows, event_messages = [], []
-    for info in sorted(codec.messages(), key=lambda m: m.frame_id):
+    for info in sorted(codec.messages(network), key=lambda m: m.frame_id):
         if not info.cycle_time_s:
             event_messages.append(info.name)
             continue
@@ -73,12 +80,13 @@ def schedule_load(codec: CanCodec, bitrate: int = DEFAULT_BITRATE) -> tuple[Load
         worst, unstuffed = frame_bits(info.length, info.is_extended)
         rows.append(LoadRow(info.name, info.frame_id, info.is_extended, info.length, rate,
                             rate * worst, rate * unstuffed, info.e2e_data_id is not None))
-    return LoadReport(rows, bitrate, f"DBC schedule ({codec.dbc_path.name})"), event_messages
+    return (LoadReport(rows, bitrate, f"DBC schedule ({codec.dbc_path.name}), {network} network",
+                       has_goal=network == codec.networks()[0]), event_messages)
 
 
 def measured_load(frames: Iterable[LogFrame], codec: CanCodec, bitrate: int = DEFAULT_BITRATE,
-                  source: str = "log") -> LoadReport:
-    """Load measured over a log's time span (first to last frame)."""
+                  source: str = "log", has_goal: bool = True) -> LoadReport:
+    """Load measured over a log's time span (first to last frame), all its frames as one bus."""
     tally: "OrderedDict[tuple[int, bool], list]" = OrderedDict()
     first = last = None
     skipped = 0
@@ -103,7 +111,26 @@ def measured_load(frames: Iterable[LogFrame], codec: CanCodec, bitrate: int = DE
         name = info.name if info else f"unknown 0x{can_id:X}"
         rows.append(LoadRow(name, can_id, extended, length, count / span, worst / span,
                             unstuffed / span, bool(info and info.e2e_data_id is not None)))
-    return LoadReport(rows, bitrate, source, duration_s=span, skipped=skipped)
+    return LoadReport(rows, bitrate, source, duration_s=span, skipped=skipped, has_goal=has_goal)
+
+
+def measured_load_per_channel(frames: Iterable[LogFrame], codec: CanCodec, bitrate: int = DEFAULT_BITRATE,
+                              source: str = "log") -> list[LoadReport]:
+    """One report per channel of a log (each interface is a bus); the goal applies to a channel
+    most of whose DBC frames are on the ECUs' network."""
+    by_channel: "OrderedDict[str, list[LogFrame]]" = OrderedDict()
+    for frame in frames:
+        by_channel.setdefault(frame.channel, []).append(frame)
+    reports = []
+    for channel, kept in by_channel.items():
+        networks = [info.network for f in kept if (info := codec.lookup(f.can_id, f.is_extended)) is not None]
+        network = max(set(networks), key=networks.count) if networks else None
+        label = f"{source}, channel {channel}" + (f" ({network} network)" if network else "")
+        reports.append(measured_load(kept, codec, bitrate, source=label,
+                                     has_goal=network in (None, codec.networks()[0])))
+    if not reports:
+        raise ValueError(f"{source}: needs frames spanning a time interval to measure a load")
+    return reports
 
 
 def format_report(report: LoadReport, event_messages: list[str] | None = None) -> str:
@@ -118,9 +145,11 @@ def format_report(report: LoadReport, event_messages: list[str] | None = None) -
     total_rate = sum(r.frames_per_s for r in report.rows)
     lines.append(f"{'total':<22}{'':>10}{'':>6}{total_rate:>10.1f}{report.worst_percent:>9.2f}"
                  f"{report.unstuffed_percent:>13.2f}")
-    lines.append(f"E2E-protected control traffic alone: {report.protected_worst_percent:.2f} % worst case")
-    verdict = "met" if report.worst_percent <= LOAD_GOAL_PERCENT else "missed"
-    lines.append(f"goal <= {LOAD_GOAL_PERCENT:g} % worst case: {verdict} ({report.worst_percent:.2f} %)")
+    if any(r.protected for r in report.rows):
+        lines.append(f"E2E-protected control traffic alone: {report.protected_worst_percent:.2f} % worst case")
+    if report.has_goal:
+        verdict = "met" if report.worst_percent <= LOAD_GOAL_PERCENT else "missed"
+        lines.append(f"goal <= {LOAD_GOAL_PERCENT:g} % worst case: {verdict} ({report.worst_percent:.2f} %)")
     if event_messages:
         lines.append(f"not counted (no GenMsgCycleTime): {', '.join(event_messages)}")
     if report.skipped:

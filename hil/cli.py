@@ -37,7 +37,7 @@ from ecu.lpv_controller import ControllerFileError
 from ecu.supervisor_ecu import ALLOCATIONS
 from hil import busload
 from hil.bus_logger import main as log_main
-from hil.bus_run import BenchError, run_bench
+from hil.bus_run import BenchError, bench_bus_for_run, run_bench
 from hil.candump_log import LogFormatError, read_log
 from hil.log_analysis import LogContentError, analyze_file, format_report, write_plots
 from hil.paper import format_table, run_study, write_study
@@ -69,18 +69,18 @@ def _cmd_busload(args) -> int:
         raise UsageError(f"--bitrate must be > 0, got {args.bitrate}")
     codec = CanCodec(args.dbc)
     if args.log is None:
-        report, events = busload.schedule_load(codec, args.bitrate)
-        print(busload.format_report(report, events))
+        print("\n\n".join(busload.format_report(*busload.schedule_load(codec, args.bitrate, network))
+                           for network in codec.networks()))
         return 0
     try:
         with open(args.log, errors="strict") as handle:
-            report = busload.measured_load(read_log(handle, source=args.log), codec, args.bitrate,
-                                           source=args.log)
+            reports = busload.measured_load_per_channel(read_log(handle, source=args.log), codec, args.bitrate,
+                                                        source=args.log)
     except UnicodeDecodeError:
         raise UsageError(f"{args.log} is not a text candump log") from None
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    print(busload.format_report(report))
+    print("\n\n".join(busload.format_report(report) for report in reports))
     return 0
 
 
@@ -140,6 +140,8 @@ def _run_over_bus(args, sim) -> int:
         spec = parse_bus_spec(args.bus or "auto")
         if spec.interface != "embedded":  # (an embedded bus is started by the run if none is given)
             open_bus(spec).shutdown()
+            bench_spec = args.bench_bus or bench_bus_for_run(str(spec) if spec.interface else "config")
+            open_bus(bench_spec).shutdown()
     except BusError as exc:
         raise UsageError(str(exc)) from None
     out = _output_dir(args.out)
@@ -271,6 +273,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="over the bus: auto, embedded[:PORT], socketcan:vcan0, config (python-can's configuration), "
                           "...; default: config if it names an interface, else auto (a private embedded bus "
                           "where vcan0 is absent)")
+    run.add_argument("--bench-bus", default=None,
+                     help="over the bus: the bench network's bus (truth frames); default: derived from --bus "
+                          "(vcan0 -> vcan1, embedded -> the same hub's /bench)")
     run.add_argument("--mode", default="lockstep", help="over the bus: lockstep (default) or realtime")
     run.add_argument("--float", dest="float_law", action="store_true", help="corners run the float LPV law")
     run.add_argument("--timeout", type=float, default=900.0, metavar="S", help="give up after S of wall clock")
@@ -278,6 +283,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.set_defaults(handler=_cmd_run)
     log = sub.add_parser("log", help="record the bus to DIR/candump.log and DIR/run.mcap until Ctrl-C")
     log.add_argument("--bus", default=None, help="bus spec (default: python-can configuration)")
+    log.add_argument("--bench-bus", default=None,
+                     help="bus spec of the bench network (truth frames); default: derived from --bus")
     log.add_argument("--out", required=True, metavar="DIR")
     log.add_argument("--time", default="wall", help="timestamps: wall (default) or sim (lockstep cycles)")
     log.add_argument("--dbc", default=None, help="DBC for the MCAP channels (default: the project's)")

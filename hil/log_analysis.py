@@ -12,12 +12,14 @@ by their alive counter, see ``_cycle_of``); false alarms (a corner isolated othe
 than the one whose TRUTH_FDELTA is non-zero, or before its loss starts); the fault-estimate
 error (that corner's FaultEstimate against its F_delta at the truth samples after isolation); the
 largest CurrentSetpoint; E2E errors; and the bus load measured over the log
-(``hil.busload.measured_load``, 55 + 10 n bits per frame).
+(``hil.busload.measured_load``, 55 + 10 n bits per frame) per network: a channel (the log's
+interface name) belongs to the DBC network most of its frames belong to. Bench-network frames
+(the truth) belong to the cycle of the TRUTH_SYNC before them.
 """
 
 from __future__ import annotations
 
-from collections import defaultdict
+from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -45,8 +47,9 @@ class DecodedLog:
     unknown_ids: int = 0
     skipped_other: int = 0  # FD, remote and error frames
     e2e: dict = field(default_factory=dict)
-    load_percent: float | None = None
+    load_percent: float | None = None  # the ECUs' network (the DBC's first)
     load_unstuffed_percent: float | None = None
+    bench_load_percent: float | None = None  # the bench's instrumentation network(s), worst case
     channels: set = field(default_factory=set)
 
     def times(self, name: str) -> np.ndarray:
@@ -66,7 +69,10 @@ def decode_log(lines, codec: CanCodec, source: str = "log", bitrate: int = DEFAU
     decoded = DecodedLog()
     monitor = RxMonitor(codec)
     kept: list[LogFrame] = []
-    cycle = -1
+    ecu_network = codec.networks()[0]
+    channel_networks: dict[str, Counter] = defaultdict(Counter)
+    truth_cycle_modulo = codec.signal_raw_range("TRUTH_SYNC", "Cycle")[1] + 1
+    cycle = bench_cycle = -1
     for frame in read_log(lines, source):
         if decoded.frames == 0:
             decoded.start_s = frame.timestamp_s
@@ -80,6 +86,7 @@ def decode_log(lines, codec: CanCodec, source: str = "log", bitrate: int = DEFAU
         if info is None:
             decoded.unknown_ids += 1
             continue
+        channel_networks[frame.channel][info.network] += 1
         message = _as_message(frame)
         try:
             result = monitor.receive(message, frame.timestamp_s)
@@ -90,17 +97,28 @@ def decode_log(lines, codec: CanCodec, source: str = "log", bitrate: int = DEFAU
             continue
         if info.name == "PLANT_SYNC":
             cycle += 1
-        decoded.series[info.name].append((frame.timestamp_s, _cycle_of(info, result.signals, cycle),
-                                          result.signals))
+        if info.name == "TRUTH_SYNC":  # the bench network's own cycle marker, nearest the ECUs' count
+            value = int(result.signals["Cycle"])
+            bench_cycle = value + truth_cycle_modulo * round((max(cycle, 0) - value) / truth_cycle_modulo)
+        frame_cycle = (bench_cycle if info.network != ecu_network and bench_cycle >= 0
+                       else _cycle_of(info, result.signals, cycle))
+        decoded.series[info.name].append((frame.timestamp_s, frame_cycle, result.signals))
     counts = monitor.counts
     decoded.e2e = {"e2e_errors": counts.errors, "crc_errors": counts.crc_errors,
                    "wrong_sequence": counts.wrong_sequence, "lost_frames": counts.lost_frames,
                    "repeated": counts.repeated}
-    try:
-        report = measured_load(kept, codec, bitrate, source=source)
-        decoded.load_percent, decoded.load_unstuffed_percent = report.worst_percent, report.unstuffed_percent
-    except ValueError:
-        pass
+    # each channel's network: the one most of its DBC frames belong to
+    network_of = {channel: counts.most_common(1)[0][0] for channel, counts in channel_networks.items()}
+    for network in codec.networks():
+        frames = [f for f in kept if network_of.get(f.channel, ecu_network) == network]
+        try:
+            report = measured_load(frames, codec, bitrate, source=source)
+        except ValueError:
+            continue
+        if network != ecu_network:
+            decoded.bench_load_percent = (decoded.bench_load_percent or 0.0) + report.worst_percent
+        else:
+            decoded.load_percent, decoded.load_unstuffed_percent = report.worst_percent, report.unstuffed_percent
     return decoded
 
 
@@ -187,6 +205,7 @@ def metrics_from_log(decoded: DecodedLog, period_s: float) -> dict:
         **decoded.e2e,
         "bus_load_percent": decoded.load_percent,
         "bus_load_unstuffed_percent": decoded.load_unstuffed_percent,
+        "bench_bus_load_percent": decoded.bench_load_percent,
         "frames_in_log": decoded.frames,
         "unknown_ids": decoded.unknown_ids,
         "skipped_fd_remote_error": decoded.skipped_other,

@@ -2,7 +2,8 @@
 
 Waits until the five ECUs are heard (heartbeats), then per cycle k: sample the plant, send
 PLANT_SYNC and the four PLANT_SENSORS frames (alive counter = k mod 16; sensors at DBC
-resolution, saturated to their range) and, every TRUTH_BODY period, the truth frames; then
+resolution, saturated to their range) and, every TRUTH_BODY period, on the bench network (the
+DBC's second bus), TRUTH_SYNC with the cycle index and the truth frames; then
 * lockstep: wait for the four ECU_xx_OUT of cycle k (their counter) from the corners present,
   at most ``--stall-timeout`` of wall clock; a corner that misses it is reported (a stall) and
   not waited for again until it is heard;
@@ -21,7 +22,7 @@ import time
 
 import numpy as np
 
-from dbc.codec import sensor_quantiser
+from dbc.codec import CanCodec, sensor_quantiser
 from dbc.node_runtime import (LOCKSTEP, REALTIME, RUN_FINISHED, RUN_RUNNING, STATE_RUNNING, NodeShell,
                               write_json_atomic)
 from plant_sim import dynamics
@@ -46,16 +47,18 @@ def truth_frames(truth: np.ndarray) -> dict[str, dict[str, float]]:
 
 class PlantNode:
     def __init__(self, sim: PlantSimulation, bus_spec: str | None, mode: str, stall_timeout_s: float,
-                 start_timeout_s: float, progress: bool = False):
+                 start_timeout_s: float, progress: bool = False, bench_bus_spec: str | None = None):
         listen = (*(f"ECU_{c}_OUT" for c in CORNERS), *(f"HB_{n}" for n in ECU_NODES))
-        self.shell = NodeShell("PLANT", bus_spec, listen=listen)
+        codec = CanCodec()
+        self.shell = NodeShell("PLANT", bus_spec, codec, listen=listen,
+                               other_networks={codec.info("TRUTH_SYNC").network: bench_bus_spec})
         self.sim, self.mode = sim, MODES[mode]
-        codec = self.shell.codec
         self.period_s = codec.info("PLANT_SYNC").cycle_time_s
         if not math.isclose(self.period_s, sim.ecu_period_s):
             raise ValueError(f"the DBC cycle {self.period_s} s differs from the plant's period {sim.ecu_period_s} s")
         self.truth_every = max(1, int(round(codec.info("TRUTH_BODY").cycle_time_s / self.period_s)))
         self.quantise = sensor_quantiser(codec)
+        self.truth_cycle_mask = codec.signal_raw_range("TRUTH_SYNC", "Cycle")[1]
         self.current_lsb_a = codec.signal_scale("ECU_FL_OUT", "CurrentSetpoint")[0]
         self.stall_timeout_s, self.start_timeout_s = stall_timeout_s, start_timeout_s
         self.progress = progress
@@ -158,6 +161,7 @@ class PlantNode:
                 shell.send(f"PLANT_SENSORS_{corner}", {s: int(raw[4 * g + i]) for g, s in enumerate(SENSOR_SIGNALS)},
                            cycle=k)
             if k % self.truth_every == 0:
+                shell.send("TRUTH_SYNC", {"Cycle": k & self.truth_cycle_mask})
                 for name, signals in truth_frames(sample.truth).items():
                     shell.send(name, signals, raw=False)
             shell.heartbeat_if_due()

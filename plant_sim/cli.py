@@ -124,7 +124,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if args.summary and not os.path.isdir(os.path.dirname(os.path.abspath(args.summary))):
         raise UsageError(f"--summary: directory of {args.summary} does not exist")
     try:
-        node = PlantNode(sim, args.bus, args.mode, args.stall_timeout or 1.0, args.start_timeout, args.progress)
+        node = PlantNode(sim, args.bus, args.mode, args.stall_timeout or 1.0, args.start_timeout, args.progress,
+                         args.bench_bus)
     except NodeError as exc:
         raise UsageError(str(exc)) from None
     try:
@@ -161,6 +162,9 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="run the plant as the HIL bench's bus node (time master)")
     add_scenario_arguments(run)
     run.add_argument("--bus", default=None, help="bus spec: socketcan:vcan0, embedded[:PORT], auto")
+    run.add_argument("--bench-bus", default=None,
+                     help="bus spec of the bench network (truth frames); default: derived from --bus "
+                          "(vcan0 -> vcan1, embedded -> the same hub's /bench)")
     run.add_argument("--mode", default="lockstep", help="lockstep (default) or realtime")
     run.add_argument("--stall-timeout", type=float, default=1.0, metavar="S",
                      help="lockstep: longest wall-clock wait for a corner's setpoint (default 1 s)")

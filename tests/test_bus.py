@@ -13,8 +13,9 @@ import can
 import pytest
 
 from dbc import embedded_bus as hub_module
-from dbc.bus import BusError, BusSpec, interface_is_up, open_bus, parse_bus_spec
+from dbc.bus import BusError, BusSpec, interface_is_up, network_spec, open_bus, parse_bus_spec
 from dbc.embedded_bus import EmbeddedBusClient, EmbeddedBusProcess, EmbeddedBusServer
+from dbc.node_runtime import NodeError, NodeShell
 from hil.bus_run import Bench, bus_for_run
 
 NODE = str(Path(__file__).with_name("bus_node.py"))
@@ -326,3 +327,56 @@ def test_vcan_up_on_a_kernel_without_vcan_points_to_the_embedded_bus():
 def test_vcan_up_down_of_an_absent_interface_is_fine():
     result = run_vcan_up("--down", "vcan7")
     assert result.returncode == 0 and "already absent" in result.stdout
+
+
+# -- the DBC's two networks: the ECUs' bus and the bench's ------------------------------------------
+def test_one_hub_carries_separate_networks():
+    server = _hub()
+    try:
+        ecu_a, ecu_b = EmbeddedBusClient(server.url), EmbeddedBusClient(server.url)
+        bench_a, bench_b = (EmbeddedBusClient(f"{server.url}/bench"), EmbeddedBusClient(f"{server.url}/bench"))
+        ecu_a.send(can.Message(arbitration_id=0x101, is_extended_id=False, data=b"\x01"))
+        bench_a.send(can.Message(arbitration_id=0x7A0, is_extended_id=False, data=b"\x02"))
+        got_ecu, got_bench = ecu_b.recv(2.0), bench_b.recv(2.0)
+        assert (got_ecu.arbitration_id, bytes(got_ecu.data)) == (0x101, b"\x01")
+        assert (got_bench.arbitration_id, bytes(got_bench.data)) == (0x7A0, b"\x02")
+        # nothing crosses from one network to the other
+        assert ecu_b.recv(0.3) is None and bench_b.recv(0.3) is None
+        assert bench_a.recv(0.1) is None and ecu_a.recv(0.1) is None
+        for bus in (ecu_a, ecu_b, bench_a, bench_b):
+            bus.shutdown()
+    finally:
+        server.shutdown()
+        server.server_close()
+
+
+@pytest.mark.parametrize("ecu, bench", [("socketcan:vcan0", "socketcan:vcan1"), ("socketcan:can3", "socketcan:can4"),
+                                        ("virtual:bench", "virtual:bench-bench"),
+                                        ("embedded:4455", "embedded:tcp://127.0.0.1:4455/bench")])
+def test_the_bench_network_bus_is_derived_from_the_ecus(ecu, bench):
+    spec = network_spec(ecu, 1, "Bench")
+    assert (f"embedded:{spec.channel}" if spec.interface == "embedded" else str(spec)) == bench
+    assert network_spec(ecu, 0, "Ecu") == parse_bus_spec(ecu)
+
+
+def test_a_node_sends_each_message_on_its_own_networks_bus():
+    ecu_listener = can.Bus(interface="virtual", channel="net-ecu")
+    bench_listener = can.Bus(interface="virtual", channel="net-bench")
+    shell = NodeShell("PLANT", "virtual:net-ecu", other_networks={"Bench": "virtual:net-bench"})
+    try:
+        shell.send("TRUTH_SYNC", {"Cycle": 7})
+        shell.send("PLANT_SYNC", {"RunState": 0, "TimingMode": 0}, cycle=0)
+        truth, sync = bench_listener.recv(1.0), ecu_listener.recv(1.0)
+        assert shell.codec.lookup(truth.arbitration_id).name == "TRUTH_SYNC"
+        assert shell.codec.lookup(sync.arbitration_id).name == "PLANT_SYNC"
+        assert bench_listener.recv(0.1) is None and ecu_listener.recv(0.1) is None
+    finally:
+        shell.close()
+        ecu_listener.shutdown()
+        bench_listener.shutdown()
+    alone = NodeShell("ECU_FL", "virtual:net-ecu-2")
+    try:
+        with pytest.raises(NodeError, match="Bench network"):
+            alone.send("TRUTH_BODY", {"Roll": 0, "Pitch": 0, "HeaveAcc": 0, "Heave": 0})
+    finally:
+        alone.close()

@@ -9,8 +9,10 @@ import can
 import pytest
 
 from dbc.codec import CanCodec
-from hil.busload import frame_bits, measured_load, schedule_load
+from hil.busload import format_report, frame_bits, measured_load, measured_load_per_channel, schedule_load
+from hil.bus_logger import BusLogger
 from hil.candump_log import LogFormatError, format_line, parse_line, read_log
+from hil.log_analysis import decode_log
 
 CODEC = CanCodec()
 
@@ -86,10 +88,21 @@ def test_schedule_load_from_the_dbc():
     assert rows["PLANT_SENSORS_FL"].frames_per_s == pytest.approx(200.0)
     assert report.percent(rows["PLANT_SENSORS_FL"].worst_bits_per_s) == pytest.approx(5.4)
     assert report.percent(rows["ECU_FL_OUT"].worst_bits_per_s) == pytest.approx(200 * 115 / 5000)
-    # independent total: sum of 55 + 10*n bits at 1000/cycle frames/s over every message
-    expected = sum((55 + 10 * m.length) * 1000 / m.cycle_time for m in CODEC.database.messages)
+    # independent total: sum of 55 + 10*n bits at 1000/cycle frames/s over every message of the
+    # ECUs' network (the DBC's Network attribute, read here with cantools, not the codec)
+    def network(m):
+        attribute = m.dbc.attributes.get("Network")
+        return attribute.definition.choices[attribute.value] if attribute else "Ecu"
+
+    expected = sum((55 + 10 * m.length) * 1000 / m.cycle_time for m in CODEC.database.messages
+                   if network(m) == "Ecu")
     assert report.worst_percent == pytest.approx(100 * expected / 500_000)
-    assert report.protected_worst_percent < report.worst_percent
+    assert "TRUTH_BODY" not in rows and report.has_goal
+    # the ECUs' bus meets the goal with everything on it; the truth frames ride on the bench's
+    assert report.worst_percent <= 50.0
+    bench, _ = schedule_load(CODEC, 500_000, "Bench")
+    assert {r.name for r in bench.rows} == {"TRUTH_SYNC", "TRUTH_BODY", "TRUTH_FDELTA", "TRUTH_DAMPER_FORCE"}
+    assert not bench.has_goal
 
 
 def test_measured_load_of_a_log_following_the_schedule_matches_the_schedule():
@@ -102,8 +115,23 @@ def test_measured_load_of_a_log_following_the_schedule_matches_the_schedule():
             if k % period_cycles == 0:
                 lines.append(format_line(t, "vcan0", info.frame_id, bytes(info.length)))
     report = measured_load(read_log(lines), codec)
-    expected, _ = schedule_load(codec)
-    assert report.worst_percent == pytest.approx(expected.worst_percent, rel=0.01)
+    expected = sum(schedule_load(codec, network=n)[0].worst_percent for n in codec.networks())
+    assert report.worst_percent == pytest.approx(expected, rel=0.01)
+
+
+def test_measured_load_per_channel_reports_each_network_and_the_goal_on_the_ecus():
+    codec = CanCodec()
+    lines = []
+    for k in range(2000):
+        for info in codec.messages():
+            if k % round(info.cycle_time_s / 0.005) == 0:
+                channel = "vcan0" if info.network == "Ecu" else "vcan1"
+                lines.append(format_line(k * 0.005, channel, info.frame_id, bytes(info.length)))
+    ecu, bench = measured_load_per_channel(read_log(lines), codec)
+    assert "vcan0" in ecu.source and "Ecu network" in ecu.source and ecu.has_goal
+    assert "vcan1" in bench.source and "Bench network" in bench.source and not bench.has_goal
+    assert ecu.worst_percent == pytest.approx(schedule_load(codec)[0].worst_percent, rel=0.01)
+    assert "goal" in format_report(ecu) and "goal" not in format_report(bench)
 
 
 def hil(*args):
@@ -193,3 +221,30 @@ def test_analyze_measures_the_load_at_the_given_bitrate(tmp_path):
     assert loads[250_000] == pytest.approx(2 * loads[500_000])
     bad = hil("analyze", str(log), "--bitrate", "-5")
     assert bad.returncode == 2 and "--bitrate must be > 0" in bad.stderr
+
+
+def test_lockstep_logger_times_bench_frames_by_truth_sync_whichever_bus_is_read_first(tmp_path):
+    """The two networks' frames may reach the logger in either order: a truth frame read before
+    its cycle's PLANT_SYNC still gets that cycle's time, and the analysis puts it in that cycle."""
+    codec = CanCodec()
+    logger = BusLogger([(None, "vcan0"), (None, "vcan1")], codec, tmp_path, "sim", {})
+    ecu, bench = CanCodec(), CanCodec()
+    period = codec.info("PLANT_SYNC").cycle_time_s
+    for k in range(4):
+        sync = ecu.encode("PLANT_SYNC", {"RunState": 1, "TimingMode": 0}, cycle=k)
+        truth = [bench.encode("TRUTH_SYNC", {"Cycle": k}),
+                 bench.encode("TRUTH_BODY", {"Roll": 0.001 * k, "Pitch": 0, "HeaveAcc": 0, "Heave": 0})]
+        order = ([(f, 1) for f in truth] + [(sync, 0)]) if k % 2 else ([(sync, 0)] + [(f, 1) for f in truth])
+        for frame, network in order:
+            logger.record(frame, network)
+    logger.log.close()
+    lines = (tmp_path / "candump.log").read_text().splitlines()
+    times = [parse_line(line).timestamp_s - logger.origin_s for line in lines]
+    assert times == sorted(times)
+    body = codec.info("TRUTH_BODY").frame_id
+    body_times = [t for t, line in zip(times, lines) if parse_line(line).can_id == body]
+    assert body_times == pytest.approx([k * period for k in range(4)], abs=1e-5)
+    assert {parse_line(line).channel for line in lines if parse_line(line).can_id == body} == {"vcan1"}
+    decoded = decode_log(lines, codec)
+    assert decoded.cycles("TRUTH_BODY").tolist() == [0, 1, 2, 3]
+    assert decoded.values("TRUTH_BODY", "Roll") == pytest.approx([0.0, 0.001, 0.002, 0.003])

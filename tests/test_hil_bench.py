@@ -169,9 +169,10 @@ def test_can_utils_round_trip_a_lockstep_log(t2_run, tmp_path):
     """Lockstep timestamps are the run's Unix start + simulation time: log2asc writes one header and
     asc2log gives back every frame at the same time from the start (it dates the file itself)."""
     log = t2_run.out / "candump.log"
-    channel = log.read_text().split(maxsplit=2)[1]
+    channels = sorted({f.channel for f in read_log(log.read_text().splitlines())})  # the ECUs' and the bench's
+    assert len(channels) == 2
     asc, back = tmp_path / "run.asc", tmp_path / "back.log"
-    subprocess.run(["log2asc", "-I", str(log), "-O", str(asc), channel], capture_output=True, text=True, check=True)
+    subprocess.run(["log2asc", "-I", str(log), "-O", str(asc), *channels], capture_output=True, text=True, check=True)
     assert sum(line.startswith("date ") for line in asc.read_text().splitlines()) == 1
     subprocess.run(["asc2log", "-I", str(asc), "-O", str(back)], capture_output=True, text=True, check=True)
     original, returned = list(read_log(log.read_text().splitlines())), list(read_log(back.read_text().splitlines()))

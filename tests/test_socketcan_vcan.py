@@ -1,6 +1,7 @@
-"""Real SocketCAN on vcan0 with can-utils (run inside User-Mode Linux by CI: hil/uml-run).
+"""Real SocketCAN on vcan0 (the ECUs' bus) and vcan1 (the bench's) with can-utils (run inside
+User-Mode Linux by CI: hil/uml-run).
 
-Skipped where vcan0 is not up (this kernel has no CAN); ``hil/uml-run`` brings it up.
+Skipped where vcan0 and vcan1 are not up (this kernel has no CAN); ``hil/uml-run`` brings them up.
 """
 
 import json
@@ -24,7 +25,8 @@ ROOT = Path(__file__).resolve().parents[1]
 DBC = ROOT / "dbc" / "suspension.dbc"
 CODEC = CanCodec()
 pytestmark = [pytest.mark.vcan,
-              pytest.mark.skipif(not interface_is_up("vcan0"), reason="vcan0 is not up (see hil/uml-run)"),
+              pytest.mark.skipif(not (interface_is_up("vcan0") and interface_is_up("vcan1")),
+                                 reason="vcan0 and vcan1 are not up (see hil/uml-run)"),
               pytest.mark.skipif(shutil.which("candump") is None, reason="can-utils not installed")]
 
 
@@ -63,11 +65,11 @@ def test_kernel_receive_filters_take_effect():
 
 @pytest.fixture(scope="module")
 def captured_run(tmp_path_factory):
-    """A hil run on vcan0 recorded by the real candump -L alongside our logger."""
+    """A hil run on vcan0 + vcan1 recorded by the real candump -L alongside our logger."""
     out = tmp_path_factory.mktemp("vcan_run")
     capture = out / "candump_real.log"
     with open(capture, "w") as handle:
-        candump = subprocess.Popen(["candump", "-L", "vcan0"], stdout=handle, stderr=subprocess.PIPE)
+        candump = subprocess.Popen(["candump", "-L", "vcan0", "vcan1"], stdout=handle, stderr=subprocess.PIPE)
         time.sleep(0.5)
         done = run(sys.executable, "-m", "hil.cli", "run", "--road", "T2", "--duration", "3", "--fault-corner",
                    "FR", "--alpha", "0.2", "--fault-time", "1.5", "--bus", "socketcan:vcan0", "--out", str(out / "run"))
@@ -88,6 +90,12 @@ def test_hil_analyze_reproduces_the_metrics_from_a_real_candump_capture(captured
                 "max_current_a", "e2e_errors", "sim_s"):
         assert theirs[key] == pytest.approx(ours[key], rel=1e-9), key
     assert theirs["frames_in_log"] >= ours["frames_logged"]  # candump started first, stopped last
+    # the truth frames came over vcan1 only; the ECUs' bus alone meets the load goal
+    real = (captured_run / "candump_real.log").read_text().splitlines()
+    truth_ids = {CODEC.info(m.name).frame_id for m in CODEC.messages("Bench")}
+    assert {f.channel for f in read_log(real) if f.can_id in truth_ids} == {"vcan1"}
+    assert {f.channel for f in read_log(real) if f.can_id not in truth_ids} == {"vcan0"}
+    assert ours["bench_bus_load_percent"] > 0
 
 
 def _payloads(lines):
@@ -101,7 +109,7 @@ def test_canplayer_replays_our_log_and_the_stream_matches(captured_run, tmp_path
     ours = (captured_run / "run" / "candump.log").read_text().splitlines()
     replay = tmp_path / "replayed.log"
     with open(replay, "w") as handle:
-        candump = subprocess.Popen(["candump", "-L", "vcan0"], stdout=handle)
+        candump = subprocess.Popen(["candump", "-L", "vcan0", "vcan1"], stdout=handle)
         time.sleep(0.5)
         done = run("canplayer", "-I", str(captured_run / "run" / "candump.log"), timeout=600)
         time.sleep(0.5)
