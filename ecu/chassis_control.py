@@ -5,9 +5,10 @@ every damper's MR force each cycle so that the whole car's motion is best contro
 included, within what each semi-active damper can deliver. Three pure pieces:
 
 * **Estimator** (``estimate_state``), from the 16 sensors the supervisor already receives:
-  - each wheel's tyre force algebraically from its force balance (eq. 1d-4: F_t = k_s z_def +
-    F_sa - m_us zdd_us, with the held current and, once isolated, the leak's F_hat taken off),
-    hence the road height under it;
+  - the tyre forces: their loads on the body axes (heave force, roll and pitch moments) from the
+    inertial sensors (below), and only their warp mode, which loads no body axis, from each
+    wheel's force balance (eq. 1d-4: F_t = k_s z_def + F_sa - m_us zdd_us, with the held current
+    and, once isolated, the leak's F_hat taken off), hence the road height under each wheel;
   - body heave, roll and pitch rates by momentum: the suspension's impulse on the body over a
     period is the tyres' impulse plus the wheels' momentum change, and the tyre loads are smooth
     and, at the samples, measured (sprung and unsprung accelerometers, no damper model), so the

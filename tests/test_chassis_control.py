@@ -100,6 +100,24 @@ def test_the_estimator_sees_the_roll_a_rectified_damper_force_jacks_up():
     assert mean_error["blend towards level"] > 2 * mean_error["calibration"]
 
 
+def test_the_attitude_over_the_road_needs_no_damper_model():
+    """The tyres' loads on the body axes come from the inertial sensors: an error in the damper
+    model (wrong held current, wrong F_hat) moves only the tyre forces' warp mode, never the
+    estimated heave, roll and pitch (on T1 it once flipped the sign of the mean roll)."""
+    rng = np.random.default_rng(5)
+    sensors = np.concatenate([rng.normal(0, 2.0, 4), rng.normal(0, 20.0, 4), rng.normal(0, 0.02, 4),
+                              rng.normal(0, 0.2, 4)])
+    state = dataclasses.replace(chassis_control.initial_state(), body_attitude=np.array([0.01, 0.002, -0.001]))
+    r1 = chassis_control.rho1(DESIGN, sensors[chassis_control.ZDEF], sensors[chassis_control.ZDEFDOT])
+    x_a, _, attitude_a, _ = chassis_control.estimate_state(DESIGN, state, sensors, np.zeros(4), np.zeros(4), r1)
+    x_b, _, attitude_b, _ = chassis_control.estimate_state(DESIGN, state, sensors, np.array([6.0, 0.0, 3.0, 1.0]),
+                                                           np.array([800.0, 0.0, 0.0, 0.0]), r1)
+    assert attitude_b == pytest.approx(attitude_a, abs=1e-15)
+    road_change = x_b[chassis_control.ROAD] - x_a[chassis_control.ROAD]
+    assert np.abs(road_change).max() > 1e-4  # the model still sets the warp of the road under the wheels
+    assert DESIGN.corner_map.T @ road_change == pytest.approx(np.zeros(3), abs=1e-12)
+
+
 def test_a_chassis_force_the_damper_cannot_make_gives_zero_current():
     zdef, rate = 0.0, 0.1  # extension: the MR force is positive
     per_amp = DAMPER.fc_npa * np.tanh(DAMPER.a1_spm * rate)
