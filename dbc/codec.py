@@ -105,6 +105,18 @@ class MessageInfo:
     network: str  # the DBC's Network attribute: the bus it travels on (CanCodec.networks())
 
 
+@dataclass(frozen=True)
+class SignalInfo:
+    """A signal's description for tools (MCAP schemas, reports), read from the DBC."""
+
+    name: str
+    unit: str
+    comment: str
+    minimum: float | None
+    maximum: float | None
+    choices: dict[int, str]  # VAL_ table, raw value -> name (empty: none)
+
+
 class E2EStatus(enum.Enum):
     OK = "ok"
     REPEATED = "repeated"
@@ -157,6 +169,16 @@ class CanCodec:
         message, info = self._entry(name)
         skip = E2E_SIGNALS if info.e2e_data_id is not None else ()
         return [s.name for s in message.signals if s.name not in skip]
+
+    def signals(self, name: str) -> list[SignalInfo]:
+        """Every signal of a message (E2E ones included) with unit, comment, range and value table."""
+        message, _ = self._entry(name)
+        return [SignalInfo(sig.name, sig.unit or "", str(sig.comment or ""), sig.minimum, sig.maximum,
+                           {int(raw): str(label) for raw, label in (sig.choices or {}).items()})
+                for sig in message.signals]
+
+    def message_comment(self, name: str) -> str:
+        return str(self._entry(name)[0].comment or "")
 
     def signal_scale(self, name: str, signal: str) -> tuple[float, float]:
         """(factor, offset) of a signal: physical = factor * raw + offset."""

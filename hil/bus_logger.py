@@ -48,8 +48,34 @@ RAW_SCHEMA = {"type": "object", "properties": {
     "id": {"type": "integer"}, "is_extended": {"type": "boolean"}, "is_remote": {"type": "boolean"},
     "is_error": {"type": "boolean"}, "dlc": {"type": "integer"},
     "data": {"type": "string", "contentEncoding": "base64"}}}
+EVENT_SCHEMA = {"type": "object", "properties": {
+    "kind": {"type": "string", "description": "state (a value-table signal changed) or fault (leak onset, truth)"},
+    "source": {"type": "string", "description": "the DBC message it was seen in"},
+    "text": {"type": "string"}}}
 FRAME_STEP_S = 1e-6
 DRAIN_S = 0.3
+
+
+def message_schema(comment: str, signals) -> dict:
+    """A message's JSON schema from the DBC (``dbc.codec.SignalInfo``): units, ranges, comments, labels."""
+    props = {}
+    for sig in signals:
+        described = [sig.comment] if sig.comment else []
+        if sig.minimum is not None and sig.maximum is not None:
+            described.append(f"range {sig.minimum:g}..{sig.maximum:g}" + (f" {sig.unit}" if sig.unit else ""))
+        prop = {"type": "number", "description": "; ".join(described) or sig.name}
+        if sig.unit:
+            prop["x-unit"] = sig.unit
+        if sig.choices:
+            labels = ", ".join(f"{raw} = {label}" for raw, label in sorted(sig.choices.items()))
+            prop["description"] += f"; values: {labels}"
+            props[f"{sig.name}Name"] = {"type": "string", "enum": list(sig.choices.values()),
+                                        "description": f"the name of {sig.name}'s value (DBC value table)"}
+        props[sig.name] = prop
+    schema = {"type": "object", "properties": props}
+    if comment:
+        schema["description"] = comment
+    return schema
 
 
 def _compression():
@@ -60,7 +86,14 @@ def _compression():
 
 
 class McapRecorder:
-    """One MCAP file: a JSON channel per DBC message and a raw channel."""
+    """One MCAP file: a JSON channel per DBC message, a raw channel and an events channel.
+
+    Each message's JSON schema carries, from the DBC, the message's comment and per signal its
+    unit, range and comment (``description``, and the unit as ``x-unit``); a signal with a value
+    table also gets a string field ``<signal>Name`` holding the value's name. ``/events``: one
+    message per change of any value-table signal (node states, FTC state, isolated corner, corner
+    modes, run state) and per leak onset seen in the truth (TRUTH_FDELTA turning non-zero), so a
+    timeline (Foxglove's event panel, or any MCAP reader) shows what happened when."""
 
     def __init__(self, path: Path, codec: CanCodec, settings: dict):
         from mcap.writer import Writer
@@ -71,21 +104,30 @@ class McapRecorder:
         self.codec = codec
         raw_schema = self.writer.register_schema("can_frame", "jsonschema", json.dumps(RAW_SCHEMA).encode())
         self.raw_channel = self.writer.register_channel("/can/raw", "json", raw_schema)
+        events_schema = self.writer.register_schema("bench_event", "jsonschema", json.dumps(EVENT_SCHEMA).encode())
+        self.events_channel = self.writer.register_channel("/events", "json", events_schema)
         self.channels: dict[str, int] = {}
+        self.choices: dict[str, dict[str, dict[int, str]]] = {}
         for info in codec.messages():
-            props = {name: {"type": "number"} for name in self._signals(info.name)}
-            schema = self.writer.register_schema(info.name, "jsonschema",
-                                                 json.dumps({"type": "object", "properties": props}).encode())
+            signals = codec.signals(info.name)
+            self.choices[info.name] = {sig.name: sig.choices for sig in signals if sig.choices}
+            schema = self.writer.register_schema(info.name, "jsonschema", json.dumps(message_schema(
+                codec.message_comment(info.name), signals)).encode())
             self.channels[info.name] = self.writer.register_channel(
-                f"/can/{info.name}", "json", schema, {"frame_id": f"0x{info.frame_id:X}"})
+                f"/can/{info.name}", "json", schema, {"frame_id": f"0x{info.frame_id:X}", "network": info.network})
         now = time.time_ns()
         self.writer.add_attachment(now, now, codec.dbc_path.name, "text/x-dbc", codec.dbc_path.read_bytes())
         self.writer.add_metadata("run_settings", {k: str(v) for k, v in settings.items()})
         self.sequence = 0
+        self.last_choice: dict[tuple[str, str], str] = {}
+        self.leaking: set[str] = set()
+        self.events = 0
 
-    def _signals(self, name: str) -> list[str]:
-        message = self.codec.database.get_message_by_name(name)
-        return [s.name for s in message.signals]
+    def _event(self, ns: int, kind: str, source: str, text: str) -> None:
+        self.sequence += 1
+        self.events += 1
+        body = {"kind": kind, "source": source, "text": text}
+        self.writer.add_message(self.events_channel, ns, json.dumps(body).encode(), ns, self.sequence)
 
     def add(self, t_s: float, frame: can.Message) -> None:
         ns = int(round(t_s * 1e9))
@@ -102,6 +144,22 @@ class McapRecorder:
             _, signals = self.codec.decode(frame.arbitration_id, frame.data, is_extended=frame.is_extended_id)
         except CodecError:
             return
+        if not self.codec.crc_ok(info, frame.data):  # a frame the receivers reject is no event
+            self.writer.add_message(self.channels[info.name], ns, json.dumps(signals).encode(), ns, self.sequence)
+            return
+        for name, table in self.choices[info.name].items():
+            label = table.get(int(signals[name]), f"undefined {int(signals[name])}")
+            signals[f"{name}Name"] = label
+            previous = self.last_choice.get((info.name, name))
+            if label != previous:
+                self.last_choice[(info.name, name)] = label
+                text = f"{info.name}.{name}: {previous} -> {label}" if previous else f"{info.name}.{name}: {label}"
+                self._event(ns, "state", info.name, text)
+        if info.name == "TRUTH_FDELTA":
+            for name, value in signals.items():
+                if value != 0 and name not in self.leaking:
+                    self.leaking.add(name)
+                    self._event(ns, "fault", info.name, f"leak onset (truth): {name.removeprefix('FDelta')}")
         self.writer.add_message(self.channels[info.name], ns, json.dumps(signals).encode(), ns, self.sequence)
 
     def finish(self) -> None:

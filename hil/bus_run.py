@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -26,9 +27,11 @@ from dbc.codec import CanCodec
 from dbc.embedded_bus import EmbeddedBusDown, EmbeddedBusProcess, embedded_url
 from dbc.node_runtime import write_json_atomic
 from hil.log_analysis import analyze_file, format_report, write_plots
-from hil.reference import normalised, verdict
+from hil.progress import Progress
+from hil.reference import PassiveReference, normalised, verdict
 
 STOP_TIMEOUT_S = 10.0
+SIMULATED = re.compile(r"([0-9.]+) / [0-9.e+]+ s simulated")  # the plant's --progress lines
 
 
 class BenchError(Exception):
@@ -146,9 +149,12 @@ def _read_json(path: Path) -> dict | None:
         return None
 
 
-def run_bench(args, out: Path, settings: dict, reference: dict | None = None) -> tuple[int, dict]:
-    """Run the bench; returns (exit code, metrics). ``reference``: the passive run's metrics of the
-    same scenario (``hil.reference``), to normalise the figures by."""
+def run_bench(args, out: Path, settings: dict, reference: PassiveReference | None = None,
+              duration_s: float | None = None) -> tuple[int, dict]:
+    """Run the bench; returns (exit code, metrics). ``reference``: the passive run of the same
+    scenario (``hil.reference``), to normalise the figures by and to overlay on roll.png;
+    ``duration_s``: the simulated length, for the progress bar."""
+    duration_s = duration_s or settings.get("duration_s") or 1.0
 
     bench = Bench(out)
     codes: dict[str, int | None] = {}
@@ -163,6 +169,8 @@ def run_bench(args, out: Path, settings: dict, reference: dict | None = None) ->
                                                "--time", "sim" if args.mode == "lockstep" else "wall",
                                                "--settings", json.dumps(settings), "--ready-file", str(ready),
                                                "--summary", str(out / "nodes" / "logger.json")))
+        print(f"hil run: starting the logger, ECU_FL..ECU_RR, SUPERVISOR and PLANT on {bus} (bench network "
+              f"{bench_bus})", file=sys.stderr, flush=True)
         _wait_file(ready, logger, 30.0, "the logger")
         common = ["--bus", bus, "--controller", args.controller]
         for corner in CORNERS:
@@ -177,25 +185,33 @@ def run_bench(args, out: Path, settings: dict, reference: dict | None = None) ->
                                              "--summary", str(out / "nodes" / "PLANT.json")))
         started = time.monotonic()
         last_line = ""
-        while plant.poll() is None:
-            time.sleep(0.2)
-            failed = [n for n, p in bench.processes.items() if n != "PLANT" and p.poll() is not None]
-            if failed:
-                raise BenchError(f"{failed[0]} exited with code {bench.processes[failed[0]].returncode} "
-                                 f"during the run (see {out}/nodes/{failed[0]}.log)")
-            line = _last_progress(out / "nodes" / "PLANT.log")
-            if line and line != last_line:
-                print(line, file=sys.stderr, flush=True)
-                last_line = line
-            if time.monotonic() - started > args.timeout:
-                raise BenchError(f"the run did not finish within {args.timeout:g} s")
+        with Progress(duration_s, f"hil run over {bus}") as progress:
+            while plant.poll() is None:
+                time.sleep(0.2)
+                failed = [n for n, p in bench.processes.items() if n != "PLANT" and p.poll() is not None]
+                if failed:
+                    raise BenchError(f"{failed[0]} exited with code {bench.processes[failed[0]].returncode} "
+                                     f"during the run (see {out}/nodes/{failed[0]}.log)")
+                line = _last_progress(out / "nodes" / "PLANT.log")
+                if line and line != last_line:
+                    simulated = SIMULATED.search(line)
+                    if simulated:
+                        progress.update_to(float(simulated.group(1)))
+                    else:  # waiting for a node, a stall: the plant's own words
+                        progress.note(line)
+                    last_line = line
+                if time.monotonic() - started > args.timeout:
+                    raise BenchError(f"the run did not finish within {args.timeout:g} s")
+            if plant.returncode == 0:
+                progress.update_to(duration_s)
         codes["PLANT"] = plant.returncode
     finally:
         bench.stop()
     for name, process in bench.processes.items():
         codes.setdefault(name, process.returncode)
     summaries = {name: _read_json(out / "nodes" / f"{name}.json") for name in bench.processes}
-    decoded, metrics = analyze_file(out / "candump.log", CanCodec())
+    codec = CanCodec()
+    decoded, metrics = analyze_file(out / "candump.log", codec)
     plant_summary = summaries.get("PLANT") or {}
     senders = [n for n in bench.processes if n != "logger"]
     frames_sent = sum((summaries[n] or {}).get("frames_sent", 0) for n in senders)
@@ -212,9 +228,10 @@ def run_bench(args, out: Path, settings: dict, reference: dict | None = None) ->
     })
     metrics.update({k: settings[k] for k in ("controller", "allocation", "road") if k in settings})
     if reference is not None:
-        metrics.update(normalised(metrics, reference))
+        metrics.update(normalised(metrics, reference.metrics))
         metrics["verdict"] = verdict(metrics)
-    plots = write_plots(decoded, out)
+    plots = write_plots(decoded, out, codec, metrics,
+                        (reference.t_s, reference.roll_rad) if reference is not None else None)
     write_json_atomic(str(out / "metrics.json"), metrics)
     (out / "report.md").write_text(format_report(metrics, settings, plots))
     failed = {n: c for n, c in codes.items() if c not in (0, None)}

@@ -40,7 +40,8 @@ from hil.bus_logger import main as log_main
 from hil.bus_run import BenchError, bench_bus_for_run, run_bench
 from hil.candump_log import LogFormatError, read_log
 from hil.log_analysis import LogContentError, analyze_file, format_report, write_plots
-from hil.paper import format_table, run_study, write_study
+from hil.paper import format_table, run_study, study_duration_s, write_study
+from hil.progress import Progress
 from hil.reference import normalised, passive_reference, verdict
 from hil.scenario import InProcessBench, metrics
 from plant_sim import dynamics
@@ -107,9 +108,10 @@ def _cmd_run(args) -> int:
     out = _output_dir(args.out)
     calibration, codec, settings = load_calibration(), CanCodec(), load_isolation_settings()
     bench = InProcessBench(calibration, codec, settings, args.controller, allocation=args.allocation)
-    result = bench.run(sim)
+    with Progress(sim.duration_s, "hil run (in process)") as progress:
+        result = bench.run(sim, progress.update_to)
     data = metrics(sim, result)
-    data.update(normalised(data, passive_reference(sim, calibration, codec, settings)))
+    data.update(normalised(data, passive_reference(sim, calibration, codec, settings).metrics))
     data.update(verdict=verdict(data), controller=args.controller, allocation=args.allocation, road=sim.road.name,
                 fault_corner=sim.fault.corner, alpha=sim.fault.alpha, fault_time_s=sim.fault.onset_s,
                 mode="in-process")
@@ -194,7 +196,7 @@ def _cmd_analyze(args) -> int:
         print(f"  {key:<32}{value:.6g}" if isinstance(value, float) else f"  {key:<32}{value}")
     if args.out:
         out = _output_dir(args.out)
-        plots = write_plots(decoded, out) if decoded.series else []
+        plots = write_plots(decoded, out, codec, data) if decoded.series else []
         _write_json(out / "metrics.json", data)
         (out / "report.md").write_text(format_report(data, {"log": str(path)}, plots))
         print(f"wrote {out}/metrics.json, report.md and {len(plots)} plots")
@@ -205,7 +207,9 @@ def _cmd_paper(args) -> int:
     if not args.in_process:
         raise UsageError("hil paper over the bus is not available yet; add --in-process")
     out = _output_dir(args.out)
-    results, tables = run_study(load_calibration(), CanCodec(), load_isolation_settings())
+    with Progress(study_duration_s(), "hil paper (in process)") as progress:
+        results, tables = run_study(load_calibration(), CanCodec(), load_isolation_settings(),
+                                    progress=progress.update_to)
     print(format_table(results))
     for path in write_study(out, results, tables):
         print(f"wrote {path}")

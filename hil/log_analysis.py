@@ -195,6 +195,7 @@ def metrics_from_log(decoded: DecodedLog, period_s: float) -> dict:
         "tyre_force_rms_n": None,  # not on the bus
         "isolated_corner": isolated,
         "isolation_time_s": isolation_time,
+        "fault_onset_s": onset_s,
         "false_alarms": false_alarms,
         "fault_estimate_rel_rms_error": estimate_error,
         "max_current_a": max_current,
@@ -212,7 +213,11 @@ def metrics_from_log(decoded: DecodedLog, period_s: float) -> dict:
     }
 
 
-def write_plots(decoded: DecodedLog, out_dir: Path) -> list[Path]:
+def write_plots(decoded: DecodedLog, out_dir: Path, codec: CanCodec, metrics: dict | None = None,
+                passive_roll: tuple[np.ndarray, np.ndarray] | None = None) -> list[Path]:
+    """The run's plots. roll.png overlays ``passive_roll`` ((t, roll) of the passive reference) and
+    marks the leak's onset and the isolation (``metrics``); residuals.png marks the decision
+    threshold and ResidualNorm's DBC range limit, where the signal saturates."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -227,10 +232,22 @@ def write_plots(decoded: DecodedLog, out_dir: Path) -> list[Path]:
         plt.close(fig)
         written.append(path)
 
-    t = decoded.times("TRUTH_BODY")
+    metrics = metrics or {}
+    period = codec.info("PLANT_SYNC").cycle_time_s
     fig, ax = plt.subplots(figsize=(8, 3))
-    ax.plot(t, decoded.values("TRUTH_BODY", "Roll") * 1e3, lw=0.8)
-    ax.set(xlabel="t (s)", ylabel="roll (mrad)", title="Roll angle (TRUTH_BODY)")
+    if passive_roll is not None:
+        ax.plot(passive_roll[0], passive_roll[1] * 1e3, lw=0.8, color="0.6", label="passive (0 A), same scenario")
+    # simulation time from the cycle index (the log's own times include the wait for the nodes)
+    ax.plot(decoded.cycles("TRUTH_BODY") * period, decoded.values("TRUTH_BODY", "Roll") * 1e3, lw=0.8,
+            color="C0", label="this run")
+    for key, label, color in (("fault_onset_s", "leak onset", "C3"), ("isolation_time_s", "isolation", "C2")):
+        if metrics.get(key) is not None:
+            ax.axvline(metrics[key], color=color, lw=0.8, ls="--", label=f"{label} {metrics[key]:.3f} s")
+    title = "Roll angle (TRUTH_BODY)"
+    if metrics.get("roll_rms_normalised") is not None:
+        title += f": RMS {metrics['roll_rms_normalised']:.2f}x passive"
+    ax.set(xlabel="t (s)", ylabel="roll (mrad)", title=title)
+    ax.legend(fontsize=7, loc="upper right")
     save(fig, "roll.png")
     fig, axes = plt.subplots(4, 1, figsize=(8, 8), sharex=True)
     td = decoded.times("TRUTH_DAMPER_FORCE")
@@ -254,7 +271,9 @@ def write_plots(decoded: DecodedLog, out_dir: Path) -> list[Path]:
     for c in CORNERS:
         name = f"ECU_{c}_OUT"
         ax.plot(decoded.times(name), decoded.values(name, "ResidualNorm"), lw=0.6, label=c)
-    ax.axhline(1.0, color="k", lw=0.5, ls="--")
+    ax.axhline(1.0, color="k", lw=0.5, ls="--", label="threshold")
+    limit = codec.signal_range("ECU_FL_OUT", "ResidualNorm")[1]
+    ax.axhline(limit, color="C3", lw=0.6, ls=":", label=f"DBC range limit {limit:g} (saturates)")
     ax.set(xlabel="t (s)", ylabel="sqrt(score / threshold)", title="Isolation residuals (ResidualNorm)")
     ax.legend(fontsize=7)
     save(fig, "residuals.png")

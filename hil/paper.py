@@ -29,11 +29,18 @@ FAULT_FREE = {"lpv_fault_free": "lpv", "chassis_fault_free": "ftc_chassis"}  # c
 PAPER_NORMALISED_ROLL = {"T1": {"lpv": 0.78, "ftc": 0.18}, "T2": {"lpv": 0.75, "ftc": 0.57, "lpv_fault_free": 0.80}}
 
 
-def run_study(calibration, codec, settings, speed_kmh: float = 30.0):
+def study_duration_s() -> float:
+    """Simulated seconds of the whole study (its progress bar's total)."""
+    return sum(duration for duration, _ in TESTS.values()) * len(CONFIGS)
+
+
+def run_study(calibration, codec, settings, speed_kmh: float = 30.0, progress=None):
+    """Every test under every configuration; ``progress(simulated seconds done)`` as it goes."""
     benches = {c: InProcessBench(calibration, codec, settings, c) for c in ("passive", "lpv", "ftc")}
     benches["ftc_constrained"] = InProcessBench(calibration, codec, settings, "ftc", allocation="constrained")
     benches["ftc_chassis"] = InProcessBench(calibration, codec, settings, "ftc", allocation="chassis")
     results, tables = {}, {}
+    done_s = 0.0
     for test, (duration, fault) in TESTS.items():
         results[test], tables[test] = {}, {}
         for config in CONFIGS:
@@ -41,7 +48,9 @@ def run_study(calibration, codec, settings, speed_kmh: float = 30.0):
             run_fault = LeakFault() if config in FAULT_FREE else fault
             road = road_from_spec(test, speed_kmh, 3.67, None, 0)
             sim = PlantSimulation(road, duration, fault=run_fault)
-            result = benches[bench].run(sim)
+            result = benches[bench].run(sim, None if progress is None else
+                                        (lambda t, base=done_s: progress(base + t)))
+            done_s += duration
             results[test][config] = metrics(sim, result)
             tables[test][config] = result
         passive = results[test]["passive"]

@@ -8,7 +8,12 @@ the paper's normalised figures and ``hil paper``.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
+import numpy as np
+
 from hil.scenario import InProcessBench, metrics
+from plant_sim import dynamics
 from plant_sim.simulation import PlantSimulation
 
 # metric -> (normalised key, what a reader calls it)
@@ -18,9 +23,18 @@ NORMALISED = {"roll_rms_rad": ("roll_rms_normalised", "roll"),
               "tyre_force_rms_n": ("tyre_force_rms_normalised", "tyre force")}
 
 
-def passive_reference(sim: PlantSimulation, calibration, codec, settings) -> dict:
-    """Metrics of the same scenario in process with the passive dampers (0 A)."""
-    return metrics(sim, InProcessBench(calibration, codec, settings, "passive").run(sim))
+@dataclass(frozen=True)
+class PassiveReference:
+    metrics: dict  # the in-process metrics (``hil.scenario.metrics``)
+    t_s: np.ndarray  # sample times
+    roll_rad: np.ndarray  # roll at each sample (the overlay of roll.png)
+
+
+def passive_reference(sim: PlantSimulation, calibration, codec, settings) -> PassiveReference:
+    """The same scenario in process with the passive dampers (0 A): its metrics and roll trace."""
+    result = InProcessBench(calibration, codec, settings, "passive").run(sim)
+    t = np.arange(result.table.shape[0]) * sim.ecu_period_s
+    return PassiveReference(metrics(sim, result), t, result.table[:, dynamics.OUT_ROLL].copy())
 
 
 def normalised(run: dict, reference: dict) -> dict:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -62,8 +63,10 @@ class InProcessBench:
         """The plant's sensors as raw CAN counts (the codec's rounding and saturation)."""
         return np.rint(self.quantise(sensors) / self.quantise.lsb).astype(np.int64)
 
-    def run(self, sim: PlantSimulation) -> ScenarioResult:
+    def run(self, sim: PlantSimulation, progress: Callable[[float], None] | None = None) -> ScenarioResult:
+        """The whole run; ``progress(simulated seconds)`` is called once per simulated second."""
         started = time.perf_counter()
+        report_every = max(1, int(round(1.0 / sim.ecu_period_s)))
         n = sim.n_periods
         table = np.empty((n + 1, dynamics.N_OUTPUTS))
         estimates = np.zeros((n + 1, 4))
@@ -107,6 +110,8 @@ class InProcessBench:
             command, previous_setpoints = out.command, setpoints
             state, sample = sim.step(state, setpoints * wire.current_lsb_a)
             table[k + 1] = sample.truth
+            if progress is not None and (k + 1) % report_every == 0:
+                progress((k + 1) * sim.ecu_period_s)
         isolated = out.isolated_corner if out is not None else None
         isolated_at = out.isolated_at_s if out is not None else None
         return ScenarioResult(table, estimates, forces_log, status_log, residual_log, score_log,

@@ -163,6 +163,28 @@ def test_logs_decode_with_cantools_python_can_and_mcap(t2_run):
     assert metadata["run_settings"]["road"] == "T2"
 
 
+def test_mcap_schemas_carry_units_and_labels_and_events_mark_the_timeline(t2_run):
+    from mcap.reader import make_reader
+    with open(t2_run.out / "run.mcap", "rb") as handle:
+        reader = make_reader(handle)
+        summary = reader.get_summary()
+        schemas = {s.name: json.loads(s.data) for s in summary.schemas.values()}
+        events = [(m.log_time, json.loads(m.data)) for _, _, m in reader.iter_messages(topics=["/events"])]
+        sup = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/can/SUP_CMD"])]
+        origin_s = float({m.name: m.metadata for m in reader.iter_metadata()}["run_settings"]["time_origin_unix_s"])
+    acc = schemas["PLANT_SENSORS_FL"]["properties"]["AccSprung"]
+    assert acc["x-unit"] == "m/s^2" and "resolution 0.016" in acc["description"]
+    ftc = schemas["SUP_CMD"]["properties"]["FtcStateName"]
+    assert "COMPENSATING" in ftc["enum"] and "CHASSIS_CONTROL" in ftc["enum"]
+    assert sup[-1]["IsolatedCornerName"] == "FL"
+    texts = [e["text"] for _, e in events]
+    assert "SUP_CMD.IsolatedCorner: NONE -> FL" in texts
+    assert "leak onset (truth): FL" in texts
+    times = {e["text"]: t / 1e9 - origin_s for t, e in events}
+    assert times["leak onset (truth): FL"] == pytest.approx(1.5, abs=0.011)  # truth every 10 ms
+    assert times["SUP_CMD.IsolatedCorner: NONE -> FL"] == pytest.approx(t2_run.metrics["isolation_time_s"], abs=0.006)
+
+
 @pytest.mark.skipif(shutil.which("log2asc") is None or shutil.which("asc2log") is None,
                     reason="can-utils (log2asc, asc2log) not installed")
 def test_can_utils_round_trip_a_lockstep_log(t2_run, tmp_path):
