@@ -4,7 +4,8 @@ A node process is: open the bus, then loop receive -> decode (``dbc.codec.RxMoni
 timeouts) -> step (a pure function of ``ecu.corner_ecu`` / ``ecu.supervisor_ecu`` /
 ``plant_sim.simulation``) -> encode -> send. This module holds the parts that are the same for
 all of them; it knows no algorithm. SIGINT/SIGTERM set ``stop_requested``; the node finishes its
-loop and closes the bus.
+loop and closes the bus. (A node made in another thread, as the in-process node-loop tests do,
+installs no signal handler: its owner sets ``stop_requested``.)
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import json
 import os
 import signal
 import sys
+import threading
 import time
 
 import can
@@ -91,8 +93,9 @@ class NodeShell:
         self.frames_sent = 0
         self.stop_requested = False
         self.last_heard_s: dict[str, float] = {}
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, self._on_signal)
+        if threading.current_thread() is threading.main_thread():  # (a node in a thread is stopped by its owner)
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, self._on_signal)
 
     def _on_signal(self, *_):
         self.stop_requested = True

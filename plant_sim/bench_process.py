@@ -6,7 +6,8 @@ resolution, saturated to their range) and, every TRUTH_BODY period, on the bench
 DBC's second bus), TRUTH_SYNC with the cycle index and the truth frames; then
 * lockstep: wait for the four ECU_xx_OUT of cycle k (their counter) from the corners present,
   at most ``--stall-timeout`` of wall clock; a corner that misses it is reported (a stall) and
-  not waited for again until it is heard;
+  not waited for again until a setpoint frame of it is heard (a restarted corner's heartbeat comes
+  first, but it has not seen the current cycle's sensors: waiting for it then was a second stall);
 * realtime: wait until the cycle's deadline k*Ts on the wall clock; a corner without a setpoint
   of cycle k is a deadline miss, its latest valid setpoint is used (0 A once timed out);
 and advance the plant one period with those currents (``PlantSimulation.step``). A corner
@@ -107,9 +108,7 @@ class PlantNode:
                 break
             shell.heartbeat_if_due()
             if result is None or not result.info.name.startswith("ECU_") or not result.info.name.endswith("_OUT"):
-                if result is not None and result.info.name.startswith("HB_ECU_"):
-                    self.absent.discard(CORNERS.index(result.info.name[7:]))
-                continue
+                continue  # (a heartbeat alone does not end a corner's absence: see the module docstring)
             i = CORNERS.index(result.info.name[4:6])
             self.absent.discard(i)
             self.latest_setpoint[i] = int(result.signals["CurrentSetpoint"])
