@@ -28,7 +28,7 @@ from dbc.embedded_bus import EmbeddedBusDown, EmbeddedBusProcess, embedded_url
 from dbc.node_runtime import write_json_atomic
 from hil.log_analysis import analyze_file, format_report, write_plots
 from hil.progress import Progress
-from hil.reference import PassiveReference, normalised, verdict
+from hil.reference import PassiveReference, meaningful_floors, normalised, verdict
 
 STOP_TIMEOUT_S = 10.0
 SIMULATED = re.compile(r"([0-9.]+) / [0-9.e+]+ s simulated")  # the plant's --progress lines
@@ -228,7 +228,7 @@ def run_bench(args, out: Path, settings: dict, reference: PassiveReference | Non
     })
     metrics.update({k: settings[k] for k in ("controller", "allocation", "road") if k in settings})
     if reference is not None:
-        metrics.update(normalised(metrics, reference.metrics))
+        metrics.update(normalised(metrics, reference.metrics, meaningful_floors(codec)))
         metrics["verdict"] = verdict(metrics)
     plots = write_plots(decoded, out, codec, metrics,
                         (reference.t_s, reference.roll_rad) if reference is not None else None)

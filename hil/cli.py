@@ -42,7 +42,7 @@ from hil.candump_log import LogFormatError, read_log
 from hil.log_analysis import LogContentError, analyze_file, format_report, write_plots
 from hil.paper import format_table, run_study, study_duration_s, write_study
 from hil.progress import Progress
-from hil.reference import normalised, passive_reference, verdict
+from hil.reference import meaningful_floors, normalised, passive_reference, verdict
 from hil.scenario import InProcessBench, metrics
 from plant_sim import dynamics
 from plant_sim.cli import add_scenario_arguments, simulation_from_args
@@ -111,7 +111,8 @@ def _cmd_run(args) -> int:
     with Progress(sim.duration_s, "hil run (in process)") as progress:
         result = bench.run(sim, progress.update_to)
     data = metrics(sim, result)
-    data.update(normalised(data, passive_reference(sim, calibration, codec, settings).metrics))
+    data.update(normalised(data, passive_reference(sim, calibration, codec, settings).metrics,
+                           meaningful_floors(codec)))
     data.update(verdict=verdict(data), controller=args.controller, allocation=args.allocation, road=sim.road.name,
                 fault_corner=sim.fault.corner, alpha=sim.fault.alpha, fault_time_s=sim.fault.onset_s,
                 mode="in-process")

@@ -37,12 +37,27 @@ def passive_reference(sim: PlantSimulation, calibration, codec, settings) -> Pas
     return PassiveReference(metrics(sim, result), t, result.table[:, dynamics.OUT_ROLL].copy())
 
 
-def normalised(run: dict, reference: dict) -> dict:
-    """Each RMS of ``run`` over the reference's (None where either is missing or the reference is 0)."""
+# the truth signal each figure is read from on the bus (its DBC resolution bounds what a ratio means)
+TRUTH_SIGNALS = {"roll_rms_rad": ("TRUTH_BODY", "Roll"), "pitch_rms_rad": ("TRUTH_BODY", "Pitch"),
+                 "heave_acc_rms_mps2": ("TRUTH_BODY", "HeaveAcc")}
+MEANINGFUL_LSB = 10  # a reference RMS below this many bus resolutions gives no ratio
+
+
+def meaningful_floors(codec) -> dict:
+    """Per metric, the smallest reference RMS a ratio is computed against: ``MEANINGFUL_LSB`` times
+    the DBC resolution of the truth signal it is read from on the bus (a run whose road has not
+    reached the car yet would otherwise read "roll 0.00x passive")."""
+    return {key: MEANINGFUL_LSB * codec.signal_scale(*signal)[0] for key, signal in TRUTH_SIGNALS.items()}
+
+
+def normalised(run: dict, reference: dict, floors: dict | None = None) -> dict:
+    """Each RMS of ``run`` over the reference's (None where either is missing, or the reference is
+    0 or below its floor, ``meaningful_floors``)."""
     out = {}
     for key, (name, _) in NORMALISED.items():
         value, ref = run.get(key), reference.get(key)
-        out[name] = value / ref if value is not None and ref else None
+        floor = (floors or {}).get(key, 0.0)
+        out[name] = value / ref if value is not None and ref and ref > floor else None
     return out
 
 
@@ -50,7 +65,8 @@ def verdict(ratios: dict) -> str:
     """One line: roll against passive first (the paper's figure of merit), then its price."""
     roll = ratios.get("roll_rms_normalised")
     if roll is None:
-        return "no roll figure: nothing to compare with passive"
+        return ("no roll figure: nothing to compare with passive (no truth, or the passive run barely rolls: "
+                "the road has not reached the car?)")
     judgement = "better than passive" if roll < 0.98 else "worse than passive" if roll > 1.02 else "as passive"
     prices = [f"{label} {ratios[name]:.2f}x" for key, (name, label) in NORMALISED.items()
               if key != "roll_rms_rad" and ratios.get(name) is not None]

@@ -38,6 +38,15 @@ def test_passive_run_draws_no_current(tmp_path):
     assert metrics["roll_rms_normalised"] == 1.0 and "as passive" in metrics["verdict"]
 
 
+def test_a_run_too_short_for_the_road_to_reach_the_car_gives_no_ratio(tmp_path):
+    """T2's first bump reaches the front wheels at about 0.5 s: the passive roll RMS is 1.3e-6 rad, a
+    tenth of the bus's resolution, so there is nothing to compare (it read 'roll 3.3x passive')."""
+    result = hil("run", "--in-process", "--road", "T2", "--duration", "0.5", "--out", str(tmp_path / "s"))
+    assert result.returncode == 0, result.stderr
+    metrics = json.loads((tmp_path / "s" / "metrics.json").read_text())
+    assert metrics["roll_rms_normalised"] is None and metrics["verdict"].startswith("no roll figure")
+
+
 @pytest.mark.parametrize("args, message", [
     (["--road", "T2", "--mode", "warp"], "--mode must be lockstep or realtime"),
     (["--road", "T2", "--bus", "nonsense"], "is not INTERFACE:CHANNEL"),
