@@ -16,6 +16,7 @@ Rounding: physical values are converted to raw integers by cantools (round half 
 from __future__ import annotations
 
 import enum
+import functools
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,8 +38,19 @@ class CodecError(ValueError):
 
 
 def load_database(path: str | Path | None = None) -> cantools.database.can.Database:
-    """Load a DBC strictly (overlapping signals, bad lengths and syntax errors are refused)."""
-    path = Path(path) if path is not None else DEFAULT_DBC_PATH
+    """Load a DBC strictly (overlapping signals, bad lengths and syntax errors are refused); the
+    project's own DBC (no path) is parsed once per process and shared (nothing modifies it)."""
+    if path is None:
+        return _project_database()
+    return _parse_database(Path(path))
+
+
+@functools.lru_cache(maxsize=1)
+def _project_database() -> cantools.database.can.Database:
+    return _parse_database(DEFAULT_DBC_PATH)
+
+
+def _parse_database(path: Path) -> cantools.database.can.Database:
     try:
         database = cantools.database.load_file(str(path), database_format="dbc", strict=True)
     except FileNotFoundError:
@@ -302,13 +314,48 @@ class CanCodec:
         return compute_profile2_crc(bytes(data[:info.length]), info.e2e_data_id) == data[0]
 
 
+@dataclass(frozen=True)
+class WireLayout:
+    """Who is on the bus and what a sensor frame holds, read from the DBC (one copy of each fact)."""
+
+    nodes: tuple[str, ...]  # BU_ order, the TimeoutMask bit order: PLANT, ECU_FL..ECU_RR, SUPERVISOR
+    corners: tuple[str, ...]  # FL, FR, RL, RR: the corner ECUs' node names without "ECU_"
+    sensor_signals: tuple[str, ...]  # the signals of a PLANT_SENSORS_<corner> frame, E2E ones excluded
+
+    def sensor_message(self, corner: str) -> str:
+        return f"{SENSOR_MESSAGE_PREFIX}{corner}"
+
+
+CORNER_NODE_PREFIX = "ECU_"
+SENSOR_MESSAGE_PREFIX = "PLANT_SENSORS_"
+
+
+@functools.lru_cache(maxsize=8)
+def wire_layout(database=None) -> WireLayout:
+    """The layout of the DBC (default: the project's); a DBC without corner ECUs or sensor frames
+    is a CodecError."""
+    database = database if database is not None else load_database()
+    nodes = tuple(node.name for node in database.nodes)
+    corners = tuple(n[len(CORNER_NODE_PREFIX):] for n in nodes if n.startswith(CORNER_NODE_PREFIX))
+    if not corners:
+        raise CodecError("DBC names no corner ECU node (ECU_<corner>)")
+    try:
+        sensors = database.get_message_by_name(f"{SENSOR_MESSAGE_PREFIX}{corners[0]}")
+    except KeyError:
+        raise CodecError(f"DBC has no {SENSOR_MESSAGE_PREFIX}{corners[0]} message") from None
+    return WireLayout(nodes, corners, tuple(sig.name for sig in sensors.signals if sig.name not in E2E_SIGNALS))
+
+
 def sensor_quantiser(codec) -> Callable[[np.ndarray], np.ndarray]:
     """Sensor values as the ECUs decode them from the bus: DBC resolution (round half to even,
-    as the codec's encode) and range (saturated)."""
-    groups = ("AccSprung", "AccUnsprung", "SuspDeflection", "SuspDeflectionRate")
-    lsb = np.repeat([codec.signal_scale("PLANT_SENSORS_FL", g)[0] for g in groups], 4)
-    low = np.repeat([codec.signal_range("PLANT_SENSORS_FL", g)[0] for g in groups], 4)
-    high = np.repeat([codec.signal_range("PLANT_SENSORS_FL", g)[1] for g in groups], 4)
+    as the codec's encode) and range (saturated); the vector's order is the wire's, signal by
+    signal (``WireLayout.sensor_signals``), corner by corner within each."""
+    layout = wire_layout(codec.database)
+    message = layout.sensor_message(layout.corners[0])
+    groups, n = layout.sensor_signals, len(layout.corners)
+    lsb = np.repeat([codec.signal_scale(message, g)[0] for g in groups], n)
+    low = np.repeat([codec.signal_range(message, g)[0] for g in groups], n)
+    high = np.repeat([codec.signal_range(message, g)[1] for g in groups], n)
 
     def quantise(sensors: np.ndarray) -> np.ndarray:
         return np.rint(np.clip(sensors, low, high) / lsb) * lsb

@@ -20,15 +20,29 @@ import time
 
 import can
 
-from dbc.codec import CanCodec, CodecError, RxMonitor, RxResult, load_database, value_table
+from dbc.codec import CanCodec, CodecError, RxMonitor, RxResult, load_database, value_table, wire_layout
 from dbc.bus import BusError, network_spec, open_bus
 from dbc.embedded_bus import EmbeddedBusDown
 
-NODES = ("PLANT", "ECU_FL", "ECU_FR", "ECU_RL", "ECU_RR", "SUPERVISOR")  # TimeoutMask bit order
-PARTNER_MESSAGE = {"PLANT": "PLANT_SYNC", "ECU_FL": "ECU_FL_OUT", "ECU_FR": "ECU_FR_OUT",
-                   "ECU_RL": "ECU_RL_OUT", "ECU_RR": "ECU_RR_OUT", "SUPERVISOR": "SUP_CMD"}
+NODES = wire_layout().nodes  # BU_ order = the TimeoutMask bit order (the DBC's comment)
 # the wire's enums, by name from the DBC's VAL_ tables (no value is written here)
 _DATABASE = load_database()
+
+
+def _partner_messages() -> dict[str, str]:
+    """Each node's lead message, whose timeout means the node is gone: its highest-priority cyclic
+    message on the ECUs' network (PLANT_SYNC, ECU_xx_OUT, SUP_CMD)."""
+    codec = CanCodec()
+    ecu_network = codec.networks()[0]
+    lead = {}
+    for info in sorted(codec.messages(ecu_network), key=lambda m: m.frame_id):
+        for sender in info.senders:
+            if info.cycle_time_s and sender not in lead:
+                lead[sender] = info.name
+    return lead
+
+
+PARTNER_MESSAGE = _partner_messages()
 _NODE_STATE = value_table(_DATABASE, "HB_PLANT", "NodeState")
 STATE_INIT, STATE_WAITING, STATE_RUNNING, STATE_DEGRADED, STATE_STOPPING = (
     _NODE_STATE[name] for name in ("INIT", "WAITING", "RUNNING", "DEGRADED", "STOPPING"))

@@ -10,8 +10,10 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
+from dbc.codec import wire_layout
+
 CALIBRATION_PATH = Path(__file__).with_name("calibration.toml")
-CORNERS: tuple[str, ...] = ("FL", "FR", "RL", "RR")
+CORNERS: tuple[str, ...] = wire_layout().corners  # FL, FR, RL, RR: the DBC's corner ECUs
 
 
 class CalibrationError(ValueError):

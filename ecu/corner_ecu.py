@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from dbc.codec import load_database, value_table
+from dbc.codec import load_database, value_table, wire_layout
 from ecu import fdi, fdi_fixed_point, lpv_controller, lpv_fixed_point
 from ecu.calibration import CORNERS, Calibration
 from ecu.chassis_control import ChassisGains
@@ -40,7 +40,7 @@ from ecu.fault_isolation import IsolationSettings, loss_ratio_step, nominal_damp
 
 CONTROLLERS = ("passive", "lpv", "ftc")
 ZDEF, ZDEFDOT = fdi.ZDEF, fdi.ZDEFDOT
-SENSOR_SIGNALS = ("AccSprung", "AccUnsprung", "SuspDeflection", "SuspDeflectionRate")
+SENSOR_SIGNALS = wire_layout().sensor_signals  # of a PLANT_SENSORS_<corner> frame, the DBC's order
 
 # CornerMode and FtcState values: the DBC's VAL_ tables
 _CORNER_MODE = value_table(load_database(), "ECU_FL_OUT", "CornerMode")

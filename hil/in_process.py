@@ -12,6 +12,7 @@ import numpy as np
 
 from dbc.codec import sensor_quantiser
 from ecu import lpv_controller, lpv_fixed_point
+from ecu.calibration import CORNERS
 from plant_sim import dynamics
 from plant_sim.simulation import PlantSimulation
 
@@ -34,7 +35,7 @@ def run_closed_loop(sim: PlantSimulation, currents_of: Callable[[np.ndarray], np
 
 def lpv_corners(controllers: dict) -> Callable[[np.ndarray], np.ndarray]:
     """Four LPV corner controllers (FL, FR, RL, RR) as a sensors -> currents function."""
-    order = ("FL", "FR", "RL", "RR")
+    order = CORNERS
     states = {c: lpv_controller.initial_state(controllers[c]) for c in order}
     currents = np.zeros(4)
 
@@ -58,7 +59,7 @@ def lpv_fixed_point_corners(fixed: dict, codec) -> Callable[[np.ndarray], np.nda
     Sensor values are quantised to the raw CAN integers as the codec would (DBC factor,
     round half to even, saturated to the signal's range); the raw current is scaled back.
     """
-    order = ("FL", "FR", "RL", "RR")
+    order = CORNERS
     quantise = sensor_quantiser(codec)
     current_factor, _ = codec.signal_scale("ECU_FL_OUT", "CurrentSetpoint")
     states = {c: lpv_fixed_point.initial_state(fixed[c]) for c in order}

@@ -23,15 +23,15 @@ import time
 
 import numpy as np
 
-from dbc.codec import CanCodec, sensor_quantiser
+from dbc.codec import CanCodec, sensor_quantiser, wire_layout
 from dbc.node_runtime import (LOCKSTEP, REALTIME, RUN_FINISHED, RUN_RUNNING, STATE_RUNNING, NodeShell,
                               write_json_atomic)
 from plant_sim import dynamics
 from plant_sim.simulation import PlantSimulation
 
-CORNERS = ("FL", "FR", "RL", "RR")
-SENSOR_SIGNALS = ("AccSprung", "AccUnsprung", "SuspDeflection", "SuspDeflectionRate")
-ECU_NODES = ("ECU_FL", "ECU_FR", "ECU_RL", "ECU_RR", "SUPERVISOR")
+_LAYOUT = wire_layout()
+CORNERS, SENSOR_SIGNALS = _LAYOUT.corners, _LAYOUT.sensor_signals
+ECU_NODES = tuple(n for n in _LAYOUT.nodes if n != "PLANT")
 PRESENCE_S = 0.5
 MODES = {"lockstep": LOCKSTEP, "realtime": REALTIME}
 

@@ -14,7 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-CORNERS: tuple[str, ...] = ("FL", "FR", "RL", "RR")
+from dbc.codec import wire_layout
+
+CORNERS: tuple[str, ...] = wire_layout().corners  # FL, FR, RL, RR: the DBC's corners, the sensors' order
 
 
 class ParameterError(ValueError):
