@@ -29,6 +29,7 @@ from cantools.autosar.end_to_end import compute_profile2_crc
 
 DEFAULT_DBC_PATH = Path(__file__).with_name("suspension.dbc")
 E2E_SIGNALS = ("CRC", "Counter")
+COUNTER_SIGNAL = "Counter"
 NETWORK_ATTRIBUTE = "Network"  # message attribute: the bus a message travels on (ENUM, first = the ECUs')
 TIMEOUT_PERIODS = 10
 
@@ -264,7 +265,7 @@ class CanCodec:
                 self.last_saturated.append(sig_name)
             values[sig_name] = value
         if info.e2e_data_id is not None:
-            counter = (self._tx_counters.get(name, -1) + 1 if cycle is None else cycle) & 0xF
+            counter = counter_of(self._tx_counters.get(name, -1) + 1 if cycle is None else cycle)
             self._tx_counters[name] = counter
             values["Counter"] = counter
             values["CRC"] = 0
@@ -344,6 +345,38 @@ def wire_layout(database=None) -> WireLayout:
     except KeyError:
         raise CodecError(f"DBC has no {SENSOR_MESSAGE_PREFIX}{corners[0]} message") from None
     return WireLayout(nodes, corners, tuple(sig.name for sig in sensors.signals if sig.name not in E2E_SIGNALS))
+
+
+# -- the alive counter (E2E profile 2: 4 bits) and the plant cycle it stands for ------------------
+def _counter_modulo() -> int:
+    """The alive counter's range, from the DBC (PLANT_SYNC.Counter: 4 bits, 16 values)."""
+    message = load_database().get_message_by_name("PLANT_SYNC")
+    return 1 << message.get_signal_by_name(COUNTER_SIGNAL).length
+
+
+COUNTER_MODULO = _counter_modulo()
+
+
+def counter_of(cycle: int) -> int:
+    """The alive counter of plant cycle ``cycle`` (every node's control frames of it carry it)."""
+    return cycle % COUNTER_MODULO
+
+
+def previous_counter(counter: int) -> int:
+    return counter_of(counter - 1)
+
+
+def next_cycle(cycle: int, last_counter: int | None, counter: int) -> int:
+    """The cycle of a once-per-cycle frame after one of ``cycle`` with ``last_counter`` (or the
+    counter itself for the first frame): one counter step ahead, a repeated counter a full turn."""
+    if last_counter is None:
+        return counter
+    return cycle + (counter_of(counter - last_counter) or COUNTER_MODULO)
+
+
+def latest_cycle_with(counter: int, cycle: int) -> int:
+    """The latest cycle at or before ``cycle`` whose alive counter is ``counter``."""
+    return cycle - counter_of(cycle - counter)
 
 
 def sensor_quantiser(codec) -> Callable[[np.ndarray], np.ndarray]:
@@ -440,12 +473,12 @@ class RxMonitor:
             return E2EStatus.UNPROTECTED, 0
         if not self.codec.crc_ok(info, data):
             return E2EStatus.CRC_ERROR, 0
-        counter = int(signals["Counter"]) if "Counter" in signals else data[1] & 0xF
+        counter = int(signals[COUNTER_SIGNAL]) if COUNTER_SIGNAL in signals else counter_of(data[1])
         previous = state.last_counter
         state.last_counter = counter
         if previous is None or state.timed_out:
             return E2EStatus.OK, 0  # first frame, or first after a timeout: resynchronise
-        delta = (counter - previous) & 0xF
+        delta = counter_of(counter - previous)
         if delta == 1:
             return E2EStatus.OK, 0
         if delta == 0:

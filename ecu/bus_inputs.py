@@ -9,16 +9,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from dbc.codec import next_cycle, previous_counter
 from ecu.calibration import CORNERS
 from ecu.corner_ecu import SENSOR_SIGNALS, SupervisorCommand
 
 SENSOR_MESSAGES = tuple(f"PLANT_SENSORS_{c}" for c in CORNERS)
 OUTPUT_MESSAGES = tuple(f"ECU_{c}_OUT" for c in CORNERS)
-COUNTER_MODULO = 16
-
-
-def previous(counter: int) -> int:
-    return (counter - 1) % COUNTER_MODULO
+previous = previous_counter  # the counter of the cycle before
 
 
 class CycleInputs:
@@ -60,10 +57,9 @@ class CycleInputs:
             self.commands[counter] = command
             self.latest_command = command
         elif name == "PLANT_SYNC":
-            if self.sync is None or self.sync_cycle is None:
-                self.sync_cycle = counter
-            else:
-                self.sync_cycle += (counter - self.sync["Counter"]) % COUNTER_MODULO or COUNTER_MODULO
+            known = self.sync is not None and self.sync_cycle is not None
+            self.sync_cycle = next_cycle(self.sync_cycle if known else 0, self.sync["Counter"] if known else None,
+                                         counter)
             self.sync = {k: int(v) for k, v in signals.items()}
             self.held_at_sync[counter] = dict(self.latest_setpoint)
         return None

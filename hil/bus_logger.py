@@ -41,7 +41,7 @@ from pathlib import Path
 import can
 
 from dbc.bus import BusSpec, network_spec, open_bus, parse_bus_spec
-from dbc.codec import CanCodec, CodecError
+from dbc.codec import CanCodec, CodecError, next_cycle
 from hil.candump_log import format_line
 
 RAW_SCHEMA = {"type": "object", "properties": {
@@ -203,8 +203,7 @@ class BusLogger:
         if network == 0 and frame.arbitration_id == self.sync_id and not frame.is_extended_id:
             counter = self._counter(frame, "Counter")
             if counter is not None:
-                step = 1 if self.last_counter is None else ((counter - self.last_counter) & 0xF or 16)
-                self.cycle = counter if self.last_counter is None else self.cycle + step
+                self.cycle = next_cycle(self.cycle, self.last_counter, counter)
                 self.last_counter = counter
                 cycle_t = self.cycle * self.period_s
         elif network > 0 and frame.arbitration_id == self.truth_sync_id and not frame.is_extended_id:

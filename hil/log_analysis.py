@@ -26,7 +26,7 @@ from pathlib import Path
 import can
 import numpy as np
 
-from dbc.codec import CanCodec, CodecError, RxMonitor
+from dbc.codec import CanCodec, CodecError, RxMonitor, latest_cycle_with
 from ecu.calibration import CORNERS
 from hil.busload import DEFAULT_BITRATE, measured_load
 from hil.candump_log import LogFrame, read_log
@@ -134,7 +134,7 @@ def _cycle_of(info, signals: dict, sync_cycle: int) -> int:
     last PLANT_SYNC before them.
     """
     if info.name.startswith(CYCLE_MESSAGES_PREFIXES) and "Counter" in signals and sync_cycle >= 0:
-        return sync_cycle - (sync_cycle - int(signals["Counter"])) % 16
+        return latest_cycle_with(int(signals["Counter"]), sync_cycle)
     return sync_cycle
 
 

@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-from dbc.codec import CanCodec, sensor_quantiser, wire_layout
+from dbc.codec import CanCodec, counter_of, sensor_quantiser, wire_layout
 from dbc.node_runtime import (LOCKSTEP, REALTIME, RUN_FINISHED, RUN_RUNNING, STATE_RUNNING, NodeShell,
                               write_json_atomic)
 from plant_sim import dynamics
@@ -93,7 +93,7 @@ class PlantNode:
     def _collect(self, k: int, deadline_s: float) -> np.ndarray:
         """Setpoints (raw) of cycle k: received ones, else the latest valid one or 0."""
         shell = self.shell
-        counter = k & 0xF
+        counter = counter_of(k)
         got: dict[int, int] = {}
         lockstep = self.mode == LOCKSTEP
         while True:

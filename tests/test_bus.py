@@ -1,10 +1,15 @@
 """Bus selection and the embedded bus: nodes in separate processes see each other like on CAN."""
 
+import fcntl
 import json
 import os
+import pty
+import select
 import signal
+import struct
 import subprocess
 import sys
+import termios
 import threading
 import time
 from pathlib import Path
@@ -380,3 +385,40 @@ def test_a_node_sends_each_message_on_its_own_networks_bus():
             alone.send("TRUTH_BODY", {"Roll": 0, "Pitch": 0, "HeaveAcc": 0, "Heave": 0})
     finally:
         alone.close()
+
+
+def test_can_viewer_joins_a_running_bus_and_shows_its_frames(embedded_server):
+    """python-can's curses viewer, in a pseudo-terminal of 40 x 120, on the embedded bus."""
+    master, slave = pty.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 120, 0, 0))
+    viewer = subprocess.Popen([sys.executable, "-m", "can.viewer", "-i", "embedded", "-c", embedded_server.url],
+                              stdin=slave, stdout=slave, stderr=slave, env=dict(os.environ, TERM="xterm"))
+    os.close(slave)
+    screen = bytearray()
+
+    def read_for(seconds):
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            if select.select([master], [], [], 0.05)[0]:
+                try:
+                    screen.extend(os.read(master, 65536))
+                except OSError:
+                    return
+
+    try:
+        read_for(3.0)  # python start-up, curses, joining the bus
+        sender = open_bus(f"embedded:{embedded_server.url}")
+        for i in range(20):
+            sender.send(can.Message(arbitration_id=0x123, is_extended_id=False, data=bytes([0xDE, 0xAD, i])))
+            read_for(0.05)
+        sender.shutdown()
+        read_for(1.0)
+        os.write(master, b"q")
+        read_for(1.0)
+        assert viewer.wait(10) == 0
+    finally:
+        if viewer.poll() is None:
+            viewer.kill()
+        os.close(master)
+    text = screen.decode(errors="replace")
+    assert "0x123" in text and "DE AD" in text

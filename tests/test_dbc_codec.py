@@ -7,7 +7,8 @@ import crccheck
 import numpy as np
 import pytest
 
-from dbc.codec import CanCodec, CodecError, E2EStatus, RxMonitor, TIMEOUT_PERIODS, load_database
+from dbc.codec import (COUNTER_MODULO, TIMEOUT_PERIODS, CanCodec, CodecError, E2EStatus, RxMonitor, counter_of,
+                       latest_cycle_with, load_database, next_cycle, previous_counter, wire_layout)
 
 CODEC = CanCodec()
 CONTROL = [m for m in CODEC.messages() if not m.name.startswith("TRUTH_")]
@@ -250,3 +251,20 @@ def test_signal_ranges_cover_the_paper_scenarios(road, duration, fault, current_
                            ("HeaveAcc", dynamics.OUT_HEAVE_ACC), ("Heave", dynamics.OUT_HEAVE)):
         low, high = CODEC.signal_range("TRUTH_BODY", signal)
         assert low <= truth[:, column].min() and truth[:, column].max() <= high, signal
+
+
+def test_cycle_arithmetic_of_the_alive_counter_is_the_dbcs():
+    bits = CanCodec().database.get_message_by_name("PLANT_SYNC").get_signal_by_name("Counter").length
+    assert COUNTER_MODULO == 2 ** bits == 16
+    assert counter_of(33) == 1 and previous_counter(0) == 15
+    assert next_cycle(0, None, 5) == 5  # the first frame: its own counter
+    assert next_cycle(17, 1, 2) == 18 and next_cycle(17, 1, 4) == 20  # one step; two frames lost
+    assert next_cycle(17, 1, 1) == 33  # a repeated counter is a full turn later
+    assert latest_cycle_with(15, 33) == 31 and latest_cycle_with(1, 33) == 33
+
+
+def test_wire_layout_is_read_from_the_dbc():
+    layout = wire_layout()
+    assert layout.nodes == ("PLANT", "ECU_FL", "ECU_FR", "ECU_RL", "ECU_RR", "SUPERVISOR")
+    assert layout.corners == ("FL", "FR", "RL", "RR")
+    assert layout.sensor_signals == ("AccSprung", "AccUnsprung", "SuspDeflection", "SuspDeflectionRate")
