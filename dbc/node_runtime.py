@@ -27,6 +27,13 @@ from dbc.embedded_bus import EmbeddedBusDown
 NODES = wire_layout().nodes  # BU_ order = the TimeoutMask bit order (the DBC's comment)
 # the wire's enums, by name from the DBC's VAL_ tables (no value is written here)
 _DATABASE = load_database()
+_NODE_STATE = value_table(_DATABASE, "HB_PLANT", "NodeState")
+STATE_INIT, STATE_WAITING, STATE_RUNNING, STATE_DEGRADED, STATE_STOPPING = (
+    _NODE_STATE[name] for name in ("INIT", "WAITING", "RUNNING", "DEGRADED", "STOPPING"))
+_RUN_STATE = value_table(_DATABASE, "PLANT_SYNC", "RunState")
+RUN_IDLE, RUN_RUNNING, RUN_FINISHED = (_RUN_STATE[name] for name in ("IDLE", "RUNNING", "FINISHED"))
+_TIMING_MODE = value_table(_DATABASE, "PLANT_SYNC", "TimingMode")
+LOCKSTEP, REALTIME = _TIMING_MODE["LOCKSTEP"], _TIMING_MODE["REALTIME"]
 
 
 def _partner_messages() -> dict[str, str]:
@@ -43,13 +50,6 @@ def _partner_messages() -> dict[str, str]:
 
 
 PARTNER_MESSAGE = _partner_messages()
-_NODE_STATE = value_table(_DATABASE, "HB_PLANT", "NodeState")
-STATE_INIT, STATE_WAITING, STATE_RUNNING, STATE_DEGRADED, STATE_STOPPING = (
-    _NODE_STATE[name] for name in ("INIT", "WAITING", "RUNNING", "DEGRADED", "STOPPING"))
-_RUN_STATE = value_table(_DATABASE, "PLANT_SYNC", "RunState")
-RUN_IDLE, RUN_RUNNING, RUN_FINISHED = (_RUN_STATE[name] for name in ("IDLE", "RUNNING", "FINISHED"))
-_TIMING_MODE = value_table(_DATABASE, "PLANT_SYNC", "TimingMode")
-LOCKSTEP, REALTIME = _TIMING_MODE["LOCKSTEP"], _TIMING_MODE["REALTIME"]
 
 
 class NodeError(Exception):
