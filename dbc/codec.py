@@ -374,6 +374,12 @@ def next_cycle(cycle: int, last_counter: int | None, counter: int) -> int:
     return cycle + (counter_of(counter - last_counter) or COUNTER_MODULO)
 
 
+def nearest_cycle(value: int, modulo: int, cycle: int) -> int:
+    """The cycle nearest ``cycle`` that is ``value`` modulo ``modulo`` (a wrapped cycle count such
+    as TRUTH_SYNC.Cycle, read on another bus, that may come just before or after ``cycle``'s frames)."""
+    return value + modulo * round((max(cycle, 0) - value) / modulo)
+
+
 def latest_cycle_with(counter: int, cycle: int) -> int:
     """The latest cycle at or before ``cycle`` whose alive counter is ``counter``."""
     return cycle - counter_of(cycle - counter)

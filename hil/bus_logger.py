@@ -41,7 +41,7 @@ from pathlib import Path
 import can
 
 from dbc.bus import BusSpec, network_spec, open_bus, parse_bus_spec
-from dbc.codec import CanCodec, CodecError, next_cycle
+from dbc.codec import CanCodec, CodecError, nearest_cycle, next_cycle
 from hil.candump_log import format_line
 
 RAW_SCHEMA = {"type": "object", "properties": {
@@ -209,8 +209,7 @@ class BusLogger:
         elif network > 0 and frame.arbitration_id == self.truth_sync_id and not frame.is_extended_id:
             value = self._counter(frame, "Cycle")
             if value is not None:  # the cycle nearest the ECU bus's, modulo the signal's range
-                m = self.truth_cycle_modulo
-                self.bench_cycle = value + m * round((max(self.cycle, 0) - value) / m)
+                self.bench_cycle = nearest_cycle(value, self.truth_cycle_modulo, self.cycle)
         if network > 0 and self.bench_cycle >= 0:
             cycle_t = self.bench_cycle * self.period_s
         t = max(cycle_t, self.last_t + FRAME_STEP_S) if cycle_t is not None else self.last_t + FRAME_STEP_S

@@ -11,7 +11,7 @@ network's.
 
 from __future__ import annotations
 
-from collections import OrderedDict
+from collections import Counter, OrderedDict, defaultdict
 from dataclasses import dataclass
 from typing import Iterable
 
@@ -114,6 +114,17 @@ def measured_load(frames: Iterable[LogFrame], codec: CanCodec, bitrate: int = DE
     return LoadReport(rows, bitrate, source, duration_s=span, skipped=skipped, has_goal=has_goal)
 
 
+def channel_networks(frames: Iterable[LogFrame], codec: CanCodec) -> dict[str, str]:
+    """Each channel (interface name) of a log and the DBC network most of its known frames are on
+    (a channel without a DBC frame is left out)."""
+    tally: dict[str, Counter] = defaultdict(Counter)
+    for frame in frames:
+        info = codec.lookup(frame.can_id, frame.is_extended)
+        if info is not None:
+            tally[frame.channel][info.network] += 1
+    return {channel: counts.most_common(1)[0][0] for channel, counts in tally.items()}
+
+
 def measured_load_per_channel(frames: Iterable[LogFrame], codec: CanCodec, bitrate: int = DEFAULT_BITRATE,
                               source: str = "log") -> list[LoadReport]:
     """One report per channel of a log (each interface is a bus); the goal applies to a channel
@@ -121,10 +132,10 @@ def measured_load_per_channel(frames: Iterable[LogFrame], codec: CanCodec, bitra
     by_channel: "OrderedDict[str, list[LogFrame]]" = OrderedDict()
     for frame in frames:
         by_channel.setdefault(frame.channel, []).append(frame)
+    network_of = channel_networks([f for kept in by_channel.values() for f in kept], codec)
     reports = []
     for channel, kept in by_channel.items():
-        networks = [info.network for f in kept if (info := codec.lookup(f.can_id, f.is_extended)) is not None]
-        network = max(set(networks), key=networks.count) if networks else None
+        network = network_of.get(channel)
         label = f"{source}, channel {channel}" + (f" ({network} network)" if network else "")
         reports.append(measured_load(kept, codec, bitrate, source=label,
                                      has_goal=network in (None, codec.networks()[0])))

@@ -19,16 +19,16 @@ interface name) belongs to the DBC network most of its frames belong to. Bench-n
 
 from __future__ import annotations
 
-from collections import Counter, defaultdict
+from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import can
 import numpy as np
 
-from dbc.codec import CanCodec, CodecError, RxMonitor, latest_cycle_with
+from dbc.codec import CanCodec, CodecError, RxMonitor, latest_cycle_with, nearest_cycle
 from ecu.calibration import CORNERS
-from hil.busload import DEFAULT_BITRATE, measured_load
+from hil.busload import DEFAULT_BITRATE, channel_networks, measured_load
 from hil.candump_log import LogFrame, read_log
 from hil.reference import NORMALISED
 
@@ -70,7 +70,6 @@ def decode_log(lines, codec: CanCodec, source: str = "log", bitrate: int = DEFAU
     monitor = RxMonitor(codec)
     kept: list[LogFrame] = []
     ecu_network = codec.networks()[0]
-    channel_networks: dict[str, Counter] = defaultdict(Counter)
     truth_cycle_modulo = codec.signal_raw_range("TRUTH_SYNC", "Cycle")[1] + 1
     cycle = bench_cycle = -1
     for frame in read_log(lines, source):
@@ -86,7 +85,6 @@ def decode_log(lines, codec: CanCodec, source: str = "log", bitrate: int = DEFAU
         if info is None:
             decoded.unknown_ids += 1
             continue
-        channel_networks[frame.channel][info.network] += 1
         message = _as_message(frame)
         try:
             result = monitor.receive(message, frame.timestamp_s)
@@ -98,8 +96,7 @@ def decode_log(lines, codec: CanCodec, source: str = "log", bitrate: int = DEFAU
         if info.name == "PLANT_SYNC":
             cycle += 1
         if info.name == "TRUTH_SYNC":  # the bench network's own cycle marker, nearest the ECUs' count
-            value = int(result.signals["Cycle"])
-            bench_cycle = value + truth_cycle_modulo * round((max(cycle, 0) - value) / truth_cycle_modulo)
+            bench_cycle = nearest_cycle(int(result.signals["Cycle"]), truth_cycle_modulo, cycle)
         frame_cycle = (bench_cycle if info.network != ecu_network and bench_cycle >= 0
                        else _cycle_of(info, result.signals, cycle))
         decoded.series[info.name].append((frame.timestamp_s, frame_cycle, result.signals))
@@ -107,8 +104,7 @@ def decode_log(lines, codec: CanCodec, source: str = "log", bitrate: int = DEFAU
     decoded.e2e = {"e2e_errors": counts.errors, "crc_errors": counts.crc_errors,
                    "wrong_sequence": counts.wrong_sequence, "lost_frames": counts.lost_frames,
                    "repeated": counts.repeated}
-    # each channel's network: the one most of its DBC frames belong to
-    network_of = {channel: counts.most_common(1)[0][0] for channel, counts in channel_networks.items()}
+    network_of = channel_networks(kept, codec)
     for network in codec.networks():
         frames = [f for f in kept if network_of.get(f.channel, ecu_network) == network]
         try:

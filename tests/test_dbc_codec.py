@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from dbc.codec import (COUNTER_MODULO, TIMEOUT_PERIODS, CanCodec, CodecError, E2EStatus, RxMonitor, counter_of,
-                       latest_cycle_with, load_database, next_cycle, previous_counter, wire_layout)
+                       latest_cycle_with, load_database, nearest_cycle, next_cycle, previous_counter, wire_layout)
 
 CODEC = CanCodec()
 CONTROL = [m for m in CODEC.messages() if not m.name.startswith("TRUTH_")]
@@ -268,3 +268,10 @@ def test_wire_layout_is_read_from_the_dbc():
     assert layout.nodes == ("PLANT", "ECU_FL", "ECU_FR", "ECU_RL", "ECU_RR", "SUPERVISOR")
     assert layout.corners == ("FL", "FR", "RL", "RR")
     assert layout.sensor_signals == ("AccSprung", "AccUnsprung", "SuspDeflection", "SuspDeflectionRate")
+
+
+def test_a_wrapped_cycle_count_is_placed_nearest_the_reference_cycle():
+    assert nearest_cycle(3, 65536, 2) == 3 and nearest_cycle(3, 65536, 4) == 3  # just after or before
+    assert nearest_cycle(65535, 65536, 65536 + 1) == 65535
+    assert nearest_cycle(2, 65536, 65536 + 1) == 65536 + 2
+    assert nearest_cycle(0, 65536, -1) == 0  # before the first sync
