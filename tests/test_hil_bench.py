@@ -5,6 +5,7 @@ They run on the embedded bus by default, or on the bus given by --hil-bus (socke
 
 import json
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -354,3 +355,35 @@ def test_realtime_mode_reports_deadline_misses_and_jitter(hil_bench):
     assert m["rtf"] <= 1.02  # paced by the wall clock, never ahead of it
     if m["deadline_misses"] < 0.05 * setpoints:  # a machine fast enough for 200 Hz
         assert m["rtf"] > 0.95 and m["isolated_corner"] == "RR"
+
+
+def _processes_mentioning(text: str) -> list[int]:
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                if text in (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace"):
+                    found.append(int(entry.name))
+            except OSError:
+                continue
+    return found
+
+
+def test_sigterm_to_hil_run_stops_every_process_it_started(hil_bench, tmp_path):
+    out = tmp_path / "terminated"
+    run = subprocess.Popen([sys.executable, "-m", "hil.cli", "run", "--road", "T1", "--bus", hil_bench.bus,
+                            "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline, plant_log = time.monotonic() + 300, out / "nodes" / "PLANT.log"
+        while not (plant_log.exists() and "simulated" in plant_log.read_text(errors="replace")):  # running
+            assert run.poll() is None and time.monotonic() < deadline, run.communicate()[1]
+            time.sleep(0.2)
+        assert len(_processes_mentioning(str(out))) >= 6  # logger, 4 corners, supervisor, plant
+        run.terminate()
+        _, err = run.communicate(timeout=60)
+    finally:
+        if run.poll() is None:
+            run.kill()
+    assert run.returncode == 128 + signal.SIGTERM, err
+    assert "Traceback" not in err
+    assert _processes_mentioning(str(out)) == []
