@@ -149,12 +149,11 @@ def _read_json(path: Path) -> dict | None:
         return None
 
 
-def run_bench(args, out: Path, settings: dict, reference: PassiveReference | None = None,
-              duration_s: float | None = None) -> tuple[int, dict]:
+def run_bench(args, out: Path, settings: dict, reference: PassiveReference | None = None) -> tuple[int, dict]:
     """Run the bench; returns (exit code, metrics). ``reference``: the passive run of the same
     scenario (``hil.reference``), to normalise the figures by and to overlay on roll.png;
-    ``duration_s``: the simulated length, for the progress bar."""
-    duration_s = duration_s or settings.get("duration_s") or 1.0
+    ``settings["duration_s"]``, the simulated length, sizes the progress bar."""
+    duration_s = settings.get("duration_s") or 1.0
 
     bench = Bench(out)
     codes: dict[str, int | None] = {}
