@@ -64,6 +64,7 @@ class PlantNode:
         self.stall_timeout_s, self.start_timeout_s = stall_timeout_s, start_timeout_s
         self.progress = progress
         self.stalls = 0
+        self.cycle = 0  # cycles done (read by whoever watches the run, e.g. the node-loop tests)
         self.deadline_misses = 0
         self.jitter_s: list[float] = []
         self.absent: set[int] = set()
@@ -170,6 +171,7 @@ class PlantNode:
             self.setpoint_log[k] = setpoints
             state, sample = sim.step(state, setpoints * self.current_lsb_a)
             k += 1
+            self.cycle = k
             if self.progress and time.monotonic() - last_progress > 1.0:
                 last_progress = time.monotonic()
                 print(f"plant-sim run: {k * self.period_s:.1f} / {sim.duration_s:g} s simulated", file=sys.stderr,

@@ -3,6 +3,7 @@
 
 import itertools
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -51,14 +52,24 @@ def simulation(duration_s=2.0, fault=LeakFault("FL", 0.2, 1.0)):
     return PlantSimulation(road_from_spec("T2", 30.0, 3.67, None, 0), duration_s, fault=fault)
 
 
-def run_plant(nodes, sim, **kwargs):
-    plant = PlantNode(sim, nodes.bus, "lockstep", stall_timeout_s=kwargs.pop("stall_timeout_s", 1.0),
-                      start_timeout_s=30.0, **kwargs)
+def make_plant(nodes, sim, stall_timeout_s=1.0):
+    return PlantNode(sim, nodes.bus, "lockstep", stall_timeout_s=stall_timeout_s, start_timeout_s=30.0)
+
+
+def run_plant(nodes, sim, plant=None):
+    plant = plant or make_plant(nodes, sim)
     try:
         summary = plant.run()
     finally:
         plant.shell.close()
     return plant, summary
+
+
+def wait_for(condition, timeout_s=60.0):
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.01)
 
 
 def test_lockstep_in_threads_is_the_in_process_bench_frame_for_frame():
@@ -74,30 +85,25 @@ def test_lockstep_in_threads_is_the_in_process_bench_frame_for_frame():
     assert reference.isolated_corner == "FL"
 
 
-def after_start(nodes, *actions):
-    """A thread that, once the corners run, does each (delay s, action) in turn."""
-
-    def work():
-        while not any(n.has_run for n in nodes.corners.values()):
-            threading.Event().wait(0.01)
-        for delay_s, action in actions:
-            threading.Event().wait(delay_s)
-            action()
-
-    thread = threading.Thread(target=work, daemon=True)
-    thread.start()
-    return thread
-
-
 def test_when_the_supervisor_stops_the_corners_run_degraded_and_the_run_completes():
     nodes = Nodes()
+    sim = simulation(3.0, LeakFault())
+    plant = make_plant(nodes, sim)
     states = {}
-    helper = after_start(nodes, (0.3, lambda: nodes.stop(nodes.supervisor)),
-                         (0.5, lambda: states.update({c: n.shell.state for c, n in nodes.corners.items()})))
+
+    def stop_supervisor():
+        wait_for(lambda: plant.cycle >= 100)
+        nodes.stop(nodes.supervisor)
+        stopped_at = plant.cycle
+        wait_for(lambda: plant.cycle >= stopped_at + 40)
+        states.update({c: n.shell.state for c, n in nodes.corners.items()})
+
+    helper = threading.Thread(target=stop_supervisor, daemon=True)
+    helper.start()
     try:
-        plant, summary = run_plant(nodes, simulation(3.0, LeakFault()))
+        plant, summary = run_plant(nodes, sim, plant)
     finally:
-        helper.join(10.0)
+        helper.join(30.0)
         nodes.stop()
     assert summary["completed"] and summary["stalls"] == 0  # the plant never waits for the supervisor
     assert set(states.values()) == {STATE_DEGRADED}
@@ -105,25 +111,34 @@ def test_when_the_supervisor_stops_the_corners_run_degraded_and_the_run_complete
 
 
 def test_a_corner_that_stops_is_a_stall_then_passive_and_a_restarted_one_is_heard_again():
+    """Stop RR once the run is going; restart it 40 cycles after its stall (counted in cycles, not
+    seconds, so that a slow machine changes nothing)."""
     nodes = Nodes()
-    restarted = []
+    sim = simulation(3.0, LeakFault())
+    plant = make_plant(nodes, sim, stall_timeout_s=0.2)
+    marks = {}
 
-    def restart():
-        restarted.append(corner_process.CornerNode(corner_process.parse_args(["--corner", "RR", "--bus", nodes.bus])))
-        nodes.start(restarted[-1])
+    def stop_then_restart():
+        wait_for(lambda: plant.cycle >= 100)
+        nodes.stop(nodes.corners["RR"])
+        wait_for(lambda: plant.stalls >= 1)
+        marks["stall"] = plant.cycle
+        wait_for(lambda: plant.cycle >= marks["stall"] + 40)
+        marks["restart"] = plant.cycle
+        nodes.start(corner_process.CornerNode(corner_process.parse_args(["--corner", "RR", "--bus", nodes.bus])))
 
-    helper = after_start(nodes, (0.5, lambda: nodes.stop(nodes.corners["RR"])), (0.5, restart))
+    helper = threading.Thread(target=stop_then_restart, daemon=True)
+    helper.start()
     try:
-        plant, summary = run_plant(nodes, simulation(3.0, LeakFault()), stall_timeout_s=0.2)
+        plant, summary = run_plant(nodes, sim, plant)
     finally:
-        helper.join(10.0)
+        helper.join(30.0)
         nodes.stop()
-    assert restarted and summary["completed"] and summary["stalls"] == 1
+    assert "restart" in marks and summary["completed"] and summary["stalls"] == 1
     rr = plant.setpoint_log[:, CORNERS.index("RR")]
-    others = plant.setpoint_log[:, [CORNERS.index(c) for c in ("FL", "FR", "RL")]]
-    away = np.flatnonzero((rr == 0) & others.any(axis=1))
-    assert away.size > 20  # 0 A (passive) while it was away, as the others kept running
-    assert np.any(rr[away.max() + 1:] > 0)  # and its setpoints again after the restart
+    assert not rr[marks["stall"] + 1:marks["restart"]].any()  # 0 A (passive) while it was away
+    assert plant.setpoint_log[marks["stall"] + 1:marks["restart"], :3].any(axis=1).all()  # the others ran on
+    assert rr[marks["restart"]:].any()  # and its setpoints again after the restart
 
 
 @pytest.mark.parametrize("argv, message", [(["--corner", "XX", "--bus", "virtual:x"], "unknown corner"),
