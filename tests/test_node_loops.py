@@ -65,6 +65,18 @@ def run_plant(nodes, sim, plant=None):
     return plant, summary
 
 
+def run_plant_meanwhile(nodes, sim, plant, action):
+    """Run the plant while ``action`` (a disturbance watching ``plant.cycle``) runs in a thread;
+    every node is stopped at the end."""
+    helper = threading.Thread(target=action, daemon=True)
+    helper.start()
+    try:
+        return run_plant(nodes, sim, plant)
+    finally:
+        helper.join(30.0)
+        nodes.stop()
+
+
 def wait_for(condition, timeout_s=60.0):
     deadline = time.monotonic() + timeout_s
     while not condition():
@@ -98,13 +110,7 @@ def test_when_the_supervisor_stops_the_corners_run_degraded_and_the_run_complete
         wait_for(lambda: plant.cycle >= stopped_at + 40)
         states.update({c: n.shell.state for c, n in nodes.corners.items()})
 
-    helper = threading.Thread(target=stop_supervisor, daemon=True)
-    helper.start()
-    try:
-        plant, summary = run_plant(nodes, sim, plant)
-    finally:
-        helper.join(30.0)
-        nodes.stop()
+    plant, summary = run_plant_meanwhile(nodes, sim, plant, stop_supervisor)
     assert summary["completed"] and summary["stalls"] == 0  # the plant never waits for the supervisor
     assert set(states.values()) == {STATE_DEGRADED}
     assert plant.setpoint_log[-1].any()  # the corners' own law still runs
@@ -127,13 +133,7 @@ def test_a_corner_that_stops_is_a_stall_then_passive_and_a_restarted_one_is_hear
         marks["restart"] = plant.cycle
         nodes.start(corner_process.CornerNode(corner_process.parse_args(["--corner", "RR", "--bus", nodes.bus])))
 
-    helper = threading.Thread(target=stop_then_restart, daemon=True)
-    helper.start()
-    try:
-        plant, summary = run_plant(nodes, sim, plant)
-    finally:
-        helper.join(30.0)
-        nodes.stop()
+    plant, summary = run_plant_meanwhile(nodes, sim, plant, stop_then_restart)
     assert "restart" in marks and summary["completed"] and summary["stalls"] == 1
     rr = plant.setpoint_log[:, CORNERS.index("RR")]
     assert not rr[marks["stall"] + 1:marks["restart"]].any()  # 0 A (passive) while it was away
