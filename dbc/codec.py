@@ -205,6 +205,10 @@ class CanCodec:
         low, high = self._limits(message.get_signal_by_name(signal), True)
         return int(low), int(high)
 
+    def signal_modulo(self, name: str, signal: str) -> int:
+        """How many raw values a wrapping count signal takes (its raw maximum + 1)."""
+        return self.signal_raw_range(name, signal)[1] + 1
+
     def signal_range(self, name: str, signal: str) -> tuple[float, float]:
         message, _ = self._entry(name)
         sig = message.get_signal_by_name(signal)

@@ -177,7 +177,7 @@ class BusLogger:
         self.period_s = codec.info("PLANT_SYNC").cycle_time_s
         self.sync_id = codec.info("PLANT_SYNC").frame_id
         self.truth_sync_id = codec.info("TRUTH_SYNC").frame_id
-        self.truth_cycle_modulo = codec.signal_raw_range("TRUTH_SYNC", "Cycle")[1] + 1
+        self.truth_cycle_modulo = codec.signal_modulo("TRUTH_SYNC", "Cycle")
         self.log = open(out_dir / "candump.log", "w", buffering=1 << 16)
         self.origin_s = 0 if time_base == "wall" else int(time.time())  # sim time's Unix origin
         self.mcap_path = out_dir / "run.mcap"

@@ -70,7 +70,7 @@ def decode_log(lines, codec: CanCodec, source: str = "log", bitrate: int = DEFAU
     monitor = RxMonitor(codec)
     kept: list[LogFrame] = []
     ecu_network = codec.networks()[0]
-    truth_cycle_modulo = codec.signal_raw_range("TRUTH_SYNC", "Cycle")[1] + 1
+    truth_cycle_modulo = codec.signal_modulo("TRUTH_SYNC", "Cycle")
     cycle = bench_cycle = -1
     for frame in read_log(lines, source):
         if decoded.frames == 0:

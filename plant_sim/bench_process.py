@@ -59,7 +59,7 @@ class PlantNode:
             raise ValueError(f"the DBC cycle {self.period_s} s differs from the plant's period {sim.ecu_period_s} s")
         self.truth_every = max(1, int(round(codec.info("TRUTH_BODY").cycle_time_s / self.period_s)))
         self.quantise = sensor_quantiser(codec)
-        self.truth_cycle_modulo = codec.signal_raw_range("TRUTH_SYNC", "Cycle")[1] + 1
+        self.truth_cycle_modulo = codec.signal_modulo("TRUTH_SYNC", "Cycle")
         self.current_lsb_a = codec.signal_scale("ECU_FL_OUT", "CurrentSetpoint")[0]
         self.stall_timeout_s, self.start_timeout_s = stall_timeout_s, start_timeout_s
         self.progress = progress
