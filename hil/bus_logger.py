@@ -16,7 +16,9 @@ writes them (``emb0`` / ``emb1`` for the embedded bus's two networks).
 While recording, a frame costs one receive and one log line; decoding and the MCAP are done at
 the end from the frames kept in memory (≈ 100 bytes a frame), so the logger keeps up with the
 bus in real time even where the machine is slow (on SocketCAN a reader that falls behind loses
-frames when its socket buffer fills, as on a real bus; the buffer is also enlarged to 8 MiB).
+frames when its socket buffer fills, as on a real bus: the buffer is enlarged to 8 MiB where the
+kernel allows it, and the frames the kernel still dropped are counted, from SO_MEMINFO, in the
+summary as ``frames_dropped_by_kernel``).
 
 Timestamps: ``wall`` = the Unix time of reception (as candump); ``sim`` = simulation time, for
 lockstep runs: the logger's start, a whole Unix second (``time_origin_unix_s`` in the MCAP's
@@ -34,6 +36,7 @@ import os
 import select
 import signal
 import socket as socket_module
+import struct
 import sys
 import time
 from pathlib import Path
@@ -263,19 +266,47 @@ class BusLogger:
         recorder.finish()
 
 
-def _enlarge_receive_buffer(bus, size: int = 8 << 20) -> None:
-    """A larger kernel receive buffer for a SocketCAN logger (bursts while the disk is busy)."""
+# Linux socket options python's socket module does not name (asm-generic/socket.h).
+SO_RCVBUFFORCE = getattr(socket_module, "SO_RCVBUFFORCE", 33)
+SO_MEMINFO = getattr(socket_module, "SO_MEMINFO", 55)
+SK_MEMINFO_DROPS = 8  # index of the drop count in SO_MEMINFO's u32 array (linux/sock_diag.h)
+RECEIVE_BUFFER_BYTES = 8 << 20
+
+
+def _kernel_socket(bus) -> socket_module.socket | None:
     sock = getattr(bus, "socket", None)
-    if not isinstance(sock, socket_module.socket):
-        return
-    for option in (getattr(socket_module, "SO_RCVBUFFORCE", None), socket_module.SO_RCVBUF):
-        if option is None:
-            continue
+    return sock if isinstance(sock, socket_module.socket) else None
+
+
+def enlarge_receive_buffer(bus, size: int = RECEIVE_BUFFER_BYTES) -> int | None:
+    """A larger kernel receive buffer for a SocketCAN logger, so it rides out seconds without the
+    CPU (a loaded machine, User-Mode Linux) instead of losing frames. SO_RCVBUFFORCE (root or
+    CAP_NET_ADMIN) passes ``net.core.rmem_max``; otherwise SO_RCVBUF, capped by it. Returns the
+    size the kernel granted (None: not a kernel socket)."""
+    sock = _kernel_socket(bus)
+    if sock is None:
+        return None
+    for option in (SO_RCVBUFFORCE, socket_module.SO_RCVBUF):
         try:
             sock.setsockopt(socket_module.SOL_SOCKET, option, size)
-            return
+            break
         except OSError:
             continue
+    return sock.getsockopt(socket_module.SOL_SOCKET, socket_module.SO_RCVBUF)
+
+
+def kernel_drops(bus) -> int | None:
+    """Frames the kernel dropped for this socket because its receive buffer was full
+    (SO_MEMINFO's drop count, Linux >= 4.6; None where there is no such count)."""
+    sock = _kernel_socket(bus)
+    if sock is None:
+        return None
+    try:
+        raw = sock.getsockopt(socket_module.SOL_SOCKET, SO_MEMINFO, 4 * 16)
+    except OSError:
+        return None
+    values = struct.unpack(f"{len(raw) // 4}I", raw[:len(raw) // 4 * 4])
+    return values[SK_MEMINFO_DROPS] if len(values) > SK_MEMINFO_DROPS else None
 
 
 def channel_name_for(spec: BusSpec, index: int = 0) -> str:
@@ -297,10 +328,11 @@ def main(args) -> int:
     for index, network in enumerate(codec.networks()[1:], start=1):
         specs.append(parse_bus_spec(args.bench_bus) if args.bench_bus else network_spec(spec, index, network))
     buses: list[tuple[can.BusABC, str]] = []
+    buffers: list[int | None] = []
     try:
         for index, bus_spec in enumerate(specs):
             bus = open_bus(bus_spec)
-            _enlarge_receive_buffer(bus)
+            buffers.append(enlarge_receive_buffer(bus))
             buses.append((bus, channel_name_for(bus_spec, index)))
     except Exception:
         _shutdown(buses)
@@ -314,12 +346,16 @@ def main(args) -> int:
     signal.signal(signal.SIGTERM, _stop)
     try:
         count = logger.run(args.ready_file)
+        drops = [kernel_drops(bus) for bus, _ in buses]
     finally:
         logger.close()
         _shutdown(buses)
+    known = [d for d in drops if d is not None]
     if args.summary:
         tmp = f"{args.summary}.tmp"
-        Path(tmp).write_text(json.dumps({"frames_logged": count}) + "\n")
+        Path(tmp).write_text(json.dumps({
+            "frames_logged": count, "receive_buffer_bytes": buffers,
+            "frames_dropped_by_kernel": sum(known) if known else None}) + "\n")
         os.replace(tmp, args.summary)
     names = " + ".join(name for _, name in buses)
     print(f"hil log: {count} frames ({names}) -> {out}/candump.log, {out}/run.mcap", file=sys.stderr)

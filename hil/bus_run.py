@@ -214,10 +214,12 @@ def run_bench(args, out: Path, settings: dict, reference: PassiveReference | Non
     plant_summary = summaries.get("PLANT") or {}
     senders = [n for n in bench.processes if n != "logger"]
     frames_sent = sum((summaries[n] or {}).get("frames_sent", 0) for n in senders)
-    frames_logged = (summaries.get("logger") or {}).get("frames_logged", decoded.frames)
+    logger_summary = summaries.get("logger") or {}
+    frames_logged = logger_summary.get("frames_logged", decoded.frames)
     metrics.update({
         "frames_sent": frames_sent, "frames_logged": frames_logged,
         "frames_lost": frames_sent - frames_logged,
+        "frames_dropped_at_logger": logger_summary.get("frames_dropped_by_kernel"),
         "deadline_misses": plant_summary.get("deadline_misses"),
         "stalls": plant_summary.get("stalls"),
         "jitter_p50_ms": plant_summary.get("jitter_p50_ms"), "jitter_p99_ms": plant_summary.get("jitter_p99_ms"),
@@ -240,7 +242,11 @@ def run_bench(args, out: Path, settings: dict, reference: PassiveReference | Non
               f"see {out}/nodes/", file=sys.stderr)
         code = 1
     if frames_sent != frames_logged:
-        print(f"hil run: {frames_sent} frames sent but {frames_logged} logged", file=sys.stderr)
+        dropped = logger_summary.get("frames_dropped_by_kernel")
+        why = (f" (the kernel dropped {dropped} at the logger's full receive buffer of "
+               f"{max(b or 0 for b in logger_summary.get('receive_buffer_bytes') or [0])} bytes: "
+               f"the logger lacked CPU; raise net.core.rmem_max or run it as root)") if dropped else ""
+        print(f"hil run: {frames_sent} frames sent but {frames_logged} logged{why}", file=sys.stderr)
         code = 1
     if not plant_summary.get("completed"):
         code = code or 1

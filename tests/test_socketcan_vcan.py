@@ -19,6 +19,7 @@ import pytest
 
 from dbc.codec import CanCodec
 from dbc.bus import interface_is_up, open_bus
+from hil.bus_logger import enlarge_receive_buffer, kernel_drops
 from hil.candump_log import read_log
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -45,6 +46,33 @@ def test_vcan_up_succeeds_and_is_idempotent():
     assert extra.returncode == 0 and interface_is_up("vcan7")
     down = run(str(ROOT / "hil" / "vcan-up"), "--down", "vcan7")
     assert down.returncode == 0 and not interface_is_up("vcan7")
+
+
+def test_the_logger_gets_its_large_buffer_and_counts_what_the_kernel_dropped():
+    """A reader that does not read while 3000 frames pass loses some at its full buffer; the
+    count the logger reports (SO_MEMINFO) is exactly the frames it did not receive."""
+    small = open_bus("socketcan:vcan0")
+    large = open_bus("socketcan:vcan0")
+    sender = open_bus("socketcan:vcan0")
+    try:
+        granted = enlarge_receive_buffer(large)
+        if os.geteuid() == 0:  # SO_RCVBUFFORCE passes net.core.rmem_max
+            assert granted >= 8 << 20
+        assert kernel_drops(small) == 0
+        sent = 3000
+        for k in range(sent):
+            sender.send(can.Message(arbitration_id=0x123, is_extended_id=False, data=k.to_bytes(2, "big")))
+        received = 0
+        while small.recv(0.2) is not None:
+            received += 1
+        assert 0 < received < sent
+        assert kernel_drops(small) == sent - received
+        if os.geteuid() == 0:
+            assert kernel_drops(large) == 0
+            assert sum(1 for _ in iter(lambda: large.recv(0.2), None)) == sent
+    finally:
+        for bus in (small, large, sender):
+            bus.shutdown()
 
 
 def test_kernel_receive_filters_take_effect():
