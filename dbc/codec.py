@@ -6,9 +6,13 @@
   message whose DBC attribute ``E2EProfile`` is ``P02`` the codec fills the 4-bit ``Counter``
   (per message, per codec instance) and the ``CRC`` (CRC8H2F over bytes 1.. plus the message's
   ``E2EDataID``; the same data ID for all 16 counter values). Callers never pass them.
-* ``RxMonitor`` classifies received protected frames OK / REPEATED / LOST (wrong sequence) /
-  CRC_ERROR and flags a message as timed out after ``TIMEOUT_PERIODS`` cycle periods without a
-  valid frame (the opendbc convention). Time is passed in explicitly.
+* ``RxMonitor`` checks every received frame with AUTOSAR E2E profile 2 semantics (its docstring):
+  LENGTH_ERROR, CRC_ERROR, RANGE_ERROR, then the alive counter against the last accepted one:
+  OK, OK_SOME_LOST (data usable), REPEATED, WRONG_SEQUENCE (data not used; resynchronised only
+  by a run of frames continuing the new sequence, never by adopting a rejected frame's counter),
+  and flags a message as timed out after ``TIMEOUT_PERIODS`` cycle periods without a valid frame
+  (the opendbc convention). Per-message parameters are DBC attributes (``E2EMaxDeltaCounter``,
+  ``E2ESyncCounterInit``). Time is passed in explicitly.
 
 Rounding: physical values are converted to raw integers by cantools (round half to even).
 """
@@ -18,7 +22,7 @@ from __future__ import annotations
 import enum
 import functools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Callable
 
@@ -31,6 +35,8 @@ DEFAULT_DBC_PATH = Path(__file__).with_name("suspension.dbc")
 E2E_SIGNALS = ("CRC", "Counter")
 COUNTER_SIGNAL = "Counter"
 NETWORK_ATTRIBUTE = "Network"  # message attribute: the bus a message travels on (ENUM, first = the ECUs')
+MAX_DELTA_ATTRIBUTE = "E2EMaxDeltaCounter"  # counter steps a receiver accepts (1: no frame may be missing)
+SYNC_ATTRIBUTE = "E2ESyncCounterInit"  # frames continuing a new sequence before its data is used again
 TIMEOUT_PERIODS = 10
 
 
@@ -88,6 +94,19 @@ def _attribute(message, name: str):
     return attr.value
 
 
+def _int_attribute(database, message, name: str, fallback: int) -> int:
+    """An INT message attribute: the message's value, else the DBC's default, else ``fallback``."""
+    value = _attribute(message, name)
+    if value is None:
+        definitions = database.dbc.attribute_definitions if database.dbc is not None else {}
+        definition = definitions.get(name)
+        value = definition.default_value if definition is not None else None
+    try:
+        return int(value) if value is not None else fallback
+    except (TypeError, ValueError):
+        raise CodecError(f"DBC attribute {name} of {message.name} must be an integer, got {value!r}") from None
+
+
 def _networks(database) -> tuple[str, ...]:
     """The Network attribute's values in definition order (the default first); one unnamed bus
     (``("Ecu",)``) for a DBC without the attribute."""
@@ -116,6 +135,8 @@ class MessageInfo:
     senders: tuple[str, ...]
     e2e_data_id: int | None  # None: not E2E protected
     network: str  # the DBC's Network attribute: the bus it travels on (CanCodec.networks())
+    max_delta_counter: int = 1  # E2EMaxDeltaCounter: accepted counter step (RxMonitor)
+    sync_counter_init: int = 1  # E2ESyncCounterInit: frames to resynchronise after a wrong sequence
 
 
 @dataclass(frozen=True)
@@ -131,10 +152,15 @@ class SignalInfo:
 
 
 class E2EStatus(enum.Enum):
+    """A received frame's check result (AUTOSAR E2E profile 2 status names, plus length and range)."""
+
     OK = "ok"
+    OK_SOME_LOST = "ok_some_lost"  # 1 < counter step <= E2EMaxDeltaCounter, or a completed resynchronisation
     REPEATED = "repeated"
-    LOST = "lost"  # wrong sequence: one or more frames missing before this one
+    WRONG_SEQUENCE = "wrong_sequence"  # counter step > E2EMaxDeltaCounter: data not used
     CRC_ERROR = "crc_error"
+    LENGTH_ERROR = "length_error"  # DLC is not the DBC's length
+    RANGE_ERROR = "range_error"  # a signal's raw value outside its DBC [min, max]
     UNPROTECTED = "unprotected"
 
 
@@ -146,6 +172,8 @@ class CanCodec:
         self.dbc_path = Path(dbc_path) if dbc_path is not None else DEFAULT_DBC_PATH
         self._by_name = {}
         self._by_id = {}
+        # per message: (signal, raw low, raw high, physical low, physical high, tolerance)
+        self._range_limits: dict[str, list[tuple[str, float, float, float, float, float]]] = {}
         self.network_names = _networks(self.database)
         for message in self.database.messages:
             data_id = None
@@ -159,7 +187,15 @@ class CanCodec:
             info = MessageInfo(message.name, message.frame_id, message.is_extended_frame,
                                message.length, cycle_ms / 1000.0 if cycle_ms else None,
                                tuple(message.senders), data_id,
-                               _attribute(message, NETWORK_ATTRIBUTE) or self.network_names[0])
+                               _attribute(message, NETWORK_ATTRIBUTE) or self.network_names[0],
+                               _int_attribute(self.database, message, MAX_DELTA_ATTRIBUTE, 1),
+                               _int_attribute(self.database, message, SYNC_ATTRIBUTE, 1))
+            if not 1 <= info.max_delta_counter < 1 << 4 or not 0 <= info.sync_counter_init < 1 << 4:
+                raise CodecError(f"DBC message {message.name}: {MAX_DELTA_ATTRIBUTE} must be 1..15 and "
+                                 f"{SYNC_ATTRIBUTE} 0..15")
+            self._range_limits[message.name] = [
+                (sig.name, *self._limits(sig, True), *self._limits(sig, False), abs(sig.scale) * 1e-6)
+                for sig in message.signals if sig.minimum is not None or sig.maximum is not None]
             self._by_name[message.name] = (message, info)
             self._by_id[(message.frame_id, message.is_extended_frame)] = (message, info)
         self._tx_counters: dict[str, int] = {}
@@ -312,6 +348,13 @@ class CanCodec:
             raise CodecError(f"{info.name}: cannot decode: {exc}") from None
         return info, values
 
+    def out_of_range(self, info: MessageInfo, signals: dict, *, raw: bool) -> list[str]:
+        """The signals of a decoded frame (raw or physical values) outside their DBC [min, max]."""
+        if raw:
+            return [name for name, low, high, *_ in self._range_limits[info.name] if not low <= signals[name] <= high]
+        return [name for name, _, _, low, high, tol in self._range_limits[info.name]
+                if not low - tol <= signals[name] <= high + tol]
+
     def crc_ok(self, info: MessageInfo, data: bytes) -> bool:
         """Whether a protected frame's CRC matches (True for unprotected messages)."""
         if info.e2e_data_id is None:
@@ -410,40 +453,70 @@ def sensor_quantiser(codec) -> Callable[[np.ndarray], np.ndarray]:
 @dataclass
 class RxCounts:
     ok: int = 0
+    ok_some_lost: int = 0  # accepted after a counter step of 2..E2EMaxDeltaCounter, or after a resynchronisation
     repeated: int = 0
-    lost_frames: int = 0  # frames missing, from counter gaps
-    wrong_sequence: int = 0  # frames received after a gap
+    lost_frames: int = 0  # frames missing, from the counter steps of accepted frames
+    wrong_sequence: int = 0  # rejected: counter step beyond E2EMaxDeltaCounter (or behind)
+    resyncs: int = 0  # a new sequence adopted after E2ESyncCounterInit frames continued it
     crc_errors: int = 0
+    length_errors: int = 0
+    range_errors: int = 0
     unknown_ids: int = 0
     timeouts: int = 0  # transitions into the timed-out state
 
     @property
     def errors(self) -> int:
-        return self.repeated + self.wrong_sequence + self.crc_errors
+        """Frames rejected by the checks (their data was not used)."""
+        return self.repeated + self.wrong_sequence + self.crc_errors + self.length_errors + self.range_errors
+
+    def as_dict(self) -> dict[str, int]:
+        return {"errors": self.errors, **{f.name: getattr(self, f.name) for f in fields(self)}}
+
+
+_TALLY = {E2EStatus.OK: "ok", E2EStatus.UNPROTECTED: "ok", E2EStatus.OK_SOME_LOST: "ok_some_lost",
+          E2EStatus.REPEATED: "repeated", E2EStatus.WRONG_SEQUENCE: "wrong_sequence",
+          E2EStatus.CRC_ERROR: "crc_errors", E2EStatus.LENGTH_ERROR: "length_errors",
+          E2EStatus.RANGE_ERROR: "range_errors"}
 
 
 @dataclass(frozen=True)
 class RxResult:
     info: MessageInfo
-    signals: dict[str, float]
+    signals: dict[str, float]  # empty for a frame of the wrong length (not decoded)
     status: E2EStatus
 
     @property
     def valid(self) -> bool:
         """Data usable by the application: new and intact (frames may have been lost before it)."""
-        return self.status in (E2EStatus.OK, E2EStatus.LOST, E2EStatus.UNPROTECTED)
+        return self.status in (E2EStatus.OK, E2EStatus.OK_SOME_LOST, E2EStatus.UNPROTECTED)
 
 
 @dataclass
 class _RxState:
-    last_counter: int | None = None
+    last_counter: int | None = None  # of the last accepted frame
+    candidate: int | None = None  # counter of the last frame rejected for its sequence
+    candidate_run: int = 0  # rejected frames in a row, each one counter step after the one before
     last_valid_s: float | None = None
     timed_out: bool = True
 
 
 @dataclass
 class RxMonitor:
-    """Receive-side E2E and timeout bookkeeping for the messages one node listens to."""
+    """Receive-side E2E checks and timeout bookkeeping for the messages one node listens to.
+
+    AUTOSAR E2E profile 2 semantics, per message: a frame's data is used only if its length is the
+    DBC's (else LENGTH_ERROR), its CRC matches (CRC_ERROR), every signal's raw value lies in its
+    DBC [min, max] (RANGE_ERROR: the sender or the wire is broken), and its alive counter advanced
+    over the last accepted frame's by 1 (OK) or up to ``E2EMaxDeltaCounter`` (OK_SOME_LOST). A step
+    of 0 is REPEATED; any other step is WRONG_SEQUENCE and the data is not used. A rejected frame
+    never moves the accepted sequence: a rogue or stale frame cannot make the genuine ones look
+    out of sequence. Resynchronisation (a sender that restarted or skipped ahead): a frame that
+    fails the sequence check starts a candidate sequence; when ``E2ESyncCounterInit`` further
+    frames continue it step by step (and none fits the accepted sequence meanwhile), the last of
+    them is accepted (OK_SOME_LOST) and its counter becomes the reference. The first frame after
+    start is accepted as it is. A timeout does not reset the reference: in lockstep a stalled bench
+    resumes the sequence where it stopped.
+    """
 
     codec: CanCodec
     timeout_periods: int = TIMEOUT_PERIODS
@@ -457,43 +530,52 @@ class RxMonitor:
         if info is None or frame.is_error_frame or frame.is_remote_frame:
             self.counts.unknown_ids += 1
             return None
-        _, signals = self.codec.decode(frame.arbitration_id, frame.data,
-                                       is_extended=frame.is_extended_id, raw=raw)
         state = self._state.setdefault(info.name, _RxState())
+        gap = 0
+        if len(frame.data) != info.length:
+            status, signals = E2EStatus.LENGTH_ERROR, {}
+        else:
+            _, signals = self.codec.decode(frame.arbitration_id, frame.data,
+                                           is_extended=frame.is_extended_id, raw=raw)
+            if info.e2e_data_id is not None and not self.codec.crc_ok(info, frame.data):
+                status = E2EStatus.CRC_ERROR
+            elif self.codec.out_of_range(info, signals, raw=raw):
+                status = E2EStatus.RANGE_ERROR
+            elif info.e2e_data_id is None:
+                status = E2EStatus.UNPROTECTED
+            else:
+                status, gap = self._sequence(info, int(signals[COUNTER_SIGNAL]), state)
         counts = self.per_message.setdefault(info.name, RxCounts())
-        status, gap = self._classify(info, frame.data, signals, state)
         for tally in (self.counts, counts):
-            if status in (E2EStatus.OK, E2EStatus.UNPROTECTED):
-                tally.ok += 1
-            elif status is E2EStatus.REPEATED:
-                tally.repeated += 1
-            elif status is E2EStatus.CRC_ERROR:
-                tally.crc_errors += 1
-            elif status is E2EStatus.LOST:
-                tally.wrong_sequence += 1
-                tally.lost_frames += gap
-        if status not in (E2EStatus.CRC_ERROR, E2EStatus.REPEATED):
+            setattr(tally, _TALLY[status], getattr(tally, _TALLY[status]) + 1)
+            tally.lost_frames += gap
+            if status is E2EStatus.OK_SOME_LOST and gap == 0:
+                tally.resyncs += 1
+        if status in (E2EStatus.OK, E2EStatus.OK_SOME_LOST, E2EStatus.UNPROTECTED):
             state.last_valid_s = now_s
             state.timed_out = False
         return RxResult(info, signals, status)
 
-    def _classify(self, info, data, signals, state) -> tuple[E2EStatus, int]:
-        """(status, number of frames missing before this one)."""
-        if info.e2e_data_id is None:
-            return E2EStatus.UNPROTECTED, 0
-        if not self.codec.crc_ok(info, data):
-            return E2EStatus.CRC_ERROR, 0
-        counter = int(signals[COUNTER_SIGNAL]) if COUNTER_SIGNAL in signals else counter_of(data[1])
+    @staticmethod
+    def _sequence(info: MessageInfo, counter: int, state: _RxState) -> tuple[E2EStatus, int]:
+        """(status, frames missing before this one) of an intact frame's alive counter."""
         previous = state.last_counter
-        state.last_counter = counter
-        if previous is None or state.timed_out:
-            return E2EStatus.OK, 0  # first frame, or first after a timeout: resynchronise
-        delta = counter_of(counter - previous)
-        if delta == 1:
+        if previous is None:  # the first frame: nothing to compare with
+            state.last_counter = counter
             return E2EStatus.OK, 0
+        delta = counter_of(counter - previous)
+        if 1 <= delta <= info.max_delta_counter:
+            state.last_counter, state.candidate, state.candidate_run = counter, None, 0
+            return (E2EStatus.OK, 0) if delta == 1 else (E2EStatus.OK_SOME_LOST, delta - 1)
         if delta == 0:
             return E2EStatus.REPEATED, 0
-        return E2EStatus.LOST, delta - 1
+        continues = state.candidate is not None and counter_of(counter - state.candidate) == 1
+        state.candidate_run = state.candidate_run + 1 if continues else 1
+        state.candidate = counter
+        if state.candidate_run > info.sync_counter_init:  # the new sequence held: adopt it
+            state.last_counter, state.candidate, state.candidate_run = counter, None, 0
+            return E2EStatus.OK_SOME_LOST, 0
+        return E2EStatus.WRONG_SEQUENCE, 0
 
     def last_valid_s(self, name: str) -> float | None:
         """Receive time of the last valid frame of ``name`` (None: none yet)."""

@@ -190,11 +190,16 @@ class NodeShell:
         self.send(self.heartbeat_name, {"NodeState": self.state, "TimeoutMask": self.timeout_mask(),
                                         "E2EErrors": min(self.monitor.counts.errors, 255)})
 
-    def summary(self) -> dict:
+    def e2e_summary(self) -> dict:
+        """The receive checks' counts: totals (``e2e_errors`` = frames rejected, ``e2e``: per kind)
+        and, per message with anything but clean frames, its own counts."""
         counts = self.monitor.counts
-        return {"node": self.node, "frames_sent": self.frames_sent, "e2e_errors": counts.errors,
-                "crc_errors": counts.crc_errors, "lost_frames": counts.lost_frames, "repeated": counts.repeated,
-                "timeouts": counts.timeouts}
+        return {"e2e_errors": counts.errors, "e2e": counts.as_dict(),
+                "e2e_by_message": {name: c.as_dict() for name, c in sorted(self.monitor.per_message.items())
+                                   if c.as_dict()["errors"] or c.lost_frames or c.resyncs or c.timeouts}}
+
+    def summary(self) -> dict:
+        return {"node": self.node, "frames_sent": self.frames_sent, **self.e2e_summary()}
 
     def close(self, summary_path: str | None = None) -> None:
         self.state = STATE_STOPPING

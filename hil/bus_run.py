@@ -226,6 +226,7 @@ def run_bench(args, out: Path, settings: dict, reference: PassiveReference | Non
         "rtf": plant_summary.get("rtf"), "wall_s": plant_summary.get("wall_s"),
         "mode": args.mode, "bus": settings.get("bus"), "exit_codes": codes,
         "node_e2e_errors": {n: (summaries[n] or {}).get("e2e_errors") for n in senders},
+        "node_e2e": {n: (summaries[n] or {}).get("e2e") for n in senders},
     })
     metrics.update({k: settings[k] for k in ("controller", "allocation", "road") if k in settings})
     if reference is not None:

@@ -101,9 +101,8 @@ def decode_log(lines, codec: CanCodec, source: str = "log", bitrate: int = DEFAU
                        else _cycle_of(info, result.signals, cycle))
         decoded.series[info.name].append((frame.timestamp_s, frame_cycle, result.signals))
     counts = monitor.counts
-    decoded.e2e = {"e2e_errors": counts.errors, "crc_errors": counts.crc_errors,
-                   "wrong_sequence": counts.wrong_sequence, "lost_frames": counts.lost_frames,
-                   "repeated": counts.repeated}
+    decoded.e2e = {"e2e_errors": counts.errors, **{k: v for k, v in counts.as_dict().items()
+                                                   if k not in ("errors", "ok", "unknown_ids")}}
     network_of = channel_networks(kept, codec)
     for network in codec.networks():
         frames = [f for f in kept if network_of.get(f.channel, ecu_network) == network]

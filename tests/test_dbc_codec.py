@@ -3,9 +3,11 @@
 import subprocess
 import sys
 
+import can
 import crccheck
 import numpy as np
 import pytest
+from cantools.autosar.end_to_end import compute_profile2_crc
 
 from dbc.codec import (COUNTER_MODULO, TIMEOUT_PERIODS, CanCodec, CodecError, E2EStatus, RxMonitor, counter_of,
                        latest_cycle_with, load_database, nearest_cycle, next_cycle, previous_counter, wire_layout)
@@ -154,9 +156,14 @@ def test_checker_catches_a_flipped_bit():
     corrupted = bytearray(frames[1].data)
     corrupted[5] ^= 0x10
     frames[1].data = corrupted
-    monitor, results = monitor_with(frames, [0.0, 0.005, 0.010])
-    assert [r.status for r in results] == [E2EStatus.OK, E2EStatus.CRC_ERROR, E2EStatus.LOST]
-    assert not results[1].valid and monitor.counts.crc_errors == 1 and monitor.counts.lost_frames == 1
+    frames.append(sensors(codec))
+    monitor, results = monitor_with(frames, [0.0, 0.005, 0.010, 0.015])
+    # E2EMaxDeltaCounter 1: the frame after the damaged one is a wrong sequence (data not used),
+    # the next one continues it and resynchronises
+    assert [r.status for r in results] == [E2EStatus.OK, E2EStatus.CRC_ERROR, E2EStatus.WRONG_SEQUENCE,
+                                           E2EStatus.OK_SOME_LOST]
+    assert [r.valid for r in results] == [True, False, False, True]
+    assert monitor.counts.crc_errors == 1 and monitor.counts.wrong_sequence == 1 and monitor.counts.resyncs == 1
 
 
 def test_checker_catches_a_repeated_counter():
@@ -167,13 +174,82 @@ def test_checker_catches_a_repeated_counter():
     assert monitor.counts.repeated == 1
 
 
-def test_checker_catches_skipped_counters_and_counts_the_lost_frames():
+def test_a_counter_jump_beyond_max_delta_is_not_used_until_the_new_sequence_holds():
     codec = CanCodec()
-    frames = [sensors(codec) for _ in range(6)]
-    monitor, results = monitor_with([frames[0], frames[1], frames[4], frames[5]], [0, 0.005, 0.02, 0.025])
-    assert [r.status for r in results] == [E2EStatus.OK, E2EStatus.OK, E2EStatus.LOST, E2EStatus.OK]
-    assert results[2].valid  # intact data after a gap is still usable
-    assert monitor.counts.wrong_sequence == 1 and monitor.counts.lost_frames == 2
+    frames = [sensors(codec) for _ in range(7)]
+    monitor, results = monitor_with([frames[0], frames[1], frames[4], frames[5], frames[6]],
+                                    [0, 0.005, 0.02, 0.025, 0.03])
+    assert [r.status for r in results] == [E2EStatus.OK, E2EStatus.OK, E2EStatus.WRONG_SEQUENCE,
+                                           E2EStatus.OK_SOME_LOST, E2EStatus.OK]
+    assert not results[2].valid and results[3].valid  # a restarted sender is taken back after one more frame
+    assert monitor.counts.wrong_sequence == 1 and monitor.counts.resyncs == 1
+    assert monitor.per_message["PLANT_SENSORS_FR"].wrong_sequence == 1
+
+
+def test_a_rogue_frame_with_a_valid_crc_neither_passes_nor_moves_the_sequence():
+    """A second sender's frame, counter skipped ahead or one behind (valid CRC), mid-stream: rejected,
+    and the genuine frames around it stay OK (the old check adopted its counter)."""
+    genuine, rogue = CanCodec(), CanCodec()
+    frames = [sensors(genuine) for _ in range(4)]
+    ahead = [sensors(rogue, 9.0) for _ in range(4)][-1]  # counter 3 while the genuine stream is at 1
+    behind = [sensors(CanCodec(), 9.0) for _ in range(1)][-1]  # counter 0, again
+    stream = [frames[0], frames[1], ahead, frames[2], behind, frames[3]]
+    monitor, results = monitor_with(stream, np.arange(6) * 0.005)
+    assert [r.status for r in results] == [E2EStatus.OK, E2EStatus.OK, E2EStatus.WRONG_SEQUENCE, E2EStatus.OK,
+                                           E2EStatus.WRONG_SEQUENCE, E2EStatus.OK]
+    assert [r.signals["AccSprung"] for r in results if r.valid] == [0.0] * 4
+    assert monitor.counts.errors == 2 and monitor.counts.resyncs == 0
+
+
+def test_a_frame_of_the_wrong_length_is_a_length_error_not_an_unknown_id():
+    codec = CanCodec()
+    good = codec.encode("ECU_FL_OUT", {"CurrentSetpoint": 1.0, "FaultEstimate": 0.0, "ResidualNorm": 0.0,
+                                       "CornerMode": 0})
+    assert len(good.data) == 6
+    long = can.Message(arbitration_id=good.arbitration_id, is_extended_id=False, data=bytes(good.data) + b"\0\0")
+    short = can.Message(arbitration_id=good.arbitration_id, is_extended_id=False, data=bytes(good.data[:4]))
+    monitor, results = monitor_with([long, short, good], [0.0, 0.005, 0.010])
+    assert [r.status for r in results] == [E2EStatus.LENGTH_ERROR, E2EStatus.LENGTH_ERROR, E2EStatus.OK]
+    assert monitor.counts.length_errors == 2 and monitor.counts.unknown_ids == 0 and monitor.counts.errors == 2
+
+
+def test_a_raw_value_outside_the_dbc_range_makes_the_frame_invalid():
+    """A setpoint raw 2047 (6.141 A, above the DBC's 0..6 A) with a valid CRC and counter: rejected."""
+    codec = CanCodec()
+    info = codec.info("ECU_FL_OUT")
+    message = codec.database.get_message_by_name("ECU_FL_OUT")
+    low, high = codec.signal_raw_range("ECU_FL_OUT", "CurrentSetpoint")
+    raw = {"CurrentSetpoint": high + 1, "FaultEstimate": 0, "ResidualNorm": 0, "CornerMode": 0, "Counter": 0, "CRC": 0}
+    data = bytearray(message.encode(raw, scaling=False, strict=False))
+    data[0] = compute_profile2_crc(bytes(data), info.e2e_data_id)
+    bad = can.Message(arbitration_id=info.frame_id, is_extended_id=False, data=bytes(data))
+    result = RxMonitor(codec).receive(bad, 0.0, raw=True)
+    assert result.status is E2EStatus.RANGE_ERROR and not result.valid
+    physical = RxMonitor(codec)
+    assert physical.receive(bad, 0.0).status is E2EStatus.RANGE_ERROR and physical.counts.range_errors == 1
+    in_range = dict(raw, CurrentSetpoint=high)
+    data = bytearray(message.encode(in_range, scaling=False, strict=False))
+    data[0] = compute_profile2_crc(bytes(data), info.e2e_data_id)
+    assert RxMonitor(codec).receive(can.Message(arbitration_id=info.frame_id, is_extended_id=False, data=bytes(data)),
+                                    0.0).status is E2EStatus.OK
+
+
+def test_max_delta_counter_and_sync_frames_come_from_the_dbc(tmp_path):
+    text = CODEC.dbc_path.read_text()
+    fr = CODEC.info("PLANT_SENSORS_FR").frame_id
+    text = text.replace('BA_ "E2EProfile" BO_ 128 1;', f'BA_ "E2EProfile" BO_ 128 1;\nBA_ "E2EMaxDeltaCounter" BO_ {fr} 3;\n'
+                        f'BA_ "E2ESyncCounterInit" BO_ {fr} 0;')
+    path = tmp_path / "tolerant.dbc"
+    path.write_text(text)
+    codec = CanCodec(path)
+    assert (codec.info("PLANT_SENSORS_FR").max_delta_counter, codec.info("PLANT_SENSORS_FR").sync_counter_init) == (3, 0)
+    assert codec.info("PLANT_SENSORS_FL").max_delta_counter == 1  # the DBC's default
+    frames = [sensors(codec) for _ in range(12)]
+    monitor = RxMonitor(codec)
+    statuses = [monitor.receive(frames[k], 0.005 * k).status for k in (0, 3, 10)]
+    # a step of 3 is within the message's tolerance; a step of 7 resynchronises at once (SyncCounterInit 0)
+    assert statuses == [E2EStatus.OK, E2EStatus.OK_SOME_LOST, E2EStatus.OK_SOME_LOST]
+    assert monitor.counts.lost_frames == 2 and monitor.counts.resyncs == 1
 
 
 def test_stale_message_times_out_after_n_periods_and_resynchronises():
@@ -188,7 +264,18 @@ def test_stale_message_times_out_after_n_periods_and_resynchronises():
     for _ in range(5):
         sensors(codec)  # frames lost while timed out
     result = monitor.receive(sensors(codec), 2.0)
-    assert result.status is E2EStatus.OK and not monitor.timed_out("PLANT_SENSORS_FR", 2.0)
+    assert result.status is E2EStatus.WRONG_SEQUENCE and monitor.timed_out("PLANT_SENSORS_FR", 2.0)
+    result = monitor.receive(sensors(codec), 2.005)
+    assert result.status is E2EStatus.OK_SOME_LOST and not monitor.timed_out("PLANT_SENSORS_FR", 2.005)
+
+
+def test_after_a_timeout_the_sequence_resumes_where_it_stopped():
+    """In lockstep a stalled bench resumes with the next counter: taken at once, no resynchronisation."""
+    codec = CanCodec()
+    monitor = RxMonitor(codec)
+    monitor.receive(sensors(codec), 1.0)
+    assert monitor.timed_out("PLANT_SENSORS_FR", 3.0)
+    assert monitor.receive(sensors(codec), 3.0).status is E2EStatus.OK
 
 
 def test_repeated_frames_do_not_keep_a_message_alive():

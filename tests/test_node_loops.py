@@ -5,8 +5,10 @@ import itertools
 import threading
 import time
 
+import can
 import numpy as np
 import pytest
+from cantools.autosar.end_to_end import compute_profile2_crc
 
 from dbc.codec import CanCodec
 from dbc.node_runtime import STATE_DEGRADED
@@ -139,6 +141,59 @@ def test_a_corner_that_stops_is_a_stall_then_passive_and_a_restarted_one_is_hear
     assert not rr[marks["stall"] + 1:marks["restart"]].any()  # 0 A (passive) while it was away
     assert plant.setpoint_log[marks["stall"] + 1:marks["restart"], :3].any(axis=1).all()  # the others ran on
     assert rr[marks["restart"]:].any()  # and its setpoints again after the restart
+
+
+def _rogue_frames(codec, cycle):
+    """Frames a second client puts on the bus at plant cycle ``cycle``: each has a valid CRC, but a
+    counter out of sequence, the wrong length or a value outside the DBC's range."""
+    sensors = {"AccSprung": 9.0, "AccUnsprung": -9.0, "SuspDeflection": 0.05, "SuspDeflectionRate": 1.0}
+    output = {"CurrentSetpoint": 6.0, "FaultEstimate": 1000.0, "ResidualNorm": 7.0, "CornerMode": 0}
+    ahead = codec.encode("PLANT_SENSORS_FL", sensors, cycle=cycle + 5)
+    behind = codec.encode("PLANT_SENSORS_FL", sensors, cycle=cycle - 2)
+    corner_ahead = codec.encode("ECU_FL_OUT", output, cycle=cycle + 5)
+    too_long = codec.encode("ECU_FL_OUT", output, cycle=cycle)
+    too_long.data, too_long.dlc = bytes(too_long.data) + bytes(2), 8
+    info = codec.info("ECU_FL_OUT")
+    raw = {**codec.decode(info.frame_id, too_long.data, raw=True)[1],
+           "CurrentSetpoint": codec.signal_raw_range("ECU_FL_OUT", "CurrentSetpoint")[1] + 1}
+    data = bytearray(codec.database.get_message_by_name("ECU_FL_OUT").encode(raw, scaling=False, strict=False))
+    data[0] = compute_profile2_crc(bytes(data), info.e2e_data_id)
+    out_of_range = can.Message(arbitration_id=info.frame_id, is_extended_id=False, data=bytes(data))
+    return [ahead, behind, corner_ahead, too_long, out_of_range]
+
+
+def test_rogue_frames_with_valid_crcs_are_rejected_counted_and_change_nothing():
+    """Issue 14: a counter skipped ahead (it isolated FR before the leak), one cycle behind with new
+    data, an 8-byte ECU_FL_OUT (the DBC says 6), a setpoint raw value above the DBC's range. The
+    run stays the clean in-process run frame for frame, and each receiver counts what it rejected."""
+    nodes = Nodes()
+    sim = simulation()
+    plant = make_plant(nodes, sim)
+    injected = []
+
+    def inject():
+        rogue_bus = can.Bus(interface="virtual", channel=nodes.bus.split(":", 1)[1])
+        codec = CanCodec()
+        try:
+            for at in (60, 120, 200, 260):
+                wait_for(lambda: plant.cycle >= at)
+                for frame in _rogue_frames(codec, plant.cycle):
+                    rogue_bus.send(frame)
+                injected.append(at)
+        finally:
+            rogue_bus.shutdown()
+
+    plant, summary = run_plant_meanwhile(nodes, sim, plant, inject)
+    assert injected == [60, 120, 200, 260] and summary["completed"] and summary["stalls"] == 0
+    reference = InProcessBench(load_calibration(), CanCodec(), load_isolation_settings(), "ftc").run(simulation())
+    assert np.array_equal(plant.setpoint_log, reference.setpoints_raw[:sim.n_periods])
+    assert reference.isolated_corner == "FL"  # the real leak at 1 s, nothing earlier
+    supervisor = nodes.supervisor.shell.monitor.per_message
+    assert supervisor["PLANT_SENSORS_FL"].wrong_sequence >= 2 * len(injected)
+    assert supervisor["ECU_FL_OUT"].length_errors == len(injected)
+    assert supervisor["ECU_FL_OUT"].range_errors == len(injected)
+    assert plant.shell.monitor.per_message["ECU_FL_OUT"].length_errors == len(injected)
+    assert nodes.corners["FL"].shell.monitor.per_message["PLANT_SENSORS_FL"].wrong_sequence >= 2 * len(injected)
 
 
 @pytest.mark.parametrize("argv, message", [(["--corner", "XX", "--bus", "virtual:x"], "unknown corner"),
