@@ -20,7 +20,10 @@ import time
 
 import can
 
-from dbc.codec import CanCodec, CodecError, RxMonitor, RxResult, load_database, value_table, wire_layout
+import numpy as np
+
+from dbc.codec import (TIMEOUT_PERIODS, CanCodec, CodecError, RxMonitor, RxResult, load_database, value_table,
+                       wire_layout)
 from dbc.bus import BusError, network_spec, open_bus
 from dbc.embedded_bus import EmbeddedBusDown
 
@@ -50,6 +53,36 @@ def _partner_messages() -> dict[str, str]:
 
 
 PARTNER_MESSAGE = _partner_messages()
+
+
+class AppliedSetpoints:
+    """Which current setpoint the plant applies at each corner over a period: the one rule the
+    plant and every node's FDI and estimator share, so that they agree on what the dampers got.
+
+    Fed with every accepted CurrentSetpoint frame and called at each PLANT_SYNC (the plant: just
+    before it sends one), it gives, per corner, the latest setpoint accepted in the last period
+    (lockstep) or in the last ``TIMEOUT_PERIODS`` periods (real time, where a late frame is
+    bridged by the one before), else 0: a corner whose ECU is away has its damper at 0 A (the
+    passive damper). Every node sees the frames in the bus's one order, so every node gets the
+    plant's values (a supervisor that assumed the last setpoint of a dead corner instead saw
+    its passive damper as a leak). Counted in periods (syncs), not wall-clock time."""
+
+    def __init__(self, n_corners: int):
+        self.latest = np.zeros(n_corners, dtype=np.int64)
+        self.periods_silent = np.full(n_corners, np.iinfo(np.int32).max, dtype=np.int64)
+        self._heard = np.zeros(n_corners, dtype=bool)
+
+    def setpoint(self, corner: int, raw: int) -> None:
+        """An accepted setpoint frame of ``corner`` (raw value)."""
+        self.latest[corner] = raw
+        self._heard[corner] = True
+
+    def at_sync(self, mode: int) -> np.ndarray:
+        """The raw setpoints applied over the period this sync ends (``mode``: PLANT_SYNC.TimingMode)."""
+        self.periods_silent = np.where(self._heard, 0, self.periods_silent + 1)
+        self._heard[:] = False
+        hold = 0 if mode == LOCKSTEP else TIMEOUT_PERIODS - 1
+        return np.where(self.periods_silent <= hold, self.latest, 0)
 
 
 class NodeError(Exception):

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from dbc.codec import next_cycle, previous_counter
+from dbc.node_runtime import LOCKSTEP, AppliedSetpoints
 from ecu.calibration import CORNERS
 from ecu.corner_ecu import SENSOR_SIGNALS, SupervisorCommand
 
@@ -31,7 +32,8 @@ class CycleInputs:
         self.last_sensor_counter: int | None = None
         self.sync: dict[str, int] | None = None  # the last PLANT_SYNC's signals
         self.sync_cycle: int | None = None  # cycle number of the last PLANT_SYNC (its counter unwrapped)
-        self.held_at_sync: dict[int, dict[int, int]] = {}  # counter -> latest setpoints when its sync came
+        self.applied = AppliedSetpoints(len(CORNERS))  # what the plant applies (its rule, from the same frames)
+        self.held_at_sync: dict[int, np.ndarray] = {}  # counter -> the setpoints held over the period its sync ends
 
     def add(self, name: str, signals: dict) -> int | None:
         """Store one decoded frame (raw signals); returns the counter of a sensor frame, else None."""
@@ -51,6 +53,7 @@ class CycleInputs:
             self.setpoints.setdefault(counter, {})[i] = int(signals["CurrentSetpoint"])
             self.estimates.setdefault(counter, {})[i] = int(signals["FaultEstimate"])
             self.latest_setpoint[i] = int(signals["CurrentSetpoint"])
+            self.applied.setpoint(i, int(signals["CurrentSetpoint"]))
         elif name == "SUP_CMD":
             command = SupervisorCommand(int(signals["FtcState"]), int(signals["IsolatedCorner"]),
                                         tuple(int(signals[f"CompForce{c}"]) for c in CORNERS))
@@ -61,8 +64,13 @@ class CycleInputs:
             self.sync_cycle = next_cycle(self.sync_cycle if known else 0, self.sync["Counter"] if known else None,
                                          counter)
             self.sync = {k: int(v) for k, v in signals.items()}
-            self.held_at_sync[counter] = dict(self.latest_setpoint)
+            self.held_at_sync[counter] = self.applied.at_sync(int(signals.get("TimingMode", LOCKSTEP)))
         return None
+
+    def sent_setpoint(self, corner: int, raw: int) -> None:
+        """The node's own setpoint frame, just sent (a node does not receive its own frames)."""
+        self.latest_setpoint[corner] = raw
+        self.applied.setpoint(corner, raw)
 
     def sensors_complete(self, counter: int) -> bool:
         return len(self.sensors.get(counter, {})) == 4
@@ -89,14 +97,17 @@ class CycleInputs:
         return values, valid
 
     def held_setpoints(self, counter: int) -> np.ndarray:
-        """The currents the plant held over the period before cycle ``counter``: each corner's latest
-        setpoint received before that cycle's PLANT_SYNC (the plant takes the latest that reached it
-        by its deadline, then sends the sync; all nodes see the bus in one order). In lockstep these
-        are the setpoints of cycle k-1; in real time a late one is replaced by the one before it."""
+        """The currents the plant held over the period before cycle ``counter``, by the plant's own
+        rule (``dbc.node_runtime.AppliedSetpoints``) on the setpoints received before that cycle's
+        PLANT_SYNC (the plant takes those that reached it by its deadline, then sends the sync; all
+        nodes see the bus in one order): in lockstep the setpoints of cycle k-1, 0 A for a corner
+        that sent none (the plant stalled on it and runs its damper passive); in real time a late
+        one is bridged by the one before, for up to 10 periods. Without that sync (none seen yet):
+        the setpoints of k-1 as received."""
         held = self.held_at_sync.get(counter)
         if held is None:
             return self.setpoints_of(previous(counter))[0]
-        return np.array([held.get(i, 0) for i in range(4)], dtype=np.int64)
+        return held.copy()
 
     def estimates_of(self, counter: int) -> np.ndarray:
         got = self.estimates.get(counter, {})

@@ -112,7 +112,7 @@ class CornerNode:
         self.state, out = corner_ecu.corner_step(self.config, self.state, self.inputs.sensor_vector(counter),
                                                  setpoints, command)
         self._send(out, counter)
-        self.inputs.latest_setpoint[self.index] = out.setpoint_raw
+        self.inputs.sent_setpoint(self.index, out.setpoint_raw)
         self.has_run = True
         self.shell.state = STATE_RUNNING if command is not None or self.config.controller != "ftc" else STATE_DEGRADED
 

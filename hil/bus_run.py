@@ -5,7 +5,11 @@ the four ``ecu-corner`` and the ``ecu-supervisor`` processes, then ``plant-sim r
 master, which waits until it hears all five). When the plant finishes, the ECUs get SIGTERM,
 then the logger; each node writes a summary (frames sent, E2E counts). The log is analysed with
 ``hil.log_analysis`` (the code of ``hil analyze``) into metrics.json, report.md and the plots.
-Exit non-zero if a process failed or if frames sent and frames logged differ.
+A node that dies during the run does not end it: the others go on under their documented
+fallbacks (a dead corner's damper at 0 A, corners nominal without the supervisor), its death is
+recorded (``node_failures`` in metrics.json: which node, how, when it was last heard) and the run
+exits 3. The plant's or the hub's death ends the run cleanly (the same files, exit 3). Exit 1 if
+a process failed at the end or frames a node sent are missing from the log; 2 is bad input.
 """
 
 from __future__ import annotations
@@ -31,6 +35,8 @@ from hil.progress import Progress
 from hil.reference import PassiveReference, meaningful_floors, normalised, verdict
 
 STOP_TIMEOUT_S = 10.0
+EXIT_USAGE = 2  # bad input (a node's too)
+EXIT_NODE_FAILED = 3  # a node (or the hub) died during the run
 SIMULATED = re.compile(r"([0-9.]+) / [0-9.e+]+ s simulated")  # the plant's --progress lines
 
 
@@ -157,6 +163,7 @@ def run_bench(args, out: Path, settings: dict, reference: PassiveReference | Non
 
     bench = Bench(out)
     codes: dict[str, int | None] = {}
+    failed: dict[str, dict] = {}  # node -> how and when it died during the run
     try:
         bus = bus_for_run(args.bus, bench)
         bench_bus = args.bench_bus or bench_bus_for_run(bus)
@@ -184,18 +191,34 @@ def run_bench(args, out: Path, settings: dict, reference: PassiveReference | Non
                                              "--summary", str(out / "nodes" / "PLANT.json")))
         started = time.monotonic()
         last_line = ""
+        simulated_s = 0.0
+        run_started = False  # the plant heard every node and began cycling
         with Progress(duration_s, f"hil run over {bus}") as progress:
             while plant.poll() is None:
                 time.sleep(0.2)
-                failed = [n for n, p in bench.processes.items() if n != "PLANT" and p.poll() is not None]
-                if failed:
-                    raise BenchError(f"{failed[0]} exited with code {bench.processes[failed[0]].returncode} "
-                                     f"during the run (see {out}/nodes/{failed[0]}.log)")
+                if bench.server is not None and bench.server.process.poll() is not None:
+                    failed["HUB"] = node_failure("HUB", bench.server.process.returncode,
+                                                 time.monotonic() - started, simulated_s)
+                    progress.note(f"hil run: the embedded bus (hub) {failed['HUB']['how']}; the run ends")
+                    break  # (the nodes lose the bus with it: their exits are its consequence)
+                # a node that dies does not end the run: the others go on under their fallbacks
+                # (a dead corner's damper at 0 A, the corners nominal without the supervisor)
+                for name, process in bench.processes.items():
+                    if name == "PLANT" or name in failed or process.poll() is None:
+                        continue
+                    if not run_started or process.returncode == EXIT_USAGE:  # it could not start: bad input
+                        raise BenchError(f"{name} exited with code {process.returncode} before the run started"
+                                         f"{_last_words(out / 'nodes' / f'{name}.log')}")
+                    failed[name] = node_failure(name, process.returncode, time.monotonic() - started, simulated_s)
+                    progress.note(f"hil run: {name} {failed[name]['how']} during the run; the run goes on "
+                                  f"(see {out}/nodes/{name}.log)")
                 line = _last_progress(out / "nodes" / "PLANT.log")
                 if line and line != last_line:
                     simulated = SIMULATED.search(line)
                     if simulated:
-                        progress.update_to(float(simulated.group(1)))
+                        run_started = True
+                        simulated_s = float(simulated.group(1))
+                        progress.update_to(simulated_s)
                     else:  # waiting for a node, a stall: the plant's own words
                         progress.note(line)
                     last_line = line
@@ -203,6 +226,8 @@ def run_bench(args, out: Path, settings: dict, reference: PassiveReference | Non
                     raise BenchError(f"the run did not finish within {args.timeout:g} s")
             if plant.returncode == 0:
                 progress.update_to(duration_s)
+            elif plant.returncode is not None and "HUB" not in failed:
+                failed["PLANT"] = node_failure("PLANT", plant.returncode, time.monotonic() - started, simulated_s)
         codes["PLANT"] = plant.returncode
     finally:
         bench.stop()
@@ -213,18 +238,19 @@ def run_bench(args, out: Path, settings: dict, reference: PassiveReference | Non
     decoded, metrics = analyze_file(out / "candump.log", codec)
     plant_summary = summaries.get("PLANT") or {}
     senders = [n for n in bench.processes if n != "logger"]
-    frames_sent = sum((summaries[n] or {}).get("frames_sent", 0) for n in senders)
-    logger_summary = summaries.get("logger") or {}
-    frames_logged = logger_summary.get("frames_logged", decoded.frames)
+    accounting = frame_accounting(summaries, senders, decoded, (summaries.get("logger") or {}))
+    for failure in failed.values():  # when the node was last heard (its last frame in the log)
+        heard = [decoded.cycles(info.name) for info in codec.messages() if failure["node"] in info.senders]
+        last = max((int(c.max()) for c in heard if c.size), default=None)
+        failure["last_frame_s"] = None if last is None else round(last * codec.info("PLANT_SYNC").cycle_time_s, 6)
     metrics.update({
-        "frames_sent": frames_sent, "frames_logged": frames_logged,
-        "frames_lost": frames_sent - frames_logged,
-        "frames_dropped_at_logger": logger_summary.get("frames_dropped_by_kernel"),
+        **accounting,
         "deadline_misses": plant_summary.get("deadline_misses"),
         "stalls": plant_summary.get("stalls"),
         "jitter_p50_ms": plant_summary.get("jitter_p50_ms"), "jitter_p99_ms": plant_summary.get("jitter_p99_ms"),
         "rtf": plant_summary.get("rtf"), "wall_s": plant_summary.get("wall_s"),
         "mode": args.mode, "bus": settings.get("bus"), "exit_codes": codes,
+        "node_failures": list(failed.values()),
         "node_e2e_errors": {n: (summaries[n] or {}).get("e2e_errors") for n in senders},
         "node_e2e": {n: (summaries[n] or {}).get("e2e") for n in senders},
     })
@@ -236,22 +262,74 @@ def run_bench(args, out: Path, settings: dict, reference: PassiveReference | Non
                         (reference.t_s, reference.roll_rad) if reference is not None else None)
     write_json_atomic(str(out / "metrics.json"), metrics)
     (out / "report.md").write_text(format_report(metrics, settings, plots))
-    failed = {n: c for n, c in codes.items() if c not in (0, None)}
-    code = 0
     if failed:
-        print(f"hil run: process(es) failed: {', '.join(f'{n} (exit {c})' for n, c in failed.items())}; "
+        for failure in failed.values():
+            last = "" if failure["last_frame_s"] is None else f", last heard at {failure['last_frame_s']:g} s simulated"
+            print(f"hil run: {failure['node']} {failure['how']} during the run{last} (see {out}/nodes/)",
+                  file=sys.stderr)
+        return EXIT_NODE_FAILED, metrics
+    code = 0
+    exited = {n: c for n, c in codes.items() if c not in (0, None)}
+    if exited:
+        print(f"hil run: process(es) failed: {', '.join(f'{n} (exit {c})' for n, c in exited.items())}; "
               f"see {out}/nodes/", file=sys.stderr)
         code = 1
-    if frames_sent != frames_logged:
-        dropped = logger_summary.get("frames_dropped_by_kernel")
+    if accounting["frames_lost"]:
+        dropped = (summaries.get("logger") or {}).get("frames_dropped_by_kernel")
+        buffers = (summaries.get("logger") or {}).get("receive_buffer_bytes") or [0]
         why = (f" (the kernel dropped {dropped} at the logger's full receive buffer of "
-               f"{max(b or 0 for b in logger_summary.get('receive_buffer_bytes') or [0])} bytes: "
-               f"the logger lacked CPU; raise net.core.rmem_max or run it as root)") if dropped else ""
-        print(f"hil run: {frames_sent} frames sent but {frames_logged} logged{why}", file=sys.stderr)
+               f"{max(b or 0 for b in buffers)} bytes: the logger lacked CPU; raise net.core.rmem_max or "
+               f"run it as root)") if dropped else ""
+        print(f"hil run: {accounting['frames_sent']} frames sent, {accounting['frames_lost']} of them not "
+              f"logged{why}", file=sys.stderr)
         code = 1
     if not plant_summary.get("completed"):
         code = code or 1
     return code, metrics
+
+
+def node_failure(node: str, returncode: int | None, wall_s: float, simulated_s: float) -> dict:
+    """A node's death as metrics.json records it."""
+    if returncode is not None and returncode < 0:
+        try:
+            how = f"was killed by {signal.Signals(-returncode).name}"
+        except ValueError:
+            how = f"was killed by signal {-returncode}"
+    else:
+        how = f"exited with code {returncode}"
+    return {"node": node, "how": how, "returncode": returncode, "wall_s": round(wall_s, 3),
+            "simulated_s_at_detection": simulated_s}
+
+
+def frame_accounting(summaries: dict, senders: list[str], decoded, logger_summary: dict) -> dict:
+    """Frames sent against frames logged, node by node (``decoded.frames_by_sender``: the log's frames
+    by their DBC sender). ``frames_lost``: frames a node sent that are not in the log (never
+    negative); ``frames_foreign``: frames in the log nobody on the bench sent (IDs not in the DBC, or
+    more frames of a node's messages than it sent: a rogue sender); nodes without a summary (dead)
+    are not counted either way (``frames_unaccounted``)."""
+    sent = {n: (summaries.get(n) or {}).get("frames_sent") for n in senders}
+    lost = foreign = unaccounted = 0
+    for node in set(decoded.frames_by_sender) | set(sent):
+        logged = decoded.frames_by_sender.get(node, 0)
+        if sent.get(node) is None:
+            if node in sent:
+                unaccounted += logged
+            else:
+                foreign += logged  # a sender the bench did not start
+            continue
+        lost += max(0, sent[node] - logged)
+        foreign += max(0, logged - sent[node])
+    return {"frames_sent": sum(v for v in sent.values() if v is not None),
+            "frames_logged": logger_summary.get("frames_logged", decoded.frames),
+            "frames_lost": lost, "frames_foreign": foreign + decoded.unknown_ids + decoded.skipped_other,
+            "frames_unaccounted": unaccounted,
+            "frames_dropped_at_logger": logger_summary.get("frames_dropped_by_kernel")}
+
+
+def _last_words(path: Path) -> str:
+    """The last line a node wrote (its one-line error) after ": ", or nothing."""
+    line = _last_progress(path)
+    return f": {line}" if line else ""
 
 
 def _last_progress(path: Path) -> str:

@@ -19,7 +19,7 @@ interface name) belongs to the DBC network most of its frames belong to. Bench-n
 
 from __future__ import annotations
 
-from collections import defaultdict
+from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -51,6 +51,7 @@ class DecodedLog:
     load_unstuffed_percent: float | None = None
     bench_load_percent: float | None = None  # the bench's instrumentation network(s), worst case
     channels: set = field(default_factory=set)
+    frames_by_sender: Counter = field(default_factory=Counter)  # frames of the DBC's IDs, by the message's sender
 
     def times(self, name: str) -> np.ndarray:
         """Seconds from the log's first frame (a log's timestamps are Unix times)."""
@@ -85,6 +86,8 @@ def decode_log(lines, codec: CanCodec, source: str = "log", bitrate: int = DEFAU
         if info is None:
             decoded.unknown_ids += 1
             continue
+        if info.senders:
+            decoded.frames_by_sender[info.senders[0]] += 1
         message = _as_message(frame)
         try:
             result = monitor.receive(message, frame.timestamp_s)

@@ -11,7 +11,9 @@ DBC's second bus), TRUTH_SYNC with the cycle index and the truth frames; then
 * realtime: wait until the cycle's deadline k*Ts on the wall clock; a corner without a setpoint
   of cycle k is a deadline miss, its latest valid setpoint is used (0 A once timed out);
 and advance the plant one period with those currents (``PlantSimulation.step``). A corner
-whose frames stopped gets 0 A (the passive damper). At the end: PLANT_SYNC with RunState
+whose frames stopped gets 0 A (the passive damper). Which setpoint is applied follows
+``dbc.node_runtime.AppliedSetpoints``, the rule every ECU's FDI uses too (lockstep: the one
+received in the period, else 0 A; real time: the latest of the last 10 periods, else 0 A). At the end: PLANT_SYNC with RunState
 FINISHED, and ``--summary`` JSON (frames sent, stalls, deadline misses, jitter, wall time).
 """
 
@@ -24,8 +26,8 @@ import time
 import numpy as np
 
 from dbc.codec import CanCodec, counter_of, sensor_quantiser, wire_layout
-from dbc.node_runtime import (LOCKSTEP, REALTIME, RUN_FINISHED, RUN_RUNNING, STATE_RUNNING, NodeShell,
-                              write_json_atomic)
+from dbc.node_runtime import (LOCKSTEP, REALTIME, RUN_FINISHED, RUN_RUNNING, STATE_RUNNING, AppliedSetpoints,
+                              NodeShell, write_json_atomic)
 from plant_sim import dynamics
 from plant_sim.simulation import PlantSimulation
 
@@ -68,7 +70,7 @@ class PlantNode:
         self.deadline_misses = 0
         self.jitter_s: list[float] = []
         self.absent: set[int] = set()
-        self.latest_setpoint = np.zeros(4, dtype=np.int64)
+        self.applied = AppliedSetpoints(len(CORNERS))
         self.setpoint_log = np.zeros((sim.n_periods, 4), dtype=np.int64)
 
     def _sync(self, k: int, run_state: int) -> None:
@@ -112,10 +114,9 @@ class PlantNode:
                 continue  # (a heartbeat alone does not end a corner's absence: see the module docstring)
             i = CORNERS.index(result.info.name[4:6])
             self.absent.discard(i)
-            self.latest_setpoint[i] = int(result.signals["CurrentSetpoint"])
+            self.applied.setpoint(i, int(result.signals["CurrentSetpoint"]))
             if int(result.signals["Counter"]) == counter:
                 got[i] = int(result.signals["CurrentSetpoint"])
-        setpoints = np.zeros(4, dtype=np.int64)
         late = [i for i in range(4) if i not in got]
         if late:
             if lockstep:
@@ -128,11 +129,7 @@ class PlantNode:
                     self.absent.update(stalled)
             else:
                 self.deadline_misses += len(late)
-        for i in range(4):
-            if i in got:
-                setpoints[i] = got[i]
-            elif not shell.partner_timed_out(f"ECU_{CORNERS[i]}") and not (lockstep and i in self.absent):
-                setpoints[i] = self.latest_setpoint[i]
+        setpoints = self.applied.at_sync(self.mode)  # the rule every node's FDI shares
         return setpoints
 
     def run(self) -> dict:
@@ -147,6 +144,9 @@ class PlantNode:
         cycle_start = started
         k = 0
         last_progress = started
+        self.applied.at_sync(self.mode)  # PLANT_SYNC 0 ends the period before the run, as every node counts
+        if self.progress:  # (the bench reads this line as "the run has started")
+            print(f"plant-sim run: 0.0 / {sim.duration_s:g} s simulated", file=sys.stderr, flush=True)
         while k < sim.n_periods and not shell.stop_requested:
             if self.mode == REALTIME:
                 scheduled = started + k * self.period_s

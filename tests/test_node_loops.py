@@ -120,7 +120,7 @@ def test_when_the_supervisor_stops_the_corners_run_degraded_and_the_run_complete
 
 def test_a_corner_that_stops_is_a_stall_then_passive_and_a_restarted_one_is_heard_again():
     """Stop RR once the run is going; restart it 40 cycles after its stall (counted in cycles, not
-    seconds, so that a slow machine changes nothing)."""
+    seconds, so that a slow machine changes nothing). No false isolation (issue 14)."""
     nodes = Nodes()
     sim = simulation(3.0, LeakFault())
     plant = make_plant(nodes, sim, stall_timeout_s=0.2)
@@ -141,6 +141,9 @@ def test_a_corner_that_stops_is_a_stall_then_passive_and_a_restarted_one_is_hear
     assert not rr[marks["stall"] + 1:marks["restart"]].any()  # 0 A (passive) while it was away
     assert plant.setpoint_log[marks["stall"] + 1:marks["restart"], :3].any(axis=1).all()  # the others ran on
     assert rr[marks["restart"]:].any()  # and its setpoints again after the restart
+    # no leak: the supervisor's FDI took RR's damper at 0 A while it was away, as the plant did
+    # (assuming its last setpoint instead isolated it within 25 ms of the stall)
+    assert nodes.supervisor.state.isolation.isolated is None
 
 
 def _rogue_frames(codec, cycle):
