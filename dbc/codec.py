@@ -34,9 +34,11 @@ from cantools.autosar.end_to_end import compute_profile2_crc
 DEFAULT_DBC_PATH = Path(__file__).with_name("suspension.dbc")
 E2E_SIGNALS = ("CRC", "Counter")
 COUNTER_SIGNAL = "Counter"
+SYNC_MESSAGE = "PLANT_SYNC"  # the plant's cycle marker: its counter is every node's cycle clock
 NETWORK_ATTRIBUTE = "Network"  # message attribute: the bus a message travels on (ENUM, first = the ECUs')
 MAX_DELTA_ATTRIBUTE = "E2EMaxDeltaCounter"  # counter steps a receiver accepts (1: no frame may be missing)
 SYNC_ATTRIBUTE = "E2ESyncCounterInit"  # frames continuing a new sequence before its data is used again
+COUNTER_SOURCE_ATTRIBUTE = "E2ECounterSource"  # Sequence (the sender's own) or PlantCycle (the cycle mod 16)
 TIMEOUT_PERIODS = 10
 
 
@@ -137,6 +139,7 @@ class MessageInfo:
     network: str  # the DBC's Network attribute: the bus it travels on (CanCodec.networks())
     max_delta_counter: int = 1  # E2EMaxDeltaCounter: accepted counter step (RxMonitor)
     sync_counter_init: int = 1  # E2ESyncCounterInit: frames to resynchronise after a wrong sequence
+    counter_is_cycle: bool = False  # E2ECounterSource PlantCycle: the counter names the plant cycle
 
 
 @dataclass(frozen=True)
@@ -189,7 +192,8 @@ class CanCodec:
                                tuple(message.senders), data_id,
                                _attribute(message, NETWORK_ATTRIBUTE) or self.network_names[0],
                                _int_attribute(self.database, message, MAX_DELTA_ATTRIBUTE, 1),
-                               _int_attribute(self.database, message, SYNC_ATTRIBUTE, 1))
+                               _int_attribute(self.database, message, SYNC_ATTRIBUTE, 1),
+                               _attribute(message, COUNTER_SOURCE_ATTRIBUTE) == "PlantCycle")
             if not 1 <= info.max_delta_counter < 1 << 4 or not 0 <= info.sync_counter_init < 1 << 4:
                 raise CodecError(f"DBC message {message.name}: {MAX_DELTA_ATTRIBUTE} must be 1..15 and "
                                  f"{SYNC_ATTRIBUTE} 0..15")
@@ -240,6 +244,14 @@ class CanCodec:
         message, _ = self._entry(name)
         low, high = self._limits(message.get_signal_by_name(signal), True)
         return int(low), int(high)
+
+    def signal_width_range(self, name: str, signal: str) -> tuple[int, int]:
+        """The raw values a signal's bit field can hold at all (its DBC range aside)."""
+        message, _ = self._entry(name)
+        sig = message.get_signal_by_name(signal)
+        if sig.is_signed:
+            return -(1 << (sig.length - 1)), (1 << (sig.length - 1)) - 1
+        return 0, (1 << sig.length) - 1
 
     def signal_modulo(self, name: str, signal: str) -> int:
         """How many raw values a wrapping count signal takes (its raw maximum + 1)."""
@@ -317,6 +329,24 @@ class CanCodec:
             data[0] = compute_profile2_crc(bytes(data), info.e2e_data_id)
         return can.Message(arbitration_id=info.frame_id, is_extended_id=info.is_extended,
                            data=bytes(data), dlc=info.length, timestamp=timestamp)
+
+    def encode_raw_frame(self, name: str, raw_signals: dict) -> can.Message:
+        """A frame from raw values of every signal, the alive counter included (taken modulo its
+        range), with the CRC computed; no range check. For fault injection only
+        (``dbc.injection``): it can make frames a receiver must reject."""
+        message, info = self._entry(name)
+        values = {sig.name: int(raw_signals[sig.name]) for sig in message.signals}
+        if info.e2e_data_id is not None:
+            values[COUNTER_SIGNAL] = counter_of(values[COUNTER_SIGNAL])
+            values["CRC"] = 0
+        try:
+            data = bytearray(message.encode(values, scaling=False, strict=False))
+        except Exception as exc:
+            raise CodecError(f"{name}: cannot encode: {exc}") from None
+        if info.e2e_data_id is not None:
+            data[0] = compute_profile2_crc(bytes(data), info.e2e_data_id)
+        return can.Message(arbitration_id=info.frame_id, is_extended_id=info.is_extended, data=bytes(data),
+                           dlc=info.length)
 
     @staticmethod
     def _limits(sig, raw: bool) -> tuple[float, float]:
@@ -506,22 +536,34 @@ class RxMonitor:
 
     AUTOSAR E2E profile 2 semantics, per message: a frame's data is used only if its length is the
     DBC's (else LENGTH_ERROR), its CRC matches (CRC_ERROR), every signal's raw value lies in its
-    DBC [min, max] (RANGE_ERROR: the sender or the wire is broken), and its alive counter advanced
-    over the last accepted frame's by 1 (OK) or up to ``E2EMaxDeltaCounter`` (OK_SOME_LOST). A step
-    of 0 is REPEATED; any other step is WRONG_SEQUENCE and the data is not used. A rejected frame
-    never moves the accepted sequence: a rogue or stale frame cannot make the genuine ones look
-    out of sequence. Resynchronisation (a sender that restarted or skipped ahead): a frame that
-    fails the sequence check starts a candidate sequence; when ``E2ESyncCounterInit`` further
-    frames continue it step by step (and none fits the accepted sequence meanwhile), the last of
-    them is accepted (OK_SOME_LOST) and its counter becomes the reference. The first frame after
-    start is accepted as it is. A timeout does not reset the reference: in lockstep a stalled bench
-    resumes the sequence where it stopped.
+    DBC [min, max] (RANGE_ERROR: the sender or the wire is broken), and its alive counter fits:
+
+    * a message whose counter is the sender's own sequence (``E2ECounterSource`` Sequence: sync,
+      heartbeats): it advanced over the last accepted frame's by 1 (OK) or up to
+      ``E2EMaxDeltaCounter`` (OK_SOME_LOST). A step of 0 is REPEATED, any other WRONG_SEQUENCE;
+    * a message whose counter names the plant cycle it belongs to (PlantCycle: sensors, corner
+      outputs, the supervisor's command), once this node has seen a PLANT_SYNC: it is the current
+      cycle's counter or up to ``E2EMaxDeltaCounter`` cycles before (else WRONG_SEQUENCE: a frame
+      of a future cycle, or stale), and newer than the last accepted frame's (else REPEATED or
+      WRONG_SEQUENCE). In lockstep a frame is thus used only for the cycle it names, and a node
+      that rejoins (restarted, frozen, fallen behind) is taken back with its first frame of the
+      current cycle, although its counter jumped.
+
+    A rejected frame never moves the reference: a rogue or stale frame cannot make the genuine
+    ones look out of sequence. Resynchronisation of a sender's own sequence (it restarted): a
+    frame that fails the check starts a candidate sequence; when ``E2ESyncCounterInit`` further
+    frames continue it step by step, the last of them is accepted (OK_SOME_LOST, a resync). Once
+    a message has timed out (no accepted frame for ``timeout_periods`` of its periods) its next
+    intact frame starts afresh; the first frame after start is accepted as it is. The plant cycle
+    is the counter of the last accepted PLANT_SYNC (``cycle_counter``; the plant, which sends it,
+    sets it).
     """
 
     codec: CanCodec
     timeout_periods: int = TIMEOUT_PERIODS
     counts: RxCounts = field(default_factory=RxCounts)
     per_message: dict[str, RxCounts] = field(default_factory=dict)
+    cycle_counter: int | None = None  # the counter of the current plant cycle (the last PLANT_SYNC)
     _state: dict[str, _RxState] = field(default_factory=dict)
 
     def receive(self, frame: can.Message, now_s: float, *, raw: bool = False) -> RxResult | None:
@@ -544,7 +586,7 @@ class RxMonitor:
             elif info.e2e_data_id is None:
                 status = E2EStatus.UNPROTECTED
             else:
-                status, gap = self._sequence(info, int(signals[COUNTER_SIGNAL]), state)
+                status, gap = self._sequence(info, int(signals[COUNTER_SIGNAL]), state, now_s)
         counts = self.per_message.setdefault(info.name, RxCounts())
         for tally in (self.counts, counts):
             setattr(tally, _TALLY[status], getattr(tally, _TALLY[status]) + 1)
@@ -554,27 +596,52 @@ class RxMonitor:
         if status in (E2EStatus.OK, E2EStatus.OK_SOME_LOST, E2EStatus.UNPROTECTED):
             state.last_valid_s = now_s
             state.timed_out = False
+            if info.name == SYNC_MESSAGE and status is not E2EStatus.UNPROTECTED:
+                self.cycle_counter = int(signals[COUNTER_SIGNAL])
         return RxResult(info, signals, status)
 
-    @staticmethod
-    def _sequence(info: MessageInfo, counter: int, state: _RxState) -> tuple[E2EStatus, int]:
+    def _stale(self, info: MessageInfo, state: _RxState, now_s: float) -> bool:
+        """No accepted frame of the message for ``timeout_periods`` of its periods (or none yet)."""
+        if state.last_counter is None or state.last_valid_s is None:
+            return True
+        period = info.cycle_time_s or 0.0
+        return period > 0 and now_s - state.last_valid_s > self.timeout_periods * period + 1e-9
+
+    def _accept(self, state: _RxState, counter: int, status: E2EStatus, gap: int) -> tuple[E2EStatus, int]:
+        state.last_counter, state.candidate, state.candidate_run = counter, None, 0
+        return status, gap
+
+    def _sequence(self, info: MessageInfo, counter: int, state: _RxState, now_s: float) -> tuple[E2EStatus, int]:
         """(status, frames missing before this one) of an intact frame's alive counter."""
-        previous = state.last_counter
-        if previous is None:  # the first frame: nothing to compare with
-            state.last_counter = counter
-            return E2EStatus.OK, 0
-        delta = counter_of(counter - previous)
+        fresh = self._stale(info, state, now_s)
+        if fresh and state.last_counter is not None and counter == state.last_counter:
+            return E2EStatus.REPEATED, 0  # a stuck sender is not taken back by its timeout
+        # after start or a timeout: taken as it is (OK if it simply continues the old sequence)
+        resync = (E2EStatus.OK if state.last_counter is None or counter_of(counter - state.last_counter) == 1
+                  else E2EStatus.OK_SOME_LOST)
+        if info.counter_is_cycle and self.cycle_counter is not None:
+            if counter_of(self.cycle_counter - counter) > info.max_delta_counter:
+                return E2EStatus.WRONG_SEQUENCE, 0  # a future cycle's, or stale
+            if fresh:
+                return self._accept(state, counter, resync, 0)
+            delta = counter_of(counter - state.last_counter)
+            if delta == 0:
+                return E2EStatus.REPEATED, 0
+            if delta > COUNTER_MODULO // 2:
+                return E2EStatus.WRONG_SEQUENCE, 0  # older than the one already used
+            return self._accept(state, counter, E2EStatus.OK if delta == 1 else E2EStatus.OK_SOME_LOST, delta - 1)
+        if fresh:  # the first frame, or the first after a timeout: nothing to compare with
+            return self._accept(state, counter, resync, 0)
+        delta = counter_of(counter - state.last_counter)
         if 1 <= delta <= info.max_delta_counter:
-            state.last_counter, state.candidate, state.candidate_run = counter, None, 0
-            return (E2EStatus.OK, 0) if delta == 1 else (E2EStatus.OK_SOME_LOST, delta - 1)
+            return self._accept(state, counter, E2EStatus.OK if delta == 1 else E2EStatus.OK_SOME_LOST, delta - 1)
         if delta == 0:
             return E2EStatus.REPEATED, 0
         continues = state.candidate is not None and counter_of(counter - state.candidate) == 1
         state.candidate_run = state.candidate_run + 1 if continues else 1
         state.candidate = counter
         if state.candidate_run > info.sync_counter_init:  # the new sequence held: adopt it
-            state.last_counter, state.candidate, state.candidate_run = counter, None, 0
-            return E2EStatus.OK_SOME_LOST, 0
+            return self._accept(state, counter, E2EStatus.OK_SOME_LOST, 0)
         return E2EStatus.WRONG_SEQUENCE, 0
 
     def last_valid_s(self, name: str) -> float | None:

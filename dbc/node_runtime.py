@@ -22,9 +22,10 @@ import can
 
 import numpy as np
 
-from dbc.codec import (TIMEOUT_PERIODS, CanCodec, CodecError, RxMonitor, RxResult, load_database, value_table,
-                       wire_layout)
+from dbc.codec import (SYNC_MESSAGE, TIMEOUT_PERIODS, CanCodec, CodecError, RxMonitor, RxResult, counter_of,
+                       load_database, next_cycle, value_table, wire_layout)
 from dbc.bus import BusError, network_spec, open_bus
+from dbc.injection import SENDER_KINDS, InjectionError, TxFaults, parse_injections
 from dbc.embedded_bus import EmbeddedBusDown
 
 NODES = wire_layout().nodes  # BU_ order = the TimeoutMask bit order (the DBC's comment)
@@ -105,11 +106,26 @@ class NodeShell:
     ``send`` puts each message on its own network's bus (the DBC's Network attribute)."""
 
     def __init__(self, node: str, bus_spec: str | None, codec: CanCodec | None = None,
-                 listen: tuple[str, ...] | None = None, other_networks: dict[str, str | None] | None = None):
+                 listen: tuple[str, ...] | None = None, other_networks: dict[str, str | None] | None = None,
+                 inject: list[str] | None = None):
         if node not in NODES:
             raise NodeError(f"unknown node {node!r}")
         self.node = node
         self.codec = codec or CanCodec()
+        try:  # the sender-side fault injections on this node's own messages (dbc.injection)
+            injections = parse_injections(inject or [], self.codec, NODES)
+        except InjectionError as exc:
+            raise NodeError(str(exc)) from None
+        foreign = [i.text for i in injections
+                   if i.kind in SENDER_KINDS and self.node not in self.codec.info(i.target).senders]
+        if foreign:
+            raise NodeError(f"--inject {foreign[0]}: {self.node} does not send that message")
+        self.tx_faults = TxFaults([i for i in injections if i.kind in SENDER_KINDS], self.codec,
+                                  seed=NODES.index(node))
+        self._delayed: list[tuple[float, can.BusABC, can.Message]] = []
+        self.plant_cycle = -1  # the plant cycle last seen on the bus (PLANT_SYNC): the bench's clock
+        self._plant_counter: int | None = None
+        self.cycle_s = self.codec.info(SYNC_MESSAGE).cycle_time_s
         self.monitor = RxMonitor(self.codec)
         self.partners = tuple(n for n in NODES if n != node)
         filters = None
@@ -152,9 +168,14 @@ class NodeShell:
         """The next valid frame of a known message (None on timeout); bad frames are counted."""
         deadline = time.monotonic() + max(timeout_s, 0.0)
         while True:
+            self.flush_delayed()
             remaining = deadline - time.monotonic()
+            if self._delayed:  # wake up for the next held-back frame
+                remaining = min(remaining, self._delayed[0][0] - time.monotonic())
             frame = self.bus.recv(max(remaining, 0.0))
             if frame is None:
+                if self._delayed and time.monotonic() < deadline:
+                    continue
                 return None
             now = time.monotonic()
             try:
@@ -167,6 +188,10 @@ class NodeShell:
                 if sender is not None and result.valid:
                     self.last_heard_s[sender] = now
                 if result.valid:
+                    if result.info.name == SYNC_MESSAGE:
+                        counter = int(result.signals["Counter"])
+                        self.plant_cycle = next_cycle(max(self.plant_cycle, 0), self._plant_counter, counter)
+                        self._plant_counter = counter
                     return result
             if time.monotonic() >= deadline:
                 return None
@@ -211,9 +236,32 @@ class NodeShell:
         if bus is None:
             raise NodeError(f"{name} travels on the {network} network, which {self.node} has not joined")
         frame = self.codec.encode(name, signals, raw=raw, saturate=True, cycle=cycle)
-        bus.send(frame)
-        self.frames_sent += 1
+        if name == SYNC_MESSAGE and cycle is not None:  # the plant: its own sync is the cycle clock
+            self.plant_cycle = cycle
+            self.monitor.cycle_counter = counter_of(cycle)
+        self.flush_delayed()
+        if not self.tx_faults:
+            bus.send(frame)
+            self.frames_sent += 1
+            return frame
+        for delay_s, outgoing in self.tx_faults.apply(name, frame, max(self.plant_cycle, 0) * self.cycle_s):
+            if delay_s > 0:
+                self._delayed.append((time.monotonic() + delay_s, bus, outgoing))
+            else:
+                bus.send(outgoing)
+                self.frames_sent += 1
         return frame
+
+    def flush_delayed(self) -> None:
+        """Send the frames a ``delay`` injection held back whose time has come."""
+        if not self._delayed:
+            return
+        now = time.monotonic()
+        due = [entry for entry in self._delayed if entry[0] <= now]
+        self._delayed = [entry for entry in self._delayed if entry[0] > now]
+        for _, bus, frame in due:
+            bus.send(frame)
+            self.frames_sent += 1
 
     def heartbeat_if_due(self) -> None:
         now = time.monotonic()
@@ -232,7 +280,10 @@ class NodeShell:
                                    if c.as_dict()["errors"] or c.lost_frames or c.resyncs or c.timeouts}}
 
     def summary(self) -> dict:
-        return {"node": self.node, "frames_sent": self.frames_sent, **self.e2e_summary()}
+        data = {"node": self.node, "frames_sent": self.frames_sent, **self.e2e_summary()}
+        if self.tx_faults:
+            data["frames_injected"] = self.tx_faults.applied
+        return data
 
     def close(self, summary_path: str | None = None) -> None:
         self.state = STATE_STOPPING

@@ -40,6 +40,8 @@ def parse_args(argv):
     parser.add_argument("--controller", default="ftc", help="passive, lpv or ftc (default ftc)")
     parser.add_argument("--calibration", default=None, help="ECU calibration TOML (default ecu/calibration.toml)")
     parser.add_argument("--summary", default=None, metavar="FILE.json", help="write the node's counters here at exit")
+    parser.add_argument("--inject", action="append", default=[], metavar="SPEC",
+                        help="a fault injected into this node's own frames, KIND:MSG[:ARG]@T+DUR (dbc.injection; repeatable)")
     return parser.parse_args(argv)
 
 
@@ -69,7 +71,7 @@ class CornerNode:
         # compile the integer law now, not in the first cycle (lockstep stall guard)
         corner_ecu.corner_step(self.config, self.state, [0] * 16, [0] * 4, None)
         # join the bus last: frames queued while starting would be answered late
-        self.shell = NodeShell(f"ECU_{corner}", args.bus, codec=codec, listen=listen)
+        self.shell = NodeShell(f"ECU_{corner}", args.bus, codec=codec, listen=listen, inject=args.inject)
         self.inputs = CycleInputs()
         self.ready: int | None = None  # counter of a cycle whose sensors are complete
         self.ready_since = 0.0

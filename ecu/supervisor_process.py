@@ -34,6 +34,8 @@ def parse_args(argv):
     parser.add_argument("--float-fdi", action="store_true", help="float parity FDI (reference) instead of integers")
     parser.add_argument("--calibration", default=None, help="ECU calibration TOML (default ecu/calibration.toml)")
     parser.add_argument("--summary", default=None, metavar="FILE.json", help="write the node's counters here at exit")
+    parser.add_argument("--inject", action="append", default=[], metavar="SPEC",
+                        help="a fault injected into this node's own frames, KIND:MSG[:ARG]@T+DUR (dbc.injection; repeatable)")
     return parser.parse_args(argv)
 
 
@@ -60,7 +62,7 @@ class SupervisorNode:
         # compile the integer FDI now, not in the first cycle (the corners would run without commands)
         supervisor_ecu.supervisor_step(self.config, self.state, [0] * 16, [0] * 4, 0.0)
         # join the bus last: frames queued while starting would be answered late
-        self.shell = NodeShell("SUPERVISOR", args.bus, codec=codec, listen=listen)
+        self.shell = NodeShell("SUPERVISOR", args.bus, codec=codec, listen=listen, inject=args.inject)
         self.inputs = CycleInputs()
         self.period_s = self.shell.codec.info("PLANT_SYNC").cycle_time_s
         self.ready: int | None = None

@@ -20,6 +20,7 @@ import re
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -29,9 +30,12 @@ from ecu.calibration import CORNERS
 from dbc.bus import PYTHON_CAN_CONFIGURATION, BusError, network_spec, parse_bus_spec
 from dbc.codec import CanCodec
 from dbc.embedded_bus import EmbeddedBusDown, EmbeddedBusProcess, embedded_url
-from dbc.node_runtime import write_json_atomic
+from dbc.injection import LOGGER_NODE, SENDER_KINDS, parse_injections
+from dbc.node_runtime import NODES, write_json_atomic
 from hil.log_analysis import analyze_file, format_report, write_plots
 from hil.progress import Progress
+from hil.injection_report import injection_report
+from hil.injector import Injector, ProcessActions
 from hil.reference import PassiveReference, meaningful_floors, normalised, verdict
 
 STOP_TIMEOUT_S = 10.0
@@ -64,26 +68,68 @@ def _python(module: str, *flags: str) -> list[str]:
 
 
 class Bench:
-    """The processes of one run; ``stop()`` always leaves nothing running."""
+    """The processes of one run; ``stop()`` always leaves nothing running.
+
+    A node's process may run more than once (``restart``): each instance writes its own log and
+    summary (``nodes/ECU_RL.log``, ``nodes/ECU_RL.1.log``, ...)."""
 
     def __init__(self, out: Path):
         self.out = out
         self.nodes_dir = out / "nodes"
         self.nodes_dir.mkdir(exist_ok=True)
-        self.processes: dict[str, subprocess.Popen] = {}
+        self.processes: dict[str, subprocess.Popen] = {}  # the latest instance of each
+        self.instances: dict[str, list[tuple[subprocess.Popen, Path | None]]] = {}
+        self.commands: dict[str, tuple[list[str], bool]] = {}
         self.server = None
+        self._lock = threading.Lock()
 
-    def start(self, name: str, command: list[str]) -> subprocess.Popen:
-        log = open(self.nodes_dir / f"{name}.log", "w")
-        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
-        log.close()
-        self.processes[name] = process
-        return process
+    def start(self, name: str, command: list[str], summary: bool = True) -> subprocess.Popen:
+        """Start ``command`` as node ``name``; with ``summary`` it gets ``--summary`` of its instance."""
+        with self._lock:
+            index = len(self.instances.get(name, []))
+            stem = name if index == 0 else f"{name}.{index}"
+            summary_path = self.nodes_dir / f"{stem}.json" if summary else None
+            log = open(self.nodes_dir / f"{stem}.log", "w")
+            full = [*command, *(["--summary", str(summary_path)] if summary_path else [])]
+            process = subprocess.Popen(full, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+            log.close()
+            self.processes[name] = process
+            self.instances.setdefault(name, []).append((process, summary_path))
+            self.commands[name] = (command, summary)
+            return process
+
+    # the injector's hands (hil.injector.ProcessActions), by DBC node name or LOGGER
+    def kill(self, node: str) -> None:
+        self._signal(node, signal.SIGKILL)
+
+    def pause(self, node: str) -> None:
+        self._signal(node, signal.SIGSTOP)
+
+    def resume(self, node: str) -> None:
+        self._signal(node, signal.SIGCONT)
+
+    def restart(self, node: str) -> None:
+        name = _process_name(node)
+        process = self.processes.get(name)
+        if process is not None and process.poll() is None:
+            process.kill()
+            process.wait()
+        command, summary = self.commands[name]
+        self.start(name, command, summary)
+
+    def _signal(self, node: str, sig: int) -> None:
+        process = self.processes.get(_process_name(node))
+        if process is not None and process.poll() is None:
+            process.send_signal(sig)
+
+    def summaries(self, name: str) -> list[dict | None]:
+        return [_read_json(path) if path is not None else None for _, path in self.instances.get(name, [])]
 
     def terminate(self, names, timeout_s: float = STOP_TIMEOUT_S) -> None:
         for name in names:
             process = self.processes.get(name)
             if process is not None and process.poll() is None:
+                process.send_signal(signal.SIGCONT)  # (a stopped node would not see SIGTERM)
                 process.send_signal(signal.SIGTERM)
         deadline = time.monotonic() + timeout_s
         for name in names:
@@ -102,6 +148,27 @@ class Bench:
         if self.server is not None:
             self.server.stop()
             self.server = None
+
+
+def _process_name(node: str) -> str:
+    return "logger" if node == LOGGER_NODE else node
+
+
+def merged_summary(summaries: list[dict | None]) -> dict | None:
+    """One node's counters over its instances; ``frames_sent`` None if an instance left none (killed)."""
+    if not summaries or all(s is None for s in summaries):
+        return None
+    latest = next(s for s in reversed(summaries) if s is not None)
+    merged = dict(latest)
+    complete = all(s is not None for s in summaries)
+    if "frames_sent" in latest:
+        merged["frames_sent"] = sum(s["frames_sent"] for s in summaries) if complete else None
+    if complete and len(summaries) > 1:
+        for key in ("e2e_errors",):
+            merged[key] = sum(s.get(key) or 0 for s in summaries)
+        merged["e2e"] = {k: sum((s.get("e2e") or {}).get(k, 0) for s in summaries) for k in latest.get("e2e", {})}
+    merged["instances"] = len(summaries)
+    return merged
 
 
 def bus_for_run(spec_text: str | None, bench: Bench) -> str:
@@ -158,12 +225,19 @@ def _read_json(path: Path) -> dict | None:
 def run_bench(args, out: Path, settings: dict, reference: PassiveReference | None = None) -> tuple[int, dict]:
     """Run the bench; returns (exit code, metrics). ``reference``: the passive run of the same
     scenario (``hil.reference``), to normalise the figures by and to overlay on roll.png;
-    ``settings["duration_s"]``, the simulated length, sizes the progress bar."""
+    ``settings["duration_s"]``, the simulated length, sizes the progress bar; ``args.inject``:
+    the ``--inject`` SPECs (``dbc.injection``; the sender-side ones go to the node sending the
+    message, the others to the injector node, ``hil.injector``)."""
     duration_s = settings.get("duration_s") or 1.0
+    codec = CanCodec()
+    injections = parse_injections(getattr(args, "inject", None) or [], codec, NODES)
+    own_faults = {node: [f"--inject={i.text}" for i in injections
+                         if i.kind in SENDER_KINDS and node in codec.info(i.target).senders] for node in NODES}
 
     bench = Bench(out)
-    codes: dict[str, int | None] = {}
-    failed: dict[str, dict] = {}  # node -> how and when it died during the run
+    injector = None
+    failures: list[dict] = []  # how and when nodes died during the run
+    reported: set[int] = set()  # pids of the processes whose end is recorded
     try:
         bus = bus_for_run(args.bus, bench)
         bench_bus = args.bench_bus or bench_bus_for_run(bus)
@@ -173,8 +247,7 @@ def run_bench(args, out: Path, settings: dict, reference: PassiveReference | Non
         logger = bench.start("logger", _python("hil.cli", "log", "--bus", bus, "--bench-bus", bench_bus,
                                                "--out", str(out),
                                                "--time", "sim" if args.mode == "lockstep" else "wall",
-                                               "--settings", json.dumps(settings), "--ready-file", str(ready),
-                                               "--summary", str(out / "nodes" / "logger.json")))
+                                               "--settings", json.dumps(settings), "--ready-file", str(ready)))
         print(f"hil run: starting the logger, ECU_FL..ECU_RR, SUPERVISOR and PLANT on {bus} (bench network "
               f"{bench_bus})", file=sys.stderr, flush=True)
         _wait_file(ready, logger, 30.0, "the logger")
@@ -182,13 +255,17 @@ def run_bench(args, out: Path, settings: dict, reference: PassiveReference | Non
         for corner in CORNERS:
             bench.start(f"ECU_{corner}", _python("ecu.corner_process", "--corner", corner, *common,
                                                  *(["--float"] if args.float_law else []),
-                                                 "--summary", str(out / "nodes" / f"ECU_{corner}.json")))
+                                                 *own_faults[f"ECU_{corner}"]))
         bench.start("SUPERVISOR", _python("ecu.supervisor_process", *common, "--allocation", args.allocation,
-                                          "--summary", str(out / "nodes" / "SUPERVISOR.json")))
+                                          *own_faults["SUPERVISOR"]))
+        if any(i.kind not in SENDER_KINDS for i in injections):
+            injector = Injector(bus, injections, ProcessActions(bench.kill, bench.restart, bench.pause, bench.resume),
+                                codec)
+            injector.start()
         plant = bench.start("PLANT", _python("plant_sim.cli", "run", *plant_flags(args), "--bus", bus,
                                              "--bench-bus", bench_bus,
                                              "--mode", args.mode, "--start-timeout", "300", "--progress",
-                                             "--summary", str(out / "nodes" / "PLANT.json")))
+                                             *own_faults["PLANT"]))
         started = time.monotonic()
         last_line = ""
         simulated_s = 0.0
@@ -197,21 +274,24 @@ def run_bench(args, out: Path, settings: dict, reference: PassiveReference | Non
             while plant.poll() is None:
                 time.sleep(0.2)
                 if bench.server is not None and bench.server.process.poll() is not None:
-                    failed["HUB"] = node_failure("HUB", bench.server.process.returncode,
-                                                 time.monotonic() - started, simulated_s)
-                    progress.note(f"hil run: the embedded bus (hub) {failed['HUB']['how']}; the run ends")
+                    failures.append(node_failure("HUB", bench.server.process.returncode,
+                                                 time.monotonic() - started, simulated_s))
+                    progress.note(f"hil run: the embedded bus (hub) {failures[-1]['how']}; the run ends")
                     break  # (the nodes lose the bus with it: their exits are its consequence)
                 # a node that dies does not end the run: the others go on under their fallbacks
                 # (a dead corner's damper at 0 A, the corners nominal without the supervisor)
-                for name, process in bench.processes.items():
-                    if name == "PLANT" or name in failed or process.poll() is None:
-                        continue
-                    if not run_started or process.returncode == EXIT_USAGE:  # it could not start: bad input
-                        raise BenchError(f"{name} exited with code {process.returncode} before the run started"
-                                         f"{_last_words(out / 'nodes' / f'{name}.log')}")
-                    failed[name] = node_failure(name, process.returncode, time.monotonic() - started, simulated_s)
-                    progress.note(f"hil run: {name} {failed[name]['how']} during the run; the run goes on "
-                                  f"(see {out}/nodes/{name}.log)")
+                for name, instances in list(bench.instances.items()):
+                    for process, _ in list(instances):
+                        if name == "PLANT" or process.pid in reported or process.poll() is None:
+                            continue
+                        reported.add(process.pid)
+                        if not run_started or process.returncode == EXIT_USAGE:  # it could not start
+                            raise BenchError(f"{name} exited with code {process.returncode} before the run "
+                                             f"started{_last_words(out / 'nodes' / f'{name}.log')}")
+                        failures.append(node_failure(_node_name(name), process.returncode,
+                                                     time.monotonic() - started, simulated_s))
+                        progress.note(f"hil run: {_node_name(name)} {failures[-1]['how']} during the run; "
+                                      f"the run goes on (see {out}/nodes/)")
                 line = _last_progress(out / "nodes" / "PLANT.log")
                 if line and line != last_line:
                     simulated = SIMULATED.search(line)
@@ -226,23 +306,24 @@ def run_bench(args, out: Path, settings: dict, reference: PassiveReference | Non
                     raise BenchError(f"the run did not finish within {args.timeout:g} s")
             if plant.returncode == 0:
                 progress.update_to(duration_s)
-            elif plant.returncode is not None and "HUB" not in failed:
-                failed["PLANT"] = node_failure("PLANT", plant.returncode, time.monotonic() - started, simulated_s)
-        codes["PLANT"] = plant.returncode
+            elif plant.returncode is not None and not any(f["node"] == "HUB" for f in failures):
+                failures.append(node_failure("PLANT", plant.returncode, time.monotonic() - started, simulated_s))
     finally:
+        if injector is not None:
+            injector.stop()
         bench.stop()
-    for name, process in bench.processes.items():
-        codes.setdefault(name, process.returncode)
-    summaries = {name: _read_json(out / "nodes" / f"{name}.json") for name in bench.processes}
-    codec = CanCodec()
+    codes = {name: [process.returncode for process, _ in instances] for name, instances in bench.instances.items()}
+    summaries = {name: merged_summary(bench.summaries(name)) for name in bench.instances}
     decoded, metrics = analyze_file(out / "candump.log", codec)
     plant_summary = summaries.get("PLANT") or {}
-    senders = [n for n in bench.processes if n != "logger"]
-    accounting = frame_accounting(summaries, senders, decoded, (summaries.get("logger") or {}))
-    for failure in failed.values():  # when the node was last heard (its last frame in the log)
+    senders = [n for n in bench.instances if n != "logger"]
+    accounting = frame_accounting(summaries, senders, decoded, (summaries.get("logger") or {}),
+                                  injector.frames_sent if injector is not None else 0)
+    period_s = codec.info("PLANT_SYNC").cycle_time_s
+    for failure in failures:  # when the node was last heard (its last frame in the log)
         heard = [decoded.cycles(info.name) for info in codec.messages() if failure["node"] in info.senders]
         last = max((int(c.max()) for c in heard if c.size), default=None)
-        failure["last_frame_s"] = None if last is None else round(last * codec.info("PLANT_SYNC").cycle_time_s, 6)
+        failure["last_frame_s"] = None if last is None else round(last * period_s, 6)
     metrics.update({
         **accounting,
         "deadline_misses": plant_summary.get("deadline_misses"),
@@ -250,10 +331,13 @@ def run_bench(args, out: Path, settings: dict, reference: PassiveReference | Non
         "jitter_p50_ms": plant_summary.get("jitter_p50_ms"), "jitter_p99_ms": plant_summary.get("jitter_p99_ms"),
         "rtf": plant_summary.get("rtf"), "wall_s": plant_summary.get("wall_s"),
         "mode": args.mode, "bus": settings.get("bus"), "exit_codes": codes,
-        "node_failures": list(failed.values()),
+        "node_failures": failures,
         "node_e2e_errors": {n: (summaries[n] or {}).get("e2e_errors") for n in senders},
         "node_e2e": {n: (summaries[n] or {}).get("e2e") for n in senders},
     })
+    if injections:
+        metrics["injections"] = injection_report(injections, decoded, codec, failures,
+                                                 injector.events if injector is not None else [], settings)
     metrics.update({k: settings[k] for k in ("controller", "allocation", "road") if k in settings})
     if reference is not None:
         metrics.update(normalised(metrics, reference.metrics, meaningful_floors(codec)))
@@ -262,14 +346,14 @@ def run_bench(args, out: Path, settings: dict, reference: PassiveReference | Non
                         (reference.t_s, reference.roll_rad) if reference is not None else None)
     write_json_atomic(str(out / "metrics.json"), metrics)
     (out / "report.md").write_text(format_report(metrics, settings, plots))
-    if failed:
-        for failure in failed.values():
+    if failures:
+        for failure in failures:
             last = "" if failure["last_frame_s"] is None else f", last heard at {failure['last_frame_s']:g} s simulated"
             print(f"hil run: {failure['node']} {failure['how']} during the run{last} (see {out}/nodes/)",
                   file=sys.stderr)
         return EXIT_NODE_FAILED, metrics
     code = 0
-    exited = {n: c for n, c in codes.items() if c not in (0, None)}
+    exited = {n: c[-1] for n, c in codes.items() if c and c[-1] not in (0, None)}
     if exited:
         print(f"hil run: process(es) failed: {', '.join(f'{n} (exit {c})' for n, c in exited.items())}; "
               f"see {out}/nodes/", file=sys.stderr)
@@ -288,6 +372,10 @@ def run_bench(args, out: Path, settings: dict, reference: PassiveReference | Non
     return code, metrics
 
 
+def _node_name(process_name: str) -> str:
+    return LOGGER_NODE if process_name == "logger" else process_name
+
+
 def node_failure(node: str, returncode: int | None, wall_s: float, simulated_s: float) -> dict:
     """A node's death as metrics.json records it."""
     if returncode is not None and returncode < 0:
@@ -301,7 +389,8 @@ def node_failure(node: str, returncode: int | None, wall_s: float, simulated_s: 
             "simulated_s_at_detection": simulated_s}
 
 
-def frame_accounting(summaries: dict, senders: list[str], decoded, logger_summary: dict) -> dict:
+def frame_accounting(summaries: dict, senders: list[str], decoded, logger_summary: dict,
+                     injected: int = 0) -> dict:
     """Frames sent against frames logged, node by node (``decoded.frames_by_sender``: the log's frames
     by their DBC sender). ``frames_lost``: frames a node sent that are not in the log (never
     negative); ``frames_foreign``: frames in the log nobody on the bench sent (IDs not in the DBC, or
@@ -322,6 +411,7 @@ def frame_accounting(summaries: dict, senders: list[str], decoded, logger_summar
     return {"frames_sent": sum(v for v in sent.values() if v is not None),
             "frames_logged": logger_summary.get("frames_logged", decoded.frames),
             "frames_lost": lost, "frames_foreign": foreign + decoded.unknown_ids + decoded.skipped_other,
+            "frames_injected": injected,  # by the injector node (hil.injector): foreign on purpose
             "frames_unaccounted": unaccounted,
             "frames_dropped_at_logger": logger_summary.get("frames_dropped_by_kernel")}
 

@@ -29,6 +29,8 @@ import numpy as np
 
 from dbc.bus import BusError, open_bus, parse_bus_spec
 from dbc.codec import CanCodec, CodecError
+from dbc.injection import InjectionError, parse_injections
+from dbc.node_runtime import NODES
 from dbc.embedded_bus import (EmbeddedBusDown, EmbeddedBusProcess, default_state_file, health_check,
                               read_state, remove_state, serve)
 from ecu.calibration import CalibrationError, load_calibration
@@ -103,6 +105,12 @@ def _write_json(path: Path, data) -> None:
 
 def _cmd_run(args) -> int:
     sim = simulation_from_args(args)
+    try:
+        parse_injections(args.inject, CanCodec(), NODES)
+    except InjectionError as exc:
+        raise UsageError(str(exc)) from None
+    if args.inject and args.in_process:
+        raise UsageError("--inject acts on the bus and its nodes: not with --in-process")
     if not args.in_process:
         return _run_over_bus(args, sim)
     out = _output_dir(args.out)
@@ -284,6 +292,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--mode", default="lockstep", help="over the bus: lockstep (default) or realtime")
     run.add_argument("--float", dest="float_law", action="store_true", help="corners run the float LPV law")
     run.add_argument("--timeout", type=float, default=900.0, metavar="S", help="give up after S of wall clock")
+    run.add_argument("--inject", action="append", default=[], metavar="SPEC",
+                     help="over the bus: a fault injected at simulation time T, KIND:ARGUMENTS@T[+DUR] "
+                          "(crc, repeat, skip, dlc, range, drop, delay, masquerade, flood, kill, restart, stop; "
+                          "see README); repeatable")
     run.add_argument("--out", required=True, metavar="DIR", help="output directory")
     run.set_defaults(handler=_cmd_run)
     log = sub.add_parser("log", help="record the bus to DIR/candump.log and DIR/run.mcap until Ctrl-C")

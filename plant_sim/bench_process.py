@@ -50,11 +50,12 @@ def truth_frames(truth: np.ndarray) -> dict[str, dict[str, float]]:
 
 class PlantNode:
     def __init__(self, sim: PlantSimulation, bus_spec: str | None, mode: str, stall_timeout_s: float,
-                 start_timeout_s: float, progress: bool = False, bench_bus_spec: str | None = None):
+                 start_timeout_s: float, progress: bool = False, bench_bus_spec: str | None = None,
+                 inject: list[str] | None = None):
         listen = (*(f"ECU_{c}_OUT" for c in CORNERS), *(f"HB_{n}" for n in ECU_NODES))
         codec = CanCodec()
         self.shell = NodeShell("PLANT", bus_spec, codec, listen=listen,
-                               other_networks={codec.info("TRUTH_SYNC").network: bench_bus_spec})
+                               other_networks={codec.info("TRUTH_SYNC").network: bench_bus_spec}, inject=inject)
         self.sim, self.mode = sim, MODES[mode]
         self.period_s = codec.info("PLANT_SYNC").cycle_time_s
         if not math.isclose(self.period_s, sim.ecu_period_s):

@@ -125,7 +125,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise UsageError(f"--summary: directory of {args.summary} does not exist")
     try:
         node = PlantNode(sim, args.bus, args.mode, args.stall_timeout or 1.0, args.start_timeout, args.progress,
-                         args.bench_bus)
+                         args.bench_bus, inject=args.inject)
     except NodeError as exc:
         raise UsageError(str(exc)) from None
     try:
@@ -171,6 +171,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--start-timeout", type=float, default=0.0, metavar="S",
                      help="give up if the ECUs are not all heard within S (default 0: wait)")
     run.add_argument("--summary", default=None, metavar="FILE.json", help="write the run's counters here")
+    run.add_argument("--inject", action="append", default=[], metavar="SPEC",
+                     help="a fault injected into this node's own frames, KIND:MSG[:ARG]@T+DUR (dbc.injection; repeatable)")
     run.add_argument("--progress", action="store_true", help="print the simulated time every second")
     run.set_defaults(handler=_cmd_run)
     return parser

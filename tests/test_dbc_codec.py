@@ -263,10 +263,9 @@ def test_stale_message_times_out_after_n_periods_and_resynchronises():
     assert monitor.counts.timeouts == 1
     for _ in range(5):
         sensors(codec)  # frames lost while timed out
-    result = monitor.receive(sensors(codec), 2.0)
-    assert result.status is E2EStatus.WRONG_SEQUENCE and monitor.timed_out("PLANT_SENSORS_FR", 2.0)
-    result = monitor.receive(sensors(codec), 2.005)
-    assert result.status is E2EStatus.OK_SOME_LOST and not monitor.timed_out("PLANT_SENSORS_FR", 2.005)
+    result = monitor.receive(sensors(codec), 2.0)  # a restarted sender: its first frame starts afresh
+    assert result.status is E2EStatus.OK_SOME_LOST and not monitor.timed_out("PLANT_SENSORS_FR", 2.0)
+    assert monitor.counts.resyncs == 1
 
 
 def test_after_a_timeout_the_sequence_resumes_where_it_stopped():
@@ -362,3 +361,34 @@ def test_a_wrapped_cycle_count_is_placed_nearest_the_reference_cycle():
     assert nearest_cycle(65535, 65536, 65536 + 1) == 65535
     assert nearest_cycle(2, 65536, 65536 + 1) == 65536 + 2
     assert nearest_cycle(0, 65536, -1) == 0  # before the first sync
+
+
+def test_a_frame_that_names_the_plant_cycle_is_used_only_for_the_current_cycle_or_the_one_before():
+    """PlantCycle messages (E2ECounterSource): once a PLANT_SYNC is seen, a corner output counts by
+    the cycle it names. A corner that fell behind while the plant ran on is taken back with its
+    first frame of the current cycle (its counter jumped); a frame of a future cycle, or one older
+    than the one already used, is not."""
+    plant, corner = CanCodec(), CanCodec()
+    monitor = RxMonitor(CanCodec())
+    output = {"CurrentSetpoint": 1.0, "FaultEstimate": 0.0, "ResidualNorm": 0.0, "CornerMode": 1}
+    t = 0.0
+
+    def sync(k):
+        nonlocal t
+        t += 0.001  # a lockstep bench racing on: nothing times out
+        return monitor.receive(plant.encode("PLANT_SYNC", {"RunState": 1, "TimingMode": 0}, cycle=k), t)
+
+    def out(k):
+        return monitor.receive(corner.encode("ECU_FL_OUT", output, cycle=k), t).status
+
+    sync(5)
+    assert out(5) is E2EStatus.OK
+    for k in range(6, 13):
+        sync(k)
+    assert out(17) is E2EStatus.WRONG_SEQUENCE  # a future cycle's
+    assert out(10) is E2EStatus.WRONG_SEQUENCE  # two cycles behind the current one
+    assert out(12) is E2EStatus.OK_SOME_LOST and monitor.counts.lost_frames == 6  # taken back at once
+    assert out(12) is E2EStatus.REPEATED
+    sync(13)
+    assert out(11) is E2EStatus.WRONG_SEQUENCE  # older than the one used
+    assert out(13) is E2EStatus.OK

@@ -279,10 +279,9 @@ def test_a_corner_killed_and_restarted_mid_run_rejoins(hil_bench, tmp_path):
         for corner in ("FL", "FR", "RL", "RR"):
             bench.start(corner, [sys.executable, "-m", "ecu.corner_process", "--corner", corner, "--bus", hil_bench.bus])
         bench.start("SUP", [sys.executable, "-m", "ecu.supervisor_process", "--bus", hil_bench.bus])
-        summary = tmp_path / "plant.json"
+        summary = tmp_path / "nodes" / "PLANT.json"  # (the bench gives each node its --summary)
         plant = bench.start("PLANT", [sys.executable, "-m", "plant_sim.cli", "run", "--road", "iso8608:B", "--duration", "30",
-                                      "--bus", hil_bench.bus, "--start-timeout", "60", "--stall-timeout", "0.5",
-                                      "--summary", str(summary)])
+                                      "--bus", hil_bench.bus, "--start-timeout", "60", "--stall-timeout", "0.5"])
         listener = _Listener(hil_bench.bus)
         deadline = time.monotonic() + 600
         while listener.count("ECU_RL_OUT") < 300 and time.monotonic() < deadline:
