@@ -556,7 +556,7 @@ class RxMonitor:
     a message has timed out (no accepted frame for ``timeout_periods`` of its periods) its next
     intact frame starts afresh; the first frame after start is accepted as it is. The plant cycle
     is the counter of the last accepted PLANT_SYNC (``cycle_counter``; the plant, which sends it,
-    sets it).
+    sets it), as long as that sync is no older than ``timeout_periods`` of its period.
     """
 
     codec: CanCodec
@@ -564,6 +564,7 @@ class RxMonitor:
     counts: RxCounts = field(default_factory=RxCounts)
     per_message: dict[str, RxCounts] = field(default_factory=dict)
     cycle_counter: int | None = None  # the counter of the current plant cycle (the last PLANT_SYNC)
+    cycle_seen_s: float | None = None  # when that PLANT_SYNC came (or was sent, by the plant)
     _state: dict[str, _RxState] = field(default_factory=dict)
 
     def receive(self, frame: can.Message, now_s: float, *, raw: bool = False) -> RxResult | None:
@@ -597,8 +598,17 @@ class RxMonitor:
             state.last_valid_s = now_s
             state.timed_out = False
             if info.name == SYNC_MESSAGE and status is not E2EStatus.UNPROTECTED:
-                self.cycle_counter = int(signals[COUNTER_SIGNAL])
+                self.cycle_counter, self.cycle_seen_s = int(signals[COUNTER_SIGNAL]), now_s
         return RxResult(info, signals, status)
+
+    def _cycle_known(self, now_s: float) -> bool:
+        """Whether there is a current plant cycle: a PLANT_SYNC within ``timeout_periods`` of its
+        period (once the plant is gone, a PlantCycle frame, e.g. a corner's passive fallback on
+        its own clock, is judged as a sequence)."""
+        if self.cycle_counter is None or self.cycle_seen_s is None:
+            return False
+        period = self.codec.info(SYNC_MESSAGE).cycle_time_s or 0.0
+        return now_s - self.cycle_seen_s <= self.timeout_periods * period + 1e-9
 
     def _stale(self, info: MessageInfo, state: _RxState, now_s: float) -> bool:
         """No accepted frame of the message for ``timeout_periods`` of its periods (or none yet)."""
@@ -619,7 +629,7 @@ class RxMonitor:
         # after start or a timeout: taken as it is (OK if it simply continues the old sequence)
         resync = (E2EStatus.OK if state.last_counter is None or counter_of(counter - state.last_counter) == 1
                   else E2EStatus.OK_SOME_LOST)
-        if info.counter_is_cycle and self.cycle_counter is not None:
+        if info.counter_is_cycle and self._cycle_known(now_s):
             if counter_of(self.cycle_counter - counter) > info.max_delta_counter:
                 return E2EStatus.WRONG_SEQUENCE, 0  # a future cycle's, or stale
             if fresh:

@@ -238,7 +238,7 @@ class NodeShell:
         frame = self.codec.encode(name, signals, raw=raw, saturate=True, cycle=cycle)
         if name == SYNC_MESSAGE and cycle is not None:  # the plant: its own sync is the cycle clock
             self.plant_cycle = cycle
-            self.monitor.cycle_counter = counter_of(cycle)
+            self.monitor.cycle_counter, self.monitor.cycle_seen_s = counter_of(cycle), time.monotonic()
         self.flush_delayed()
         if not self.tx_faults:
             bus.send(frame)

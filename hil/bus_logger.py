@@ -11,7 +11,10 @@ writes them (``emb0`` / ``emb1`` for the embedded bus's two networks).
 * ``run.mcap``: one JSON channel per DBC message (``/can/<MESSAGE>``, physical signal values,
   jsonschema), one channel of raw frames (``/can/raw``: id, flags, dlc, base64 data), the DBC as
   an attachment, the run's settings as metadata. SIGINT/SIGTERM end the recording cleanly: the
-  frames still queued are drained, then the MCAP file is written and finished.
+  frames still queued are drained, then the MCAP file is written and finished (under a temporary
+  name, renamed when complete). candump.log is written through once per cycle (at each
+  PLANT_SYNC), so a logger killed outright loses at most the cycle it was in; ``mcap_from_log``
+  rebuilds run.mcap from it (``hil run`` does when its logger died).
 
 While recording, a frame costs one receive and one log line; decoding and the MCAP are done at
 the end from the frames kept in memory (≈ 100 bytes a frame), so the logger keeps up with the
@@ -45,7 +48,7 @@ import can
 
 from dbc.bus import BusSpec, network_spec, open_bus, parse_bus_spec
 from dbc.codec import CanCodec, CodecError, nearest_cycle, next_cycle
-from hil.candump_log import format_line
+from hil.candump_log import format_line, read_log
 
 RAW_SCHEMA = {"type": "object", "properties": {
     "id": {"type": "integer"}, "is_extended": {"type": "boolean"}, "is_remote": {"type": "boolean"},
@@ -242,6 +245,8 @@ class BusLogger:
                                    frame.is_extended_id) + "\n")
         self.kept.append((t, frame))
         self.frames += 1
+        if network == 0 and frame.arbitration_id == self.sync_id:  # written through once per cycle
+            self.log.flush()
 
     def run(self, ready_file: str | None = None) -> int:
         if ready_file:
@@ -260,10 +265,28 @@ class BusLogger:
 
     def close(self) -> None:
         self.log.close()
-        recorder = McapRecorder(self.mcap_path, self.codec, self.settings)
-        for t, frame in self.kept:
-            recorder.add(t, frame)
-        recorder.finish()
+        write_mcap(self.mcap_path, self.codec, self.settings, self.kept)
+
+
+def write_mcap(path: Path, codec: CanCodec, settings: dict, frames) -> None:
+    """run.mcap from (Unix time, frame) pairs, written to a temporary file and renamed when complete."""
+    tmp = path.with_name(path.name + ".tmp")
+    recorder = McapRecorder(tmp, codec, settings)
+    for t, frame in frames:
+        recorder.add(t, frame)
+    recorder.finish()
+    os.replace(tmp, path)
+
+
+def mcap_from_log(log_path: Path, mcap_path: Path, codec: CanCodec, settings: dict) -> int:
+    """Rebuild run.mcap from a candump log (the logger died before it wrote one); returns the frames."""
+    with open(log_path) as handle:
+        frames = [(f.timestamp_s, can.Message(arbitration_id=f.can_id, is_extended_id=f.is_extended,
+                                              is_remote_frame=f.is_remote, is_error_frame=f.is_error,
+                                              data=f.data, dlc=len(f.data)))
+                  for f in read_log(handle, str(log_path))]
+    write_mcap(mcap_path, codec, {**settings, "rebuilt_from": log_path.name}, frames)
+    return len(frames)
 
 
 # Linux socket options python's socket module does not name (asm-generic/socket.h).

@@ -34,12 +34,14 @@ from dbc.injection import LOGGER_NODE, SENDER_KINDS, parse_injections
 from dbc.node_runtime import NODES, write_json_atomic
 from hil.log_analysis import analyze_file, format_report, write_plots
 from hil.progress import Progress
+from hil.bus_logger import mcap_from_log
 from hil.injection_report import injection_report
 from hil.injector import Injector, ProcessActions
 from hil.reference import PassiveReference, meaningful_floors, normalised, verdict
 
 STOP_TIMEOUT_S = 10.0
 EXIT_USAGE = 2  # bad input (a node's too)
+PLANT_DEATH_GRACE_S = 1.0  # the ECUs go on this long after the plant died (their fallback within 0.5 s)
 EXIT_NODE_FAILED = 3  # a node (or the hub) died during the run
 SIMULATED = re.compile(r"([0-9.]+) / [0-9.e+]+ s simulated")  # the plant's --progress lines
 
@@ -308,12 +310,17 @@ def run_bench(args, out: Path, settings: dict, reference: PassiveReference | Non
                 progress.update_to(duration_s)
             elif plant.returncode is not None and not any(f["node"] == "HUB" for f in failures):
                 failures.append(node_failure("PLANT", plant.returncode, time.monotonic() - started, simulated_s))
+                time.sleep(PLANT_DEATH_GRACE_S)  # the log then shows the ECUs' fallback
     finally:
         if injector is not None:
             injector.stop()
         bench.stop()
     codes = {name: [process.returncode for process, _ in instances] for name, instances in bench.instances.items()}
     summaries = {name: merged_summary(bench.summaries(name)) for name in bench.instances}
+    if not (out / "run.mcap").exists() and (out / "candump.log").exists():  # the logger died: nothing lost
+        _trim_partial_line(out / "candump.log")
+        (out / "run.mcap.tmp").unlink(missing_ok=True)
+        mcap_from_log(out / "candump.log", out / "run.mcap", codec, settings)
     decoded, metrics = analyze_file(out / "candump.log", codec)
     plant_summary = summaries.get("PLANT") or {}
     senders = [n for n in bench.instances if n != "logger"]
@@ -414,6 +421,13 @@ def frame_accounting(summaries: dict, senders: list[str], decoded, logger_summar
             "frames_injected": injected,  # by the injector node (hil.injector): foreign on purpose
             "frames_unaccounted": unaccounted,
             "frames_dropped_at_logger": logger_summary.get("frames_dropped_by_kernel")}
+
+
+def _trim_partial_line(path: Path) -> None:
+    """Cut a log a killed writer left in the middle of a line back to its last whole line."""
+    data = path.read_bytes()
+    if data and not data.endswith(b"\n"):
+        path.write_bytes(data[:data.rfind(b"\n") + 1])
 
 
 def _last_words(path: Path) -> str:

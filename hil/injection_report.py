@@ -89,7 +89,11 @@ def injection_report(injections: list[Injection], decoded, codec: CanCodec, fail
             before = t[t <= start]
             entry["last_heard_s"] = float(before[-1]) if before.size else None
             gap = np.flatnonzero(np.diff(t) > 3 * period_s)
-            rejoined = [float(t[i + 1]) for i in gap if t[i] >= start - period_s]
+            if injection.kind == "restart":  # its first frame after the restart
+                after = t[t > start]
+                rejoined = [float(after[0])] if after.size else []
+            else:  # the first frame after the silence it caused
+                rejoined = [float(t[i + 1]) for i in gap if t[i] >= start - period_s]
             entry["heard_again_s"] = rejoined[0] if rejoined else None
         isolated = sorted({("FL", "FR", "RL", "RR")[int(v) - 1] for v, ti in zip(iso, iso_t)
                            if 1 <= v <= 4 and ti >= start})

@@ -29,6 +29,7 @@ def pytest_addoption(parser):
 def pytest_configure(config):
     config.addinivalue_line("markers", "hil: needs the HIL bench on a bus (see --hil-bus)")
     config.addinivalue_line("markers", "vcan: needs a real vcan0 and can-utils (run inside hil/uml-run)")
+    config.addinivalue_line("markers", "host_only: a HIL case CI leaves out inside User-Mode Linux (10x slower)")
 
 
 @dataclass
