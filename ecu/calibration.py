@@ -6,6 +6,7 @@ in the static load distribution: m_s,front = ms*lr/(2*(lf+lr)), m_s,rear = ms*lf
 
 from __future__ import annotations
 
+import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -67,7 +68,37 @@ class Calibration:
             a1_spm=d["a1_spm"], a2_pm=d["a2_pm"])
 
 
+# every key a section must hold, and what its value must be: "+" > 0, "0+" >= 0, "" any finite number
+REQUIRED_KEYS = {
+    "vehicle": {k: "+" for k in ("ms_kg", "ixx_kgm2", "iyy_kgm2", "lf_m", "lr_m", "tf_m", "tr_m", "ks_front_npm",
+                                 "ks_rear_npm", "kt_npm", "mus_front_kg", "mus_rear_kg")},
+    "damper": {"b1_nspm": "", "b2_npm": "", "fc_npa": "+", "a1_spm": "+", "a2_pm": "", "imax_a": "+",
+               "current_time_constant_s": "0+"},
+    "control": {"ts_s": "+", "nominal_mean_current_a": "+", "rho1_min": "+", "rho2_min_a": "0+", "rho2_max_a": "+"},
+    "lpv_design": {k: "+" for k in ("road_amplitude_m", "comfort_gain", "comfort_low_hz", "comfort_high_hz",
+                                    "road_holding_gain", "road_holding_hz", "control_gain", "noise_zdef_m",
+                                    "noise_zdefdot_mps", "input_filter_hz", "pole_disk_radius")}
+    | {"pole_disk_center": ""},
+}
+
+
+def _check_section(path: Path, name: str, table) -> None:
+    if not isinstance(table, dict):
+        raise CalibrationError(f"calibration {path}: [{name}] must be a table")
+    for key, rule in REQUIRED_KEYS[name].items():
+        if key not in table:
+            raise CalibrationError(f"calibration {path}: [{name}] lacks {key}")
+        value = table[key]
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise CalibrationError(f"calibration {path}: [{name}] {key} must be a finite number, got {value!r}")
+        if rule == "+" and value <= 0 or rule == "0+" and value < 0:
+            raise CalibrationError(f"calibration {path}: [{name}] {key} must be {'> 0' if rule == '+' else '>= 0'}, "
+                                   f"got {value!r}")
+
+
 def load_calibration(path: str | Path | None = None) -> Calibration:
+    """The calibration, every value checked (type, presence, finite, sign): a bad file is one
+    CalibrationError line naming the file, the key and what is wrong."""
     path = Path(path) if path is not None else CALIBRATION_PATH
     try:
         data = tomllib.loads(path.read_text())
@@ -75,8 +106,13 @@ def load_calibration(path: str | Path | None = None) -> Calibration:
         raise CalibrationError(f"cannot read calibration {path}: {exc.strerror}") from None
     except tomllib.TOMLDecodeError as exc:
         raise CalibrationError(f"calibration {path} is malformed: {exc}") from None
-    try:
-        return Calibration(data["vehicle"], data["damper"], data["control"], data["lpv_design"],
-                           str(path), data["chassis"])
-    except KeyError as exc:
-        raise CalibrationError(f"calibration {path} lacks section [{exc.args[0]}]") from None
+    for name in (*REQUIRED_KEYS, "chassis"):
+        if name not in data:
+            raise CalibrationError(f"calibration {path} lacks section [{name}]")
+    for name, table in data.items():
+        if name in REQUIRED_KEYS:
+            _check_section(path, name, table)
+    if not data["control"]["rho1_min"] < 1 or not data["control"]["rho2_min_a"] < data["control"]["rho2_max_a"]:
+        raise CalibrationError(f"calibration {path}: [control] needs rho1_min < 1 and rho2_min_a < rho2_max_a")
+    return Calibration(data["vehicle"], data["damper"], data["control"], data["lpv_design"], str(path),
+                       data["chassis"])

@@ -72,20 +72,42 @@ def load_controllers(calibration: Calibration, path: str | Path | None = None) -
         raise ControllerFileError(f"{path} is not valid JSON") from None
     controllers = {}
     ts = calibration.ts_s
-    for corner, record in data.get("corners", {}).items():
-        if record["fingerprint"] != design_fingerprint(calibration, corner):
+    if not isinstance(data, dict) or not isinstance(data.get("corners"), dict):
+        raise ControllerFileError(f"{path}: no corners table; rerun python -m ecu.synthesis")
+    for corner, record in data["corners"].items():
+        try:
+            fingerprint = record["fingerprint"]
+        except (KeyError, TypeError):
+            raise ControllerFileError(f"{path}: corner {corner} has no fingerprint") from None
+        if fingerprint != design_fingerprint(calibration, corner):
             raise ControllerFileError(f"{path}: the {corner} controller was made from another "
                                       "calibration; rerun python -m ecu.synthesis")
         car: QuarterCar = calibration.quarter_car(corner)
-        ks = record["controllers"]
+        try:
+            ks = record["controllers"]
+            matrices = {name: np.array([k[name] for k in ks], dtype=float) for name in ("A", "B", "C", "D")}
+            y_scale = np.array(record["y_scale"], dtype=float)
+            filter_hz, mean_a = float(data["input_filter_hz"]), float(data["nominal_mean_current_a"])
+            box = SchedulingBox(**data["scheduling_box"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ControllerFileError(f"{path}: corner {corner}: missing or malformed entry "
+                                      f"({type(exc).__name__}: {exc})") from None
+        n = matrices["A"].shape[1] if matrices["A"].ndim == 3 else -1
+        shapes = {"A": (4, n, n), "B": (4, n, 2), "C": (4, 1, n), "D": (4, 1, 2)}
+        for name, shape in shapes.items():
+            if matrices[name].shape != shape:
+                raise ControllerFileError(f"{path}: corner {corner}: {name} has shape {matrices[name].shape}, "
+                                          f"expected {shape} (4 vertices)")
+            if not np.isfinite(matrices[name]).all():
+                raise ControllerFileError(f"{path}: corner {corner}: {name} holds a value that is not finite")
+        if y_scale.shape != (2,) or not np.isfinite(y_scale).all() or not (math.isfinite(filter_hz)
+                                                                           and math.isfinite(mean_a)):
+            raise ControllerFileError(f"{path}: corner {corner}: y_scale (2 finite numbers), input_filter_hz "
+                                      f"or nominal_mean_current_a malformed")
         controllers[corner] = LpvCornerController(
-            A=np.array([k["A"] for k in ks]), B=np.array([k["B"] for k in ks]),
-            C=np.array([k["C"] for k in ks]), D=np.array([k["D"] for k in ks]),
-            y_scale=np.array(record["y_scale"]),
-            filter_pole=math.exp(-2 * math.pi * data["input_filter_hz"] * ts),
-            mean_current_a=float(data["nominal_mean_current_a"]),
-            box=SchedulingBox(**data["scheduling_box"]), a1_spm=car.a1_spm, a2_pm=car.a2_pm,
-            fingerprint=record["fingerprint"])
+            A=matrices["A"], B=matrices["B"], C=matrices["C"], D=matrices["D"], y_scale=y_scale,
+            filter_pole=math.exp(-2 * math.pi * filter_hz * ts), mean_current_a=mean_a,
+            box=box, a1_spm=car.a1_spm, a2_pm=car.a2_pm, fingerprint=fingerprint)
     return controllers
 
 
