@@ -216,6 +216,39 @@ def test_hil_analyze_alone_reproduces_the_runs_metrics(t2_run, tmp_path):
                                                               "residuals.png", "roll.png"]
 
 
+def test_analysis_believes_only_frames_the_receivers_accept(t2_run, tmp_path):
+    """Issue 14: rogue SUP_CMD frames naming FR isolated (one with a bad CRC, one with a valid CRC
+    but a future cycle's counter), put into the log at 0.5 s, long before the FL leak: the analysis
+    rejects them as every ECU did, so they never become an isolation or a false alarm."""
+    from cantools.autosar.end_to_end import compute_profile2_crc
+    from hil.candump_log import format_line
+
+    lines = (t2_run.out / "candump.log").read_text().splitlines(keepends=True)
+    info = CODEC.info("SUP_CMD")
+    message = CODEC.database.get_message_by_name("SUP_CMD")
+    fr = {v: k for k, v in CODEC.signals("SUP_CMD")[[s.name for s in CODEC.signals("SUP_CMD")].index(
+        "IsolatedCorner")].choices.items()}["FR"]
+    start = float(lines[0][1:18])
+    at = next(i for i, line in enumerate(lines) if float(line[1:18]) >= start + 0.5)
+    channel = lines[at].split()[1]
+    rogue = []
+    for counter, damage in ((0, True), (9, False)):
+        raw = {sig.name: 0 for sig in message.signals}
+        raw.update({"IsolatedCorner": fr, "FtcState": 1, "Counter": counter})
+        data = bytearray(message.encode(raw, scaling=False, strict=False))
+        data[0] = compute_profile2_crc(bytes(data), info.e2e_data_id) ^ (0xFF if damage else 0)
+        rogue.append(format_line(float(lines[at][1:18]), channel, info.frame_id, bytes(data), False) + "\n")
+    log = tmp_path / "candump.log"
+    log.write_text("".join(lines[:at] + rogue + lines[at:]))
+    done = subprocess.run([sys.executable, "-m", "hil.cli", "analyze", str(log), "--out", str(tmp_path / "a")],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    again = json.loads((tmp_path / "a" / "metrics.json").read_text())
+    assert again["isolated_corner"] == "FL" and again["false_alarms"] == 0
+    assert again["isolation_time_s"] == t2_run.metrics["isolation_time_s"]
+    assert again["crc_errors"] == 1 and again["wrong_sequence"] >= 1
+
+
 def _frames_until(bus_spec, done, timeout_s=120.0):
     """Frames on the bus until ``done(frames)`` is true (or the timeout)."""
     from dbc.bus import open_bus
