@@ -155,7 +155,9 @@ class MatrixRun:
     scenario: tuple[str, ...]
     cases: tuple[Case, ...]
     exit_code: int = 0
-    uml: bool = False  # also run on vcan0 inside User-Mode Linux by CI (a representative subset)
+    # also run on vcan0 inside User-Mode Linux by CI (a representative subset; not corner-death: a
+    # restarted node's start-up there outlasts the run, measured: RL not heard again by 4 s)
+    uml: bool = False
     run_checks: tuple[Check, ...] = ()
 
 
@@ -210,11 +212,11 @@ def matrix() -> list[MatrixRun]:
             Case("restart:ECU_RL@1.2", "RL joins again and is heard again; no false alarm", (heard_again(), ok)),
             Case("stop:ECU_FR@3.0+0.3", "frozen 0.3 s (< the plant's 1 s stall timeout): transparent",
                  (ok,)),
-        ), exit_code=EXIT_NODE_FAILED, uml=True, run_checks=(completed(), stalls_at_most(1))),
+        ), exit_code=EXIT_NODE_FAILED, run_checks=(completed(), stalls_at_most(1))),
         MatrixRun("supervisor-death", (*FAULT_FREE, "--duration", "3"), (
             Case("kill:SUPERVISOR@1.0", "the corners go DEGRADED and run their nominal law; the run completes",
                  (failure_recorded("SUPERVISOR"), reaction("NodeState RUNNING -> DEGRADED"), ok)),
-        ), exit_code=EXIT_NODE_FAILED, run_checks=(completed(), stalls_at_most(0))),
+        ), exit_code=EXIT_NODE_FAILED, uml=True, run_checks=(completed(), stalls_at_most(0))),
         MatrixRun("freeze", (*FAULT_FREE, "--duration", "4"), (
             Case("stop:ECU_RR@1.0+1.5", "frozen 1.5 s: one stall, RR at 0 A, heard again after SIGCONT",
                  (heard_again(), ok)),
