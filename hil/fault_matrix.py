@@ -204,6 +204,10 @@ def matrix() -> list[MatrixRun]:
             Case("flood:0x111:500@2.2+0.3", "500 frames/s on ECU_FL_OUT's ID, 8 zero bytes: length errors at "
                  "the receivers, the genuine frames still used", (rejected("ECU_FL_OUT", "length_errors",
                                                                           ("PLANT", "SUPERVISOR")),)),
+            Case("flood:0x101:1000@0.1+0.3", "1 000 bad-CRC frames/s on PLANT_SENSORS_FL's ID (the issue's "
+                 "flood, which had stalled the bench 11 times and isolated RL): rejected and counted, the "
+                 "genuine frames still used, no stall, no false alarm",
+                 (rejected("PLANT_SENSORS_FL", "crc_errors", CORNERS_AND_SUPERVISOR), ok)),
         ), run_checks=(completed(), stalls_at_most(0))),
         MatrixRun("corner-death", (*FAULT_FREE, "--duration", "4"), (
             Case("kill:ECU_RL@1.0", "recorded in node_failures; the plant stalls once, runs RL at 0 A; every "
