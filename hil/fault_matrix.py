@@ -155,8 +155,9 @@ class MatrixRun:
     scenario: tuple[str, ...]
     cases: tuple[Case, ...]
     exit_code: int = 0
-    # also run on vcan0 inside User-Mode Linux by CI (a representative subset; not corner-death: a
-    # restarted node's start-up there outlasts the run, measured: RL not heard again by 4 s)
+    # also run on vcan0 inside User-Mode Linux by CI (a representative subset, CI's time in mind: the
+    # receive checks and a process death with the files after it; not corner-death: a restarted
+    # node's start-up there outlasts the run, measured: RL not heard again by 4 s)
     uml: bool = False
     run_checks: tuple[Check, ...] = ()
 
@@ -220,7 +221,7 @@ def matrix() -> list[MatrixRun]:
         MatrixRun("supervisor-death", (*FAULT_FREE, "--duration", "3"), (
             Case("kill:SUPERVISOR@1.0", "the corners go DEGRADED and run their nominal law; the run completes",
                  (failure_recorded("SUPERVISOR"), reaction("NodeState RUNNING -> DEGRADED"), ok)),
-        ), exit_code=EXIT_NODE_FAILED, uml=True, run_checks=(completed(), stalls_at_most(0))),
+        ), exit_code=EXIT_NODE_FAILED, run_checks=(completed(), stalls_at_most(0))),
         MatrixRun("freeze", (*FAULT_FREE, "--duration", "4"), (
             Case("stop:ECU_RR@1.0+1.5", "frozen 1.5 s: one stall, RR at 0 A, heard again after SIGCONT",
                  (heard_again(), ok)),

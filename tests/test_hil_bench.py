@@ -4,6 +4,7 @@ They run on the embedded bus by default, or on the bus given by --hil-bus (socke
 """
 
 import json
+import os
 import shutil
 import signal
 import subprocess
@@ -418,4 +419,33 @@ def test_sigterm_to_hil_run_stops_every_process_it_started(hil_bench, tmp_path):
             run.kill()
     assert run.returncode == 128 + signal.SIGTERM, err
     assert "Traceback" not in err
+    assert _processes_mentioning(str(out)) == []
+
+
+def test_a_dead_hub_is_named_as_the_hub_and_the_run_ends_cleanly(hil_bench, tmp_path):
+    """The run's own embedded bus (``--bus embedded``-less auto, where vcan is absent) killed mid-run:
+    exit 3, the hub named (not "ECU_RR exited with code 3"), the files still written."""
+    if not hil_bench.bus.startswith("embedded"):
+        pytest.skip("the run's own hub exists only on the embedded bus")
+    out = tmp_path / "hub"
+    run = subprocess.Popen([sys.executable, "-m", "hil.cli", "run", "--road", "T2", "--duration", "4", "--bus", "auto",
+                            "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline, plant_log = time.monotonic() + 300, out / "nodes" / "PLANT.log"
+        while not (plant_log.exists() and "1." in plant_log.read_text(errors="replace")):  # >= 1 s simulated
+            assert run.poll() is None and time.monotonic() < deadline, run.communicate()[1]
+            time.sleep(0.1)
+        hubs = [pid for pid in _processes_mentioning("dbc.embedded_bus --port 0")
+                if Path(f"/proc/{pid}/stat").read_text().split()[3] == str(run.pid)]
+        assert len(hubs) == 1
+        os.kill(hubs[0], signal.SIGKILL)
+        _, err = run.communicate(timeout=120)
+    finally:
+        if run.poll() is None:
+            run.kill()
+    assert run.returncode == 3, err
+    assert "the embedded bus (hub) was killed by SIGKILL" in err and "Traceback" not in err
+    failures = json.loads((out / "metrics.json").read_text())["node_failures"]
+    assert failures[0]["node"] == "HUB"
+    assert (out / "report.md").exists() and (out / "run.mcap").exists()
     assert _processes_mentioning(str(out)) == []
