@@ -601,21 +601,25 @@ class RxMonitor:
                 self.cycle_counter, self.cycle_seen_s = int(signals[COUNTER_SIGNAL]), now_s
         return RxResult(info, signals, status)
 
+    def _silent(self, last_s: float | None, period_s: float | None, now_s: float) -> bool:
+        """More than ``timeout_periods`` periods since ``last_s`` (always, if nothing came yet)."""
+        if last_s is None:
+            return True
+        return now_s - last_s > self.timeout_periods * (period_s or 0.0) + 1e-9
+
     def _cycle_known(self, now_s: float) -> bool:
         """Whether there is a current plant cycle: a PLANT_SYNC within ``timeout_periods`` of its
         period (once the plant is gone, a PlantCycle frame, e.g. a corner's passive fallback on
         its own clock, is judged as a sequence)."""
-        if self.cycle_counter is None or self.cycle_seen_s is None:
-            return False
-        period = self.codec.info(SYNC_MESSAGE).cycle_time_s or 0.0
-        return now_s - self.cycle_seen_s <= self.timeout_periods * period + 1e-9
+        return (self.cycle_counter is not None
+                and not self._silent(self.cycle_seen_s, self.codec.info(SYNC_MESSAGE).cycle_time_s, now_s))
 
     def _stale(self, info: MessageInfo, state: _RxState, now_s: float) -> bool:
-        """No accepted frame of the message for ``timeout_periods`` of its periods (or none yet)."""
-        if state.last_counter is None or state.last_valid_s is None:
+        """No accepted frame of the message for ``timeout_periods`` of its periods (or none yet);
+        a message without a cycle time never goes stale once heard."""
+        if state.last_counter is None:
             return True
-        period = info.cycle_time_s or 0.0
-        return period > 0 and now_s - state.last_valid_s > self.timeout_periods * period + 1e-9
+        return bool(info.cycle_time_s) and self._silent(state.last_valid_s, info.cycle_time_s, now_s)
 
     def _accept(self, state: _RxState, counter: int, status: E2EStatus, gap: int) -> tuple[E2EStatus, int]:
         state.last_counter, state.candidate, state.candidate_run = counter, None, 0
@@ -665,8 +669,7 @@ class RxMonitor:
         state = self._state.setdefault(name, _RxState())
         if state.last_valid_s is None:
             return True
-        period = info.cycle_time_s or 0.0
-        stale = now_s - state.last_valid_s > self.timeout_periods * period + 1e-9
+        stale = self._silent(state.last_valid_s, info.cycle_time_s, now_s)
         if stale and not state.timed_out:
             state.timed_out = True
             self.counts.timeouts += 1

@@ -43,6 +43,7 @@ STOP_TIMEOUT_S = 10.0
 EXIT_USAGE = 2  # bad input (a node's too)
 PLANT_DEATH_GRACE_S = 1.0  # the ECUs go on this long after the plant died (their fallback within 0.5 s)
 EXIT_NODE_FAILED = 3  # a node (or the hub) died during the run
+LOGGER_PROCESS = "logger"  # the logger's process name (nodes/logger.log); LOGGER as an --inject NODE
 SIMULATED = re.compile(r"([0-9.]+) / [0-9.e+]+ s simulated")  # the plant's --progress lines
 
 
@@ -145,15 +146,19 @@ class Bench:
                 process.wait()
 
     def stop(self) -> None:
-        self.terminate([n for n in self.processes if n != "logger"])
-        self.terminate(["logger"])
+        self.terminate([n for n in self.processes if n != LOGGER_PROCESS])
+        self.terminate([LOGGER_PROCESS])
         if self.server is not None:
             self.server.stop()
             self.server = None
 
 
 def _process_name(node: str) -> str:
-    return "logger" if node == LOGGER_NODE else node
+    return LOGGER_PROCESS if node == LOGGER_NODE else node
+
+
+def _node_name(process_name: str) -> str:
+    return LOGGER_NODE if process_name == LOGGER_PROCESS else process_name
 
 
 def merged_summary(summaries: list[dict | None]) -> dict | None:
@@ -166,8 +171,7 @@ def merged_summary(summaries: list[dict | None]) -> dict | None:
     if "frames_sent" in latest:
         merged["frames_sent"] = sum(s["frames_sent"] for s in summaries) if complete else None
     if complete and len(summaries) > 1:
-        for key in ("e2e_errors",):
-            merged[key] = sum(s.get(key) or 0 for s in summaries)
+        merged["e2e_errors"] = sum(s.get("e2e_errors") or 0 for s in summaries)
         merged["e2e"] = {k: sum((s.get("e2e") or {}).get(k, 0) for s in summaries) for k in latest.get("e2e", {})}
     merged["instances"] = len(summaries)
     return merged
@@ -246,7 +250,7 @@ def run_bench(args, out: Path, settings: dict, reference: PassiveReference | Non
         settings = {**settings, "bus": bus, "bench_bus": bench_bus}
         ready = out / "nodes" / "logger.ready"
         ready.unlink(missing_ok=True)
-        logger = bench.start("logger", _python("hil.cli", "log", "--bus", bus, "--bench-bus", bench_bus,
+        logger = bench.start(LOGGER_PROCESS, _python("hil.cli", "log", "--bus", bus, "--bench-bus", bench_bus,
                                                "--out", str(out),
                                                "--time", "sim" if args.mode == "lockstep" else "wall",
                                                "--settings", json.dumps(settings), "--ready-file", str(ready)))
@@ -323,8 +327,9 @@ def run_bench(args, out: Path, settings: dict, reference: PassiveReference | Non
         mcap_from_log(out / "candump.log", out / "run.mcap", codec, settings)
     decoded, metrics = analyze_file(out / "candump.log", codec)
     plant_summary = summaries.get("PLANT") or {}
-    senders = [n for n in bench.instances if n != "logger"]
-    accounting = frame_accounting(summaries, senders, decoded, (summaries.get("logger") or {}),
+    logger_summary = summaries.get(LOGGER_PROCESS) or {}
+    senders = [n for n in bench.instances if n != LOGGER_PROCESS]
+    accounting = frame_accounting(summaries, senders, decoded, logger_summary,
                                   injector.frames_sent if injector is not None else 0)
     period_s = codec.info("PLANT_SYNC").cycle_time_s
     for failure in failures:  # when the node was last heard (its last frame in the log)
@@ -366,8 +371,8 @@ def run_bench(args, out: Path, settings: dict, reference: PassiveReference | Non
               f"see {out}/nodes/", file=sys.stderr)
         code = 1
     if accounting["frames_lost"]:
-        dropped = (summaries.get("logger") or {}).get("frames_dropped_by_kernel")
-        buffers = (summaries.get("logger") or {}).get("receive_buffer_bytes") or [0]
+        dropped = logger_summary.get("frames_dropped_by_kernel")
+        buffers = logger_summary.get("receive_buffer_bytes") or [0]
         why = (f" (the kernel dropped {dropped} at the logger's full receive buffer of "
                f"{max(b or 0 for b in buffers)} bytes: the logger lacked CPU; raise net.core.rmem_max or "
                f"run it as root)") if dropped else ""
@@ -377,10 +382,6 @@ def run_bench(args, out: Path, settings: dict, reference: PassiveReference | Non
     if not plant_summary.get("completed"):
         code = code or 1
     return code, metrics
-
-
-def _node_name(process_name: str) -> str:
-    return LOGGER_NODE if process_name == "logger" else process_name
 
 
 def node_failure(node: str, returncode: int | None, wall_s: float, simulated_s: float) -> dict:
@@ -417,8 +418,10 @@ def frame_accounting(summaries: dict, senders: list[str], decoded, logger_summar
         foreign += max(0, logged - sent[node])
     return {"frames_sent": sum(v for v in sent.values() if v is not None),
             "frames_logged": logger_summary.get("frames_logged", decoded.frames),
-            "frames_lost": lost, "frames_foreign": foreign + decoded.unknown_ids + decoded.skipped_other,
-            "frames_injected": injected,  # by the injector node (hil.injector): foreign on purpose
+            "frames_lost": lost,
+            # the injector node's frames (hil.injector) are the bench's own, not foreign
+            "frames_foreign": max(0, foreign + decoded.unknown_ids + decoded.skipped_other - injected),
+            "frames_injected": injected,
             "frames_unaccounted": unaccounted,
             "frames_dropped_at_logger": logger_summary.get("frames_dropped_by_kernel")}
 

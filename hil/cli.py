@@ -39,7 +39,7 @@ from ecu.lpv_controller import ControllerFileError
 from ecu.supervisor_ecu import ALLOCATIONS
 from hil import busload
 from hil.bus_logger import main as log_main
-from hil.bus_run import BenchError, bench_bus_for_run, run_bench
+from hil.bus_run import EXIT_USAGE, BenchError, bench_bus_for_run, run_bench
 from hil.candump_log import LogFormatError, read_log
 from hil.log_analysis import LogContentError, analyze_file, format_report, write_plots
 from hil.paper import format_table, run_study, study_duration_s, write_study
@@ -55,7 +55,6 @@ from plant_sim.trace_csv import write_trace_csv
 from plant_sim.vehicle_parameters import ParameterError
 
 PROG = "hil"
-EXIT_USAGE = 2
 
 
 class UsageError(Exception):

@@ -21,7 +21,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-EXIT_NODE_FAILED = 3
+from hil.bus_run import EXIT_NODE_FAILED
+
 
 
 @dataclass
@@ -50,8 +51,14 @@ Check = Callable[[RunResult, str], list[str]]  # (run, the case's spec) -> what 
 
 
 def rejected(message: str, kind: str, nodes: tuple[str, ...]) -> Check:
+    return counted(message, (kind,), nodes)
+
+
+def counted(message: str, kinds: tuple[str, ...], nodes: tuple[str, ...]) -> Check:
+    """Each node counted at least one of ``kinds`` on ``message``."""
     def check(run: RunResult, spec: str) -> list[str]:
-        return [f"{node} counted no {kind} on {message}" for node in nodes if run.counts(node, message, kind) == 0]
+        return [f"{node} counted no {' or '.join(kinds)} on {message}" for node in nodes
+                if not any(run.counts(node, message, kind) for kind in kinds)]
     return check
 
 
@@ -192,8 +199,10 @@ def matrix() -> list[MatrixRun]:
                  "without one; the plant never stalls (it does not wait for the supervisor)", (ok,)),
             Case("delay:SUP_CMD:20@1.2+0.3", "commands 20 ms late: the corners wait for them (lockstep), the "
                  "run goes on", (ok,)),
-            Case("drop:HB_ECU_RR:1@2.0+0.4", "four heartbeats missing: the next one is a wrong sequence at the "
-                 "partners, then taken back", (rejected("HB_ECU_RR", "wrong_sequence", ("SUPERVISOR",)), ok)),
+            Case("drop:HB_ECU_RR:1@2.0+0.4", "heartbeats missing: the next one is a wrong sequence at the "
+                 "partners, then taken back (or, if the gap outlasted the 1 s timeout on a slow run, taken back "
+                 "at once as a resynchronisation)",
+                 (counted("HB_ECU_RR", ("wrong_sequence", "resyncs"), ("SUPERVISOR",)), ok)),
         ), run_checks=(completed(), stalls_at_most(0))),
         MatrixRun("injector", (*FAULT_FREE, "--duration", "3"), (
             Case("flood:0x000:2000@0.5+0.5", "2 000 frames/s of the highest-priority ID: foreign frames, the "
@@ -210,12 +219,15 @@ def matrix() -> list[MatrixRun]:
                  "genuine frames still used, no stall, no false alarm",
                  (rejected("PLANT_SENSORS_FL", "crc_errors", CORNERS_AND_SUPERVISOR), ok)),
         ), run_checks=(completed(), stalls_at_most(0))),
-        MatrixRun("corner-death", (*FAULT_FREE, "--duration", "4"), (
+        # 8 s: a restarted corner is heard again once its process has started (about 2 s of wall
+        # time on this machine, during which the plant runs on without it; 4 s was too short on a
+        # loaded machine)
+        MatrixRun("corner-death", (*FAULT_FREE, "--duration", "8"), (
             Case("kill:ECU_RL@1.0", "recorded in node_failures; the plant stalls once, runs RL at 0 A; every "
                  "partner reports RL timed out; no false alarm (every FDI takes RL at 0 A)",
                  (failure_recorded("ECU_RL"), detected("PLANT", "SUPERVISOR", what="timed out"), ok)),
             Case("restart:ECU_RL@1.2", "RL joins again and is heard again; no false alarm", (heard_again(), ok)),
-            Case("stop:ECU_FR@3.0+0.3", "frozen 0.3 s (< the plant's 1 s stall timeout): transparent",
+            Case("stop:ECU_FR@7.0+0.3", "frozen 0.3 s (< the plant's 1 s stall timeout): transparent",
                  (ok,)),
         ), exit_code=EXIT_NODE_FAILED, run_checks=(completed(), stalls_at_most(1))),
         MatrixRun("supervisor-death", (*FAULT_FREE, "--duration", "3"), (
