@@ -11,8 +11,11 @@
   OK, OK_SOME_LOST (data usable), REPEATED, WRONG_SEQUENCE (data not used; resynchronised only
   by a run of frames continuing the new sequence, never by adopting a rejected frame's counter),
   and flags a message as timed out after ``TIMEOUT_PERIODS`` cycle periods without a valid frame
-  (the opendbc convention). Per-message parameters are DBC attributes (``E2EMaxDeltaCounter``,
-  ``E2ESyncCounterInit``). Time is passed in explicitly.
+  (the opendbc convention); over the checks, per message, the profile's state machine (NODATA,
+  INIT, VALID, INVALID over a window of the last checks): data is used only while VALID.
+  Per-message parameters are DBC attributes (``E2EMaxDeltaCounter``, ``E2ESyncCounterInit``, the
+  state machine's ``E2EWindowSize``, ``E2EMinOkState*``, ``E2EMaxErrorState*``). Time is passed in
+  explicitly.
 
 Rounding: physical values are converted to raw integers by cantools (round half to even).
 """
@@ -39,6 +42,11 @@ NETWORK_ATTRIBUTE = "Network"  # message attribute: the bus a message travels on
 MAX_DELTA_ATTRIBUTE = "E2EMaxDeltaCounter"  # counter steps a receiver accepts (1: no frame may be missing)
 SYNC_ATTRIBUTE = "E2ESyncCounterInit"  # frames continuing a new sequence before its data is used again
 COUNTER_SOURCE_ATTRIBUTE = "E2ECounterSource"  # Sequence (the sender's own) or PlantCycle (the cycle mod 16)
+# the E2E state machine's parameters (AUTOSAR E2E_SMConfigType), message attributes with DBC defaults
+STATE_MACHINE_ATTRIBUTES = {"window_size": "E2EWindowSize", "min_ok_init": "E2EMinOkStateInit",
+                            "max_error_init": "E2EMaxErrorStateInit", "min_ok_valid": "E2EMinOkStateValid",
+                            "max_error_valid": "E2EMaxErrorStateValid", "min_ok_invalid": "E2EMinOkStateInvalid",
+                            "max_error_invalid": "E2EMaxErrorStateInvalid"}
 TIMEOUT_PERIODS = 10
 
 
@@ -126,6 +134,33 @@ def _networks(database) -> tuple[str, ...]:
 
 
 @dataclass(frozen=True)
+class StateMachineConfig:
+    """The E2E state machine of one message (AUTOSAR E2E_SMConfigType; ``RxMonitor``): over the
+    last ``window_size`` checks, OK = frames the profile check accepted, errors = CRC, length and
+    range errors (repeated and wrong-sequence frames are neither)."""
+
+    window_size: int = 1
+    min_ok_init: int = 1  # INIT -> VALID with at least this many OK ...
+    max_error_init: int = 0  # ... and at most this many errors (more: INVALID)
+    min_ok_valid: int = 1  # VALID stays VALID with at least this many OK ...
+    max_error_valid: int = 0  # ... and at most this many errors, else INVALID
+    min_ok_invalid: int = 1  # INVALID -> VALID with at least this many OK ...
+    max_error_invalid: int = 0  # ... and at most this many errors
+
+    def problem(self) -> str | None:
+        """What makes the parameters unusable (None: they are fine)."""
+        n = self.window_size
+        if not 1 <= n <= 16:
+            return "E2EWindowSize must be 1..16"
+        for name, value in ((a, getattr(self, a)) for a in STATE_MACHINE_ATTRIBUTES if a != "window_size"):
+            if not 0 <= value <= n:
+                return f"{STATE_MACHINE_ATTRIBUTES[name]} must be 0..E2EWindowSize ({n})"
+        if min(self.min_ok_init, self.min_ok_valid, self.min_ok_invalid) < 1:
+            return "E2EMinOkState* must be at least 1 (else data would be used without any OK frame)"
+        return None
+
+
+@dataclass(frozen=True)
 class MessageInfo:
     """What the rest of the code may know about a message, all read from the DBC."""
 
@@ -140,6 +175,7 @@ class MessageInfo:
     max_delta_counter: int = 1  # E2EMaxDeltaCounter: accepted counter step (RxMonitor)
     sync_counter_init: int = 1  # E2ESyncCounterInit: frames to resynchronise after a wrong sequence
     counter_is_cycle: bool = False  # E2ECounterSource PlantCycle: the counter names the plant cycle
+    state_machine: StateMachineConfig = StateMachineConfig()
 
 
 @dataclass(frozen=True)
@@ -165,6 +201,15 @@ class E2EStatus(enum.Enum):
     LENGTH_ERROR = "length_error"  # DLC is not the DBC's length
     RANGE_ERROR = "range_error"  # a signal's raw value outside its DBC [min, max]
     UNPROTECTED = "unprotected"
+
+
+class E2EState(enum.Enum):
+    """A message's E2E state machine state at a receiver (AUTOSAR E2E_SMStateType)."""
+
+    NODATA = "nodata"  # nothing received yet, or nothing intact for the message's timeout
+    INIT = "init"
+    VALID = "valid"  # data usable
+    INVALID = "invalid"
 
 
 class CanCodec:
@@ -193,10 +238,16 @@ class CanCodec:
                                _attribute(message, NETWORK_ATTRIBUTE) or self.network_names[0],
                                _int_attribute(self.database, message, MAX_DELTA_ATTRIBUTE, 1),
                                _int_attribute(self.database, message, SYNC_ATTRIBUTE, 1),
-                               _attribute(message, COUNTER_SOURCE_ATTRIBUTE) == "PlantCycle")
+                               _attribute(message, COUNTER_SOURCE_ATTRIBUTE) == "PlantCycle",
+                               StateMachineConfig(**{
+                                   key: _int_attribute(self.database, message, attribute,
+                                                       getattr(StateMachineConfig, key))
+                                   for key, attribute in STATE_MACHINE_ATTRIBUTES.items()}))
             if not 1 <= info.max_delta_counter < 1 << 4 or not 0 <= info.sync_counter_init < 1 << 4:
                 raise CodecError(f"DBC message {message.name}: {MAX_DELTA_ATTRIBUTE} must be 1..15 and "
                                  f"{SYNC_ATTRIBUTE} 0..15")
+            if (problem := info.state_machine.problem()) is not None:
+                raise CodecError(f"DBC message {message.name}: {problem}")
             self._range_limits[message.name] = [
                 (sig.name, *self._limits(sig, True), *self._limits(sig, False), abs(sig.scale) * 1e-6)
                 for sig in message.signals if sig.minimum is not None or sig.maximum is not None]
@@ -493,6 +544,8 @@ class RxCounts:
     range_errors: int = 0
     unknown_ids: int = 0
     timeouts: int = 0  # transitions into the timed-out state
+    not_valid_state: int = 0  # intact frames not used: the message's E2E state was INIT or INVALID
+    invalid_entries: int = 0  # transitions of the E2E state machine into INVALID
 
     @property
     def errors(self) -> int:
@@ -509,16 +562,27 @@ _TALLY = {E2EStatus.OK: "ok", E2EStatus.UNPROTECTED: "ok", E2EStatus.OK_SOME_LOS
           E2EStatus.RANGE_ERROR: "range_errors"}
 
 
+_ACCEPTED = (E2EStatus.OK, E2EStatus.OK_SOME_LOST, E2EStatus.UNPROTECTED)
+_ERRORS = (E2EStatus.CRC_ERROR, E2EStatus.LENGTH_ERROR, E2EStatus.RANGE_ERROR)
+
+
 @dataclass(frozen=True)
 class RxResult:
     info: MessageInfo
     signals: dict[str, float]  # empty for a frame of the wrong length (not decoded)
     status: E2EStatus
+    state: E2EState = E2EState.VALID  # the message's state machine after this frame
 
     @property
     def valid(self) -> bool:
-        """Data usable by the application: new and intact (frames may have been lost before it)."""
-        return self.status in (E2EStatus.OK, E2EStatus.OK_SOME_LOST, E2EStatus.UNPROTECTED)
+        """Data usable by the application: new and intact (frames may have been lost before it),
+        and the message's E2E state VALID."""
+        return self.status in _ACCEPTED and self.state is E2EState.VALID
+
+    @property
+    def intact(self) -> bool:
+        """The frame itself passed the checks (its data is used only if also ``valid``)."""
+        return self.status in _ACCEPTED
 
 
 @dataclass
@@ -528,6 +592,9 @@ class _RxState:
     candidate_run: int = 0  # rejected frames in a row, each one counter step after the one before
     last_valid_s: float | None = None
     timed_out: bool = True
+    machine: E2EState = E2EState.NODATA
+    window: list[E2EStatus] = field(default_factory=list)  # the last E2EWindowSize check results
+    last_intact_s: float | None = None  # the last frame the profile check accepted
 
 
 @dataclass
@@ -557,6 +624,17 @@ class RxMonitor:
     intact frame starts afresh; the first frame after start is accepted as it is. The plant cycle
     is the counter of the last accepted PLANT_SYNC (``cycle_counter``; the plant, which sends it,
     sets it), as long as that sync is no older than ``timeout_periods`` of its period.
+
+    Over these checks, per protected message, the profile's state machine (AUTOSAR E2E_SMCheck,
+    parameters from the DBC, ``StateMachineConfig``) on the window of the last checks: NODATA
+    until a frame that is not an error comes (it counts in the window, so with E2EMinOkStateInit 1
+    the first frame is used), INIT -> VALID with enough OK and few enough errors (too many:
+    INVALID), VALID -> INVALID when the OK fall short or the errors exceed their limit, INVALID ->
+    VALID only after enough OK with few enough errors in the window: a burst of damaged frames
+    makes the message unusable until it has been clean for a while (counted: ``invalid_entries``,
+    and intact frames not used meanwhile ``not_valid_state``). Data is used only while VALID.
+    When no intact frame has come for ``timeout_periods`` periods, the machine starts again from
+    NODATA (a restarted sender is taken back as at start).
     """
 
     codec: CanCodec
@@ -589,17 +667,56 @@ class RxMonitor:
             else:
                 status, gap = self._sequence(info, int(signals[COUNTER_SIGNAL]), state, now_s)
         counts = self.per_message.setdefault(info.name, RxCounts())
+        machine, entered_invalid = E2EState.VALID, False
+        if info.e2e_data_id is not None:
+            before = state.machine
+            machine = self._state_machine(info, state, status, now_s)
+            entered_invalid = machine is E2EState.INVALID and before is not E2EState.INVALID
+        result = RxResult(info, signals, status, machine)
         for tally in (self.counts, counts):
             setattr(tally, _TALLY[status], getattr(tally, _TALLY[status]) + 1)
             tally.lost_frames += gap
             if status is E2EStatus.OK_SOME_LOST and gap == 0:
                 tally.resyncs += 1
-        if status in (E2EStatus.OK, E2EStatus.OK_SOME_LOST, E2EStatus.UNPROTECTED):
+            tally.invalid_entries += entered_invalid
+            tally.not_valid_state += status in _ACCEPTED and not result.valid
+        if result.valid:
             state.last_valid_s = now_s
             state.timed_out = False
             if info.name == SYNC_MESSAGE and status is not E2EStatus.UNPROTECTED:
                 self.cycle_counter, self.cycle_seen_s = int(signals[COUNTER_SIGNAL]), now_s
-        return RxResult(info, signals, status)
+        return result
+
+    def _state_machine(self, info: MessageInfo, state: _RxState, status: E2EStatus, now_s: float) -> E2EState:
+        """The message's E2E state after this frame's check result (class docstring)."""
+        config = info.state_machine
+        if state.machine is not E2EState.NODATA and self._silent(state.last_intact_s, info.cycle_time_s, now_s):
+            state.machine, state.window = E2EState.NODATA, []  # nothing intact for the timeout: start again
+        if status in _ACCEPTED:
+            state.last_intact_s = now_s
+        if state.machine is E2EState.NODATA:
+            if status in _ERRORS:
+                return state.machine
+            state.machine, state.window = E2EState.INIT, []
+        state.window = [*state.window, status][-config.window_size:]
+        ok = sum(s in _ACCEPTED for s in state.window)
+        errors = sum(s in _ERRORS for s in state.window)
+        if state.machine is E2EState.INIT:
+            if errors > config.max_error_init:
+                state.machine = E2EState.INVALID
+            elif ok >= config.min_ok_init:
+                state.machine = E2EState.VALID
+        elif state.machine is E2EState.VALID:
+            if errors > config.max_error_valid or ok < config.min_ok_valid:
+                state.machine = E2EState.INVALID
+        elif errors <= config.max_error_invalid and ok >= config.min_ok_invalid:
+            state.machine = E2EState.VALID
+        return state.machine
+
+    def state(self, name: str) -> E2EState:
+        """The E2E state machine's state of message ``name`` at this receiver."""
+        state = self._state.get(name)
+        return E2EState.NODATA if state is None else state.machine
 
     def _silent(self, last_s: float | None, period_s: float | None, now_s: float) -> bool:
         """More than ``timeout_periods`` periods since ``last_s`` (always, if nothing came yet)."""

@@ -164,8 +164,10 @@ class NodeShell:
         self.stop_requested = True
 
     # -- receive ----------------------------------------------------------------------------
-    def receive(self, timeout_s: float) -> RxResult | None:
-        """The next valid frame of a known message (None on timeout); bad frames are counted."""
+    def receive(self, timeout_s: float, *, intact: bool = False) -> RxResult | None:
+        """The next valid frame of a known message (None on timeout); bad frames are counted.
+        With ``intact`` also the frames the profile check accepted but the message's E2E state
+        machine holds back (``RxResult.intact``, not ``valid``: their data must not be used)."""
         deadline = time.monotonic() + max(timeout_s, 0.0)
         while True:
             self.flush_delayed()
@@ -192,6 +194,8 @@ class NodeShell:
                         counter = int(result.signals["Counter"])
                         self.plant_cycle = next_cycle(max(self.plant_cycle, 0), self._plant_counter, counter)
                         self._plant_counter = counter
+                    return result
+                if intact and result.intact:
                     return result
             if time.monotonic() >= deadline:
                 return None

@@ -80,6 +80,11 @@ class Bench:
         self.out = out
         self.nodes_dir = out / "nodes"
         self.nodes_dir.mkdir(exist_ok=True)
+        # a previous run into the same directory: its files would pass for this run's (a stale
+        # run.mcap was kept when this run's logger died; a restarted node's ECU_RL.1.json counted)
+        for stale in [out / "run.mcap", out / "run.mcap.tmp", *self.nodes_dir.glob("*.json"),
+                      *self.nodes_dir.glob("*.log")]:
+            stale.unlink(missing_ok=True)
         self.processes: dict[str, subprocess.Popen] = {}  # the latest instance of each
         self.instances: dict[str, list[tuple[subprocess.Popen, Path | None]]] = {}
         self.commands: dict[str, tuple[list[str], bool]] = {}

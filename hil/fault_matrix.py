@@ -212,12 +212,11 @@ def matrix() -> list[MatrixRun]:
                  "genuine ones as repeated. Out of reach without secure onboard communication (SecOC)",
                  (rejected("ECU_FL_OUT", "repeated", ("PLANT", "SUPERVISOR")),)),
             Case("flood:0x111:500@2.2+0.3", "500 frames/s on ECU_FL_OUT's ID, 8 zero bytes: length errors at "
-                 "the receivers, the genuine frames still used", (rejected("ECU_FL_OUT", "length_errors",
-                                                                          ("PLANT", "SUPERVISOR")),)),
-            Case("flood:0x101:1000@0.1+0.3", "1 000 bad-CRC frames/s on PLANT_SENSORS_FL's ID (the issue's "
-                 "flood, which had stalled the bench 11 times and isolated RL): rejected and counted, the "
-                 "genuine frames still used, no stall, no false alarm",
-                 (rejected("PLANT_SENSORS_FL", "crc_errors", CORNERS_AND_SUPERVISOR), ok)),
+                 "the receivers; while they outnumber the genuine frames, ECU_FL_OUT's E2E state is INVALID at "
+                 "the plant and the supervisor (its intact frames not used): FL at 0 A at every node, the plant "
+                 "does not wait for it (no stall), no false alarm",
+                 (rejected("ECU_FL_OUT", "length_errors", ("PLANT", "SUPERVISOR")),
+                  counted("ECU_FL_OUT", ("invalid_entries",), ("PLANT", "SUPERVISOR")), ok)),
         ), run_checks=(completed(), stalls_at_most(0))),
         # 8 s: a restarted corner is heard again once its process has started (about 2 s of wall
         # time on this machine, during which the plant runs on without it; 4 s was too short on a
@@ -257,7 +256,7 @@ def matrix() -> list[MatrixRun]:
                  "isolation stays FL", (rejected("PLANT_SENSORS_RR", "crc_errors", CORNERS_AND_SUPERVISOR),
                                         no_false_alarm("FL"))),
         ), exit_code=EXIT_NODE_FAILED, run_checks=(isolated("FL"), completed())),
-        MatrixRun("sensor-frames", (*FAULT_FREE, "--duration", "3"), (
+        MatrixRun("sensor-frames", (*FAULT_FREE, "--duration", "3.5"), (
             Case("crc:PLANT_SENSORS_FL@0.5+0.05", "damaged sensor frames: rejected by every receiver; no corner "
                  "can compute those cycles (each needs all four), the plant stalls once and runs on at 0 A "
                  "until the corners answer again",
@@ -265,7 +264,14 @@ def matrix() -> list[MatrixRun]:
             Case("skip:PLANT_SYNC:3@1.8+0.05", "a cycle marker 3 ahead: wrong sequence at every node, not "
                  "believed; the bench recovers", (rejected("PLANT_SYNC", "wrong_sequence", ("ECU_FL", "SUPERVISOR")),
                                                   ok)),
-        ), run_checks=(completed(), stalls_at_most(3))),
+            Case("flood:0x101:1000@2.4+0.3", "1 000 bad-CRC frames/s on PLANT_SENSORS_FL's ID (the issue's flood, "
+                 "which had stalled the bench 11 times and isolated RL): rejected and counted; while the damaged "
+                 "frames outnumber the genuine ones PLANT_SENSORS_FL's E2E state is INVALID at every receiver "
+                 "(intact frames not used, counted), so no corner computes those cycles and the plant stalls once; "
+                 "VALID again after the flood; no false alarm",
+                 (rejected("PLANT_SENSORS_FL", "crc_errors", CORNERS_AND_SUPERVISOR),
+                  counted("PLANT_SENSORS_FL", ("invalid_entries",), CORNERS_AND_SUPERVISOR), ok)),
+        ), run_checks=(completed(), stalls_at_most(4))),
     ]
 
 

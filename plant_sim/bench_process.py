@@ -8,6 +8,9 @@ DBC's second bus), TRUTH_SYNC with the cycle index and the truth frames; then
   at most ``--stall-timeout`` of wall clock; a corner that misses it is reported (a stall) and
   not waited for again until a setpoint frame of it is heard (a restarted corner's heartbeat comes
   first, but it has not seen the current cycle's sensors: waiting for it then was a second stall);
+  a corner whose frame of cycle k came intact while its message's E2E state machine holds it
+  back (INVALID after a burst of damaged frames, ``dbc.codec.RxMonitor``) is not waited for:
+  0 A there, as at every other node, whose state machine saw the same frames;
 * realtime: wait until the cycle's deadline k*Ts on the wall clock; a corner without a setpoint
   of cycle k is a deadline miss, its latest valid setpoint is used (0 A once timed out);
 and advance the plant one period with those currents (``PlantSimulation.step``). A corner
@@ -99,26 +102,32 @@ class PlantNode:
         shell = self.shell
         counter = counter_of(k)
         got: dict[int, int] = {}
+        unusable: set[int] = set()  # answered this cycle, but its message's E2E state is not VALID
         lockstep = self.mode == LOCKSTEP
         while True:
-            waiting = [i for i in range(4) if i not in got and (not lockstep or i not in self.absent)]
+            waiting = [i for i in range(4) if i not in got and i not in unusable
+                       and (not lockstep or i not in self.absent)]
             if shell.stop_requested:
                 break
             remaining = deadline_s - time.monotonic()
             # nothing (more) to wait for, or the deadline passed: still take what has arrived (a late
             # setpoint, a corner rejoining), so that "latest before the sync" is the same for every node
-            result = shell.receive(min(remaining, 0.05) if waiting and remaining > 0 else 0.0)
+            result = shell.receive(min(remaining, 0.05) if waiting and remaining > 0 else 0.0, intact=True)
             if result is None and (not waiting or remaining <= 0):
                 break
             shell.heartbeat_if_due()
             if result is None or not result.info.name.startswith("ECU_") or not result.info.name.endswith("_OUT"):
                 continue  # (a heartbeat alone does not end a corner's absence: see the module docstring)
             i = CORNERS.index(result.info.name[4:6])
+            if not result.valid:  # intact, its channel INVALID (E2E state machine): 0 A, no wait
+                if int(result.signals["Counter"]) == counter:
+                    unusable.add(i)
+                continue
             self.absent.discard(i)
             self.applied.setpoint(i, int(result.signals["CurrentSetpoint"]))
             if int(result.signals["Counter"]) == counter:
                 got[i] = int(result.signals["CurrentSetpoint"])
-        late = [i for i in range(4) if i not in got]
+        late = [i for i in range(4) if i not in got and i not in unusable]
         if late:
             if lockstep:
                 stalled = [i for i in late if i not in self.absent]

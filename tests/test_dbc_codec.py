@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from cantools.autosar.end_to_end import compute_profile2_crc
 
-from dbc.codec import (COUNTER_MODULO, TIMEOUT_PERIODS, CanCodec, CodecError, E2EStatus, RxMonitor, counter_of,
+from dbc.codec import (COUNTER_MODULO, TIMEOUT_PERIODS, CanCodec, CodecError, E2EState, E2EStatus, RxMonitor, counter_of,
                        latest_cycle_with, load_database, nearest_cycle, next_cycle, previous_counter, wire_layout)
 
 CODEC = CanCodec()
@@ -285,6 +285,90 @@ def test_repeated_frames_do_not_keep_a_message_alive():
     for k in range(1, 20):
         monitor.receive(frame, k * 0.005)
     assert monitor.timed_out("PLANT_SENSORS_FR", 19 * 0.005)
+
+
+def damaged(frame):
+    data = bytearray(frame.data)
+    data[5] ^= 0x10
+    return can.Message(arbitration_id=frame.arbitration_id, is_extended_id=False, data=bytes(data))
+
+
+def test_state_machine_errors_outnumbering_the_frames_make_the_message_invalid_until_it_is_clean_again():
+    """DBC defaults: window 4; VALID tolerates 2 errors in it; INVALID -> VALID with 2 OK and at
+    most 1 error in the window. After three damaged frames in a row the next intact frame that
+    the profile check accepts is still not used; the one after it is."""
+    codec = CanCodec()
+    frames = [sensors(codec) for _ in range(10)]
+    stream = [frames[0], frames[1], *(damaged(f) for f in frames[2:5]), *frames[5:]]
+    monitor, results = monitor_with(stream, np.arange(10) * 0.005)
+    assert [r.state for r in results] == [E2EState.VALID] * 4 + [E2EState.INVALID] * 3 + [E2EState.VALID] * 3
+    assert [r.valid for r in results] == [True, True, False, False, False, False, False, True, True, True]
+    assert results[5].status is E2EStatus.WRONG_SEQUENCE  # counter 5 after 1: the profile check's own verdict
+    assert results[6].status is E2EStatus.OK_SOME_LOST  # intact (the new sequence held), not used
+    counts = monitor.per_message["PLANT_SENSORS_FR"]
+    assert counts.invalid_entries == 1 and counts.not_valid_state == 1 and counts.crc_errors == 3
+    assert monitor.state("PLANT_SENSORS_FR") is E2EState.VALID
+
+
+def test_state_machine_two_errors_in_the_window_keep_the_message_valid():
+    codec = CanCodec()
+    frames = [sensors(codec) for _ in range(7)]
+    stream = [frames[0], damaged(frames[1]), damaged(frames[2]), *frames[3:]]
+    monitor, results = monitor_with(stream, np.arange(7) * 0.005)
+    assert all(r.state is E2EState.VALID for r in results)
+    assert monitor.counts.invalid_entries == 0 and monitor.counts.not_valid_state == 0
+
+
+def test_state_machine_a_flood_of_damaged_frames_keeps_the_message_invalid_while_it_lasts():
+    """Two damaged frames per genuine one: the genuine frames pass the profile check, but the
+    channel goes INVALID (their data unused) until the flood has ended and the window is clean."""
+    codec = CanCodec()
+    genuine = [sensors(codec) for _ in range(12)]
+    stream, times = [], []
+    for k, frame in enumerate(genuine):
+        for j, f in enumerate(([damaged(frame)] * 2 if k < 6 else []) + [frame]):
+            stream.append(f)
+            times.append(0.005 * k + 0.001 * j)
+    monitor, results = monitor_with(stream, times)
+    assert [r.signals["Counter"] for r in results if r.valid] == [0, 1, 7, 8, 9, 10, 11]
+    assert monitor.counts.invalid_entries == 1 and monitor.counts.not_valid_state == 5
+    assert monitor.counts.crc_errors == 12
+
+
+def test_state_machine_restarts_from_nodata_after_the_timeout():
+    """No intact frame for the message's timeout: the machine starts again, and a restarted sender's
+    first frame is used as at start."""
+    codec = CanCodec()
+    frames = [sensors(codec) for _ in range(3)]
+    monitor = RxMonitor(codec)
+    monitor.receive(frames[0], 0.0)
+    for k in (1, 2):
+        monitor.receive(damaged(frames[k]), 0.005 * k)
+    assert monitor.receive(damaged(frames[2]), 0.015).state is E2EState.INVALID
+    result = monitor.receive(sensors(codec), 0.015 + (TIMEOUT_PERIODS + 1) * 0.005)  # counter 3, after a gap
+    assert result.state is E2EState.VALID and result.valid
+
+
+def test_state_machine_parameters_come_from_the_dbc(tmp_path):
+    text = CODEC.dbc_path.read_text()
+    fr = CODEC.info("PLANT_SENSORS_FR").frame_id
+    strict = text.replace('BA_ "E2EProfile" BO_ 128 1;', f'BA_ "E2EProfile" BO_ 128 1;\n'
+                          f'BA_ "E2EMaxErrorStateValid" BO_ {fr} 0;\nBA_ "E2EMinOkStateInvalid" BO_ {fr} 3;')
+    path = tmp_path / "strict.dbc"
+    path.write_text(strict)
+    codec = CanCodec(path)
+    config = codec.info("PLANT_SENSORS_FR").state_machine
+    assert (config.window_size, config.max_error_valid, config.min_ok_invalid) == (4, 0, 3)
+    assert codec.info("PLANT_SENSORS_FL").state_machine.max_error_valid == 2  # the DBC's default
+    frames = [sensors(codec) for _ in range(8)]
+    monitor = RxMonitor(codec)
+    results = [monitor.receive(f, 0.005 * k) for k, f in enumerate([frames[0], damaged(frames[1]), *frames[2:]])]
+    # one error is already too many; back to VALID with 3 OK once the error left the window of 4
+    assert [r.valid for r in results] == [True, False, False, False, False, True, True, True]
+    broken = text.replace('BA_ "E2EProfile" BO_ 128 1;', f'BA_ "E2EProfile" BO_ 128 1;\nBA_ "E2EMinOkStateValid" BO_ {fr} 9;')
+    path.write_text(broken)
+    with pytest.raises(CodecError, match="PLANT_SENSORS_FR: E2EMinOkStateValid must be 0..E2EWindowSize"):
+        CanCodec(path)
 
 
 def test_unprotected_truth_frames_decode_without_e2e():

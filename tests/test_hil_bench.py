@@ -19,6 +19,7 @@ import pytest
 from dbc.codec import CanCodec
 from ecu.calibration import load_calibration
 from ecu.fdi_calibration import load_isolation_settings
+from hil.bus_run import Bench
 from hil.candump_log import read_log
 from hil.scenario import InProcessBench, metrics as in_process_metrics
 from plant_sim.leak_fault import LeakFault
@@ -449,3 +450,16 @@ def test_a_dead_hub_is_named_as_the_hub_and_the_run_ends_cleanly(hil_bench, tmp_
     assert failures[0]["node"] == "HUB"
     assert (out / "report.md").exists() and (out / "run.mcap").exists()
     assert _processes_mentioning(str(out)) == []
+
+
+def test_a_run_into_a_used_directory_does_not_inherit_the_previous_runs_files(tmp_path):
+    """A previous run's run.mcap (kept when this run's logger died, it passed for this run's) and
+    its node summaries (a restarted node's ECU_RL.1.json was counted) are removed at the start."""
+    (tmp_path / "nodes").mkdir()
+    stale = [tmp_path / "run.mcap", tmp_path / "run.mcap.tmp", tmp_path / "nodes" / "ECU_RL.1.json",
+             tmp_path / "nodes" / "ECU_RL.1.log"]
+    for path in stale:
+        path.write_text("old run")
+    (tmp_path / "keep.txt").write_text("the user's")
+    Bench(tmp_path)
+    assert not any(path.exists() for path in stale) and (tmp_path / "keep.txt").exists()
