@@ -267,7 +267,7 @@ def matrix() -> list[MatrixRun]:
             Case("flood:0x101:1000@2.4+0.3", "1 000 bad-CRC frames/s on PLANT_SENSORS_FL's ID (the issue's flood, "
                  "which had stalled the bench 11 times and isolated RL): rejected and counted; while the damaged "
                  "frames outnumber the genuine ones PLANT_SENSORS_FL's E2E state is INVALID at every receiver "
-                 "(intact frames not used, counted), so no corner computes those cycles and the plant stalls once; "
+                 "(intact frames not used, counted), so no corner computes those cycles (the plant may stall once); "
                  "VALID again after the flood; no false alarm",
                  (rejected("PLANT_SENSORS_FL", "crc_errors", CORNERS_AND_SUPERVISOR),
                   counted("PLANT_SENSORS_FL", ("invalid_entries",), CORNERS_AND_SUPERVISOR), ok)),
