@@ -9,19 +9,23 @@ writes them (``emb0`` / ``emb1`` for the embedded bus's two networks).
   one receiver; the ECUs' bus is read first when both have frames waiting), written by
   ``hil.candump_log.format_line``;
 * ``run.mcap``: one JSON channel per DBC message (``/can/<MESSAGE>``, physical signal values,
-  jsonschema), one channel of raw frames (``/can/raw``: id, flags, dlc, base64 data), the DBC as
-  an attachment, the run's settings as metadata. SIGINT/SIGTERM end the recording cleanly: the
-  frames still queued are drained, then the MCAP file is written and finished (under a temporary
-  name, renamed when complete). candump.log is written through once per cycle (at each
-  PLANT_SYNC), so a logger killed outright loses at most the cycle it was in; ``mcap_from_log``
-  rebuilds run.mcap from it (``hil run`` does when its logger died).
+  jsonschema), one channel of raw frames (``/can/raw``: id, flags, dlc, base64 data, interface),
+  the DBC as an attachment, the run's settings as metadata. It is written while recording, in
+  chunks (``CHUNK_BYTES``, zstd where available), at the moments no frame is waiting: a logger killed outright
+  leaves a file readable up to its last complete chunk (``read_mcap_frames``; ``hil analyze``
+  reads it). SIGINT/SIGTERM end the recording cleanly: the frames still queued are drained, the
+  rest put into run.mcap, and the file finished (summary, footer). candump.log is written
+  through once per cycle (at each PLANT_SYNC), so a logger killed outright loses at most the
+  cycle it was in; ``mcap_from_log`` rebuilds a complete run.mcap from it (``hil run`` does when
+  its logger died).
 
-While recording, a frame costs one receive and one log line; decoding and the MCAP are done at
-the end from the frames kept in memory (≈ 100 bytes a frame), so the logger keeps up with the
-bus in real time even where the machine is slow (on SocketCAN a reader that falls behind loses
-frames when its socket buffer fills, as on a real bus: the buffer is enlarged to 8 MiB where the
-kernel allows it, and the frames the kernel still dropped are counted, from SO_MEMINFO, in the
-summary as ``frames_dropped_by_kernel``).
+While recording, reception comes first: a frame costs one receive and one log line, and the MCAP
+encoding (≈ 40 us a frame here) waits for the moments the buses are idle, in batches of
+``ENCODE_BATCH``; on a machine too slow for both the frames wait in memory (≈ 100 bytes each) and
+go into run.mcap at the end, so the logger still keeps up with the bus in real time (on SocketCAN a
+reader that falls behind loses frames when its socket buffer fills, as on a real bus: the buffer
+is enlarged to 8 MiB where the kernel allows it, and the frames the kernel still dropped are
+counted, from SO_MEMINFO, in the summary as ``frames_dropped_by_kernel``).
 
 Timestamps: ``wall`` = the Unix time of reception (as candump); ``sim`` = simulation time, for
 lockstep runs: the logger's start, a whole Unix second (``time_origin_unix_s`` in the MCAP's
@@ -45,15 +49,22 @@ import time
 from pathlib import Path
 
 import can
+from mcap.exceptions import McapError
+from mcap.records import Channel, Footer, Message
+from mcap.stream_reader import StreamReader
 
 from dbc.bus import BusSpec, network_spec, open_bus, parse_bus_spec
 from dbc.codec import CanCodec, CodecError, nearest_cycle, next_cycle
-from hil.candump_log import format_line, read_log
+from hil.candump_log import LogFrame, format_line, read_log
 
 RAW_SCHEMA = {"type": "object", "properties": {
     "id": {"type": "integer"}, "is_extended": {"type": "boolean"}, "is_remote": {"type": "boolean"},
     "is_error": {"type": "boolean"}, "dlc": {"type": "integer"},
-    "data": {"type": "string", "contentEncoding": "base64"}}}
+    "data": {"type": "string", "contentEncoding": "base64"},
+    "channel": {"type": "string", "description": "the interface it was logged on, as in candump.log"}}}
+MCAP_MAGIC = b"\x89MCAP0\r\n"  # begins and ends a complete MCAP file
+ENCODE_BATCH = 64  # frames put into run.mcap per idle moment of the logger (~3 ms here)
+CHUNK_BYTES = 256 << 10  # an MCAP chunk before compression: ~1 000 frames, 0.1 s of a full bus
 EVENT_SCHEMA = {"type": "object", "properties": {
     "kind": {"type": "string", "description": "state (a value-table signal changed) or fault (leak onset, truth)"},
     "source": {"type": "string", "description": "the DBC message it was seen in"},
@@ -105,7 +116,7 @@ class McapRecorder:
         from mcap.writer import Writer
 
         self.handle = open(path, "wb")
-        self.writer = Writer(self.handle, compression=_compression())
+        self.writer = Writer(self.handle, compression=_compression(), chunk_size=CHUNK_BYTES)
         self.writer.start(profile="", library="ftc-hil")
         self.codec = codec
         raw_schema = self.writer.register_schema("can_frame", "jsonschema", json.dumps(RAW_SCHEMA).encode())
@@ -135,11 +146,13 @@ class McapRecorder:
         body = {"kind": kind, "source": source, "text": text}
         self.writer.add_message(self.events_channel, ns, json.dumps(body).encode(), ns, self.sequence)
 
-    def add(self, t_s: float, frame: can.Message) -> None:
+    def add(self, t_s: float, frame: can.Message, channel: str | None = None) -> None:
         ns = int(round(t_s * 1e9))
         self.sequence += 1
         raw = {"id": frame.arbitration_id, "is_extended": frame.is_extended_id, "is_remote": frame.is_remote_frame,
                "is_error": frame.is_error_frame, "dlc": frame.dlc, "data": base64.b64encode(bytes(frame.data)).decode()}
+        if channel is not None:
+            raw["channel"] = channel
         self.writer.add_message(self.raw_channel, ns, json.dumps(raw).encode(), ns, self.sequence)
         if frame.is_error_frame or frame.is_remote_frame:
             return
@@ -168,6 +181,10 @@ class McapRecorder:
                     self._event(ns, "fault", info.name, f"leak onset (truth): {name.removeprefix('FDelta')}")
         self.writer.add_message(self.channels[info.name], ns, json.dumps(signals).encode(), ns, self.sequence)
 
+    def flush(self) -> None:
+        """Hand the chunks written so far to the operating system (a killed logger keeps them)."""
+        self.handle.flush()
+
     def finish(self) -> None:
         self.writer.finish()
         self.handle.close()
@@ -188,7 +205,10 @@ class BusLogger:
         self.origin_s = 0 if time_base == "wall" else int(time.time())  # sim time's Unix origin
         self.mcap_path = out_dir / "run.mcap"
         self.settings = settings if time_base == "wall" else {**settings, "time_origin_unix_s": self.origin_s}
-        self.kept: list[tuple[float, can.Message]] = []
+        # run.mcap is written while recording, in chunks, whenever no frame is waiting (so the
+        # reception never waits for it); finished (summary, footer) at the end
+        self.recorder = McapRecorder(self.mcap_path, codec, self.settings)
+        self.kept: list[tuple[float, can.Message, str]] = []  # received, not yet in run.mcap
         self.frames = 0
         self.cycle = -1
         self.bench_cycle = -1
@@ -243,7 +263,7 @@ class BusLogger:
         t = self.origin_s + self._timestamp(frame, network)
         self.log.write(format_line(t, self.buses[network][1], frame.arbitration_id, bytes(frame.data),
                                    frame.is_extended_id) + "\n")
-        self.kept.append((t, frame))
+        self.kept.append((t, frame, self.buses[network][1]))
         self.frames += 1
         if network == 0 and frame.arbitration_id == self.sync_id:  # written through once per cycle
             self.log.flush()
@@ -252,7 +272,11 @@ class BusLogger:
         if ready_file:
             Path(ready_file).write_text("ready\n")
         while not self.stop_requested:
-            received = self._next(0.1)
+            received = self._next(0.0)
+            if received is None and self.encode(ENCODE_BATCH):
+                continue  # an idle moment went into run.mcap
+            if received is None:
+                received = self._next(0.1)
             if received is not None:
                 self.record(*received)
         deadline = time.monotonic() + DRAIN_S
@@ -263,19 +287,76 @@ class BusLogger:
                 deadline = time.monotonic() + DRAIN_S
         return self.frames
 
+    def encode(self, limit: int | None = None) -> int:
+        """Put up to ``limit`` (None: all) received frames into run.mcap; returns how many."""
+        count = len(self.kept) if limit is None else min(limit, len(self.kept))
+        for t, frame, channel in self.kept[:count]:
+            self.recorder.add(t, frame, channel)
+        del self.kept[:count]
+        if count:
+            self.recorder.flush()
+        return count
+
     def close(self) -> None:
         self.log.close()
-        write_mcap(self.mcap_path, self.codec, self.settings, self.kept)
+        self.encode()
+        self.recorder.finish()
 
 
 def write_mcap(path: Path, codec: CanCodec, settings: dict, frames) -> None:
-    """run.mcap from (Unix time, frame) pairs, written to a temporary file and renamed when complete."""
+    """run.mcap from (Unix time, frame, interface) triples, written to a temporary file and renamed
+    when complete."""
     tmp = path.with_name(path.name + ".tmp")
     recorder = McapRecorder(tmp, codec, settings)
-    for t, frame in frames:
-        recorder.add(t, frame)
+    for t, frame, channel in frames:
+        recorder.add(t, frame, channel)
     recorder.finish()
     os.replace(tmp, path)
+
+
+class McapFormatError(ValueError):
+    """A file that is not a readable MCAP file of ``hil log`` (one line for the user)."""
+
+
+def mcap_complete(path: Path) -> bool:
+    """Whether an MCAP file was finished (it ends with the magic after its footer)."""
+    try:
+        with open(path, "rb") as handle:
+            handle.seek(0, os.SEEK_END)
+            if handle.tell() < 2 * len(MCAP_MAGIC):
+                return False
+            handle.seek(-len(MCAP_MAGIC), os.SEEK_END)
+            return handle.read() == MCAP_MAGIC
+    except OSError:
+        return False
+
+
+def read_mcap_frames(handle, source: str = "run.mcap") -> tuple[list[LogFrame], bool]:
+    """The raw frames (``/can/raw``) of an MCAP file in order, and whether the file is complete.
+    A file whose writer was killed is read up to its last complete chunk. Raises McapFormatError
+    (one line) for a file that is not MCAP or whose raw records are damaged."""
+    frames: list[LogFrame] = []
+    topics: dict[int, str] = {}
+    try:
+        for record in StreamReader(handle).records:
+            if isinstance(record, Channel):
+                topics[record.id] = record.topic
+            elif isinstance(record, Message) and topics.get(record.channel_id) == "/can/raw":
+                body = json.loads(record.data)
+                seconds, micros = divmod(round(record.log_time / 1000), 1_000_000)  # as candump.log
+                data = base64.b64decode(body["data"])
+                frames.append(LogFrame(seconds + micros * 1e-6, f"{seconds:010d}.{micros:06d}",
+                                       str(body.get("channel", "mcap")), int(body["id"]), bool(body["is_extended"]),
+                                       data, bool(body.get("is_remote")), bool(body.get("is_error")),
+                                       dlc=int(body["dlc"]) if int(body["dlc"]) != len(data) else None))
+            elif isinstance(record, Footer):
+                return frames, True
+    except (McapError, EOFError, struct.error):
+        if not frames and not topics:
+            raise McapFormatError(f"{source} is not a readable MCAP file: it breaks off before its first record") from None
+    except (ValueError, KeyError, TypeError) as exc:
+        raise McapFormatError(f"{source}: a damaged /can/raw record after {len(frames)} frames ({exc!r})") from None
+    return frames, False
 
 
 def mcap_from_log(log_path: Path, mcap_path: Path, codec: CanCodec, settings: dict) -> int:
@@ -283,7 +364,7 @@ def mcap_from_log(log_path: Path, mcap_path: Path, codec: CanCodec, settings: di
     with open(log_path) as handle:
         frames = [(f.timestamp_s, can.Message(arbitration_id=f.can_id, is_extended_id=f.is_extended,
                                               is_remote_frame=f.is_remote, is_error_frame=f.is_error,
-                                              data=f.data, dlc=len(f.data)))
+                                              data=f.data, dlc=len(f.data)), f.channel)
                   for f in read_log(handle, str(log_path))]
     write_mcap(mcap_path, codec, {**settings, "rebuilt_from": log_path.name}, frames)
     return len(frames)

@@ -34,7 +34,7 @@ from dbc.injection import LOGGER_NODE, SENDER_KINDS, parse_injections
 from dbc.node_runtime import NODES, write_json_atomic
 from hil.log_analysis import analyze_file, format_report, write_plots
 from hil.progress import Progress
-from hil.bus_logger import mcap_from_log
+from hil.bus_logger import mcap_complete, mcap_from_log
 from hil.injection_report import injection_report
 from hil.injector import Injector, ProcessActions
 from hil.reference import PassiveReference, meaningful_floors, normalised, verdict
@@ -326,7 +326,9 @@ def run_bench(args, out: Path, settings: dict, reference: PassiveReference | Non
         bench.stop()
     codes = {name: [process.returncode for process, _ in instances] for name, instances in bench.instances.items()}
     summaries = {name: merged_summary(bench.summaries(name)) for name in bench.instances}
-    if not (out / "run.mcap").exists() and (out / "candump.log").exists():  # the logger died: nothing lost
+    # the logger died: its run.mcap ends at its last chunk, candump.log (written through every
+    # cycle) goes further; the MCAP is rebuilt from the log, nothing lost
+    if not mcap_complete(out / "run.mcap") and (out / "candump.log").exists():
         _trim_partial_line(out / "candump.log")
         (out / "run.mcap.tmp").unlink(missing_ok=True)
         mcap_from_log(out / "candump.log", out / "run.mcap", codec, settings)

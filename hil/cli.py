@@ -5,7 +5,7 @@
     hil run --in-process --road ... --controller {passive,lpv,ftc} --out DIR
                                                         one scenario, plant + ECU steps in one process
     hil log --bus SPEC --out DIR [--time {wall,sim}]    record the bus: candump.log + run.mcap
-    hil analyze LOG [--dbc PATH] [--out DIR] [--bitrate B]  metrics and plots from a candump log
+    hil analyze LOG [--dbc PATH] [--out DIR] [--bitrate B]  metrics and plots from a candump log or run.mcap
     hil paper --in-process [--out DIR]                  the paper's T1/T2 study, table and figures
     hil busload [--dbc PATH] [--bitrate 500000] [LOG]   bus load from the DBC schedule or a candump log
     hil bus serve [--port N]                            run an embedded bus in the foreground
@@ -38,7 +38,7 @@ from ecu.fdi_calibration import FdiCalibrationError, load_isolation_settings
 from ecu.lpv_controller import ControllerFileError
 from ecu.supervisor_ecu import ALLOCATIONS
 from hil import busload
-from hil.bus_logger import main as log_main
+from hil.bus_logger import McapFormatError, main as log_main
 from hil.bus_run import EXIT_USAGE, BenchError, bench_bus_for_run, run_bench
 from hil.candump_log import LogFormatError, read_log
 from hil.log_analysis import LogContentError, analyze_file, format_report, write_plots
@@ -196,7 +196,9 @@ def _cmd_analyze(args) -> int:
         decoded, data = analyze_file(path, codec, args.bitrate)
     except UnicodeDecodeError:
         raise UsageError(f"{args.log} is not a text candump log") from None
-    print(f"{path}: {decoded.frames} frames on {', '.join(sorted(decoded.channels)) or '-'}; "
+    partial = (" (an unfinished MCAP file, read up to its last complete chunk)" if decoded.mcap_complete is False
+               else "")
+    print(f"{path}: {decoded.frames} frames on {', '.join(sorted(decoded.channels)) or '-'}{partial}; "
           f"{decoded.unknown_ids} with IDs not in the DBC, {decoded.skipped_other} FD/remote/error frames skipped")
     for key in ("roll_rms_rad", "pitch_rms_rad", "heave_acc_rms_mps2", "isolated_corner", "isolation_time_s",
                 "false_alarms", "fault_estimate_rel_rms_error", "max_current_a", "e2e_errors", "bus_load_percent"):
@@ -309,7 +311,8 @@ def build_parser() -> argparse.ArgumentParser:
     log.add_argument("--summary", default=None, help=argparse.SUPPRESS)
     log.set_defaults(handler=_cmd_log)
     analyze = sub.add_parser("analyze", help="decode a candump log, recompute the run's metrics and plots")
-    analyze.add_argument("log", help="candump -L / -l log (ours or can-utils')")
+    analyze.add_argument("log", help="candump -L / -l log (ours or can-utils'), or an MCAP file of hil log "
+                         "(also one whose logger was killed: read up to its last complete chunk)")
     analyze.add_argument("--dbc", default=None, help="DBC file (default: the project's)")
     analyze.add_argument("--out", default=None, metavar="DIR", help="write metrics.json, report.md, plots here")
     analyze.add_argument("--bitrate", type=int, default=busload.DEFAULT_BITRATE,
@@ -354,7 +357,7 @@ def main(argv: list[str] | None = None) -> int:
         return args.handler(args)
     except (UsageError, CodecError, LogFormatError, EmbeddedBusDown, ParameterError, FaultError,
             RoadError, SimulationError, CalibrationError, ControllerFileError, FdiCalibrationError,
-            LogContentError) as exc:
+            LogContentError, McapFormatError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except BrokenPipeError:  # output piped into head & co.: not an error

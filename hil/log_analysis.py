@@ -22,12 +22,14 @@ from __future__ import annotations
 from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Iterable
 
 import can
 import numpy as np
 
 from dbc.codec import CanCodec, CodecError, RxMonitor, latest_cycle_with, nearest_cycle
 from ecu.calibration import CORNERS
+from hil.bus_logger import MCAP_MAGIC, read_mcap_frames
 from hil.busload import DEFAULT_BITRATE, channel_networks, measured_load
 from hil.candump_log import LogFrame, read_log
 from hil.reference import NORMALISED
@@ -52,6 +54,7 @@ class DecodedLog:
     bench_load_percent: float | None = None  # the bench's instrumentation network(s), worst case
     channels: set = field(default_factory=set)
     frames_by_sender: Counter = field(default_factory=Counter)  # frames of the DBC's IDs, by the message's sender
+    mcap_complete: bool | None = None  # an MCAP input: finished (True) or read up to its last chunk (False)
 
     def times(self, name: str) -> np.ndarray:
         """Seconds from the log's first frame (a log's timestamps are Unix times)."""
@@ -67,13 +70,19 @@ class DecodedLog:
 
 def decode_log(lines, codec: CanCodec, source: str = "log", bitrate: int = DEFAULT_BITRATE) -> DecodedLog:
     """Decode every frame of a log (raises LogFormatError with the line number of a bad line)."""
+    return decode_frames(read_log(lines, source), codec, source, bitrate)
+
+
+def decode_frames(frames: Iterable[LogFrame], codec: CanCodec, source: str = "log",
+                  bitrate: int = DEFAULT_BITRATE) -> DecodedLog:
+    """Decode logged frames (a candump log's or an MCAP file's, in order)."""
     decoded = DecodedLog()
     monitor = RxMonitor(codec)
     kept: list[LogFrame] = []
     ecu_network = codec.networks()[0]
     truth_cycle_modulo = codec.signal_modulo("TRUTH_SYNC", "Cycle")
     cycle = bench_cycle = -1
-    for frame in read_log(lines, source):
+    for frame in frames:
         if decoded.frames == 0:
             decoded.start_s = frame.timestamp_s
         decoded.frames += 1
@@ -312,9 +321,19 @@ def format_report(metrics: dict, settings: dict | None = None, plots=()) -> str:
 
 
 def analyze_file(path: Path, codec: CanCodec, bitrate: int = DEFAULT_BITRATE) -> tuple[DecodedLog, dict]:
-    """Decode and measure a log; a log with no valid frame of the DBC is a LogContentError."""
-    with open(path, encoding="ascii", errors="strict") as handle:
-        decoded = decode_log(handle, codec, source=str(path), bitrate=bitrate)
+    """Decode and measure a log: a candump log, or an MCAP file (``hil log``'s run.mcap, its raw
+    frames; one whose writer was killed is read up to its last complete chunk, and
+    ``DecodedLog.mcap_complete`` says so). A log with no valid frame of the DBC is a LogContentError."""
+    with open(path, "rb") as handle:
+        is_mcap = handle.read(len(MCAP_MAGIC)) == MCAP_MAGIC
+    if is_mcap:
+        with open(path, "rb") as handle:
+            frames, complete = read_mcap_frames(handle, str(path))
+        decoded = decode_frames(frames, codec, source=str(path), bitrate=bitrate)
+        decoded.mcap_complete = complete
+    else:
+        with open(path, encoding="ascii", errors="strict") as handle:
+            decoded = decode_log(handle, codec, source=str(path), bitrate=bitrate)
     if not decoded.series:
         what = ("has no frames" if decoded.frames == 0
                 else f"has {decoded.frames} frames, none of them a valid frame of {codec.dbc_path.name}")

@@ -10,7 +10,7 @@ import pytest
 
 from dbc.codec import CanCodec
 from hil.busload import format_report, frame_bits, measured_load, measured_load_per_channel, schedule_load
-from hil.bus_logger import BusLogger
+from hil.bus_logger import BusLogger, mcap_complete, read_mcap_frames
 from hil.candump_log import LogFormatError, format_line, parse_line, read_log
 from hil.log_analysis import decode_log
 
@@ -248,3 +248,62 @@ def test_lockstep_logger_times_bench_frames_by_truth_sync_whichever_bus_is_read_
     decoded = decode_log(lines, codec)
     assert decoded.cycles("TRUTH_BODY").tolist() == [0, 1, 2, 3]
     assert decoded.values("TRUTH_BODY", "Roll") == pytest.approx([0.0, 0.001, 0.002, 0.003])
+
+
+def _logged_cycles(logger, cycles):
+    """Per cycle a PLANT_SYNC and four sensor frames, recorded by ``logger``."""
+    plant = CanCodec()
+    for k in range(cycles):
+        logger.record(plant.encode("PLANT_SYNC", {"RunState": 1, "TimingMode": 0}, cycle=k), 0)
+        for corner in ("FL", "FR", "RL", "RR"):
+            logger.record(plant.encode(f"PLANT_SENSORS_{corner}", {"AccSprung": 0.01 * (k % 7), "AccUnsprung": 0.0,
+                                                                   "SuspDeflection": 0.0, "SuspDeflectionRate": 0.0},
+                                       cycle=k), 0)
+
+
+def test_run_mcap_is_written_while_recording_and_a_killed_logger_leaves_it_readable(tmp_path):
+    """Issue 14: the frames go into run.mcap in chunks as the logger records (at its idle moments);
+    a copy of the file taken mid-run (a logger killed then) reads up to its last complete chunk,
+    and the finished file holds every frame, as candump.log does."""
+    codec = CanCodec()
+    logger = BusLogger([(None, "vcan0"), (None, "vcan1")], codec, tmp_path, "sim", {})
+    _logged_cycles(logger, 1200)
+    assert logger.encode() == 6000 and not logger.kept  # (the idle moments of a run, at once)
+    killed = tmp_path / "killed.mcap"
+    killed.write_bytes((tmp_path / "run.mcap").read_bytes())
+    assert not mcap_complete(killed)
+    with open(killed, "rb") as handle:
+        partial, complete = read_mcap_frames(handle, str(killed))
+    assert not complete and 0 < len(partial) < 6000
+    _logged_cycles(logger, 10)
+    logger.close()
+    assert mcap_complete(tmp_path / "run.mcap")
+    with open(tmp_path / "run.mcap", "rb") as handle:
+        frames, complete = read_mcap_frames(handle)
+    with open(tmp_path / "candump.log") as handle:
+        logged = list(read_log(handle))
+    assert complete and len(frames) == len(logged) == 6050
+    assert [(f.timestamp_text, f.channel, f.can_id, f.data) for f in frames] == \
+        [(f.timestamp_text, f.channel, f.can_id, f.data) for f in logged]
+    assert [(f.can_id, f.data) for f in partial] == [(f.can_id, f.data) for f in frames[:len(partial)]]
+
+
+def test_analyze_reads_an_unfinished_mcap_and_says_so_and_refuses_a_broken_one(tmp_path):
+    codec = CanCodec()
+    logger = BusLogger([(None, "vcan0"), (None, "vcan1")], codec, tmp_path, "sim", {})
+    _logged_cycles(logger, 1200)
+    logger.encode()
+    killed = tmp_path / "killed.mcap"
+    killed.write_bytes((tmp_path / "run.mcap").read_bytes())
+    logger.close()
+    result = hil("analyze", str(killed))
+    assert result.returncode == 0, result.stderr
+    assert "an unfinished MCAP file, read up to its last complete chunk" in result.stdout
+    whole = hil("analyze", str(tmp_path / "run.mcap"))
+    assert whole.returncode == 0 and "6000 frames on vcan0;" in whole.stdout and "unfinished" not in whole.stdout
+    broken = tmp_path / "broken.mcap"
+    broken.write_bytes((tmp_path / "run.mcap").read_bytes()[:40])
+    result = hil("analyze", str(broken))
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert result.stderr.strip().splitlines() == [f"hil: error: {broken} is not a readable MCAP file: it breaks "
+                                                  "off before its first record"]

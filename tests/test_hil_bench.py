@@ -216,6 +216,11 @@ def test_hil_analyze_alone_reproduces_the_runs_metrics(t2_run, tmp_path):
             assert t2_run.metrics[key] == value, key
     assert sorted(p.name for p in tmp_path.glob("*.png")) == ["currents.png", "fault_estimates.png", "forces.png",
                                                               "residuals.png", "roll.png"]
+    # the same from run.mcap (written while recording, finished at the end)
+    done = subprocess.run([sys.executable, "-m", "hil.cli", "analyze", str(t2_run.out / "run.mcap"),
+                           "--out", str(tmp_path / "mcap")], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0 and "unfinished" not in done.stdout, done.stderr
+    assert json.loads((tmp_path / "mcap" / "metrics.json").read_text()) == again
 
 
 def test_analysis_believes_only_frames_the_receivers_accept(t2_run, tmp_path):
