@@ -10,7 +10,12 @@ for the supervisor's command (the one input the plant does not wait for); in rea
 the latest it has. With a backlog (busy, or just started) it answers the latest cycle only.
 Without the supervisor's command it runs the nominal law without compensation; with stale
 sensors (after having run) it sends the passive output (0 A, PASSIVE_FALLBACK) every period on
-its own clock. Heartbeats report missing partners.
+its own clock. A cycle whose sensor frames stay incomplete because one of them was rejected
+(damaged, or its message's E2E state not VALID: ``dbc.codec.RxMonitor``) is answered with the
+passive output after ``SENSOR_WAIT_S``, its counter the cycle's: the plant applies 0 A there as
+it would after a stall, every node's FDI sees the same 0 A, and the plant need not wait out its
+stall guard (the corner's law and FDI do not step that cycle, as when it was skipped).
+Heartbeats report missing partners.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ from dbc.node_runtime import (LOCKSTEP, REALTIME, RUN_FINISHED, STATE_DEGRADED, 
 PRESENCE_S = 0.5  # a partner counts as present if a control frame of it arrived this recently
 WAIT_S = 0.02  # lockstep: longest wait for another corner's setpoint of k-1 (causally there already)
 COMMAND_WAIT_S = 0.1  # lockstep: longest wait for the supervisor's command of k-1
+SENSOR_WAIT_S = 0.05  # the rest of a cycle's sensor frames after one of them was rejected
 
 
 def parse_args(argv):
@@ -75,6 +81,9 @@ class CornerNode:
         self.inputs = CycleInputs()
         self.ready: int | None = None  # counter of a cycle whose sensors are complete
         self.ready_since = 0.0
+        self.partial: tuple[int, float] | None = None  # (counter, since) of a cycle's incomplete sensors
+        self.answered: int | None = None  # counter of the last cycle answered
+        self.rejected_at_answer = 0  # sensor frames rejected when the last cycle was answered
         self.has_run = False
         self.next_fallback_s = 0.0
         self.period_s = self.shell.codec.info("PLANT_SYNC").cycle_time_s
@@ -118,6 +127,19 @@ class CornerNode:
         self.has_run = True
         self.shell.state = STATE_RUNNING if command is not None or self.config.controller != "ftc" else STATE_DEGRADED
 
+    def _sensor_rejections(self) -> int:
+        """Sensor frames this node has rejected or held back (E2E) so far."""
+        counts = self.shell.monitor.per_message
+        return sum(counts[m].errors + counts[m].not_valid_state for m in SENSOR_MESSAGES if m in counts)
+
+    def _answer_passive(self, counter: int) -> None:
+        """The cycle's sensors will not be complete (one was rejected): 0 A for it, on the bus."""
+        self.partial, self.answered = None, counter
+        self.rejected_at_answer = self._sensor_rejections()
+        self._send(corner_ecu.passive_output(), counter)
+        self.inputs.sent_setpoint(self.index, 0)
+        self.shell.state = STATE_DEGRADED
+
     def _send(self, out, counter: int | None):
         self.shell.send(self.out_name, {"CornerMode": out.mode, "CurrentSetpoint": out.setpoint_raw,
                                         "FaultEstimate": out.fault_estimate_raw,
@@ -130,13 +152,23 @@ class CornerNode:
                 shell.heartbeat_if_due()
                 for result in shell.receive_all(0.002):
                     counter = self.inputs.add(result.info.name, result.signals)
-                    if counter is not None and self.inputs.sensors_complete(counter):
+                    if counter is None or counter == self.answered:
+                        continue
+                    if self.inputs.sensors_complete(counter):
                         self.ready, self.ready_since = counter, time.monotonic()  # a stale one is dropped
+                        self.partial = None
+                    elif self.partial is None or self.partial[0] != counter:
+                        self.partial = (counter, time.monotonic())
+                if (self.ready is None and self.partial is not None and self.has_run
+                        and time.monotonic() - self.partial[1] > SENSOR_WAIT_S
+                        and self._sensor_rejections() > self.rejected_at_answer):
+                    self._answer_passive(self.partial[0])
                 if self.ready is not None:
                     realtime = (self.inputs.sync or {}).get("TimingMode", LOCKSTEP) == REALTIME
                     waited = time.monotonic() - self.ready_since
                     if realtime or self._inputs_complete(self.ready, waited > WAIT_S) or waited > COMMAND_WAIT_S:
                         counter, self.ready = self.ready, None
+                        self.answered, self.rejected_at_answer = counter, self._sensor_rejections()
                         self._step(counter)
                 elif self.has_run and self._plant_gone() and not self._run_finished():
                     now = time.monotonic()

@@ -258,20 +258,21 @@ def matrix() -> list[MatrixRun]:
         ), exit_code=EXIT_NODE_FAILED, run_checks=(isolated("FL"), completed())),
         MatrixRun("sensor-frames", (*FAULT_FREE, "--duration", "3.5"), (
             Case("crc:PLANT_SENSORS_FL@0.5+0.05", "damaged sensor frames: rejected by every receiver; no corner "
-                 "can compute those cycles (each needs all four), the plant stalls once and runs on at 0 A "
-                 "until the corners answer again",
-                 (rejected("PLANT_SENSORS_FL", "crc_errors", CORNERS_AND_SUPERVISOR), ok)),
+                 "can compute those cycles (each needs all four), so each answers them with 0 A "
+                 "(PASSIVE_FALLBACK, the cycle's counter) and the plant does not stall",
+                 (rejected("PLANT_SENSORS_FL", "crc_errors", CORNERS_AND_SUPERVISOR),
+                  reaction("CornerMode NOMINAL -> PASSIVE_FALLBACK"), ok)),
             Case("skip:PLANT_SYNC:3@1.8+0.05", "a cycle marker 3 ahead: wrong sequence at every node, not "
                  "believed; the bench recovers", (rejected("PLANT_SYNC", "wrong_sequence", ("ECU_FL", "SUPERVISOR")),
                                                   ok)),
             Case("flood:0x101:1000@2.4+0.3", "1 000 bad-CRC frames/s on PLANT_SENSORS_FL's ID (the issue's flood, "
                  "which had stalled the bench 11 times and isolated RL): rejected and counted; while the damaged "
                  "frames outnumber the genuine ones PLANT_SENSORS_FL's E2E state is INVALID at every receiver "
-                 "(intact frames not used, counted), so no corner computes those cycles (the plant may stall once); "
+                 "(intact frames not used, counted), so the corners answer those cycles with 0 A, no stall; "
                  "VALID again after the flood; no false alarm",
                  (rejected("PLANT_SENSORS_FL", "crc_errors", CORNERS_AND_SUPERVISOR),
                   counted("PLANT_SENSORS_FL", ("invalid_entries",), CORNERS_AND_SUPERVISOR), ok)),
-        ), run_checks=(completed(), stalls_at_most(4))),
+        ), run_checks=(completed(), stalls_at_most(1))),  # (the cycle markers' skip may stall once)
     ]
 
 
