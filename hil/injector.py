@@ -9,7 +9,11 @@ simulation time in lockstep as in real time.
   the receivers take the forgery and reject the genuine frame that follows as repeated. What a
   rogue node with the DBC and the E2E parameters can do; only secure onboard communication
   (a MAC per frame, AUTOSAR SecOC) keeps it out.
-* ``flood:ID:FPS``: FPS frames a second of ID, 8 zero bytes, sent in bursts on the wall clock.
+* ``flood:ID:FPS``: FPS frames a second of ID, 8 zero bytes, sent in bursts: a second of
+  simulation time in lockstep (FPS x Ts frames per cycle, whatever the machine's speed: paced
+  by the wall clock, a slow machine's stalls stretched a flood, measured in UML at 0.02x real time
+  75 000 frames for a 0.3 s flood of 1 000 frames/s, and the flood slowed it further), of the
+  wall clock in real time.
 * ``kill`` / ``restart`` / ``stop`` of a node's process, through the bench's callbacks
   (``ProcessActions``); a stopped node gets SIGCONT after DUR seconds of wall-clock time (a
   frozen corner stops the plant's clock in lockstep) and at the latest when the injector stops.
@@ -29,6 +33,7 @@ import can
 from dbc.bus import open_bus
 from dbc.codec import COUNTER_SIGNAL, CanCodec, next_cycle
 from dbc.injection import INJECTOR_KINDS, PROCESS_KINDS, Injection
+from dbc.node_runtime import LOCKSTEP
 
 FLOOD_BURST = 64  # frames sent per wake-up at most, per flood
 
@@ -55,6 +60,7 @@ class InjectorEvent:
 class _Flood:
     injection: Injection
     started_wall: float | None = None
+    started_sim: float = 0.0
     sent: int = 0
 
 
@@ -74,6 +80,7 @@ class Injector:
         self._thread = threading.Thread(target=self._loop, name="injector", daemon=True)
         self.cycle = -1
         self._counter = None
+        self.lockstep = True  # the last PLANT_SYNC's TimingMode
         self.period_s = self.codec.info("PLANT_SYNC").cycle_time_s
         self.sync_id = self.codec.info("PLANT_SYNC").frame_id
         self._fired: set[str] = set()
@@ -131,7 +138,9 @@ class Injector:
         if info is None or len(frame.data) != info.length or not self.codec.crc_ok(info, frame.data):
             return
         if frame.arbitration_id == self.sync_id:
-            counter = int(self.codec.decode(frame.arbitration_id, frame.data, raw=True)[1][COUNTER_SIGNAL])
+            sync = self.codec.decode(frame.arbitration_id, frame.data, raw=True)[1]
+            counter = int(sync[COUNTER_SIGNAL])
+            self.lockstep = int(sync.get("TimingMode", LOCKSTEP)) == LOCKSTEP
             self.cycle = next_cycle(max(self.cycle, 0), self._counter, counter)
             self._counter = counter
         for injection in self._masquerades.get(frame.arbitration_id, ()):
@@ -177,9 +186,10 @@ class Injector:
                     self._event(injection.text, f"flood ended: {flood.sent} frames of 0x{injection.frame_id:X}")
                 continue
             if flood.started_wall is None:
-                flood.started_wall = now
+                flood.started_wall, flood.started_sim = now, self.sim_s
                 self._event(injection.text, f"flood of 0x{injection.frame_id:X} at {injection.number:g} frames/s")
-            due = int((now - flood.started_wall) * injection.number) - flood.sent
+            elapsed = self.sim_s - flood.started_sim if self.lockstep else now - flood.started_wall
+            due = int(round(elapsed * injection.number)) - flood.sent
             for _ in range(min(due, FLOOD_BURST)):
                 self.bus.send(can.Message(arbitration_id=injection.frame_id, is_extended_id=False, data=bytes(8)))
                 flood.sent += 1
