@@ -10,22 +10,22 @@ writes them (``emb0`` / ``emb1`` for the embedded bus's two networks).
   ``hil.candump_log.format_line``;
 * ``run.mcap``: one JSON channel per DBC message (``/can/<MESSAGE>``, physical signal values,
   jsonschema), one channel of raw frames (``/can/raw``: id, flags, dlc, base64 data, interface),
-  the DBC as an attachment, the run's settings as metadata. It is written while recording, in
-  chunks (``CHUNK_BYTES``, zstd where available), at the moments no frame is waiting: a logger killed outright
-  leaves a file readable up to its last complete chunk (``read_mcap_frames``; ``hil analyze``
-  reads it). SIGINT/SIGTERM end the recording cleanly: the frames still queued are drained, the
-  rest put into run.mcap, and the file finished (summary, footer). candump.log is written
+  the DBC as an attachment, the run's settings as metadata. Written while recording, in chunks
+  (``CHUNK_BYTES``, zstd where available), by a process of its own at the lowest CPU priority
+  that follows candump.log (``hil.mcap_follower``): a reader sees a file readable up to its last
+  complete chunk (``read_mcap_frames``; ``hil analyze`` reads it). When the logger ends
+  (SIGINT/SIGTERM: the frames still queued are drained first) or is killed, the follower reads
+  the log to its last whole line and finishes the file (summary, footer). candump.log is written
   through once per cycle (at each PLANT_SYNC), so a logger killed outright loses at most the
-  cycle it was in; ``mcap_from_log`` rebuilds a complete run.mcap from it (``hil run`` does when
-  its logger died).
+  cycle it was in; ``mcap_from_log`` rebuilds a complete run.mcap from it (``hil run`` does if
+  run.mcap is unfinished after its logger died).
 
-While recording, reception comes first: a frame costs one receive and one log line, and the MCAP
-encoding (≈ 40 us a frame here) waits for the moments the buses are idle, in batches of
-``ENCODE_BATCH``; on a machine too slow for both the frames wait in memory (≈ 100 bytes each) and
-go into run.mcap at the end, so the logger still keeps up with the bus in real time (on SocketCAN a
-reader that falls behind loses frames when its socket buffer fills, as on a real bus: the buffer
-is enlarged to 8 MiB where the kernel allows it, and the frames the kernel still dropped are
-counted, from SO_MEMINFO, in the summary as ``frames_dropped_by_kernel``).
+While recording, a frame costs the logger one receive and one log line; the MCAP encoding
+(≈ 40 us a frame here) is the follower's, on the CPU the bench leaves idle, so the logger keeps
+up with the bus in real time even where the machine is slow (on SocketCAN a reader that falls
+behind loses frames when its socket buffer fills, as on a real bus: the buffer is enlarged to
+8 MiB where the kernel allows it, and the frames the kernel still dropped are counted, from
+SO_MEMINFO, in the summary as ``frames_dropped_by_kernel``).
 
 Timestamps: ``wall`` = the Unix time of reception (as candump); ``sim`` = simulation time, for
 lockstep runs: the logger's start, a whole Unix second (``time_origin_unix_s`` in the MCAP's
@@ -44,6 +44,7 @@ import select
 import signal
 import socket as socket_module
 import struct
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -63,7 +64,6 @@ RAW_SCHEMA = {"type": "object", "properties": {
     "data": {"type": "string", "contentEncoding": "base64"},
     "channel": {"type": "string", "description": "the interface it was logged on, as in candump.log"}}}
 MCAP_MAGIC = b"\x89MCAP0\r\n"  # begins and ends a complete MCAP file
-ENCODE_BATCH = 64  # frames put into run.mcap per idle moment of the logger (~3 ms here)
 CHUNK_BYTES = 256 << 10  # an MCAP chunk before compression: ~1 000 frames, 0.1 s of a full bus
 EVENT_SCHEMA = {"type": "object", "properties": {
     "kind": {"type": "string", "description": "state (a value-table signal changed) or fault (leak onset, truth)"},
@@ -201,14 +201,12 @@ class BusLogger:
         self.sync_id = codec.info("PLANT_SYNC").frame_id
         self.truth_sync_id = codec.info("TRUTH_SYNC").frame_id
         self.truth_cycle_modulo = codec.signal_modulo("TRUTH_SYNC", "Cycle")
+        self.out_dir = out_dir
         self.log = open(out_dir / "candump.log", "w", buffering=1 << 16)
         self.origin_s = 0 if time_base == "wall" else int(time.time())  # sim time's Unix origin
         self.mcap_path = out_dir / "run.mcap"
         self.settings = settings if time_base == "wall" else {**settings, "time_origin_unix_s": self.origin_s}
-        # run.mcap is written while recording, in chunks, whenever no frame is waiting (so the
-        # reception never waits for it); finished (summary, footer) at the end
-        self.recorder = McapRecorder(self.mcap_path, codec, self.settings)
-        self.kept: list[tuple[float, can.Message, str]] = []  # received, not yet in run.mcap
+        self.follower: subprocess.Popen | None = None  # writes run.mcap from candump.log (run())
         self.frames = 0
         self.cycle = -1
         self.bench_cycle = -1
@@ -263,20 +261,18 @@ class BusLogger:
         t = self.origin_s + self._timestamp(frame, network)
         self.log.write(format_line(t, self.buses[network][1], frame.arbitration_id, bytes(frame.data),
                                    frame.is_extended_id) + "\n")
-        self.kept.append((t, frame, self.buses[network][1]))
         self.frames += 1
         if network == 0 and frame.arbitration_id == self.sync_id:  # written through once per cycle
             self.log.flush()
 
     def run(self, ready_file: str | None = None) -> int:
+        self.follower = subprocess.Popen(
+            [sys.executable, "-m", "hil.mcap_follower", str(self.out_dir / "candump.log"), str(self.mcap_path),
+             "--dbc", str(self.codec.dbc_path), "--settings", json.dumps(self.settings)], stdin=subprocess.PIPE)
         if ready_file:
             Path(ready_file).write_text("ready\n")
         while not self.stop_requested:
-            received = self._next(0.0)
-            if received is None and self.encode(ENCODE_BATCH):
-                continue  # an idle moment went into run.mcap
-            if received is None:
-                received = self._next(0.1)
+            received = self._next(0.1)
             if received is not None:
                 self.record(*received)
         deadline = time.monotonic() + DRAIN_S
@@ -287,20 +283,14 @@ class BusLogger:
                 deadline = time.monotonic() + DRAIN_S
         return self.frames
 
-    def encode(self, limit: int | None = None) -> int:
-        """Put up to ``limit`` (None: all) received frames into run.mcap; returns how many."""
-        count = len(self.kept) if limit is None else min(limit, len(self.kept))
-        for t, frame, channel in self.kept[:count]:
-            self.recorder.add(t, frame, channel)
-        del self.kept[:count]
-        if count:
-            self.recorder.flush()
-        return count
-
     def close(self) -> None:
+        """candump.log complete; run.mcap finished by the follower (or, without one, from the log)."""
         self.log.close()
-        self.encode()
-        self.recorder.finish()
+        if self.follower is None:
+            mcap_from_log(self.out_dir / "candump.log", self.mcap_path, self.codec, self.settings)
+            return
+        self.follower.stdin.close()  # the follower reads the log to its end and finishes the file
+        self.follower.wait()
 
 
 def write_mcap(path: Path, codec: CanCodec, settings: dict, frames) -> None:

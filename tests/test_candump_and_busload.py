@@ -4,6 +4,7 @@ import json
 import re
 import subprocess
 import sys
+import time
 
 import can
 import pytest
@@ -261,41 +262,55 @@ def _logged_cycles(logger, cycles):
                                        cycle=k), 0)
 
 
+def _follow(tmp_path, cycles):
+    """A log of ``cycles`` cycles and the MCAP follower on it, its pipe still open (a running logger)."""
+    logger = BusLogger([(None, "vcan0"), (None, "vcan1")], CanCodec(), tmp_path, "sim", {})
+    _logged_cycles(logger, cycles)
+    logger.log.close()
+    follower = subprocess.Popen([sys.executable, "-m", "hil.mcap_follower", str(tmp_path / "candump.log"),
+                                 str(tmp_path / "run.mcap")], stdin=subprocess.PIPE)
+    return follower
+
+
+def _grown(path, size, timeout_s=60.0):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and (not path.exists() or path.stat().st_size < size):
+        time.sleep(0.05)
+    time.sleep(0.3)  # (the follower has read the whole log by now: it is written in chunks)
+    return path.read_bytes()
+
+
 def test_run_mcap_is_written_while_recording_and_a_killed_logger_leaves_it_readable(tmp_path):
-    """Issue 14: the frames go into run.mcap in chunks as the logger records (at its idle moments);
-    a copy of the file taken mid-run (a logger killed then) reads up to its last complete chunk,
-    and the finished file holds every frame, as candump.log does."""
-    codec = CanCodec()
-    logger = BusLogger([(None, "vcan0"), (None, "vcan1")], codec, tmp_path, "sim", {})
-    _logged_cycles(logger, 1200)
-    assert logger.encode() == 6000 and not logger.kept  # (the idle moments of a run, at once)
+    """Issue 14: the follower puts candump.log into run.mcap in chunks while the logger runs; a copy
+    taken then (what a killed machine leaves) reads up to its last complete chunk; when the
+    logger's pipe closes (it finished, or was killed) the follower finishes the file: every frame,
+    as candump.log has them."""
+    follower = _follow(tmp_path, 1200)
     killed = tmp_path / "killed.mcap"
-    killed.write_bytes((tmp_path / "run.mcap").read_bytes())
-    assert not mcap_complete(killed)
+    killed.write_bytes(_grown(tmp_path / "run.mcap", 50_000))
+    assert not mcap_complete(killed) and follower.poll() is None
     with open(killed, "rb") as handle:
         partial, complete = read_mcap_frames(handle, str(killed))
     assert not complete and 0 < len(partial) < 6000
-    _logged_cycles(logger, 10)
-    logger.close()
+    follower.stdin.close()
+    assert follower.wait(timeout=60) == 0
     assert mcap_complete(tmp_path / "run.mcap")
     with open(tmp_path / "run.mcap", "rb") as handle:
         frames, complete = read_mcap_frames(handle)
     with open(tmp_path / "candump.log") as handle:
         logged = list(read_log(handle))
-    assert complete and len(frames) == len(logged) == 6050
+    assert complete and len(frames) == len(logged) == 6000
     assert [(f.timestamp_text, f.channel, f.can_id, f.data) for f in frames] == \
         [(f.timestamp_text, f.channel, f.can_id, f.data) for f in logged]
     assert [(f.can_id, f.data) for f in partial] == [(f.can_id, f.data) for f in frames[:len(partial)]]
 
 
 def test_analyze_reads_an_unfinished_mcap_and_says_so_and_refuses_a_broken_one(tmp_path):
-    codec = CanCodec()
-    logger = BusLogger([(None, "vcan0"), (None, "vcan1")], codec, tmp_path, "sim", {})
-    _logged_cycles(logger, 1200)
-    logger.encode()
+    follower = _follow(tmp_path, 1200)
     killed = tmp_path / "killed.mcap"
-    killed.write_bytes((tmp_path / "run.mcap").read_bytes())
-    logger.close()
+    killed.write_bytes(_grown(tmp_path / "run.mcap", 50_000))
+    follower.stdin.close()
+    follower.wait(timeout=60)
     result = hil("analyze", str(killed))
     assert result.returncode == 0, result.stderr
     assert "an unfinished MCAP file, read up to its last complete chunk" in result.stdout

@@ -1,0 +1,94 @@
+"""The MCAP writer of ``hil log``: a process of its own, at the lowest CPU priority, that follows
+candump.log as the logger writes it and puts every whole line into run.mcap.
+
+    python -m hil.mcap_follower LOG MCAP [--dbc PATH] [--settings JSON]
+
+The logger flushes candump.log once per cycle; this process reads what is there, encodes it
+(``hil.bus_logger.McapRecorder``: decoded channels, raw frames, events) and hands each batch to
+the operating system, so run.mcap grows in chunks during the run and a reader sees a file
+readable up to its last complete chunk. At nice 19 it takes only the CPU the bench leaves idle
+(measured on this 2-core machine: encoding inside the logger process cost the lockstep bench a
+quarter of its speed, 0.87x against 1.18x real time on T1). Its standard input is a pipe from the
+logger: when that closes (the logger finished, or was killed) it reads the log to its last whole
+line, finishes the file (summary, footer) and exits.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import select
+import signal
+import sys
+import time
+from pathlib import Path
+
+import can
+
+from dbc.codec import CanCodec, CodecError
+from hil.bus_logger import McapRecorder
+from hil.candump_log import LogFormatError, parse_line
+
+POLL_S = 0.02  # how long it sleeps when the log has nothing new
+READ_BYTES = 1 << 16
+
+
+def _writer_gone(stream) -> bool:
+    """Whether the logger closed its end of the pipe (it finished or died)."""
+    readable, _, _ = select.select([stream], [], [], 0.0)
+    return bool(readable) and os.read(stream.fileno(), 1) == b""
+
+
+def follow(log_path: Path, mcap_path: Path, codec: CanCodec, settings: dict, writer_gone) -> int:
+    """Put every whole line of ``log_path`` into ``mcap_path`` until ``writer_gone()``; returns frames."""
+    recorder = McapRecorder(mcap_path, codec, settings)
+    frames, pending, line_no = 0, "", 0
+    with open(log_path, encoding="ascii", errors="replace") as handle:
+        while True:
+            text = handle.read(READ_BYTES)
+            if not text:
+                if writer_gone():
+                    break  # (a partial last line of a killed logger is left out, as hil run trims it)
+                time.sleep(POLL_S)
+                continue
+            *lines, pending = (pending + text).split("\n")
+            for line in lines:
+                line_no += 1
+                frame = parse_line(line, line_no, str(log_path))
+                if frame is None:
+                    continue
+                recorder.add(frame.timestamp_s, can.Message(
+                    arbitration_id=frame.can_id, is_extended_id=frame.is_extended, is_remote_frame=frame.is_remote,
+                    is_error_frame=frame.is_error, data=frame.data, dlc=len(frame.data)), frame.channel)
+                frames += 1
+            recorder.flush()
+    recorder.finish()
+    return frames
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="hil.mcap_follower", description=__doc__.splitlines()[0])
+    parser.add_argument("log")
+    parser.add_argument("mcap")
+    parser.add_argument("--dbc", default=None)
+    parser.add_argument("--settings", default="{}")
+    args = parser.parse_args(argv)
+    # it ends when the logger closes the pipe, not on the terminal's Ctrl-C (the logger drains first)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    try:
+        os.nice(19)
+    except OSError:
+        pass
+    try:
+        follow(Path(args.log), Path(args.mcap), CanCodec(args.dbc) if args.dbc else CanCodec(),
+               json.loads(args.settings), lambda: _writer_gone(sys.stdin))
+    except (OSError, LogFormatError, CodecError, ValueError) as exc:
+        print(f"hil.mcap_follower: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
