@@ -181,6 +181,12 @@ class McapRecorder:
                     self._event(ns, "fault", info.name, f"leak onset (truth): {name.removeprefix('FDelta')}")
         self.writer.add_message(self.channels[info.name], ns, json.dumps(signals).encode(), ns, self.sequence)
 
+    def add_logged(self, frame: LogFrame) -> None:
+        """A frame as a candump log holds it (its time, interface and bytes)."""
+        self.add(frame.timestamp_s, can.Message(arbitration_id=frame.can_id, is_extended_id=frame.is_extended,
+                                                is_remote_frame=frame.is_remote, is_error_frame=frame.is_error,
+                                                data=frame.data, dlc=len(frame.data)), frame.channel)
+
     def flush(self) -> None:
         """Hand the chunks written so far to the operating system (a killed logger keeps them)."""
         self.handle.flush()
@@ -293,17 +299,6 @@ class BusLogger:
         self.follower.wait()
 
 
-def write_mcap(path: Path, codec: CanCodec, settings: dict, frames) -> None:
-    """run.mcap from (Unix time, frame, interface) triples, written to a temporary file and renamed
-    when complete."""
-    tmp = path.with_name(path.name + ".tmp")
-    recorder = McapRecorder(tmp, codec, settings)
-    for t, frame, channel in frames:
-        recorder.add(t, frame, channel)
-    recorder.finish()
-    os.replace(tmp, path)
-
-
 class McapFormatError(ValueError):
     """A file that is not a readable MCAP file of ``hil log`` (one line for the user)."""
 
@@ -350,14 +345,18 @@ def read_mcap_frames(handle, source: str = "run.mcap") -> tuple[list[LogFrame], 
 
 
 def mcap_from_log(log_path: Path, mcap_path: Path, codec: CanCodec, settings: dict) -> int:
-    """Rebuild run.mcap from a candump log (the logger died before it wrote one); returns the frames."""
+    """Rebuild run.mcap from a candump log (its logger died, or none ran), written to a temporary
+    file and renamed when complete; returns the frames."""
+    tmp = mcap_path.with_name(mcap_path.name + ".tmp")
+    recorder = McapRecorder(tmp, codec, {**settings, "rebuilt_from": log_path.name})
+    count = 0
     with open(log_path) as handle:
-        frames = [(f.timestamp_s, can.Message(arbitration_id=f.can_id, is_extended_id=f.is_extended,
-                                              is_remote_frame=f.is_remote, is_error_frame=f.is_error,
-                                              data=f.data, dlc=len(f.data)), f.channel)
-                  for f in read_log(handle, str(log_path))]
-    write_mcap(mcap_path, codec, {**settings, "rebuilt_from": log_path.name}, frames)
-    return len(frames)
+        for frame in read_log(handle, str(log_path)):
+            recorder.add_logged(frame)
+            count += 1
+    recorder.finish()
+    os.replace(tmp, mcap_path)
+    return count
 
 
 # Linux socket options python's socket module does not name (asm-generic/socket.h).

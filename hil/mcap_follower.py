@@ -24,8 +24,6 @@ import sys
 import time
 from pathlib import Path
 
-import can
-
 from dbc.codec import CanCodec, CodecError
 from hil.bus_logger import McapRecorder
 from hil.candump_log import LogFormatError, parse_line
@@ -58,9 +56,7 @@ def follow(log_path: Path, mcap_path: Path, codec: CanCodec, settings: dict, wri
                 frame = parse_line(line, line_no, str(log_path))
                 if frame is None:
                     continue
-                recorder.add(frame.timestamp_s, can.Message(
-                    arbitration_id=frame.can_id, is_extended_id=frame.is_extended, is_remote_frame=frame.is_remote,
-                    is_error_frame=frame.is_error, data=frame.data, dlc=len(frame.data)), frame.channel)
+                recorder.add_logged(frame)
                 frames += 1
             recorder.flush()
     recorder.finish()
