@@ -7,7 +7,8 @@ the plant changes: the passive reference runs with the same --plant-param set):
 * the test set: T1 (FL alpha 0.5 from 0 s), T2 (FL alpha 0.2 from 1.5 s), T2 fault-free;
 * ISO 8608 C at 30 and 60 km/h (seed 7: neither in the training set nor in the threshold runs),
   fault-free and with an FL leak;
-* each with the MR current lag (plant damper_tau_s = 0.015, the ECU calibration's
+* each with white accelerometer noise of one LSB (0.016 / 0.08 m/s^2, the tuning's training noise),
+  with the MR current lag (plant damper_tau_s = 0.015, the ECU calibration's
   current_time_constant_s = 0.015), the test set also with ECUs unaware of the lag, and with the
   calibration off the truth (plant ms_kg = 2235, kt_npm = 210000; the ECUs keep Table I);
 * T2 with the leak at each corner;
@@ -31,15 +32,17 @@ from ecu.fdi_calibration import load_isolation_settings  # noqa: E402
 from hil.scenario import InProcessBench, metrics  # noqa: E402
 from plant_sim.leak_fault import LeakFault  # noqa: E402
 from plant_sim.roads import road_from_spec  # noqa: E402
-from plant_sim.simulation import PlantSimulation  # noqa: E402
+from plant_sim.simulation import PlantSimulation, SensorNoise  # noqa: E402
 from plant_sim.vehicle_parameters import VehicleParameters  # noqa: E402
 
-# plant overrides, the ECU calibration's [damper] overrides
+# plant overrides, the ECU calibration's [damper] overrides, the sensors' noise
 ISO_SEED = 7
-PLANTS = {"nominal": ({}, {}),
-          "tau 15 ms": ({"damper_tau_s": 0.015}, {"current_time_constant_s": 0.015}),
-          "tau 15 ms, ECUs unaware": ({"damper_tau_s": 0.015}, {}),
-          "ms 2235, kt 210k": ({"ms_kg": 2235.0, "kt_npm": 210000.0}, {})}
+ACC_NOISE = SensorNoise(acc_s=0.016, acc_us=0.08)  # one LSB of the DBC's resolution (the tuning's training noise)
+PLANTS = {"nominal": ({}, {}, SensorNoise()),
+          "acc. noise 1 LSB": ({}, {}, ACC_NOISE),
+          "tau 15 ms": ({"damper_tau_s": 0.015}, {"current_time_constant_s": 0.015}, SensorNoise()),
+          "tau 15 ms, ECUs unaware": ({"damper_tau_s": 0.015}, {}, SensorNoise()),
+          "ms 2235, kt 210k": ({"ms_kg": 2235.0, "kt_npm": 210000.0}, {}, SensorNoise())}
 
 
 def scenarios():
@@ -56,10 +59,10 @@ def corner_scenarios():
     return [(f"T2 {c}0.2@1.5", "T2", 30.0, 6.0, LeakFault(c, 0.2, 1.5)) for c in ("FR", "RL", "RR")]
 
 
-def run(bench, passive, spec, kmh, duration, fault, plant):
+def run(bench, passive, spec, kmh, duration, fault, plant, noise):
     road = road_from_spec(spec, kmh, 3.67, duration, ISO_SEED)
     params = VehicleParameters().with_overrides(plant)
-    law = metrics(sim := PlantSimulation(road, duration, params, fault), bench.run(sim))
+    law = metrics(sim := PlantSimulation(road, duration, params, fault, noise=noise), bench.run(sim))
     ref = metrics(sim := PlantSimulation(road, duration, params, fault), passive.run(sim))
     delay = None
     if law["isolated_corner"] is not None and fault.corner is not None:
@@ -81,14 +84,14 @@ def main(argv=None) -> int:
     table = {}
     print(f"allocation {args.allocation}: RMS / passive with the same fault and plant")
     print(f"{'plant':<18}{'scenario':<28}{'roll':>7}{'heave':>7}{'tyre':>7}   isolation (delay)   F_hat err")
-    for plant_name, (plant, ecu_damper) in PLANTS.items():
+    for plant_name, (plant, ecu_damper, noise) in PLANTS.items():
         ecu = dataclasses.replace(calibration, damper=dict(calibration.damper, **ecu_damper))
         bench = InProcessBench(ecu, codec, settings, "ftc", allocation=args.allocation)
         rows = scenarios() + (corner_scenarios() if plant_name == "nominal" else [])
         if "unaware" in plant_name:
             rows = rows[:3]
         for name, *scenario in rows:
-            r = run(bench, passive, *scenario, plant)
+            r = run(bench, passive, *scenario, plant, noise)
             table[f"{plant_name} | {name}"] = r
             iso = f"{r['isolated']} (+{r['delay_s']:.3f} s)" if r["delay_s"] is not None else (r["isolated"] or "-")
             if r["false_alarms"]:

@@ -41,7 +41,7 @@ from ecu.fdi_calibration import load_isolation_settings  # noqa: E402
 from hil.scenario import InProcessBench, metrics  # noqa: E402
 from plant_sim.leak_fault import LeakFault  # noqa: E402
 from plant_sim.roads import BumpsRoad, ChirpRoad, Iso8608Road, road_from_spec  # noqa: E402
-from plant_sim.simulation import PlantSimulation  # noqa: E402
+from plant_sim.simulation import PlantSimulation, SensorNoise  # noqa: E402
 
 KMH = 1 / 3.6
 WHEELBASE_M = 3.67
@@ -71,8 +71,8 @@ def iso(road_class, kmh, seed, duration):
 
 
 def training_set():
-    """(name, road, duration s, fault) - none of them T1 or T2."""
-    return [
+    """(name, road, duration s, fault, noise, seed) - none of them T1 or T2; accelerometer noise on all."""
+    return noisy([
         ("isoC 30 seed11 ff", iso("C", 30, 11, 6.0), 6.0, LeakFault()),
         ("isoC 60 seed12 RL0.3@1", iso("C", 60, 12, 6.0), 6.0, LeakFault("RL", 0.3, 1.0)),
         ("isoB 60 seed13 ff", iso("B", 60, 13, 6.0), 6.0, LeakFault()),
@@ -93,7 +93,24 @@ def training_set():
         ("chirp 4cm 0.7-7Hz 35kmh FR0.5@0 18s",
          ChirpRoad(35 * KMH, WHEELBASE_M, 0.04, 0.7, 7.0, 18.0, "chirpB", 18.0), 18.0, LeakFault("FR", 0.5, 0.0)),
         ("isoC 40 seed15 RR0.4@0 20s", iso("C", 40, 15, 20.0), 20.0, LeakFault("RR", 0.4, 0.0)),
-    ]
+    ])
+
+
+# Accelerometer noise on every training run (white, Gaussian; m/s^2): one LSB of the DBC's
+# resolution (0.016 / 0.08), the noise floor a sensor's resolution is matched to. The estimator integrates these sensors: without noise in the training set the search
+# chose time constants (rate high-pass 16 s, attitude blend 22.4 s) that let the integrals drift by
+# several mrad (T1 roll 0.25 to 0.81 across solver settings that do not change the optimum).
+TRAINING_NOISE = SensorNoise(acc_s=0.016, acc_us=0.08)
+
+
+NOISE_SEEDS = [1]  # noise realisations per training run (--noise-seeds)
+
+
+def noisy(scenarios, noise: SensorNoise = TRAINING_NOISE, seeds: int | None = None):
+    """The scenarios with sensor noise, each run with its own noise seed (``seeds`` realisations each)."""
+    count = NOISE_SEEDS[0] if seeds is None else seeds
+    return [(name if count == 1 else f"{name} #{r}", road, duration, fault, noise, 101 + len(scenarios) * r + i)
+            for r in range(count) for i, (name, road, duration, fault, *_) in enumerate(scenarios)]
 
 
 def test_set():
@@ -126,13 +143,16 @@ class Evaluator:
                                                     settings=settings)
 
     def run(self, scenario) -> dict:
-        name, road, duration, fault = scenario
-        if name not in self._passive_cache:
-            sim = PlantSimulation(road, duration, fault=fault)
-            self._passive_cache[name] = metrics(sim, self.passive.run(sim))
-        sim = PlantSimulation(road, duration, fault=fault)
+        """One (name, road, duration, fault[, noise, seed]) scenario: figures / passive."""
+        name, road, duration, fault, *noise = scenario
+        noise = dict(zip(("noise", "seed"), noise))
+        key = (name, *noise.values())
+        if key not in self._passive_cache:
+            sim = PlantSimulation(road, duration, fault=fault, **noise)
+            self._passive_cache[key] = metrics(sim, self.passive.run(sim))
+        sim = PlantSimulation(road, duration, fault=fault, **noise)
         m = metrics(sim, self.bench.run(sim))
-        p = self._passive_cache[name]
+        p = self._passive_cache[key]
         return {"roll": m["roll_rms_rad"] / p["roll_rms_rad"], "heave": m["heave_acc_rms_mps2"] / p["heave_acc_rms_mps2"],
                 "tyre": m["tyre_force_rms_n"] / p["tyre_force_rms_n"], "isolated": m["isolated_corner"],
                 "fault": fault.corner, "false_alarm": m["false_alarms"]}
@@ -223,7 +243,12 @@ def main(argv=None) -> int:
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="start from this [chassis] value instead of the calibration's")
     parser.add_argument("--training-only", action="store_true", help="do not print the test set")
+    parser.add_argument("--noise-seeds", type=int, default=1, metavar="N",
+                        help="accelerometer-noise realisations per training run (default 1)")
     args = parser.parse_args(argv)
+    if args.noise_seeds < 1:
+        parser.error("--noise-seeds must be >= 1")
+    NOISE_SEEDS[0] = args.noise_seeds
     ev = Evaluator()
     gains = {k: ev.calibration.chassis[k] for k in WEIGHTS + ESTIMATOR}
     for item in args.set:
@@ -240,6 +265,7 @@ def main(argv=None) -> int:
     sets = [("training set", training_set())]
     if not args.training_only:
         sets.append(("test set (not used by the search)", test_set()))
+        sets.append(("test set with the training's accelerometer noise", noisy(test_set(), seeds=1)))
     for title, scenarios in sets:
         j, rows = evaluate(ev, gains, scenarios)
         print_rows(f"{title}: J = {j:.4f}", scenarios, rows)

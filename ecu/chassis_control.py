@@ -33,15 +33,20 @@ included, within what each semi-active damper can deliver. Three pure pieces:
   stage cost on body rates, body accelerations, tyre forces (road holding) and the MR forces, on
   the scales of COST_SCALES; P from the discrete algebraic Riccati equation (cross term:
   accelerations depend on the force).
-* **Law** (``chassis_step``): a one-step constrained MPC. The command of cycle k reaches the
-  dampers at k+1 (the bus's one cycle of latency), so the supervisor first predicts x(k+1) with
-  the forces it knows the corners apply over [t_k, t_k+1) (its own previous command, turned into
-  currents exactly as the corners do), then minimises stage cost + x(k+2)' P x(k+2) over the four
-  MR forces inside their semi-active intervals (each damper: current 0..Imax times
-  alpha_j*fc*tanh(v_j) at the predicted motion; the leaking damper at its estimated remaining
-  share alpha_j, its lost passive force a known disturbance). A 4-variable box QP, solved by a
-  fixed number of coordinate-descent sweeps started from the clipped unconstrained (LQR)
-  solution: bounded time, no branch on convergence.
+* **Law** (``chassis_step``): a constrained MPC over ``horizon_steps`` periods. The command of
+  cycle k reaches the dampers at k+1 (the bus's one cycle of latency), so the supervisor first
+  predicts x(k+1) with the forces it knows the corners apply over [t_k, t_k+1) (its own previous
+  command, turned into currents exactly as the corners do), then minimises the stage costs over
+  the horizon + x(k+1+N)' P x(k+1+N) over the four MR forces of each of its N periods, each inside
+  its semi-active interval (current 0..Imax times alpha_j*fc*tanh(v_j) at the motion predicted
+  for that period; the leaking damper at its estimated remaining share alpha_j, its lost passive
+  force a known disturbance). Condensed into one box QP in 4N variables (``_condense``), solved
+  by a fixed number of coordinate-descent sweeps from last cycle's plan shifted by a period, in a
+  fixed number of passes that re-predict the intervals along the previous pass's plan: bounded
+  time, no branch on convergence. Only the first period's forces are sent (receding horizon).
+  With N = 1 it is the one-step law of the earlier sessions; the horizon lets the law see that a
+  semi-active force it cannot reverse later costs more than the unconstrained cost-to-go P
+  assumes (measured with the true state: T1 0.268 at N = 1, 0.162 at N = 5).
 
 The command carries, per corner, the MR force of the chosen setpoint at full authority
 (``F / alpha``): the corner divides by fc*tanh(v) of its own fresh measurement and clips the
@@ -59,6 +64,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
@@ -82,7 +88,8 @@ COST_SCALES = {"roll": 0.005, "roll_rate": 0.05, "pitch_rate": 0.05, "heave_rate
 WEIGHT_KEYS = ("roll_weight", "roll_rate_weight", "pitch_rate_weight", "heave_rate_weight", "heave_acc_weight",
                "roll_acc_weight", "pitch_acc_weight", "tyre_force_weight", "force_weight")
 GAIN_KEYS = WEIGHT_KEYS + ("road_time_constant_s", "body_rate_highpass_s", "body_attitude_blend_s", "rho1_floor",
-                           "qp_sweeps")
+                           "horizon_steps", "qp_passes", "qp_sweeps")
+INTEGER_KEYS = ("horizon_steps", "qp_passes", "qp_sweeps")
 
 
 @dataclass(frozen=True)
@@ -102,7 +109,9 @@ class ChassisGains:
     body_rate_highpass_s: float
     body_attitude_blend_s: float
     rho1_floor: float  # the corners size currents with |tanh(v)| >= this (current_allocation.chassis_current_a)
-    qp_sweeps: int
+    horizon_steps: int  # the MPC's horizon in periods (1: one-step)
+    qp_passes: int  # box QPs per cycle, each with the intervals re-predicted along the previous pass's plan
+    qp_sweeps: int  # coordinate-descent sweeps per QP
 
     @classmethod
     def from_table(cls, table: dict | None) -> "ChassisGains":
@@ -116,14 +125,17 @@ class ChassisGains:
             value = table[key]
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0:
                 raise CalibrationError(f"calibration [chassis] {key} must be a number >= 0, got {value!r}")
-            values[key] = int(value) if key == "qp_sweeps" else float(value)
+            if key in INTEGER_KEYS and value != int(value):
+                raise CalibrationError(f"calibration [chassis] {key} must be a whole number, got {value!r}")
+            values[key] = int(value) if key in INTEGER_KEYS else float(value)
         for key in ("road_time_constant_s", "body_rate_highpass_s", "body_attitude_blend_s"):
             if values[key] <= 0:
                 raise CalibrationError(f"calibration [chassis] {key} must be > 0")
         if values["rho1_floor"] >= 1.0:
             raise CalibrationError("calibration [chassis] rho1_floor must be < 1")
-        if values["qp_sweeps"] < 1:
-            raise CalibrationError("calibration [chassis] qp_sweeps must be >= 1")
+        for key in INTEGER_KEYS:
+            if values[key] < 1:
+                raise CalibrationError(f"calibration [chassis] {key} must be >= 1")
         return cls(**values)
 
 
@@ -153,9 +165,15 @@ class ChassisDesign:
     Gf: np.ndarray  # 18x4 per N of lost force
     zdef_rows: np.ndarray  # 4x18: z_def per corner
     zdefdot_rows: np.ndarray  # 4x18
-    H: np.ndarray  # 4x4 QP Hessian R + G'PG (of the law's model, current lag included)
-    K_state: np.ndarray  # 4x22: unconstrained v = -(K_state [x; w] + K_input [d; 0])
-    K_input: np.ndarray  # 4x22
+    # the horizon's condensed QP over V = [v_0; ...; v_N-1] (v_i: the four MR forces / fc over
+    # [t_k+1+i, t_k+2+i)), the law's model with the current lag: 1/2 V'HV + g'V,
+    # g = g_state [x; w](t_k+1) + g_lost D, D the leak's lost passive forces over the same periods
+    H: np.ndarray  # 4N x 4N
+    g_state: np.ndarray  # 4N x 22
+    g_lost: np.ndarray  # 4N x 4N
+    # predicted z_def and zdot_def at t_k+1+i, i = 0..N-1: M_state [x; w] + M_input V + M_lost D
+    zdef_plan: tuple[np.ndarray, np.ndarray, np.ndarray]
+    zdefdot_plan: tuple[np.ndarray, np.ndarray, np.ndarray]
 
 
 @dataclass(frozen=True, slots=True)
@@ -165,6 +183,7 @@ class ChassisState:
     tyre_loads: np.ndarray  # the tyre forces' heave force, roll and pitch moments at t_k-1
     zdefdot_mps: np.ndarray  # per corner at t_k-1
     command_n: np.ndarray  # full-authority MR force commanded last cycle (applied over [t_k, t_k+1))
+    plan: np.ndarray  # last cycle's V (4N), the warm start of this cycle's QP once shifted by a period
 
 
 @dataclass(frozen=True, slots=True)
@@ -242,8 +261,13 @@ def make_design(calibration: Calibration) -> ChassisDesign:
     N = cz.T @ wz @ dz
     R = dz.T @ wz @ dz + 1e-9 * np.eye(4)
     P = solve_discrete_are(F_lag, G_lag, Q + 1e-12 * np.eye(n), R, s=N)
-    H = R + G_lag.T @ P @ G_lag
-    h_inv = np.linalg.inv(H)
+    D_lag = np.vstack([Gf, np.zeros((4, 4))])
+    zdef_rows = np.hstack([dv.C[ZDEF], np.zeros((4, 4))])
+    zdefdot_rows = np.hstack([dv.C[ZDEFDOT], np.zeros((4, 4))])
+    no_lag = np.zeros((4, 4))
+    H, g_state, g_lost, zdef_plan, zdefdot_plan = _condense(F_lag, G_lag, D_lag, Q, N, R, P, gains.horizon_steps,
+                                                            np.hstack([zdef_rows, no_lag]),
+                                                            np.hstack([zdefdot_rows, no_lag]))
     corner_map = np.column_stack([np.ones(4), [-v["tf_m"], v["tf_m"], -v["tr_m"], v["tr_m"]],
                                   [v["lf_m"], v["lf_m"], -v["lr_m"], -v["lr_m"]]])
     corner_pinv = np.linalg.pinv(corner_map)
@@ -256,12 +280,54 @@ def make_design(calibration: Calibration) -> ChassisDesign:
         inertia @ corner_pinv, corner_pinv, -least_norm, np.eye(4) - least_norm @ corner_map.T, np.linalg.inv(inertia + corner_map.T @ np.diag(mus) @ corner_map),
         float(np.exp(-ts / gains.body_rate_highpass_s)),
         float(np.exp(-ts / gains.body_attitude_blend_s)), F, G, Gf,
-        np.hstack([dv.C[ZDEF], np.zeros((4, 4))]), np.hstack([dv.C[ZDEFDOT], np.zeros((4, 4))]),
-        H, h_inv @ (N.T + G_lag.T @ P @ F_lag), h_inv @ (G_lag.T @ P))
+        zdef_rows, zdefdot_rows, H, g_state, g_lost, zdef_plan, zdefdot_plan)
 
 
-def initial_state() -> ChassisState:
-    return ChassisState(np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(4), np.zeros(4))
+def _condense(F, G, D, Q, N, R, P, horizon, zdef_rows, zdefdot_rows):
+    """The horizon's cost as a QP in the stacked inputs (condensing).
+
+    States s_0 = [x; w](t_k+1), s_i+1 = F s_i + G v_i + D d_i; cost sum_i (s_i'Q s_i + 2 s_i'N v_i
+    + v_i'R v_i) + s_N'P s_N (P the unconstrained cost-to-go beyond the horizon). With S = Phi s_0
+    + Gam V + Gam_d D: Hessian 2 (Gam'Qb Gam + Gam'Nb + Nb'Gam + Rb), gradient 2 (Gam'Qb + Nb')
+    (Phi s_0 + Gam_d D).
+    """
+    n, m = F.shape[0], G.shape[1]
+    phi = np.zeros(((horizon + 1) * n, n))
+    gam = np.zeros(((horizon + 1) * n, m * horizon))
+    gam_d = np.zeros(((horizon + 1) * n, m * horizon))
+    phi[:n] = np.eye(n)
+    for i in range(1, horizon + 1):
+        rows, prev = slice(i * n, (i + 1) * n), slice((i - 1) * n, i * n)
+        phi[rows] = F @ phi[prev]
+        gam[rows] = F @ gam[prev]
+        gam_d[rows] = F @ gam_d[prev]
+        gam[rows, m * (i - 1):m * i] = G
+        gam_d[rows, m * (i - 1):m * i] = D
+    qb = np.zeros(((horizon + 1) * n, (horizon + 1) * n))
+    nb = np.zeros(((horizon + 1) * n, m * horizon))
+    rb = np.zeros((m * horizon, m * horizon))
+    for i in range(horizon):
+        qb[i * n:(i + 1) * n, i * n:(i + 1) * n] = Q
+        nb[i * n:(i + 1) * n, m * i:m * (i + 1)] = N
+        rb[m * i:m * (i + 1), m * i:m * (i + 1)] = R
+    qb[horizon * n:, horizon * n:] = P
+    cross = gam.T @ nb
+    H = 2.0 * (gam.T @ qb @ gam + cross + cross.T + rb)
+    to_gradient = 2.0 * (gam.T @ qb + nb.T)
+
+    def motion(rows):
+        select = np.zeros((m * horizon, (horizon + 1) * n))
+        for i in range(horizon):
+            select[m * i:m * (i + 1), i * n:(i + 1) * n] = rows
+        return select @ phi, select @ gam, select @ gam_d
+
+    return (0.5 * (H + H.T), to_gradient @ phi, to_gradient @ gam_d,
+            motion(zdef_rows), motion(zdefdot_rows))
+
+
+def initial_state(design: ChassisDesign) -> ChassisState:
+    return ChassisState(np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(4), np.zeros(4),
+                        np.zeros(4 * design.gains.horizon_steps))
 
 
 def rho1(design: ChassisDesign, zdef_m, zdefdot_mps) -> np.ndarray:
@@ -314,13 +380,20 @@ def estimate_state(design: ChassisDesign, state: ChassisState, sensors: np.ndarr
     return x, rate, attitude, tyre_loads
 
 
+@numba.njit(cache=True)
 def box_qp(H: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, start: np.ndarray, sweeps: int) -> np.ndarray:
-    """min 1/2 u'Hu + g'u, lo <= u <= hi: cyclic coordinate descent, exact clipped 1-D steps, fixed sweeps."""
+    """min 1/2 u'Hu + g'u, lo <= u <= hi: cyclic coordinate descent, exact clipped 1-D steps, fixed sweeps.
+
+    Compiled with numba (``box_qp.py_func`` is the same code in Python): a bounded-time ECU task of
+    sweeps * n^2 multiply-adds."""
+    n = g.shape[0]
     u = np.minimum(np.maximum(start, lo), hi)
-    diag = np.diag(H)
     for _ in range(sweeps):
-        for j in range(4):
-            u[j] = min(max(u[j] - (H[j] @ u + g[j]) / diag[j], lo[j]), hi[j])
+        for j in range(n):
+            gradient = g[j]
+            for i in range(n):
+                gradient += H[j, i] * u[i]
+            u[j] = min(max(u[j] - gradient / H[j, j], lo[j]), hi[j])
     return u
 
 
@@ -345,20 +418,30 @@ def chassis_step(design: ChassisDesign, state: ChassisState, sensors: np.ndarray
     passive_now = design.b1_nspm * zdefdot + design.b2_npm * zdef
     lost_now = (1.0 - alpha) * (passive_now + d.fc_npa * u_now)
     x_next = design.F @ x_now + design.G @ u_now + design.Gf @ lost_now
-    # decision for [t_k+1, t_k+2): each damper's setpoint inside its semi-active interval (0..Imax
+    # decision for [t_k+1, t_k+1+N): each damper's setpoint inside its semi-active interval (0..Imax
     # times alpha*fc*tanh(v) at the predicted motion); with a lag the mean force also carries the
-    # current reached at t_k+1
+    # current reached at t_k+1. The intervals and the leak's lost passive force along the horizon
+    # follow from the motion predicted with the previous pass's plan (the first pass: last cycle's
+    # plan shifted by a period), a fixed number of passes.
     zdef_next, zdefdot_next = design.zdef_rows @ x_next, design.zdefdot_rows @ x_next
     r1_next = rho1(design, zdef_next, zdefdot_next)
     w_next = alpha * r1_next * d.lag.next_current(held_currents_a, setpoints_now)  # force-equivalent current
-    a, b = np.zeros(4), alpha * r1_next * d.imax_a  # the setpoint's, 0..Imax
-    lo, hi = np.minimum(a, b), np.maximum(a, b)
-    lost_next = (1.0 - alpha) * (design.b1_nspm * zdefdot_next + design.b2_npm * zdef_next)
     state_lag = np.concatenate([x_next, w_next])
-    disturbance = np.concatenate([design.Gf @ lost_next, np.zeros(4)])
-    v_free = -(design.K_state @ state_lag + design.K_input @ disturbance)
-    v = box_qp(design.H, -design.H @ v_free, lo, hi, v_free, design.gains.qp_sweeps)
+    horizon = design.gains.horizon_steps
+    alpha_plan, share_lost = np.tile(alpha, horizon), np.tile(1.0 - alpha, horizon)
+    plan = np.concatenate([state.plan[4:], state.plan[-4:]])
+    lost = np.zeros(4 * horizon)
+    zdef_state, zdefdot_state = design.zdef_plan[0] @ state_lag, design.zdefdot_plan[0] @ state_lag
+    g_state = design.g_state @ state_lag
+    for _ in range(design.gains.qp_passes):
+        zdef_plan = zdef_state + design.zdef_plan[1] @ plan + design.zdef_plan[2] @ lost
+        zdefdot_plan = zdefdot_state + design.zdefdot_plan[1] @ plan + design.zdefdot_plan[2] @ lost
+        b = alpha_plan * rho1(design, zdef_plan, zdefdot_plan) * d.imax_a  # the setpoint's, 0..Imax
+        lo, hi = np.minimum(0.0, b), np.maximum(0.0, b)
+        lost = share_lost * (design.b1_nspm * zdefdot_plan + design.b2_npm * zdef_plan)
+        plan = box_qp(design.H, g_state + design.g_lost @ lost, lo, hi, plan, design.gains.qp_sweeps)
+    v = plan[:4]
     delivered = d.fc_npa * v  # the MR force of each damper's setpoint at the predicted motion
     command = np.where(alpha > 0, delivered / np.where(alpha > 0, alpha, 1.0), 0.0)  # at full authority
-    return (ChassisState(rate, attitude, tyre_loads, zdefdot.copy(), command),
+    return (ChassisState(rate, attitude, tyre_loads, zdefdot.copy(), command, plan),
             ChassisOutput(command, x_now))

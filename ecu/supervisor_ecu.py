@@ -106,7 +106,7 @@ def make_supervisor_config(calibration: Calibration, codec, settings: IsolationS
 
 def initial_state(config: SupervisorConfig) -> SupervisorState:
     return SupervisorState(float_fdi=fdi.initial_state(config.design) if config.float_fdi else None,
-                           chassis=chassis_control.initial_state() if config.chassis is not None else None)
+                           chassis=chassis_control.initial_state(config.chassis) if config.chassis is not None else None)
 
 
 def idle_command() -> SupervisorCommand:

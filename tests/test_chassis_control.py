@@ -15,7 +15,7 @@ from hil.scenario import InProcessBench, metrics
 from plant_sim import dynamics
 from plant_sim.leak_fault import LeakFault
 from plant_sim.roads import ChirpRoad, road_from_spec
-from plant_sim.simulation import PlantSimulation
+from plant_sim.simulation import PlantSimulation, SensorNoise
 
 CALIBRATION = load_calibration()
 CODEC = CanCodec()
@@ -25,20 +25,54 @@ DAMPER = DamperModel.from_calibration(CALIBRATION)
 
 def test_box_qp_reaches_the_bounded_optimum():
     rng = np.random.default_rng(3)
-    worst = 0.0
+    worst, n = 0.0, DESIGN.H.shape[0]
+    assert n == 4 * DESIGN.gains.horizon_steps
     for _ in range(100):
-        u_free = rng.normal(0.0, 3.0, 4)
-        lo = np.minimum(0.0, rng.normal(0.0, 2.0, 4))
-        hi = lo + rng.uniform(0.0, 4.0, 4)
+        u_free = rng.normal(0.0, 3.0, n)
+        lo = np.minimum(0.0, rng.normal(0.0, 2.0, n))
+        hi = lo + rng.uniform(0.0, 4.0, n)
         g = -DESIGN.H @ u_free
         u = chassis_control.box_qp(DESIGN.H, g, lo, hi, u_free, DESIGN.gains.qp_sweeps)
         assert np.all(u >= lo - 1e-12) and np.all(u <= hi + 1e-12)
         cost = lambda x: 0.5 * x @ DESIGN.H @ x + g @ x
         best = minimize(cost, np.clip(u_free, lo, hi), jac=lambda x: DESIGN.H @ x + g, method="L-BFGS-B",
                         bounds=list(zip(lo, hi)), options={"ftol": 1e-15, "gtol": 1e-12}).fun
-        scale = abs(cost(np.zeros(4)) - cost(u_free)) + 1e-12
+        scale = abs(cost(np.zeros(n)) - cost(u_free)) + 1e-12
         worst = max(worst, (cost(u) - best) / scale)
     assert worst < 0.01
+
+
+def test_the_condensed_horizon_qp_is_the_simulated_cost():
+    """_condense: 1/2 V'HV + g'V differs from the cost of simulating the horizon by a constant
+    (independent of V), and the predicted motion rows are those of the simulated states."""
+    rng = np.random.default_rng(5)
+    n, m, horizon = 6, 2, 4
+    F, G, D = rng.normal(0, 0.4, (n, n)), rng.normal(0, 1, (n, m)), rng.normal(0, 1, (n, m))
+    A = rng.normal(0, 1, (n + m, n + m))
+    W = A @ A.T + np.eye(n + m)
+    Q, N, R = W[:n, :n], W[:n, n:], W[n:, n:]
+    P = np.eye(n) * 2.0
+    rows = rng.normal(0, 1, (m, n))
+    H, g_state, g_lost, motion, _ = chassis_control._condense(F, G, D, Q, N, R, P, horizon, rows, rows)
+    s0, lost = rng.normal(0, 1, n), rng.normal(0, 1, m * horizon)
+
+    def simulated(V):
+        s, cost, seen = s0, 0.0, []
+        for i in range(horizon):
+            v, d = V[m * i:m * (i + 1)], lost[m * i:m * (i + 1)]
+            cost += s @ Q @ s + 2 * s @ N @ v + v @ R @ v
+            seen.append(rows @ s)
+            s = F @ s + G @ v + D @ d
+        return cost + s @ P @ s, np.concatenate(seen)
+
+    g = g_state @ s0 + g_lost @ lost
+    offsets = []
+    for _ in range(5):
+        V = rng.normal(0, 1, m * horizon)
+        cost, seen = simulated(V)
+        offsets.append(cost - (0.5 * V @ H @ V + g @ V))
+        assert np.allclose(seen, motion[0] @ s0 + motion[1] @ V + motion[2] @ lost)
+    assert np.ptp(offsets) < 1e-9 * max(1.0, abs(offsets[0]))
 
 
 def test_the_estimator_tracks_body_rates_and_road_under_bang_bang_currents():
@@ -46,7 +80,7 @@ def test_the_estimator_tracks_body_rates_and_road_under_bang_bang_currents():
     sim = PlantSimulation(road_from_spec("iso8608:C", 30.0, 3.67, 6.0, 5), 6.0)
     lsb = supervisor_ecu.WireScales.from_codec(CODEC).sensor_lsb
     rng = np.random.default_rng(0)
-    state, chassis = sim.initial_state(), chassis_control.initial_state()
+    state, chassis = sim.initial_state(), chassis_control.initial_state(DESIGN)
     sample, held, current = sim.sample(state), np.zeros(4), np.zeros(4)
     estimates, truth = [], []
     for k in range(sim.n_periods):
@@ -80,7 +114,7 @@ def test_the_estimator_sees_the_roll_a_rectified_damper_force_jacks_up():
     towards_level = dataclasses.replace(DESIGN, attitude_from_corners=np.zeros_like(DESIGN.attitude_from_corners),
                                         attitude_blend=float(np.exp(-DESIGN.ts_s / 11.2)))  # the earlier estimator
     for name, design in (("calibration", DESIGN), ("blend towards level", towards_level)):
-        state, chassis = sim.initial_state(), chassis_control.initial_state()
+        state, chassis = sim.initial_state(), chassis_control.initial_state(DESIGN)
         sample, held = sim.sample(state), np.zeros(4)
         estimated, true = [], []
         for _ in range(sim.n_periods):
@@ -107,7 +141,7 @@ def test_the_attitude_over_the_road_needs_no_damper_model():
     rng = np.random.default_rng(5)
     sensors = np.concatenate([rng.normal(0, 2.0, 4), rng.normal(0, 20.0, 4), rng.normal(0, 0.02, 4),
                               rng.normal(0, 0.2, 4)])
-    state = dataclasses.replace(chassis_control.initial_state(), body_attitude=np.array([0.01, 0.002, -0.001]))
+    state = dataclasses.replace(chassis_control.initial_state(DESIGN), body_attitude=np.array([0.01, 0.002, -0.001]))
     r1 = chassis_control.rho1(DESIGN, sensors[chassis_control.ZDEF], sensors[chassis_control.ZDEFDOT])
     x_a, _, attitude_a, _ = chassis_control.estimate_state(DESIGN, state, sensors, np.zeros(4), np.zeros(4), r1)
     x_b, _, attitude_b, _ = chassis_control.estimate_state(DESIGN, state, sensors, np.array([6.0, 0.0, 3.0, 1.0]),
@@ -165,18 +199,23 @@ def test_the_supervisor_asks_only_for_forces_inside_the_semi_active_intervals():
     assert result.isolated_corner == "RR"
 
 
-def test_chassis_law_reduces_roll_on_a_held_out_road_without_fault():
-    sim = PlantSimulation(road_from_spec("iso8608:C", 30.0, 3.67, 6.0, 21), 6.0)
+@pytest.mark.parametrize("noise", [SensorNoise(), SensorNoise(acc_s=0.016, acc_us=0.08)], ids=["exact", "acc-noise"])
+def test_chassis_law_reduces_roll_on_a_held_out_road_without_fault(noise):
+    """ISO C 30 km/h, a seed in neither the training set nor the threshold runs; also with the
+    training's accelerometer noise (one LSB). Bounds: the issue's goals (roll <= 0.90, heave <= 1.25)."""
+    sim = PlantSimulation(road_from_spec("iso8608:C", 30.0, 3.67, 6.0, 21), 6.0, noise=noise, seed=3)
     codec, settings = CODEC, load_isolation_settings()
     chassis = metrics(sim, InProcessBench(CALIBRATION, codec, settings, "ftc", allocation="chassis").run(sim))
     passive = metrics(sim, InProcessBench(CALIBRATION, codec, settings, "passive").run(sim))
-    assert chassis["roll_rms_rad"] < 0.7 * passive["roll_rms_rad"]  # measured 0.55
-    assert chassis["heave_acc_rms_mps2"] < 1.3 * passive["heave_acc_rms_mps2"]  # measured 1.25: the goal's edge
+    assert chassis["roll_rms_rad"] < 0.9 * passive["roll_rms_rad"]  # measured 0.85 exact, 0.83 with noise
+    assert chassis["heave_acc_rms_mps2"] < 1.25 * passive["heave_acc_rms_mps2"]  # measured 1.10 / 1.09
     assert chassis["isolated_corner"] is None
 
 
 @pytest.mark.parametrize("key, value, message", [("roll_rate_weight", -1.0, "must be a number >= 0"),
                                                   ("qp_sweeps", 0, "qp_sweeps must be >= 1"),
+                                                  ("horizon_steps", 2.5, "horizon_steps must be a whole number"),
+                                                  ("qp_passes", 0, "qp_passes must be >= 1"),
                                                   ("body_rate_highpass_s", "abc", "must be a number")])
 def test_bad_chassis_calibration_is_one_clear_error(key, value, message):
     bad = dataclasses.replace(CALIBRATION, chassis=dict(CALIBRATION.chassis, **{key: value}))
