@@ -97,6 +97,9 @@ class OneLineParser(argparse.ArgumentParser):
         raise NodeError(message)
 
 
+RECEIVE_BATCH = 256  # frames per NodeShell.receive_all at most
+
+
 class NodeShell:
     """Bus, codec and receive bookkeeping of one node (``node`` is its DBC node name).
 
@@ -200,8 +203,9 @@ class NodeShell:
             if time.monotonic() >= deadline:
                 return None
 
-    def receive_all(self, timeout_s: float, limit: int = 256) -> list[RxResult]:
-        """The next valid frame (waiting up to ``timeout_s``) and every one already queued behind it.
+    def receive_all(self, timeout_s: float, limit: int = RECEIVE_BATCH) -> list[RxResult]:
+        """The next valid frame (waiting up to ``timeout_s``) and every one already queued behind it,
+        at most ``limit`` (a full batch: more is queued).
 
         A node that fell behind (busy, or just started) sees its whole backlog at once and can
         answer the latest cycle instead of stale ones."""

@@ -30,6 +30,7 @@ class CycleInputs:
         self.latest_setpoint: dict[int, int] = {}  # corner index -> last CurrentSetpoint raw
         self.latest_command: SupervisorCommand | None = None
         self.last_sensor_counter: int | None = None
+        self.sensor_cycles = 0  # sensor cycles begun, in arrival order: tells a cycle from the one 16 before
         self.sync: dict[str, int] | None = None  # the last PLANT_SYNC's signals
         self.sync_cycle: int | None = None  # cycle number of the last PLANT_SYNC (its counter unwrapped)
         self.applied = AppliedSetpoints(len(CORNERS))  # what the plant applies (its rule, from the same frames)
@@ -46,6 +47,7 @@ class CycleInputs:
                 self.estimates.pop(counter, None)
                 self.commands.pop(counter, None)
                 self.last_sensor_counter = counter
+                self.sensor_cycles += 1
             self.sensors.setdefault(counter, {})[i] = tuple(int(signals[s]) for s in SENSOR_SIGNALS)
             return counter
         if name in OUTPUT_MESSAGES:

@@ -7,7 +7,11 @@ the cycle's counter. In lockstep (PLANT_SYNC.TimingMode) it waits for the inputs
 from partners that are present: at most ``WAIT_S`` for the other corners' setpoints (on the bus
 before the plant's sensors of k already, since the plant waited for them) and ``COMMAND_WAIT_S``
 for the supervisor's command (the one input the plant does not wait for); in real time it uses
-the latest it has. With a backlog (busy, or just started) it answers the latest cycle only.
+the latest it has. With a backlog (busy, just started, or frozen) it reads on until it has caught
+up (a batch of ``NodeShell.receive_all`` that is not full) and answers the latest cycle only: a
+stale cycle's answer whose counter happened to match the plant's current cycle made the plant
+wait for a corner still working through its backlog (a second stall after a 1.5 s freeze, in one
+of five host runs).
 Without the supervisor's command it runs the nominal law without compensation; with stale
 sensors (after having run) it sends the passive output (0 A, PASSIVE_FALLBACK) every period on
 its own clock. A cycle whose sensor frames stay incomplete because one of them was rejected
@@ -28,8 +32,8 @@ from ecu import corner_ecu
 from ecu.bus_inputs import OUTPUT_MESSAGES, SENSOR_MESSAGES, CycleInputs, previous
 from ecu.calibration import CORNERS, CalibrationError, load_calibration
 from ecu.fdi_calibration import load_isolation_settings
-from dbc.node_runtime import (LOCKSTEP, REALTIME, RUN_FINISHED, STATE_DEGRADED, STATE_RUNNING, STATE_WAITING,
-                              NodeError, NodeShell, OneLineParser, run_node)
+from dbc.node_runtime import (LOCKSTEP, RECEIVE_BATCH, REALTIME, RUN_FINISHED, STATE_DEGRADED, STATE_RUNNING,
+                              STATE_WAITING, NodeError, NodeShell, OneLineParser, run_node)
 
 PRESENCE_S = 0.5  # a partner counts as present if a control frame of it arrived this recently
 WAIT_S = 0.02  # lockstep: longest wait for another corner's setpoint of k-1 (causally there already)
@@ -80,9 +84,10 @@ class CornerNode:
         self.shell = NodeShell(f"ECU_{corner}", args.bus, codec=codec, listen=listen, inject=args.inject)
         self.inputs = CycleInputs()
         self.ready: int | None = None  # counter of a cycle whose sensors are complete
+        self.ready_cycle = 0  # its CycleInputs.sensor_cycles (the counter wraps every 16 cycles)
         self.ready_since = 0.0
-        self.partial: tuple[int, float] | None = None  # (counter, since) of a cycle's incomplete sensors
-        self.answered: int | None = None  # counter of the last cycle answered
+        self.partial: tuple[int, float, int] | None = None  # (counter, since, cycle) of incomplete sensors
+        self.answered: int | None = None  # CycleInputs.sensor_cycles of the last cycle answered
         self.rejected_at_answer = 0  # sensor frames rejected when the last cycle was answered
         self.has_run = False
         self.next_fallback_s = 0.0
@@ -132,9 +137,9 @@ class CornerNode:
         counts = self.shell.monitor.per_message
         return sum(counts[m].errors + counts[m].not_valid_state for m in SENSOR_MESSAGES if m in counts)
 
-    def _answer_passive(self, counter: int) -> None:
+    def _answer_passive(self, counter: int, cycle: int) -> None:
         """The cycle's sensors will not be complete (one was rejected): 0 A for it, on the bus."""
-        self.partial, self.answered = None, counter
+        self.partial, self.answered = None, cycle
         self.rejected_at_answer = self._sensor_rejections()
         self._send(corner_ecu.passive_output(), counter)
         self.inputs.sent_setpoint(self.index, 0)
@@ -150,25 +155,29 @@ class CornerNode:
         try:
             while not shell.stop_requested:
                 shell.heartbeat_if_due()
-                for result in shell.receive_all(0.002):
+                batch = shell.receive_all(0.002)
+                for result in batch:
                     counter = self.inputs.add(result.info.name, result.signals)
-                    if counter is None or counter == self.answered:
+                    cycle = self.inputs.sensor_cycles  # of this frame (a sensor frame's counter wraps)
+                    if counter is None or cycle == self.answered:
                         continue
-                    if self.inputs.sensors_complete(counter):
-                        self.ready, self.ready_since = counter, time.monotonic()  # a stale one is dropped
+                    if self.inputs.sensors_complete(counter):  # a stale ready one is dropped
+                        self.ready, self.ready_cycle, self.ready_since = counter, cycle, time.monotonic()
                         self.partial = None
-                    elif self.partial is None or self.partial[0] != counter:
-                        self.partial = (counter, time.monotonic())
+                    elif self.partial is None or self.partial[2] != cycle:
+                        self.partial = (counter, time.monotonic(), cycle)
+                if len(batch) >= RECEIVE_BATCH:
+                    continue  # more is queued (frozen, or fallen behind): answer once caught up, not stale cycles
                 if (self.ready is None and self.partial is not None and self.has_run
                         and time.monotonic() - self.partial[1] > SENSOR_WAIT_S
                         and self._sensor_rejections() > self.rejected_at_answer):
-                    self._answer_passive(self.partial[0])
+                    self._answer_passive(self.partial[0], self.partial[2])
                 if self.ready is not None:
                     realtime = (self.inputs.sync or {}).get("TimingMode", LOCKSTEP) == REALTIME
                     waited = time.monotonic() - self.ready_since
                     if realtime or self._inputs_complete(self.ready, waited > WAIT_S) or waited > COMMAND_WAIT_S:
                         counter, self.ready = self.ready, None
-                        self.answered, self.rejected_at_answer = counter, self._sensor_rejections()
+                        self.answered, self.rejected_at_answer = self.ready_cycle, self._sensor_rejections()
                         self._step(counter)
                 elif self.has_run and self._plant_gone() and not self._run_finished():
                     now = time.monotonic()

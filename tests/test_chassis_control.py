@@ -105,7 +105,8 @@ def test_the_estimator_tracks_body_rates_and_road_under_bang_bang_currents():
 def test_the_estimator_sees_the_roll_a_rectified_damper_force_jacks_up():
     """Left dampers hard in compression only, on a road without roll: their mean force lifts the
     left side, a roll over the road that no accelerometer sees (its mean rate is zero). The
-    complementary filter recovers it from z_def + F_t / k_t (measured: its mean within 14 %;
+    complementary filter recovers it from z_def + F_t / k_t (measured: its mean within 3 % with the 1 s
+    blend, 14 % with the earlier 22.4 s;
     leaking towards level with 11.2 s, as the estimator did before, 41 % off after 8 s)."""
     sim = PlantSimulation(ChirpRoad(40 / 3.6, 3.67, 0.03, 1.0, 5.0, 8.0, "chirp", 8.0), 8.0)
     lsb = supervisor_ecu.WireScales.from_codec(CODEC).sensor_lsb

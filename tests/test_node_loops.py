@@ -11,7 +11,7 @@ import pytest
 from cantools.autosar.end_to_end import compute_profile2_crc
 
 from dbc.codec import CanCodec
-from dbc.node_runtime import STATE_DEGRADED
+from dbc.node_runtime import RECEIVE_BATCH, STATE_DEGRADED
 from ecu import corner_process, supervisor_process
 from ecu.calibration import CORNERS, load_calibration
 from ecu.fdi_calibration import load_isolation_settings
@@ -205,3 +205,64 @@ def test_rogue_frames_with_valid_crcs_are_rejected_counted_and_change_nothing():
 def test_a_bad_corner_flag_is_one_line(argv, message):
     with pytest.raises(corner_process.NodeError, match=message):
         corner_process.CornerNode(corner_process.parse_args(argv))
+
+
+def _scripted_corner(batches):
+    """A corner node whose receive_all returns ``batches`` (lists of frames) one by one, then stops
+    it; returns the node and the list the counters of the cycles it steps are appended to."""
+    node = corner_process.CornerNode(corner_process.parse_args(["--corner", "RR", "--bus",
+                                                                 f"virtual:node-loops-{next(_names)}"]))
+    answered = []
+
+    def receive_all(timeout_s, limit=RECEIVE_BATCH):
+        if not batches:
+            node.shell.stop_requested = True
+            return []
+        return batches.pop(0)
+
+    def step(counter):
+        answered.append(counter)
+        node.has_run = True
+
+    node.shell.receive_all, node._step = receive_all, step
+    return node, answered
+
+
+def _cycle_frames(k):
+    """PLANT_SYNC and the four sensor frames of plant cycle k, as NodeShell.receive_all gives them."""
+    frame = lambda name, signals: type("Rx", (), {"info": type("Info", (), {"name": name}), "signals": signals})
+    counter = k % 16
+    yield frame("PLANT_SYNC", {"Counter": counter, "RunState": 1, "TimingMode": 0})
+    for name in corner_process.SENSOR_MESSAGES:
+        yield frame(name, {"Counter": counter, **{s: 0 for s in corner_process.corner_ecu.SENSOR_SIGNALS}})
+
+
+def _run_scripted(node):
+    try:
+        node.loop()
+    finally:
+        node.shell.close()
+
+
+def test_a_corner_behind_by_a_multiple_of_16_cycles_answers_the_latest_one():
+    """A backlog arriving in batches: if the newest cycle has the counter of the cycle the corner
+    answered from the previous batch (16 cycles on, the alive counter wraps), the corner must
+    answer it, not take it for the cycle it already answered (it did, and the plant waited out
+    its stall guard)."""
+    node, answered = _scripted_corner([[f for k in range(0, 21) for f in _cycle_frames(k)],  # cycle 20: counter 4
+                                       [f for k in range(21, 37) for f in _cycle_frames(k)]])  # 36: counter 4 again
+    _run_scripted(node)
+    assert answered == [20 % 16, 36 % 16]
+
+
+def test_a_corner_with_a_full_batch_behind_it_answers_only_once_caught_up():
+    """A full receive batch means more is queued (the corner was frozen or fell behind): it answers
+    nothing from it, only the newest cycle once a batch is not full. Answering a stale cycle from
+    the middle of a backlog made the plant, when that stale answer's counter matched its current
+    cycle, wait for a corner still reading its backlog: a second stall after a 1.5 s freeze in one
+    of five host runs of the fault matrix."""
+    full = [f for k in range(0, 60) for f in _cycle_frames(k)]
+    assert len(full) >= RECEIVE_BATCH
+    node, answered = _scripted_corner([full, [f for k in range(60, 62) for f in _cycle_frames(k)]])
+    _run_scripted(node)
+    assert answered == [61 % 16]
