@@ -8,7 +8,9 @@ Training set (in process, the ECU step functions as on the bus; every figure / p
 same fault): ISO 8608 B and C roads (seeds 11..15, 30, 40 and 60 km/h), bump sets other than T2
 (other heights, lengths, spacings, speeds and left/right dephasing), two chirps other than T1
 (3 cm, 0.5-6 Hz, 45 km/h; 4 cm, 0.7-7 Hz, 35 km/h), fault-free and with leaks at every corner but
-FL (alpha 0.2-0.5, onsets 0-1 s); two runs of 18-20 s, as long as the estimator's drift.
+FL (alpha 0.2-0.5, onsets 0-1 s); two runs of 18-20 s, as long as the estimator's drift; every
+run with one LSB of white accelerometer noise (TRAINING_NOISE), its own noise seed each
+(``--noise-seeds N``: N realisations per run).
 
 Each candidate runs with its own isolation threshold, derived as ``python -m hil.fdi_thresholds``
 does (the law's currents set the FDI's fault-free noise). Written cost (roll first, heave acceleration and tyre force as constraints with a margin below the
@@ -97,9 +99,10 @@ def training_set():
 
 
 # Accelerometer noise on every training run (white, Gaussian; m/s^2): one LSB of the DBC's
-# resolution (0.016 / 0.08), the noise floor a sensor's resolution is matched to. The estimator integrates these sensors: without noise in the training set the search
-# chose time constants (rate high-pass 16 s, attitude blend 22.4 s) that let the integrals drift by
-# several mrad (T1 roll 0.25 to 0.81 across solver settings that do not change the optimum).
+# resolution (0.016 / 0.08), the noise floor a sensor's resolution is matched to. The estimator
+# integrates these sensors; without noise in the training set the search chose time constants
+# (rate high-pass 16 s, attitude blend 22.4 s) under which T1 went from 0.29 to 1.11 with this
+# noise, and from 0.25 to 0.81 with one QP pass instead of two.
 TRAINING_NOISE = SensorNoise(acc_s=0.016, acc_us=0.08)
 
 

@@ -46,7 +46,8 @@ included, within what each semi-active damper can deliver. Three pure pieces:
   time, no branch on convergence. Only the first period's forces are sent (receding horizon).
   With N = 1 it is the one-step law of the earlier sessions; the horizon lets the law see that a
   semi-active force it cannot reverse later costs more than the unconstrained cost-to-go P
-  assumes (measured with the true state: T1 0.268 at N = 1, 0.162 at N = 5).
+  assumes (measured with the true state and the earlier, noise-free gains: T1 0.268 at N = 1,
+  0.162 at N = 5; README, the chassis law).
 
 The command carries, per corner, the MR force of the chosen setpoint at full authority
 (``F / alpha``): the corner divides by fc*tanh(v) of its own fresh measurement and clips the
