@@ -72,8 +72,9 @@ def iso(road_class, kmh, seed, duration):
     return Iso8608Road(road_class, kmh * KMH, WHEELBASE_M, kmh * KMH * duration + WHEELBASE_M + 10.0, seed)
 
 
-def training_set():
-    """(name, road, duration s, fault, noise, seed) - none of them T1 or T2; accelerometer noise on all."""
+def training_set(noise_seeds: int = 1):
+    """(name, road, duration s, fault, noise, seed) - none of them T1 or T2; accelerometer noise on
+    all, ``noise_seeds`` realisations of each run."""
     return noisy([
         ("isoC 30 seed11 ff", iso("C", 30, 11, 6.0), 6.0, LeakFault()),
         ("isoC 60 seed12 RL0.3@1", iso("C", 60, 12, 6.0), 6.0, LeakFault("RL", 0.3, 1.0)),
@@ -95,7 +96,7 @@ def training_set():
         ("chirp 4cm 0.7-7Hz 35kmh FR0.5@0 18s",
          ChirpRoad(35 * KMH, WHEELBASE_M, 0.04, 0.7, 7.0, 18.0, "chirpB", 18.0), 18.0, LeakFault("FR", 0.5, 0.0)),
         ("isoC 40 seed15 RR0.4@0 20s", iso("C", 40, 15, 20.0), 20.0, LeakFault("RR", 0.4, 0.0)),
-    ])
+    ], seeds=noise_seeds)
 
 
 # Accelerometer noise on every training run (white, Gaussian; m/s^2): one LSB of the DBC's
@@ -106,14 +107,10 @@ def training_set():
 TRAINING_NOISE = SensorNoise(acc_s=0.016, acc_us=0.08)
 
 
-NOISE_SEEDS = [1]  # noise realisations per training run (--noise-seeds)
-
-
-def noisy(scenarios, noise: SensorNoise = TRAINING_NOISE, seeds: int | None = None):
+def noisy(scenarios, noise: SensorNoise = TRAINING_NOISE, seeds: int = 1):
     """The scenarios with sensor noise, each run with its own noise seed (``seeds`` realisations each)."""
-    count = NOISE_SEEDS[0] if seeds is None else seeds
-    return [(name if count == 1 else f"{name} #{r}", road, duration, fault, noise, 101 + len(scenarios) * r + i)
-            for r in range(count) for i, (name, road, duration, fault, *_) in enumerate(scenarios)]
+    return [(name if seeds == 1 else f"{name} #{r}", road, duration, fault, noise, 101 + len(scenarios) * r + i)
+            for r in range(seeds) for i, (name, road, duration, fault, *_) in enumerate(scenarios)]
 
 
 def test_set():
@@ -181,8 +178,8 @@ def print_rows(title, scenarios, rows):
               f"isolated {r['isolated'] or '-'} (leak {r['fault'] or '-'})")
 
 
-def search(ev: Evaluator, gains: dict, rounds: int) -> dict:
-    train = training_set()
+def search(ev: Evaluator, gains: dict, rounds: int, noise_seeds: int = 1) -> dict:
+    train = training_set(noise_seeds)
     best, _ = evaluate(ev, gains, train)
     print(f"start J = {best:.4f}")
     for factors in [(0.5, 2.0)] * rounds + [(0.7, 1.4)] * rounds:
@@ -251,7 +248,6 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.noise_seeds < 1:
         parser.error("--noise-seeds must be >= 1")
-    NOISE_SEEDS[0] = args.noise_seeds
     ev = Evaluator()
     gains = {k: ev.calibration.chassis[k] for k in WEIGHTS + ESTIMATOR}
     for item in args.set:
@@ -263,9 +259,9 @@ def main(argv=None) -> int:
         tradeoff(ev, gains, Path(args.out or "chassis_out"))
         return 0
     if not args.evaluate:
-        gains = search(ev, gains, args.rounds)
+        gains = search(ev, gains, args.rounds, args.noise_seeds)
         print("chosen weights:", json.dumps(gains))
-    sets = [("training set", training_set())]
+    sets = [("training set", training_set(args.noise_seeds))]
     if not args.training_only:
         sets.append(("test set (not used by the search)", test_set()))
         sets.append(("test set with the training's accelerometer noise", noisy(test_set(), seeds=1)))
