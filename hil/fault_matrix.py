@@ -252,9 +252,13 @@ def matrix() -> list[MatrixRun]:
                                        "--fault-time", "1.5", "--duration", "3.5"), (
             Case("kill:ECU_RR@0.5", "an RR restart before the FL leak: no false alarm", (no_false_alarm("FL"),)),
             Case("restart:ECU_RR@0.7", "RR heard again", (heard_again(), no_false_alarm("FL"))),
-            Case("crc:PLANT_SENSORS_RR@2.6+0.05", "damaged sensor frames after the isolation: rejected, the "
-                 "isolation stays FL", (rejected("PLANT_SENSORS_RR", "crc_errors", CORNERS_AND_SUPERVISOR),
-                                        no_false_alarm("FL"))),
+            # counted by the nodes that are surely up: the restarted RR's start-up is wall-clock
+            # time (heard again between 2.65 and 3.5 s simulated in four host runs, the later the
+            # faster the run; a window at 2.6 s once closed 0.01 s before it was back)
+            Case("crc:PLANT_SENSORS_RR@2.6+0.05", "damaged sensor frames after the isolation: rejected by the "
+                 "nodes that ran through, the isolation stays FL",
+                 (rejected("PLANT_SENSORS_RR", "crc_errors", ("ECU_FL", "ECU_FR", "ECU_RL", "SUPERVISOR")),
+                  no_false_alarm("FL"))),
         ), exit_code=EXIT_NODE_FAILED, run_checks=(isolated("FL"), completed())),
         MatrixRun("sensor-frames", (*FAULT_FREE, "--duration", "3.5"), (
             Case("crc:PLANT_SENSORS_FL@0.5+0.05", "damaged sensor frames: rejected by every receiver; no corner "
