@@ -37,6 +37,7 @@ from cantools.autosar.end_to_end import compute_profile2_crc
 DEFAULT_DBC_PATH = Path(__file__).with_name("suspension.dbc")
 E2E_SIGNALS = ("CRC", "Counter")
 COUNTER_SIGNAL = "Counter"
+KMH_TO_MPS = 1.0 / 3.6  # speeds travel in km/h (VEHICLE_SPEED), the nodes compute in m/s
 SYNC_MESSAGE = "PLANT_SYNC"  # the plant's cycle marker: its counter is every node's cycle clock
 NETWORK_ATTRIBUTE = "Network"  # message attribute: the bus a message travels on (ENUM, first = the ECUs')
 MAX_DELTA_ATTRIBUTE = "E2EMaxDeltaCounter"  # counter steps a receiver accepts (1: no frame may be missing)
@@ -295,6 +296,12 @@ class CanCodec:
         message, _ = self._entry(name)
         low, high = self._limits(message.get_signal_by_name(signal), True)
         return int(low), int(high)
+
+    def raw_value(self, name: str, signal: str, physical: float) -> int:
+        """A physical value as this signal carries it: round half to even, saturated to the range."""
+        factor, offset = self.signal_scale(name, signal)
+        low, high = self.signal_raw_range(name, signal)
+        return int(min(max(round((physical - offset) / factor), low), high))
 
     def signal_width_range(self, name: str, signal: str) -> tuple[int, int]:
         """The raw values a signal's bit field can hold at all (its DBC range aside)."""

@@ -35,6 +35,7 @@ class CycleInputs:
         self.sync_cycle: int | None = None  # cycle number of the last PLANT_SYNC (its counter unwrapped)
         self.applied = AppliedSetpoints(len(CORNERS))  # what the plant applies (its rule, from the same frames)
         self.held_at_sync: dict[int, np.ndarray] = {}  # counter -> the setpoints held over the period its sync ends
+        self.vehicle_speed_raw = 0  # the last VEHICLE_SPEED.VehicleSpeed (0: unknown, none yet)
 
     def add(self, name: str, signals: dict) -> int | None:
         """Store one decoded frame (raw signals); returns the counter of a sensor frame, else None."""
@@ -61,6 +62,8 @@ class CycleInputs:
                                         tuple(int(signals[f"CompForce{c}"]) for c in CORNERS))
             self.commands[counter] = command
             self.latest_command = command
+        elif name == "VEHICLE_SPEED":
+            self.vehicle_speed_raw = int(signals["VehicleSpeed"])
         elif name == "PLANT_SYNC":
             known = self.sync is not None and self.sync_cycle is not None
             self.sync_cycle = next_cycle(self.sync_cycle if known else 0, self.sync["Counter"] if known else None,

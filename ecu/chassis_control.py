@@ -49,6 +49,15 @@ included, within what each semi-active damper can deliver. Three pure pieces:
   assumes (measured with the true state and the earlier, noise-free gains: T1 0.268 at N = 1,
   0.162 at N = 5; README, the chassis law).
 
+* **Rear road preview** (``rear_road_preview``): the rear wheels roll over the front wheels' road
+  one wheelbase / speed later (VEHICLE_SPEED on the bus; 88 periods at 30 km/h), so the road
+  under the rear wheels is known that far ahead from the front road estimates the supervisor has
+  made (their increments; measured on T2 open loop: the rise over 100 ms within 4 % RMS). The
+  law's road model becomes r+ = lam r + e with e the known innovations: inside the horizon they
+  move the predicted states, after it they enter the cost-to-go as its linear term (the LQ
+  preview recursion q_i = Fc'(P E e_i + q_i+1), ``road_preview_s`` of it); without a speed, or
+  with road_preview_s = 0, e = 0 and the law is the one without preview.
+
 The command carries, per corner, the MR force of the chosen setpoint at full authority
 (``F / alpha``): the corner divides by fc*tanh(v) of its own fresh measurement and clips the
 current to 0..Imax (``ecu.current_allocation.chassis_current_a``), so a force whose sign the
@@ -89,7 +98,11 @@ COST_SCALES = {"roll": 0.005, "roll_rate": 0.05, "pitch_rate": 0.05, "heave_rate
 WEIGHT_KEYS = ("roll_weight", "roll_rate_weight", "pitch_rate_weight", "heave_rate_weight", "heave_acc_weight",
                "roll_acc_weight", "pitch_acc_weight", "tyre_force_weight", "force_weight")
 GAIN_KEYS = WEIGHT_KEYS + ("road_time_constant_s", "body_rate_highpass_s", "body_attitude_blend_s", "rho1_floor",
-                           "horizon_steps", "qp_passes", "qp_sweeps")
+                           "horizon_steps", "qp_passes", "qp_sweeps", "road_preview_s")
+# the front road estimates kept for the rear axle's preview: the rear wheels see them one
+# wheelbase / speed later, so this history bounds the lowest speed with a preview
+# (3.67 m wheelbase: 1.5 s holds down to 8.8 km/h)
+PREVIEW_HISTORY_S = 1.5
 INTEGER_KEYS = ("horizon_steps", "qp_passes", "qp_sweeps")
 
 
@@ -113,6 +126,7 @@ class ChassisGains:
     horizon_steps: int  # the MPC's horizon in periods (1: one-step)
     qp_passes: int  # box QPs per cycle, each with the intervals re-predicted along the previous pass's plan
     qp_sweeps: int  # coordinate-descent sweeps per QP
+    road_preview_s: float  # how far past the horizon the rear road preview enters the cost-to-go (0: no preview)
 
     @classmethod
     def from_table(cls, table: dict | None) -> "ChassisGains":
@@ -173,8 +187,17 @@ class ChassisDesign:
     g_state: np.ndarray  # 4N x 22
     g_lost: np.ndarray  # 4N x 4N
     # predicted z_def and zdot_def at t_k+1+i, i = 0..N-1: M_state [x; w] + M_input V + M_lost D
-    zdef_plan: tuple[np.ndarray, np.ndarray, np.ndarray]
-    zdefdot_plan: tuple[np.ndarray, np.ndarray, np.ndarray]
+    zdef_plan: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+    zdefdot_plan: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+    # the rear axle's road preview: the rear road's innovations e_i = r(i+1) - lam r(i) (RL, RR)
+    # over the horizon and the preview after it, E = [e_0; ...; e_N+M-1]; g += g_road E, and
+    # x(t_k+1) += road_input e_-1
+    wheelbase_m: float
+    preview_steps: int  # M, periods of preview after the horizon
+    history_steps: int  # front road estimates kept (PREVIEW_HISTORY_S)
+    road_decay: float  # lam, the road model's per-period factor
+    road_input: np.ndarray  # 18x2: the state's response to a rear road innovation
+    g_road: np.ndarray  # 4N x 2(N+M)
 
 
 @dataclass(frozen=True, slots=True)
@@ -185,6 +208,8 @@ class ChassisState:
     zdefdot_mps: np.ndarray  # per corner at t_k-1
     command_n: np.ndarray  # full-authority MR force commanded last cycle (applied over [t_k, t_k+1))
     plan: np.ndarray  # last cycle's V (4N), the warm start of this cycle's QP once shifted by a period
+    front_road_m: np.ndarray  # history_steps x 2: the estimated road under FL, FR, newest last
+    front_road_count: int  # how many of those are estimates (the rest: before the first cycle)
 
 
 @dataclass(frozen=True, slots=True)
@@ -263,12 +288,19 @@ def make_design(calibration: Calibration) -> ChassisDesign:
     R = dz.T @ wz @ dz + 1e-9 * np.eye(4)
     P = solve_discrete_are(F_lag, G_lag, Q + 1e-12 * np.eye(n), R, s=N)
     D_lag = np.vstack([Gf, np.zeros((4, 4))])
+    # a rear road innovation e (r+ = lam r + e, RL and RR): the road state and, through the road
+    # at the period's end, the vehicle (x+ = A x + Br0 r + Br1 r+)
+    road_input = np.zeros((N_AUG, 2))
+    road_input[:N_X] = dv.Br1[:, 2:]
+    road_input[N_X + 2:, :] = np.eye(2)
+    E_lag = np.vstack([road_input, np.zeros((4, 2))])
     zdef_rows = np.hstack([dv.C[ZDEF], np.zeros((4, 4))])
     zdefdot_rows = np.hstack([dv.C[ZDEFDOT], np.zeros((4, 4))])
     no_lag = np.zeros((4, 4))
-    H, g_state, g_lost, zdef_plan, zdefdot_plan = _condense(F_lag, G_lag, D_lag, Q, N, R, P, gains.horizon_steps,
-                                                            np.hstack([zdef_rows, no_lag]),
-                                                            np.hstack([zdefdot_rows, no_lag]))
+    preview_steps = int(round(gains.road_preview_s / ts))
+    H, g_state, g_lost, g_road, zdef_plan, zdefdot_plan = _condense(
+        F_lag, G_lag, D_lag, E_lag, Q, N, R, P, gains.horizon_steps, preview_steps,
+        np.hstack([zdef_rows, no_lag]), np.hstack([zdefdot_rows, no_lag]))
     corner_map = np.column_stack([np.ones(4), [-v["tf_m"], v["tf_m"], -v["tr_m"], v["tr_m"]],
                                   [v["lf_m"], v["lf_m"], -v["lr_m"], -v["lr_m"]]])
     corner_pinv = np.linalg.pinv(corner_map)
@@ -281,29 +313,38 @@ def make_design(calibration: Calibration) -> ChassisDesign:
         inertia @ corner_pinv, corner_pinv, -least_norm, np.eye(4) - least_norm @ corner_map.T, np.linalg.inv(inertia + corner_map.T @ np.diag(mus) @ corner_map),
         float(np.exp(-ts / gains.body_rate_highpass_s)),
         float(np.exp(-ts / gains.body_attitude_blend_s)), F, G, Gf,
-        zdef_rows, zdefdot_rows, H, g_state, g_lost, zdef_plan, zdefdot_plan)
+        zdef_rows, zdefdot_rows, H, g_state, g_lost, zdef_plan, zdefdot_plan,
+        v["lf_m"] + v["lr_m"], preview_steps, int(round(PREVIEW_HISTORY_S / ts)), lam, road_input, g_road)
 
 
-def _condense(F, G, D, Q, N, R, P, horizon, zdef_rows, zdefdot_rows):
+def _condense(F, G, D, E, Q, N, R, P, horizon, preview, zdef_rows, zdefdot_rows):
     """The horizon's cost as a QP in the stacked inputs (condensing).
 
-    States s_0 = [x; w](t_k+1), s_i+1 = F s_i + G v_i + D d_i; cost sum_i (s_i'Q s_i + 2 s_i'N v_i
-    + v_i'R v_i) + s_N'P s_N (P the unconstrained cost-to-go beyond the horizon). With S = Phi s_0
-    + Gam V + Gam_d D: Hessian 2 (Gam'Qb Gam + Gam'Nb + Nb'Gam + Rb), gradient 2 (Gam'Qb + Nb')
-    (Phi s_0 + Gam_d D).
+    States s_0 = [x; w](t_k+1), s_i+1 = F s_i + G v_i + D d_i + E e_i; cost sum_i (s_i'Q s_i +
+    2 s_i'N v_i + v_i'R v_i) + s_N'P s_N + 2 s_N'q_N (P the unconstrained cost-to-go beyond the
+    horizon). With S = Phi s_0 + Gam V + Gam_d D + Gam_e E: Hessian 2 (Gam'Qb Gam + Gam'Nb + Nb'Gam
+    + Rb), gradient 2 (Gam'Qb + Nb') (Phi s_0 + Gam_d D + Gam_e E) + 2 Gam_N' q_N.
+
+    The road preview after the horizon (``preview`` periods of known innovations e_N..e_N+M-1)
+    enters the cost-to-go as its linear term: with the LQR gain K = (R + G'PG)^-1 (G'PF + N') and
+    Fc = F - GK, the cost-to-go of a known disturbance sequence is s'Ps + 2 s'q with
+    q_i = Fc'(P E e_i + q_i+1) (the standard LQ preview recursion), so q_N = sum_j Fc'^(j+1) P E e_N+j.
     """
-    n, m = F.shape[0], G.shape[1]
+    n, m, me = F.shape[0], G.shape[1], E.shape[1]
     phi = np.zeros(((horizon + 1) * n, n))
     gam = np.zeros(((horizon + 1) * n, m * horizon))
     gam_d = np.zeros(((horizon + 1) * n, m * horizon))
+    gam_e = np.zeros(((horizon + 1) * n, me * (horizon + preview)))
     phi[:n] = np.eye(n)
     for i in range(1, horizon + 1):
         rows, prev = slice(i * n, (i + 1) * n), slice((i - 1) * n, i * n)
         phi[rows] = F @ phi[prev]
         gam[rows] = F @ gam[prev]
         gam_d[rows] = F @ gam_d[prev]
+        gam_e[rows] = F @ gam_e[prev]
         gam[rows, m * (i - 1):m * i] = G
         gam_d[rows, m * (i - 1):m * i] = D
+        gam_e[rows, me * (i - 1):me * i] = E
     qb = np.zeros(((horizon + 1) * n, (horizon + 1) * n))
     nb = np.zeros(((horizon + 1) * n, m * horizon))
     rb = np.zeros((m * horizon, m * horizon))
@@ -315,20 +356,56 @@ def _condense(F, G, D, Q, N, R, P, horizon, zdef_rows, zdefdot_rows):
     cross = gam.T @ nb
     H = 2.0 * (gam.T @ qb @ gam + cross + cross.T + rb)
     to_gradient = 2.0 * (gam.T @ qb + nb.T)
+    gain = np.linalg.solve(R + G.T @ P @ G, G.T @ P @ F + N.T)
+    closed_t = (F - G @ gain).T
+    tail = np.zeros((n, me * (horizon + preview)))  # q_N per innovation
+    power = closed_t.copy()
+    for j in range(preview):
+        tail[:, me * (horizon + j):me * (horizon + j + 1)] = power @ P @ E
+        power = closed_t @ power
+    g_road = to_gradient @ gam_e + 2.0 * gam[horizon * n:].T @ tail
 
     def motion(rows):
         select = np.zeros((m * horizon, (horizon + 1) * n))
         for i in range(horizon):
             select[m * i:m * (i + 1), i * n:(i + 1) * n] = rows
-        return select @ phi, select @ gam, select @ gam_d
+        return select @ phi, select @ gam, select @ gam_d, select @ gam_e
 
-    return (0.5 * (H + H.T), to_gradient @ phi, to_gradient @ gam_d,
+    return (0.5 * (H + H.T), to_gradient @ phi, to_gradient @ gam_d, g_road,
             motion(zdef_rows), motion(zdefdot_rows))
 
 
 def initial_state(design: ChassisDesign) -> ChassisState:
     return ChassisState(np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(4), np.zeros(4),
-                        np.zeros(4 * design.gains.horizon_steps))
+                        np.zeros(4 * design.gains.horizon_steps), np.zeros((design.history_steps, 2)), 0)
+
+
+def rear_road_preview(design: ChassisDesign, front_road_m: np.ndarray, front_road_count: int, rear_road_m: np.ndarray,
+                      speed_mps: float) -> tuple[np.ndarray, np.ndarray]:
+    """The rear road's innovations e = r(m+1) - lam r(m) ahead of t_k: (e over [t_k, t_k+1), E).
+
+    The rear wheels roll over the front wheels' road one wheelbase / speed later (a rigid car on
+    a straight road), so from t_k the rear road is known up to that delay: r_rear(k+m) =
+    r_rear(k) + r_front(k+m-delay) - r_front(k-delay), the front road estimates interpolated
+    between periods. Increments, not levels, are taken from the front: each wheel's road estimate
+    is over the estimator's attitude, whose low frequencies follow the road plane. Past the
+    delay, and without a speed or the history it needs, e = 0: the law's own road model.
+    """
+    total = design.gains.horizon_steps + design.preview_steps
+    innovations = np.zeros((total + 1, 2))  # over [t_k+m-1, t_k+m), m = 1..total+1
+    if design.gains.road_preview_s > 0 and speed_mps > 0:
+        delay = design.wheelbase_m / speed_mps / design.ts_s  # periods
+        newest = design.history_steps - 1
+        if delay <= front_road_count - 1:
+            known = min(int(np.floor(delay)), total + 1)
+            lags = delay - np.arange(known + 1)  # m = 0..known: the front road at k+m-delay
+            index = np.arange(design.history_steps)
+            road = np.empty((known + 1, 2))
+            for j in range(2):
+                front = np.interp(newest - lags, index, front_road_m[:, j])
+                road[:, j] = rear_road_m[j] + front - front[0]
+            innovations[:known] = road[1:] - design.road_decay * road[:-1]
+    return innovations[0], innovations[1:].ravel()
 
 
 def rho1(design: ChassisDesign, zdef_m, zdefdot_mps) -> np.ndarray:
@@ -399,13 +476,15 @@ def box_qp(H: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, start: 
 
 
 def chassis_step(design: ChassisDesign, state: ChassisState, sensors: np.ndarray, held_currents_a: np.ndarray,
-                 alpha: np.ndarray, lost_force_n: np.ndarray) -> tuple[ChassisState, ChassisOutput]:
+                 alpha: np.ndarray, lost_force_n: np.ndarray, speed_mps: float = 0.0
+                 ) -> tuple[ChassisState, ChassisOutput]:
     """One supervisor cycle k (module docstring).
 
     ``sensors``: the 16 sensors of cycle k (physical units); ``held_currents_a``: the dampers'
     currents at t_k (the setpoints of k-1, or with a current lag ``current_allocation.held_currents``);
     ``alpha``: estimated remaining share of each damper (1 = healthy); ``lost_force_n``: F_hat of an
-    isolated leak at t_k (0 elsewhere).
+    isolated leak at t_k (0 elsewhere); ``speed_mps``: the vehicle speed (the rear road preview;
+    0: none).
     """
     d = design.damper
     zdef, zdefdot = sensors[ZDEF], sensors[ZDEFDOT]
@@ -418,7 +497,10 @@ def chassis_step(design: ChassisDesign, state: ChassisState, sensors: np.ndarray
     u_now = r1 * d.lag.mean_current(held_currents_a, setpoints_now)
     passive_now = design.b1_nspm * zdefdot + design.b2_npm * zdef
     lost_now = (1.0 - alpha) * (passive_now + d.fc_npa * u_now)
-    x_next = design.F @ x_now + design.G @ u_now + design.Gf @ lost_now
+    front_road = np.vstack([state.front_road_m[1:], x_now[ROAD][:2]])
+    front_count = min(state.front_road_count + 1, design.history_steps)
+    road_now, road_plan = rear_road_preview(design, front_road, front_count, x_now[ROAD][2:], speed_mps)
+    x_next = design.F @ x_now + design.G @ u_now + design.Gf @ lost_now + design.road_input @ road_now
     # decision for [t_k+1, t_k+1+N): each damper's setpoint inside its semi-active interval (0..Imax
     # times alpha*fc*tanh(v) at the predicted motion); with a lag the mean force also carries the
     # current reached at t_k+1. The intervals and the leak's lost passive force along the horizon
@@ -432,8 +514,9 @@ def chassis_step(design: ChassisDesign, state: ChassisState, sensors: np.ndarray
     alpha_plan, share_lost = np.tile(alpha, horizon), np.tile(1.0 - alpha, horizon)
     plan = np.concatenate([state.plan[4:], state.plan[-4:]])
     lost = np.zeros(4 * horizon)
-    zdef_state, zdefdot_state = design.zdef_plan[0] @ state_lag, design.zdefdot_plan[0] @ state_lag
-    g_state = design.g_state @ state_lag
+    zdef_state = design.zdef_plan[0] @ state_lag + design.zdef_plan[3] @ road_plan
+    zdefdot_state = design.zdefdot_plan[0] @ state_lag + design.zdefdot_plan[3] @ road_plan
+    g_state = design.g_state @ state_lag + design.g_road @ road_plan
     for _ in range(design.gains.qp_passes):
         zdef_plan = zdef_state + design.zdef_plan[1] @ plan + design.zdef_plan[2] @ lost
         zdefdot_plan = zdefdot_state + design.zdefdot_plan[1] @ plan + design.zdefdot_plan[2] @ lost
@@ -444,5 +527,5 @@ def chassis_step(design: ChassisDesign, state: ChassisState, sensors: np.ndarray
     v = plan[:4]
     delivered = d.fc_npa * v  # the MR force of each damper's setpoint at the predicted motion
     command = np.where(alpha > 0, delivered / np.where(alpha > 0, alpha, 1.0), 0.0)  # at full authority
-    return (ChassisState(rate, attitude, tyre_loads, zdefdot.copy(), command, plan),
+    return (ChassisState(rate, attitude, tyre_loads, zdefdot.copy(), command, plan, front_road, front_count),
             ChassisOutput(command, x_now))

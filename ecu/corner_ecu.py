@@ -73,6 +73,7 @@ class WireScales:
     residual_raw_range: tuple[int, int]
     force_lsb_n: float
     force_raw_range: tuple[int, int]
+    speed_lsb_kmh: float  # VEHICLE_SPEED.VehicleSpeed
 
     @property
     def zdef_lsb_m(self) -> float:
@@ -92,7 +93,8 @@ class WireScales:
                    codec.signal_scale("ECU_FL_OUT", "ResidualNorm")[0],
                    codec.signal_raw_range("ECU_FL_OUT", "ResidualNorm"),
                    codec.signal_scale("SUP_CMD", "CompForceFL")[0],
-                   codec.signal_raw_range("SUP_CMD", "CompForceFL"))
+                   codec.signal_raw_range("SUP_CMD", "CompForceFL"),
+                   codec.signal_scale("VEHICLE_SPEED", "VehicleSpeed")[0])
 
 
 def to_raw(value: float, lsb: float, raw_range: tuple[int, int]) -> int:

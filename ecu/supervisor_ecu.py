@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from dbc.codec import KMH_TO_MPS
 from ecu import chassis_control, fdi, fdi_fixed_point
 from ecu.calibration import CORNERS, Calibration
 from ecu.constrained_allocation import ConstrainedAllocator
@@ -137,9 +138,11 @@ def shadow_compensation_a(damper: DamperModel, setpoint_a: float, force_n: float
 
 def supervisor_step(config: SupervisorConfig, state: SupervisorState, sensors_raw: np.ndarray,
                     previous_setpoints_raw: np.ndarray, t_s: float,
-                    fdi_out: fdi_fixed_point.FdiIntegers | None = None) -> tuple[SupervisorState, SupervisorOutput]:
+                    fdi_out: fdi_fixed_point.FdiIntegers | None = None,
+                    vehicle_speed_raw: int = 0) -> tuple[SupervisorState, SupervisorOutput]:
     """One cycle (see the module docstring); ``t_s`` only labels the isolation time; ``fdi_out``
-    as in ``ecu.corner_ecu.corner_step``."""
+    as in ``ecu.corner_ecu.corner_step``; ``vehicle_speed_raw``: the last VEHICLE_SPEED.VehicleSpeed
+    (the chassis law's rear road preview; 0: unknown)."""
     if config.controller != "ftc":
         return state, SupervisorOutput(idle_command(), np.zeros(4), np.zeros(4), None, None)
     wire = config.wire
@@ -165,7 +168,7 @@ def supervisor_step(config: SupervisorConfig, state: SupervisorState, sensors_ra
         isolation = isolation_step(config.settings, state.isolation, scores, t_s, admissible)
     if config.chassis is not None:
         return _chassis_cycle(config, state, isolation, float_state, sensors_raw * wire.sensor_lsb, zdef, zdefdot,
-                              held_a, scores, estimates)
+                              held_a, scores, estimates, vehicle_speed_raw * wire.speed_lsb_kmh * KMH_TO_MPS)
     if isolation.isolated is None:  # monitoring: no command to compute
         return (SupervisorState(isolation, float_state, state.loss_num, state.loss_den, np.zeros(4), state.forces_n,
                                 zdef, zdefdot, state.remaining, held_currents_a=held_a),
@@ -215,7 +218,7 @@ def _loss_ratio_update(damper_table: dict, state: SupervisorState, c: int, estim
 
 
 def _chassis_cycle(config: SupervisorConfig, state: SupervisorState, isolation, float_state, sensors, zdef, zdefdot,
-                   held_currents_a, scores, estimates) -> tuple[SupervisorState, SupervisorOutput]:
+                   held_currents_a, scores, estimates, speed_mps) -> tuple[SupervisorState, SupervisorOutput]:
     # held_currents_a: the dampers' modelled currents at t_k
     """The chassis law (``ecu.chassis_control``) every cycle; an isolated leak enters as its F_hat and alpha."""
     wire = config.wire
@@ -229,7 +232,7 @@ def _chassis_cycle(config: SupervisorConfig, state: SupervisorState, isolation, 
         alpha[c], lost[c] = remaining, estimates[c]
         isolated_code = c + 1
     chassis_state, out = chassis_control.chassis_step(config.chassis, state.chassis, sensors, held_currents_a, alpha,
-                                                      lost)
+                                                      lost, speed_mps)
     forces_raw = tuple(to_raw(f, wire.force_lsb_n, wire.force_raw_range) for f in out.command_n)
     sent_n = np.array(forces_raw, dtype=float) * wire.force_lsb_n
     chassis_state = dataclasses.replace(chassis_state, command_n=sent_n)

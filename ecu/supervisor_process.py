@@ -50,7 +50,8 @@ class SupervisorNode:
             calibration = load_calibration(args.calibration)
         except CalibrationError as exc:
             raise NodeError(str(exc)) from None
-        listen = ("PLANT_SYNC", *SENSOR_MESSAGES, *OUTPUT_MESSAGES, "HB_PLANT", *(f"HB_ECU_{c}" for c in CORNERS))
+        listen = ("PLANT_SYNC", "VEHICLE_SPEED", *SENSOR_MESSAGES, *OUTPUT_MESSAGES, "HB_PLANT",
+                  *(f"HB_ECU_{c}" for c in CORNERS))
         codec = CanCodec()
         try:
             self.config = supervisor_ecu.make_supervisor_config(calibration, codec, load_isolation_settings(),
@@ -80,7 +81,7 @@ class SupervisorNode:
         cycle = self.inputs.sync_cycle if self.inputs.sync_cycle is not None else self.cycles
         t_s = cycle * self.period_s  # labels the isolation time
         self.state, out = supervisor_ecu.supervisor_step(self.config, self.state, self.inputs.sensor_vector(counter),
-                                                         prev, t_s)
+                                                         prev, t_s, vehicle_speed_raw=self.inputs.vehicle_speed_raw)
         c = out.command
         signals = {"FtcState": c.ftc_state, "IsolatedCorner": c.isolated_corner}
         signals.update({f"CompForce{name}": c.compensation_force_raw[i] for i, name in enumerate(CORNERS)})

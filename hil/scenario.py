@@ -27,6 +27,7 @@ from ecu.fault_isolation import IsolationSettings
 from ecu.lpv_controller import load_controllers
 from dbc.codec import sensor_quantiser
 from plant_sim import dynamics
+from plant_sim.bench_process import vehicle_speed_raw
 from plant_sim.simulation import PlantSimulation
 
 
@@ -56,6 +57,7 @@ class InProcessBench:
                                                       controllers) for c in CORNERS]
         self.supervisor = supervisor_ecu.make_supervisor_config(calibration, codec, settings, controller,
                                                                 allocation, float_fdi)
+        self.codec = codec
         self.quantise = sensor_quantiser(codec)
         self.wire = self.supervisor.wire
 
@@ -83,6 +85,7 @@ class InProcessBench:
         previous_setpoints = np.zeros(4, dtype=np.int64)
         held_a = np.zeros(4)  # the dampers' currents as the ECUs model them (current lag)
         command = None  # SUP_CMD of the previous cycle (none before the first)
+        speed_raw = vehicle_speed_raw(self.codec, sim)  # VEHICLE_SPEED, as the plant sends it before cycle 0's sensors
         wire = self.wire
         out = None
         for k in range(n):
@@ -104,7 +107,7 @@ class InProcessBench:
                 forces_log[k] = np.array(command.compensation_force_raw) * wire.force_lsb_n
             estimates[k] = reported * wire.estimate_lsb_n
             sup_state, out = supervisor_ecu.supervisor_step(self.supervisor, sup_state, raw, previous_setpoints,
-                                                            sample.t_s, shared)
+                                                            sample.t_s, shared, speed_raw)
             score_log[k] = out.scores
             setpoint_log[k] = setpoints
             command, previous_setpoints = out.command, setpoints

@@ -1,8 +1,9 @@
 """``plant-sim run``: the plant as a bus node, the HIL bench's time master.
 
 Waits until the five ECUs are heard (heartbeats), then per cycle k: sample the plant, send
-PLANT_SYNC and the four PLANT_SENSORS frames (alive counter = k mod 16; sensors at DBC
-resolution, saturated to their range) and, every TRUTH_BODY period, on the bench network (the
+PLANT_SYNC, every VEHICLE_SPEED period the vehicle speed (the road's; 0 for a road file), and the
+four PLANT_SENSORS frames (alive counter = k mod 16; sensors at DBC resolution, saturated to
+their range) and, every TRUTH_BODY period, on the bench network (the
 DBC's second bus), TRUTH_SYNC with the cycle index and the truth frames; then
 * lockstep: wait for the four ECU_xx_OUT of cycle k (their counter) from the corners present,
   at most ``--stall-timeout`` of wall clock; a corner that misses it is reported (a stall) and
@@ -28,7 +29,7 @@ import time
 
 import numpy as np
 
-from dbc.codec import CanCodec, counter_of, sensor_quantiser, wire_layout
+from dbc.codec import KMH_TO_MPS, CanCodec, counter_of, sensor_quantiser, wire_layout
 from dbc.node_runtime import (LOCKSTEP, REALTIME, RUN_FINISHED, RUN_RUNNING, STATE_RUNNING, AppliedSetpoints,
                               NodeShell, write_json_atomic)
 from plant_sim import dynamics
@@ -39,6 +40,11 @@ CORNERS, SENSOR_SIGNALS = _LAYOUT.corners, _LAYOUT.sensor_signals
 ECU_NODES = tuple(n for n in _LAYOUT.nodes if n != "PLANT")
 PRESENCE_S = 0.5
 MODES = {"lockstep": LOCKSTEP, "realtime": REALTIME}
+
+
+def vehicle_speed_raw(codec, sim: PlantSimulation) -> int:
+    """VEHICLE_SPEED.VehicleSpeed of a run (raw): the road's speed, as the rest of the car reports it."""
+    return codec.raw_value("VEHICLE_SPEED", "VehicleSpeed", sim.road.speed_mps / KMH_TO_MPS)
 
 
 def truth_frames(truth: np.ndarray) -> dict[str, dict[str, float]]:
@@ -67,6 +73,8 @@ class PlantNode:
         self.quantise = sensor_quantiser(codec)
         self.truth_cycle_modulo = codec.signal_modulo("TRUTH_SYNC", "Cycle")
         self.current_lsb_a = codec.signal_scale("ECU_FL_OUT", "CurrentSetpoint")[0]
+        self.speed_raw = vehicle_speed_raw(codec, sim)
+        self.speed_every = max(1, int(round(codec.info("VEHICLE_SPEED").cycle_time_s / self.period_s)))
         self.stall_timeout_s, self.start_timeout_s = stall_timeout_s, start_timeout_s
         self.progress = progress
         self.stalls = 0
@@ -167,6 +175,8 @@ class PlantNode:
                 self.jitter_s.append(cycle_start - scheduled)
             raw = np.rint(self.quantise(sample.sensors) / self.quantise.lsb).astype(np.int64)
             self._sync(k, RUN_RUNNING)
+            if k % self.speed_every == 0:  # before the sensors: the supervisor has it at its first step
+                shell.send("VEHICLE_SPEED", {"VehicleSpeed": self.speed_raw})
             for i, corner in enumerate(CORNERS):
                 shell.send(f"PLANT_SENSORS_{corner}", {s: int(raw[4 * g + i]) for g, s in enumerate(SENSOR_SIGNALS)},
                            cycle=k)

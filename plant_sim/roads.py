@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-KMH_TO_MPS = 1.0 / 3.6
+from dbc.codec import KMH_TO_MPS
 
 
 class RoadError(ValueError):
@@ -34,6 +34,7 @@ class Road:
     """A road: heights per corner as a function of time."""
 
     name: str = "road"
+    speed_mps: float  # the vehicle's speed over it (0: unknown, a road file)
     default_duration_s: float = 10.0
     end_time_s: float = math.inf  # the road is defined on [0, end_time_s]
 
@@ -165,6 +166,7 @@ class CsvRoad(Road):
 
     def __init__(self, path: str):
         self.name = f"csv:{path}"
+        self.speed_mps = 0.0  # a file of heights per corner: no speed
         try:
             with open(path, newline="") as handle:
                 rows = list(csv.reader(handle))

@@ -15,6 +15,7 @@ class FunctionRoad(Road):
     def __init__(self, heights, name="test-road"):
         self._heights = heights
         self.name = name
+        self.speed_mps = 0.0
 
     def heights_m(self, t_s):
         return self._heights(np.asarray(t_s, dtype=float))

@@ -3,6 +3,7 @@
 import dataclasses
 
 import numpy as np
+from scipy.linalg import solve_discrete_are
 import pytest
 from scipy.optimize import minimize
 
@@ -44,56 +45,73 @@ def test_box_qp_reaches_the_bounded_optimum():
 
 def test_the_condensed_horizon_qp_is_the_simulated_cost():
     """_condense: 1/2 V'HV + g'V differs from the cost of simulating the horizon by a constant
-    (independent of V), and the predicted motion rows are those of the simulated states."""
+    (independent of V), and the predicted motion rows are those of the simulated states. The road
+    preview: innovations inside the horizon enter the simulated states, those after it the
+    cost-to-go's linear term, q_i = Fc'(P E e_i + q_i+1) evaluated here by its recursion."""
     rng = np.random.default_rng(5)
-    n, m, horizon = 6, 2, 4
+    n, m, me, horizon, preview = 6, 2, 2, 4, 3
     F, G, D = rng.normal(0, 0.4, (n, n)), rng.normal(0, 1, (n, m)), rng.normal(0, 1, (n, m))
+    E = rng.normal(0, 1, (n, me))
     A = rng.normal(0, 1, (n + m, n + m))
     W = A @ A.T + np.eye(n + m)
     Q, N, R = W[:n, :n], W[:n, n:], W[n:, n:]
-    P = np.eye(n) * 2.0
+    P = solve_discrete_are(F, G, Q, R, s=N)
     rows = rng.normal(0, 1, (m, n))
-    H, g_state, g_lost, motion, _ = chassis_control._condense(F, G, D, Q, N, R, P, horizon, rows, rows)
+    H, g_state, g_lost, g_road, motion, _ = chassis_control._condense(F, G, D, E, Q, N, R, P, horizon, preview,
+                                                                      rows, rows)
     s0, lost = rng.normal(0, 1, n), rng.normal(0, 1, m * horizon)
+    road = rng.normal(0, 1, me * (horizon + preview))
+    closed_t = (F - G @ np.linalg.solve(R + G.T @ P @ G, G.T @ P @ F + N.T)).T
+    q = np.zeros(n)
+    for j in reversed(range(horizon, horizon + preview)):
+        q = closed_t @ (P @ E @ road[me * j:me * (j + 1)] + q)
 
     def simulated(V):
         s, cost, seen = s0, 0.0, []
         for i in range(horizon):
-            v, d = V[m * i:m * (i + 1)], lost[m * i:m * (i + 1)]
+            v, d, e = V[m * i:m * (i + 1)], lost[m * i:m * (i + 1)], road[me * i:me * (i + 1)]
             cost += s @ Q @ s + 2 * s @ N @ v + v @ R @ v
             seen.append(rows @ s)
-            s = F @ s + G @ v + D @ d
-        return cost + s @ P @ s, np.concatenate(seen)
+            s = F @ s + G @ v + D @ d + E @ e
+        return cost + s @ P @ s + 2 * s @ q, np.concatenate(seen)
 
-    g = g_state @ s0 + g_lost @ lost
+    g = g_state @ s0 + g_lost @ lost + g_road @ road
     offsets = []
     for _ in range(5):
         V = rng.normal(0, 1, m * horizon)
         cost, seen = simulated(V)
         offsets.append(cost - (0.5 * V @ H @ V + g @ V))
-        assert np.allclose(seen, motion[0] @ s0 + motion[1] @ V + motion[2] @ lost)
+        assert np.allclose(seen, motion[0] @ s0 + motion[1] @ V + motion[2] @ lost + motion[3] @ road)
     assert np.ptp(offsets) < 1e-9 * max(1.0, abs(offsets[0]))
+
+
+def _bang_bang_run(design, road, speed_mps, cycles=None):
+    """Open loop on ``road``, currents switching between 0 and 6 A; per cycle the law's state,
+    output, and the true augmented state (the plant's, and its road)."""
+    sim = PlantSimulation(road, 6.0)
+    lsb = supervisor_ecu.WireScales.from_codec(CODEC).sensor_lsb
+    rng = np.random.default_rng(0)
+    state, chassis = sim.initial_state(), chassis_control.initial_state(design)
+    sample, held, current = sim.sample(state), np.zeros(4), np.zeros(4)
+    for k in range(cycles or sim.n_periods):
+        sensors = np.rint(sample.sensors / lsb) * lsb
+        if k % 4 == 0:
+            current = rng.choice([0.0, 6.0], size=4)
+        r1 = chassis_control.rho1(design, sensors[8:12], sensors[12:16])
+        chassis = dataclasses.replace(chassis, command_n=DAMPER.fc_npa * r1 * current)
+        chassis, out = chassis_control.chassis_step(design, chassis, sensors, held, np.ones(4), np.zeros(4),
+                                                    speed_mps)
+        yield chassis, out, np.concatenate([state.x, sim.road_at_period(k)])
+        state, sample = sim.step(state, current)
+        held = current
 
 
 def test_the_estimator_tracks_body_rates_and_road_under_bang_bang_currents():
     """Open loop on ISO C with currents switching between 0 and 6 A: what the law is fed."""
-    sim = PlantSimulation(road_from_spec("iso8608:C", 30.0, 3.67, 6.0, 5), 6.0)
-    lsb = supervisor_ecu.WireScales.from_codec(CODEC).sensor_lsb
-    rng = np.random.default_rng(0)
-    state, chassis = sim.initial_state(), chassis_control.initial_state(DESIGN)
-    sample, held, current = sim.sample(state), np.zeros(4), np.zeros(4)
     estimates, truth = [], []
-    for k in range(sim.n_periods):
-        sensors = np.rint(sample.sensors / lsb) * lsb
-        if k % 4 == 0:
-            current = rng.choice([0.0, 6.0], size=4)
-        r1 = chassis_control.rho1(DESIGN, sensors[8:12], sensors[12:16])
-        chassis = dataclasses.replace(chassis, command_n=DAMPER.fc_npa * r1 * current)  # the corners apply `current`
-        chassis, out = chassis_control.chassis_step(DESIGN, chassis, sensors, held, np.ones(4), np.zeros(4))
+    for _, out, true_x in _bang_bang_run(DESIGN, road_from_spec("iso8608:C", 30.0, 3.67, 6.0, 5), 0.0):
         estimates.append(out.x_estimate)
-        truth.append(np.concatenate([state.x, sim.road_at_period(k)]))
-        state, sample = sim.step(state, current)
-        held = current
+        truth.append(true_x)
     estimates, truth = np.array(estimates)[400:], np.array(truth)[400:]  # after the high-pass settles
     for index in (chassis_control.Z_SC_RATE, chassis_control.ROLL_RATE, chassis_control.PITCH_RATE):
         assert np.corrcoef(estimates[:, index], truth[:, index])[0, 1] > 0.95
@@ -151,6 +169,44 @@ def test_the_attitude_over_the_road_needs_no_damper_model():
     road_change = x_b[chassis_control.ROAD] - x_a[chassis_control.ROAD]
     assert np.abs(road_change).max() > 1e-4  # the model still sets the warp of the road under the wheels
     assert DESIGN.corner_map.T @ road_change == pytest.approx(np.zeros(3), abs=1e-12)
+
+
+def _preview_design(seconds: float):
+    return chassis_control.make_design(
+        dataclasses.replace(CALIBRATION, chassis=dict(CALIBRATION.chassis, road_preview_s=seconds)))
+
+
+def test_the_rear_road_preview_is_the_front_road_a_wheelbase_later():
+    """On T2 (left and right bumps dephased) the rear road the law expects 20 periods ahead, from
+    the front wheels' road estimates one wheelbase / speed earlier, is the road the rear wheels
+    then meet: its rise over those 100 ms within 10 % RMS (measured 4 %)."""
+    design = _preview_design(0.1)
+    road = road_from_spec("T2", 30.0, 3.67, 6.0, 0)
+    ahead, predicted, rear = 20, [], []
+    for chassis, out, true_x in _bang_bang_run(design, road, road.speed_mps):
+        now, innovations = chassis_control.rear_road_preview(design, chassis.front_road_m, chassis.front_road_count,
+                                                             out.x_estimate[chassis_control.ROAD][2:], road.speed_mps)
+        levels = [out.x_estimate[chassis_control.ROAD][2:]]
+        for e in [now, *innovations.reshape(-1, 2)[:ahead - 1]]:
+            levels.append(design.road_decay * levels[-1] + e)
+        predicted.append(levels[-1] - levels[0])
+        rear.append(true_x[chassis_control.ROAD][2:])
+    predicted, rear = np.array(predicted)[300:-ahead], np.array(rear)
+    true_rise = rear[300 + ahead:] - rear[300:-ahead]
+    assert np.sqrt(np.mean(true_rise ** 2)) > 5e-3  # the road does rise and fall over 100 ms
+    assert np.sqrt(np.mean((predicted - true_rise) ** 2)) < 0.1 * np.sqrt(np.mean(true_rise ** 2))
+
+
+def test_without_a_speed_the_preview_law_is_the_law_without_one():
+    """VehicleSpeed 0 (unknown, a road file): no preview, the commands of road_preview_s = 0;
+    with the speed they differ."""
+    road = road_from_spec("T2", 30.0, 3.67, 6.0, 0)
+    runs = {name: [out.command_n for _, out, _ in _bang_bang_run(design, road, speed, 400)]
+            for name, design, speed in (("none", _preview_design(0.0), road.speed_mps),
+                                        ("unknown", _preview_design(0.1), 0.0),
+                                        ("preview", _preview_design(0.1), road.speed_mps))}
+    assert np.array_equal(runs["none"], runs["unknown"])
+    assert not np.allclose(runs["none"], runs["preview"])
 
 
 def test_a_chassis_force_the_damper_cannot_make_gives_zero_current():
@@ -217,7 +273,8 @@ def test_chassis_law_reduces_roll_on_a_held_out_road_without_fault(noise):
                                                   ("qp_sweeps", 0, "qp_sweeps must be >= 1"),
                                                   ("horizon_steps", 2.5, "horizon_steps must be a whole number"),
                                                   ("qp_passes", 0, "qp_passes must be >= 1"),
-                                                  ("body_rate_highpass_s", "abc", "must be a number")])
+                                                  ("body_rate_highpass_s", "abc", "must be a number"),
+                                                  ("road_preview_s", -0.1, "road_preview_s must be a number >= 0")])
 def test_bad_chassis_calibration_is_one_clear_error(key, value, message):
     bad = dataclasses.replace(CALIBRATION, chassis=dict(CALIBRATION.chassis, **{key: value}))
     with pytest.raises(CalibrationError, match=message):

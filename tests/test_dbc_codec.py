@@ -29,7 +29,7 @@ def test_every_message_is_classic_11_bit_cyclic_with_one_sender_and_units():
     for message in db.messages:
         assert not message.is_extended_frame and message.frame_id <= 0x7FF
         assert 1 <= message.length <= 8 and not message.is_fd
-        assert message.cycle_time in (5, 10, 100), message.name
+        assert message.cycle_time in (5, 10, 50, 100), message.name
         assert len(message.senders) == 1
         for signal in message.signals:
             if signal.name not in ("CRC", "Counter", "ResidualNorm") and signal.scale != 1:
