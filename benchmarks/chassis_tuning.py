@@ -1,6 +1,7 @@
 """Choose the chassis law's weights on a training set that excludes the paper's T1 and T2.
 
     python benchmarks/chassis_tuning.py [--rounds N] [--out DIR]    search from ecu/calibration.toml's [chassis]
+    python benchmarks/chassis_tuning.py --accommodation               search [chassis.accommodation] alone
     python benchmarks/chassis_tuning.py --evaluate                    only print the current gains' figures
     python benchmarks/chassis_tuning.py --tradeoff --out DIR          the trade-off figure (training and test sets)
 
@@ -19,7 +20,10 @@ goals 1.25x and 1.10x):
     J = mean(roll) + 4 * mean(max(0, heave - 1.10)) + 8 * mean(max(0, tyre - 1.05))
 
 Search: coordinate search on the logarithm of each cost weight and filter time constant (x0.5 /
-x2, then x0.7 / x1.4), keeping a change only when J falls. The test set (T1, T2, fault-free T2) is printed beside, never
+x2, then x0.7 / x1.4), keeping a change only when J falls. ``--accommodation``: the same search
+over the cost weights used while a leak is isolated ([chassis.accommodation], started from its
+table or the fault-free weights), J on the training set's leak runs (the fault-free runs, and
+with them the isolation threshold, do not depend on it). The test set (T1, T2, fault-free T2) is printed beside, never
 used by the search. Prints figures; asserts nothing; writes nothing unless --out.
 """
 
@@ -131,15 +135,19 @@ class Evaluator:
         self.passive = InProcessBench(self.calibration, self.codec, settings, "passive")
         self._lpv_worst = max(fdi_thresholds.fault_free_scores(self.calibration, self.codec, "paper").values())
         self._passive_cache = {}
+        self._threshold_cache = {}  # per fault-free gains (the accommodation's do not change them)
 
     def set_gains(self, gains: dict) -> None:
         """The candidate's law, and its isolation threshold derived as ``python -m hil.fdi_thresholds``
         does (SAFETY x the largest fault-free score, the LPV's and this law's): a law whose currents
         raise the FDI's noise pays for it in later isolation."""
         calibration = dataclasses.replace(self.calibration, chassis=dict(self.calibration.chassis, **gains))
-        worst = max(max(fdi_thresholds.fault_free_scores(calibration, self.codec, "chassis").values()),
-                    self._lpv_worst)
-        settings = dataclasses.replace(self.settings, detect_threshold=fdi_thresholds.SAFETY * worst)
+        fault_free = tuple(sorted((k, v) for k, v in gains.items() if k != "accommodation"))
+        if fault_free not in self._threshold_cache:
+            worst = max(max(fdi_thresholds.fault_free_scores(calibration, self.codec, "chassis").values()),
+                        self._lpv_worst)
+            self._threshold_cache[fault_free] = fdi_thresholds.SAFETY * worst
+        settings = dataclasses.replace(self.settings, detect_threshold=self._threshold_cache[fault_free])
         self.bench.supervisor = dataclasses.replace(self.bench.supervisor, chassis=chassis_control.make_design(calibration),
                                                     settings=settings)
 
@@ -179,19 +187,27 @@ def print_rows(title, scenarios, rows):
               f"isolated {r['isolated'] or '-'} (leak {r['fault'] or '-'})")
 
 
-def search(ev: Evaluator, gains: dict, rounds: int, noise_seeds: int = 1) -> dict:
-    train = training_set(noise_seeds)
+def leak_runs(scenarios):
+    """The runs with a leak: the only ones in which [chassis.accommodation] acts."""
+    return [s for s in scenarios if s[3].corner]
+
+
+def search(ev: Evaluator, gains: dict, rounds: int, noise_seeds: int = 1, accommodation: bool = False) -> dict:
+    """Coordinate search (module docstring); ``accommodation``: over gains["accommodation"], on the leak runs."""
+    train = leak_runs(training_set(noise_seeds)) if accommodation else training_set(noise_seeds)
     best, _ = evaluate(ev, gains, train)
-    print(f"start J = {best:.4f}")
+    print(f"start J = {best:.4f}" + (" (leak runs)" if accommodation else ""))
     for factors in [(0.5, 2.0)] * rounds + [(0.7, 1.4)] * rounds:
-        for key in WEIGHTS + ESTIMATOR:
+        for key in WEIGHTS if accommodation else WEIGHTS + ESTIMATOR:
+            table = gains["accommodation"] if accommodation else gains
             for factor in factors:
-                trial = dict(gains)
-                trial[key] = gains[key] * factor if gains[key] > 0 else (0.1 if factor > 1 else 0.0)
+                value = table[key] * factor if table[key] > 0 else (0.1 if factor > 1 else 0.0)
+                trial = (dict(gains, accommodation=dict(table, **{key: value})) if accommodation
+                         else dict(gains, **{key: value}))
                 j, _ = evaluate(ev, trial, train)
                 if j < best - 1e-4:
                     best, gains = j, trial
-                    print(f"  {key} -> {trial[key]:.4g}: J = {j:.4f}", flush=True)
+                    print(f"  {'accommodation.' if accommodation else ''}{key} -> {value:.4g}: J = {j:.4f}", flush=True)
                     break
     return gains
 
@@ -209,8 +225,9 @@ def tradeoff(ev: Evaluator, gains: dict, out: Path) -> None:
     for (label, scenarios), marker in zip(sets.items(), ("o", "s")):
         points = []
         for s in scales:
-            trial = dict(gains, heave_acc_weight=gains["heave_acc_weight"] * s,
-                         tyre_force_weight=gains["tyre_force_weight"] * s)
+            scaled = {key: gains[key] * s for key in ("heave_acc_weight", "tyre_force_weight")}
+            trial = dict(gains, **scaled, accommodation=dict(
+                gains["accommodation"], **{key: gains["accommodation"][key] * s for key in scaled}))
             _, rows = evaluate(ev, trial, scenarios)
             points.append([np.mean([r[k] for r in rows]) for k in ("roll", "heave", "tyre")])
         points = np.array(points)
@@ -242,7 +259,10 @@ def main(argv=None) -> int:
     parser.add_argument("--tradeoff", action="store_true", help="write the trade-off figure to --out")
     parser.add_argument("--out", default=None, metavar="DIR")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="start from this [chassis] value instead of the calibration's")
+                        help="start from this [chassis] value (accommodation.KEY: [chassis.accommodation]) "
+                             "instead of the calibration's")
+    parser.add_argument("--accommodation", action="store_true",
+                        help="search only the weights used while a leak is isolated ([chassis.accommodation])")
     parser.add_argument("--training-only", action="store_true", help="do not print the test set")
     parser.add_argument("--noise-seeds", type=int, default=1, metavar="N",
                         help="accelerometer-noise realisations per training run (default 1)")
@@ -251,16 +271,21 @@ def main(argv=None) -> int:
         parser.error("--noise-seeds must be >= 1")
     ev = Evaluator()
     gains = {k: ev.calibration.chassis[k] for k in WEIGHTS + ESTIMATOR}
+    gains["accommodation"] = {k: ev.calibration.chassis.get("accommodation", {}).get(k, gains[k]) for k in WEIGHTS}
     for item in args.set:
         key, _, value = item.partition("=")
-        if key not in ev.calibration.chassis:
+        table, name = (gains["accommodation"], key.partition(".")[2]) if key.startswith("accommodation.") else (gains, key)
+        if name not in table or name == "accommodation":
             parser.error(f"unknown [chassis] key {key!r}")
-        gains[key] = float(value)
+        try:
+            table[name] = float(value)
+        except ValueError:
+            parser.error(f"--set {key}: {value!r} is not a number")
     if args.tradeoff:
         tradeoff(ev, gains, Path(args.out or "chassis_out"))
         return 0
     if not args.evaluate:
-        gains = search(ev, gains, args.rounds, args.noise_seeds)
+        gains = search(ev, gains, args.rounds, args.noise_seeds, args.accommodation)
         print("chosen weights:", json.dumps(gains))
     sets = [("training set", training_set(args.noise_seeds))]
     if not args.training_only:

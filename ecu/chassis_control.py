@@ -44,6 +44,9 @@ included, within what each semi-active damper can deliver. Three pure pieces:
   by a fixed number of coordinate-descent sweeps from last cycle's plan shifted by a period, in a
   fixed number of passes that re-predict the intervals along the previous pass's plan: bounded
   time, no branch on convergence. Only the first period's forces are sent (receding horizon).
+  While a leak is isolated (some alpha_j < 1) the QP is that of the ``[chassis.accommodation]``
+  weights (``HorizonCost``; the estimator, model and horizon unchanged): the fault-accommodation
+  schedule, as the paper's LPV corners change law with the fault, here on the chassis law's cost.
   With N = 1 it is the one-step law of the earlier sessions; the horizon lets the law see that a
   semi-active force it cannot reverse later costs more than the unconstrained cost-to-go P
   assumes (measured with the true state and the earlier, noise-free gains: T1 0.268 at N = 1,
@@ -104,6 +107,10 @@ GAIN_KEYS = WEIGHT_KEYS + ("road_time_constant_s", "body_rate_highpass_s", "body
 # (3.67 m wheelbase: 1.5 s holds down to 8.8 km/h)
 PREVIEW_HISTORY_S = 1.5
 INTEGER_KEYS = ("horizon_steps", "qp_passes", "qp_sweeps")
+# the weight of each cost output (``_output_map``'s names)
+OUTPUT_WEIGHT = {"roll": "roll_weight", "roll_rate": "roll_rate_weight", "pitch_rate": "pitch_rate_weight",
+                 "heave_rate": "heave_rate_weight", "heave_acc": "heave_acc_weight", "roll_acc": "roll_acc_weight",
+                 "pitch_acc": "pitch_acc_weight", "tyre": "tyre_force_weight", "force": "force_weight"}
 
 
 @dataclass(frozen=True)
@@ -127,6 +134,14 @@ class ChassisGains:
     qp_passes: int  # box QPs per cycle, each with the intervals re-predicted along the previous pass's plan
     qp_sweeps: int  # coordinate-descent sweeps per QP
     road_preview_s: float  # how far past the horizon the rear road preview enters the cost-to-go (0: no preview)
+    # [chassis.accommodation]: cost weights that replace the above while a leak is isolated (the
+    # fault-accommodation schedule: the paper's LPV accommodation, here on the chassis law's cost)
+    accommodation: tuple[tuple[str, float], ...] = ()
+
+    def weights(self, accommodating: bool) -> dict[str, float]:
+        """The cost weights by name: the fault-free ones, or with a leak isolated the accommodation's."""
+        weights = {key: getattr(self, key) for key in WEIGHT_KEYS}
+        return dict(weights, **dict(self.accommodation)) if accommodating else weights
 
     @classmethod
     def from_table(cls, table: dict | None) -> "ChassisGains":
@@ -151,7 +166,31 @@ class ChassisGains:
         for key in INTEGER_KEYS:
             if values[key] < 1:
                 raise CalibrationError(f"calibration [chassis] {key} must be >= 1")
-        return cls(**values)
+        overrides = table.get("accommodation", {})
+        if not isinstance(overrides, dict):
+            raise CalibrationError("calibration [chassis] accommodation must be a table ([chassis.accommodation])")
+        unknown = sorted(set(overrides) - set(WEIGHT_KEYS))
+        if unknown:
+            raise CalibrationError(f"calibration [chassis.accommodation] {', '.join(unknown)}: only cost weights "
+                                   f"({', '.join(WEIGHT_KEYS)}) can change while a leak is isolated")
+        for key, value in overrides.items():
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0:
+                raise CalibrationError(f"calibration [chassis.accommodation] {key} must be a number >= 0, got {value!r}")
+        accommodation = tuple((key, float(overrides[key])) for key in WEIGHT_KEYS if key in overrides)
+        return cls(**values, accommodation=accommodation)
+
+
+@dataclass(frozen=True)
+class HorizonCost:
+    """The horizon's condensed QP for one set of cost weights, over V = [v_0; ...; v_N-1] (v_i: the
+    four MR forces / fc over [t_k+1+i, t_k+2+i)), the law's model with the current lag:
+    1/2 V'HV + g'V, g = g_state [x; w](t_k+1) + g_lost D + g_road E, D the leak's lost passive
+    forces over the same periods, E the rear road's innovations (ChassisDesign)."""
+
+    H: np.ndarray  # 4N x 4N
+    g_state: np.ndarray  # 4N x 22
+    g_lost: np.ndarray  # 4N x 4N
+    g_road: np.ndarray  # 4N x 2(N+M)
 
 
 @dataclass(frozen=True)
@@ -180,24 +219,19 @@ class ChassisDesign:
     Gf: np.ndarray  # 18x4 per N of lost force
     zdef_rows: np.ndarray  # 4x18: z_def per corner
     zdefdot_rows: np.ndarray  # 4x18
-    # the horizon's condensed QP over V = [v_0; ...; v_N-1] (v_i: the four MR forces / fc over
-    # [t_k+1+i, t_k+2+i)), the law's model with the current lag: 1/2 V'HV + g'V,
-    # g = g_state [x; w](t_k+1) + g_lost D, D the leak's lost passive forces over the same periods
-    H: np.ndarray  # 4N x 4N
-    g_state: np.ndarray  # 4N x 22
-    g_lost: np.ndarray  # 4N x 4N
+    cost: HorizonCost  # the fault-free weights'
+    accommodation_cost: HorizonCost  # while a leak is isolated ([chassis.accommodation]; else ``cost``)
     # predicted z_def and zdot_def at t_k+1+i, i = 0..N-1: M_state [x; w] + M_input V + M_lost D
     zdef_plan: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
     zdefdot_plan: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
     # the rear axle's road preview: the rear road's innovations e_i = r(i+1) - lam r(i) (RL, RR)
-    # over the horizon and the preview after it, E = [e_0; ...; e_N+M-1]; g += g_road E, and
-    # x(t_k+1) += road_input e_-1
+    # over the horizon and the preview after it, E = [e_0; ...; e_N+M-1] (HorizonCost's g_road),
+    # and x(t_k+1) += road_input e_-1
     wheelbase_m: float
     preview_steps: int  # M, periods of preview after the horizon
     history_steps: int  # front road estimates kept (PREVIEW_HISTORY_S)
     road_decay: float  # lam, the road model's per-period factor
     road_input: np.ndarray  # 18x2: the state's response to a rear road innovation
-    g_road: np.ndarray  # 4N x 2(N+M)
 
 
 @dataclass(frozen=True, slots=True)
@@ -265,11 +299,6 @@ def make_design(calibration: Calibration) -> ChassisDesign:
     G = np.vstack([dv.Bi, np.zeros((4, 4))])
     Gf = np.vstack([dv.Bf, np.zeros((4, 4))])
     cz, dz, names = _output_map(calibration, model)
-    weight_of = {"roll": gains.roll_weight, "roll_rate": gains.roll_rate_weight, "pitch_rate": gains.pitch_rate_weight,
-                 "heave_rate": gains.heave_rate_weight, "heave_acc": gains.heave_acc_weight,
-                 "roll_acc": gains.roll_acc_weight, "pitch_acc": gains.pitch_acc_weight,
-                 "tyre": gains.tyre_force_weight, "force": gains.force_weight}
-    wz = np.diag([weight_of[n] for n in names])
     # the law's model also carries the MR current lag (ECU calibration): per corner the mean force
     # over a period is s*w + (1 - s)*v, w the force-equivalent current at the period's start,
     # v the setpoint's, and w+ = e*w + (1 - e)*v (ecu.current_allocation.CurrentLag; rho1 taken
@@ -283,10 +312,6 @@ def make_design(calibration: Calibration) -> ChassisDesign:
     F_lag[N_AUG:, N_AUG:] = decay * np.eye(4)
     G_lag = np.vstack([(1.0 - share) * G, (1.0 - decay) * np.eye(4)])
     cz, dz = np.hstack([cz, share * dz]), (1.0 - share) * dz
-    Q = cz.T @ wz @ cz
-    N = cz.T @ wz @ dz
-    R = dz.T @ wz @ dz + 1e-9 * np.eye(4)
-    P = solve_discrete_are(F_lag, G_lag, Q + 1e-12 * np.eye(n), R, s=N)
     D_lag = np.vstack([Gf, np.zeros((4, 4))])
     # a rear road innovation e (r+ = lam r + e, RL and RR): the road state and, through the road
     # at the period's end, the vehicle (x+ = A x + Br0 r + Br1 r+)
@@ -298,9 +323,19 @@ def make_design(calibration: Calibration) -> ChassisDesign:
     zdefdot_rows = np.hstack([dv.C[ZDEFDOT], np.zeros((4, 4))])
     no_lag = np.zeros((4, 4))
     preview_steps = int(round(gains.road_preview_s / ts))
-    H, g_state, g_lost, g_road, zdef_plan, zdefdot_plan = _condense(
-        F_lag, G_lag, D_lag, E_lag, Q, N, R, P, gains.horizon_steps, preview_steps,
-        np.hstack([zdef_rows, no_lag]), np.hstack([zdefdot_rows, no_lag]))
+
+    def horizon_cost(weights: dict[str, float]):
+        """Stage cost z'Wz on the outputs (W on COST_SCALES), P from the Riccati equation, condensed."""
+        wz = np.diag([weights[OUTPUT_WEIGHT[name]] for name in names])
+        Q, N, R = cz.T @ wz @ cz, cz.T @ wz @ dz, dz.T @ wz @ dz + 1e-9 * np.eye(4)
+        P = solve_discrete_are(F_lag, G_lag, Q + 1e-12 * np.eye(n), R, s=N)
+        H, g_state, g_lost, g_road, zdef_plan, zdefdot_plan = _condense(
+            F_lag, G_lag, D_lag, E_lag, Q, N, R, P, gains.horizon_steps, preview_steps,
+            np.hstack([zdef_rows, no_lag]), np.hstack([zdefdot_rows, no_lag]))
+        return HorizonCost(H, g_state, g_lost, g_road), zdef_plan, zdefdot_plan
+
+    cost, zdef_plan, zdefdot_plan = horizon_cost(gains.weights(accommodating=False))
+    accommodation_cost = horizon_cost(gains.weights(accommodating=True))[0] if gains.accommodation else cost
     corner_map = np.column_stack([np.ones(4), [-v["tf_m"], v["tf_m"], -v["tr_m"], v["tr_m"]],
                                   [v["lf_m"], v["lf_m"], -v["lr_m"], -v["lr_m"]]])
     corner_pinv = np.linalg.pinv(corner_map)
@@ -313,8 +348,8 @@ def make_design(calibration: Calibration) -> ChassisDesign:
         inertia @ corner_pinv, corner_pinv, -least_norm, np.eye(4) - least_norm @ corner_map.T, np.linalg.inv(inertia + corner_map.T @ np.diag(mus) @ corner_map),
         float(np.exp(-ts / gains.body_rate_highpass_s)),
         float(np.exp(-ts / gains.body_attitude_blend_s)), F, G, Gf,
-        zdef_rows, zdefdot_rows, H, g_state, g_lost, zdef_plan, zdefdot_plan,
-        v["lf_m"] + v["lr_m"], preview_steps, int(round(PREVIEW_HISTORY_S / ts)), lam, road_input, g_road)
+        zdef_rows, zdefdot_rows, cost, accommodation_cost, zdef_plan, zdefdot_plan,
+        v["lf_m"] + v["lr_m"], preview_steps, int(round(PREVIEW_HISTORY_S / ts)), lam, road_input)
 
 
 def _condense(F, G, D, E, Q, N, R, P, horizon, preview, zdef_rows, zdefdot_rows):
@@ -512,18 +547,19 @@ def chassis_step(design: ChassisDesign, state: ChassisState, sensors: np.ndarray
     state_lag = np.concatenate([x_next, w_next])
     horizon = design.gains.horizon_steps
     alpha_plan, share_lost = np.tile(alpha, horizon), np.tile(1.0 - alpha, horizon)
+    cost = design.accommodation_cost if np.any(alpha < 1.0) else design.cost  # a leak isolated
     plan = np.concatenate([state.plan[4:], state.plan[-4:]])
     lost = np.zeros(4 * horizon)
     zdef_state = design.zdef_plan[0] @ state_lag + design.zdef_plan[3] @ road_plan
     zdefdot_state = design.zdefdot_plan[0] @ state_lag + design.zdefdot_plan[3] @ road_plan
-    g_state = design.g_state @ state_lag + design.g_road @ road_plan
+    g_state = cost.g_state @ state_lag + cost.g_road @ road_plan
     for _ in range(design.gains.qp_passes):
         zdef_plan = zdef_state + design.zdef_plan[1] @ plan + design.zdef_plan[2] @ lost
         zdefdot_plan = zdefdot_state + design.zdefdot_plan[1] @ plan + design.zdefdot_plan[2] @ lost
         b = alpha_plan * rho1(design, zdef_plan, zdefdot_plan) * d.imax_a  # the setpoint's, 0..Imax
         lo, hi = np.minimum(0.0, b), np.maximum(0.0, b)
         lost = share_lost * (design.b1_nspm * zdefdot_plan + design.b2_npm * zdef_plan)
-        plan = box_qp(design.H, g_state + design.g_lost @ lost, lo, hi, plan, design.gains.qp_sweeps)
+        plan = box_qp(cost.H, g_state + cost.g_lost @ lost, lo, hi, plan, design.gains.qp_sweeps)
     v = plan[:4]
     delivered = d.fc_npa * v  # the MR force of each damper's setpoint at the predicted motion
     command = np.where(alpha > 0, delivered / np.where(alpha > 0, alpha, 1.0), 0.0)  # at full authority

@@ -26,17 +26,17 @@ DAMPER = DamperModel.from_calibration(CALIBRATION)
 
 def test_box_qp_reaches_the_bounded_optimum():
     rng = np.random.default_rng(3)
-    worst, n = 0.0, DESIGN.H.shape[0]
+    worst, n = 0.0, DESIGN.cost.H.shape[0]
     assert n == 4 * DESIGN.gains.horizon_steps
     for _ in range(100):
         u_free = rng.normal(0.0, 3.0, n)
         lo = np.minimum(0.0, rng.normal(0.0, 2.0, n))
         hi = lo + rng.uniform(0.0, 4.0, n)
-        g = -DESIGN.H @ u_free
-        u = chassis_control.box_qp(DESIGN.H, g, lo, hi, u_free, DESIGN.gains.qp_sweeps)
+        g = -DESIGN.cost.H @ u_free
+        u = chassis_control.box_qp(DESIGN.cost.H, g, lo, hi, u_free, DESIGN.gains.qp_sweeps)
         assert np.all(u >= lo - 1e-12) and np.all(u <= hi + 1e-12)
-        cost = lambda x: 0.5 * x @ DESIGN.H @ x + g @ x
-        best = minimize(cost, np.clip(u_free, lo, hi), jac=lambda x: DESIGN.H @ x + g, method="L-BFGS-B",
+        cost = lambda x: 0.5 * x @ DESIGN.cost.H @ x + g @ x
+        best = minimize(cost, np.clip(u_free, lo, hi), jac=lambda x: DESIGN.cost.H @ x + g, method="L-BFGS-B",
                         bounds=list(zip(lo, hi)), options={"ftol": 1e-15, "gtol": 1e-12}).fun
         scale = abs(cost(np.zeros(n)) - cost(u_free)) + 1e-12
         worst = max(worst, (cost(u) - best) / scale)
@@ -85,9 +85,11 @@ def test_the_condensed_horizon_qp_is_the_simulated_cost():
     assert np.ptp(offsets) < 1e-9 * max(1.0, abs(offsets[0]))
 
 
-def _bang_bang_run(design, road, speed_mps, cycles=None):
+def _bang_bang_run(design, road, speed_mps, cycles=None, alpha=None):
     """Open loop on ``road``, currents switching between 0 and 6 A; per cycle the law's state,
-    output, and the true augmented state (the plant's, and its road)."""
+    output, and the true augmented state (the plant's, and its road); ``alpha``: the dampers'
+    remaining shares the law is told (1: no leak isolated)."""
+    alpha = np.ones(4) if alpha is None else alpha
     sim = PlantSimulation(road, 6.0)
     lsb = supervisor_ecu.WireScales.from_codec(CODEC).sensor_lsb
     rng = np.random.default_rng(0)
@@ -99,8 +101,7 @@ def _bang_bang_run(design, road, speed_mps, cycles=None):
             current = rng.choice([0.0, 6.0], size=4)
         r1 = chassis_control.rho1(design, sensors[8:12], sensors[12:16])
         chassis = dataclasses.replace(chassis, command_n=DAMPER.fc_npa * r1 * current)
-        chassis, out = chassis_control.chassis_step(design, chassis, sensors, held, np.ones(4), np.zeros(4),
-                                                    speed_mps)
+        chassis, out = chassis_control.chassis_step(design, chassis, sensors, held, alpha, np.zeros(4), speed_mps)
         yield chassis, out, np.concatenate([state.x, sim.road_at_period(k)])
         state, sample = sim.step(state, current)
         held = current
@@ -207,6 +208,39 @@ def test_without_a_speed_the_preview_law_is_the_law_without_one():
                                         ("preview", _preview_design(0.1), road.speed_mps))}
     assert np.array_equal(runs["none"], runs["unknown"])
     assert not np.allclose(runs["none"], runs["preview"])
+
+
+def _design_with(**chassis):
+    """The design of the calibration's [chassis] without its accommodation table, with these changes."""
+    table = {k: v for k, v in CALIBRATION.chassis.items() if k != "accommodation"}
+    return chassis_control.make_design(dataclasses.replace(CALIBRATION, chassis=dict(table, **chassis)))
+
+
+def test_the_accommodation_weights_act_only_while_a_leak_is_isolated():
+    """[chassis.accommodation]: with every damper healthy the law of the fault-free weights,
+    command for command; with a leak isolated (alpha < 1) the law whose weights are the
+    accommodation's, and not the fault-free one."""
+    changed = {"roll_weight": 4.0 * CALIBRATION.chassis["roll_weight"], "tyre_force_weight": 0.0}
+    road = road_from_spec("T2", 30.0, 3.67, 6.0, 0)
+    leak = np.array([0.5, 1.0, 1.0, 1.0])
+    designs = {"fault-free weights": _design_with(), "accommodating": _design_with(accommodation=changed),
+               "accommodation's weights": _design_with(**changed)}
+    runs = {(name, tuple(alpha)): np.array([out.command_n for _, out, _ in _bang_bang_run(design, road, 0.0, 300,
+                                                                                           alpha)])
+            for name, design in designs.items() for alpha in (np.ones(4), leak)}
+    healthy, leaking = tuple(np.ones(4)), tuple(leak)
+    assert np.array_equal(runs["accommodating", healthy], runs["fault-free weights", healthy])
+    assert np.array_equal(runs["accommodating", leaking], runs["accommodation's weights", leaking])
+    assert not np.allclose(runs["accommodating", leaking], runs["fault-free weights", leaking])
+
+
+@pytest.mark.parametrize("table, message", [({"roll_weight": -1.0}, r"\[chassis.accommodation\] roll_weight must be"),
+                                            ({"qp_sweeps": 3}, "qp_sweeps: only cost weights"),
+                                            ({"roll_weight": "x"}, "must be a number"),
+                                            (0.5, "must be a table")])
+def test_a_bad_accommodation_table_is_one_clear_error(table, message):
+    with pytest.raises(CalibrationError, match=message):
+        _design_with(accommodation=table)
 
 
 def test_a_chassis_force_the_damper_cannot_make_gives_zero_current():
