@@ -289,9 +289,13 @@ class BusLogger:
                 deadline = time.monotonic() + DRAIN_S
         return self.frames
 
-    def close(self) -> None:
-        """candump.log complete; run.mcap finished by the follower (or, without one, from the log)."""
+    def close_log(self) -> None:
+        """candump.log complete (the frames counted, the summary can be written)."""
         self.log.close()
+
+    def finish_mcap(self) -> None:
+        """run.mcap finished by the follower (or, without one, from the log): after the summary,
+        since the follower runs at the lowest CPU priority and may take a while on a busy machine."""
         if self.follower is None:
             mcap_from_log(self.out_dir / "candump.log", self.mcap_path, self.codec, self.settings)
             return
@@ -438,18 +442,21 @@ def main(args) -> int:
     signal.signal(signal.SIGINT, _stop)
     signal.signal(signal.SIGTERM, _stop)
     try:
-        count = logger.run(args.ready_file)
-        drops = [kernel_drops(bus) for bus, _ in buses]
+        try:
+            count = logger.run(args.ready_file)
+            drops = [kernel_drops(bus) for bus, _ in buses]
+        finally:
+            logger.close_log()
+            _shutdown(buses)
+        known = [d for d in drops if d is not None]
+        if args.summary:  # before run.mcap is finished: a logger killed while it waits keeps its counts
+            tmp = f"{args.summary}.tmp"
+            Path(tmp).write_text(json.dumps({
+                "frames_logged": count, "receive_buffer_bytes": buffers,
+                "frames_dropped_by_kernel": sum(known) if known else None}) + "\n")
+            os.replace(tmp, args.summary)
     finally:
-        logger.close()
-        _shutdown(buses)
-    known = [d for d in drops if d is not None]
-    if args.summary:
-        tmp = f"{args.summary}.tmp"
-        Path(tmp).write_text(json.dumps({
-            "frames_logged": count, "receive_buffer_bytes": buffers,
-            "frames_dropped_by_kernel": sum(known) if known else None}) + "\n")
-        os.replace(tmp, args.summary)
+        logger.finish_mcap()
     names = " + ".join(name for _, name in buses)
     print(f"hil log: {count} frames ({names}) -> {out}/candump.log, {out}/run.mcap", file=sys.stderr)
     return 0

@@ -40,6 +40,10 @@ from hil.injector import Injector, ProcessActions
 from hil.reference import PassiveReference, meaningful_floors, normalised, verdict
 
 STOP_TIMEOUT_S = 10.0
+# the logger's: after its last frame it waits for its MCAP follower, which runs at the lowest CPU
+# priority (about 40 us a frame: 2 s of CPU for a 20 s run) and, on a machine busy with other
+# work, took more than 10 s (the logger was then killed, exit -9, and the run reported it failed)
+LOGGER_STOP_TIMEOUT_S = 120.0
 EXIT_USAGE = 2  # bad input (a node's too)
 PLANT_DEATH_GRACE_S = 1.0  # the ECUs go on this long after the plant died (their fallback within 0.5 s)
 EXIT_NODE_FAILED = 3  # a node (or the hub) died during the run
@@ -152,7 +156,7 @@ class Bench:
 
     def stop(self) -> None:
         self.terminate([n for n in self.processes if n != LOGGER_PROCESS])
-        self.terminate([LOGGER_PROCESS])
+        self.terminate([LOGGER_PROCESS], LOGGER_STOP_TIMEOUT_S)
         if self.server is not None:
             self.server.stop()
             self.server = None

@@ -262,7 +262,11 @@ def test_can_logger_joins_and_records_a_running_bus(embedded_server, tmp_path):
         time.sleep(0.5)
     finally:
         logger.send_signal(signal.SIGINT)
-        logger.wait(10)
+        try:  # (once, in a full suite with two other CPU-bound jobs beside it, it took over 10 s)
+            logger.wait(30)
+        except subprocess.TimeoutExpired:
+            logger.kill()
+            pytest.fail(f"can.logger did not stop within 30 s of SIGINT: {logger.stdout.read()[-2000:]}")
     recorded = [m for m in can.LogReader(str(log))]
     assert [(m.arbitration_id, bytes(m.data)) for m in recorded] == [(m.arbitration_id, bytes(m.data)) for m in sent]
 

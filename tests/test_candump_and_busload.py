@@ -1,7 +1,9 @@
 """candump log lines of every kind, and bus load from the DBC schedule and from logs."""
 
 import json
+import os
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -322,3 +324,38 @@ def test_analyze_reads_an_unfinished_mcap_and_says_so_and_refuses_a_broken_one(t
     assert result.returncode == 2 and "Traceback" not in result.stderr
     assert result.stderr.strip().splitlines() == [f"hil: error: {broken} is not a readable MCAP file: it breaks "
                                                   "off before its first record"]
+
+
+def _children(pid):
+    with open(f"/proc/{pid}/task/{pid}/children") as handle:
+        return [int(p) for p in handle.read().split()]
+
+
+def test_a_logger_whose_mcap_follower_lags_writes_its_summary_first(tmp_path):
+    """Issue 14: the follower runs at the lowest CPU priority; on a busy machine the logger, stopped,
+    waited for it longer than ``hil run`` waits (then it was killed and its counts were lost). Now the
+    summary is written as soon as candump.log is complete; the logger ends when the follower has
+    finished run.mcap."""
+    summary, ready = tmp_path / "summary.json", tmp_path / "ready"
+    logger = subprocess.Popen([sys.executable, "-m", "hil.cli", "log", "--bus", "virtual:lagging-follower",
+                               "--out", str(tmp_path / "out"), "--summary", str(summary), "--ready-file", str(ready)],
+                              stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not ready.exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        (follower,) = _children(logger.pid)
+        os.kill(follower, signal.SIGSTOP)  # a follower given no CPU
+        logger.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + 60
+        while not summary.exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert json.loads(summary.read_text())["frames_logged"] == 0
+        time.sleep(0.5)
+        assert logger.poll() is None  # still waiting for run.mcap
+        os.kill(follower, signal.SIGCONT)
+        assert logger.wait(timeout=60) == 0, logger.stderr.read()
+        assert mcap_complete(tmp_path / "out" / "run.mcap")
+    finally:
+        logger.kill()
+        logger.wait()
