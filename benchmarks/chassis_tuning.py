@@ -275,7 +275,8 @@ def main(argv=None) -> int:
     for item in args.set:
         key, _, value = item.partition("=")
         table, name = (gains["accommodation"], key.partition(".")[2]) if key.startswith("accommodation.") else (gains, key)
-        if name not in table or name == "accommodation":
+        known = table if table is not gains else ev.calibration.chassis
+        if name not in known or name == "accommodation":
             parser.error(f"unknown [chassis] key {key!r}")
         try:
             table[name] = float(value)
