@@ -246,8 +246,11 @@ def test_python_can_opens_the_embedded_bus_as_its_interface_embedded(embedded_se
 
 def test_can_logger_joins_and_records_a_running_bus(embedded_server, tmp_path):
     log = tmp_path / "recorded.log"
+    # SIGINT at its default in the child: a pytest started in the background (bash without job
+    # control, nohup) has it ignored, the child inherits that, and can.logger never stopped
     logger = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "embedded", "-c", embedded_server.url,
-                               "-f", str(log)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                               "-f", str(log)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                              preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         lines = []
         while not any(line.startswith("Can Logger") for line in lines):  # printed once the bus is open
@@ -262,11 +265,11 @@ def test_can_logger_joins_and_records_a_running_bus(embedded_server, tmp_path):
         time.sleep(0.5)
     finally:
         logger.send_signal(signal.SIGINT)
-        try:  # (once, in a full suite with two other CPU-bound jobs beside it, it took over 10 s)
-            logger.wait(30)
+        try:
+            logger.wait(10)
         except subprocess.TimeoutExpired:
             logger.kill()
-            pytest.fail(f"can.logger did not stop within 30 s of SIGINT: {logger.stdout.read()[-2000:]}")
+            pytest.fail(f"can.logger did not stop within 10 s of SIGINT: {logger.stdout.read()[-2000:]}")
     recorded = [m for m in can.LogReader(str(log))]
     assert [(m.arbitration_id, bytes(m.data)) for m in recorded] == [(m.arbitration_id, bytes(m.data)) for m in sent]
 
