@@ -157,6 +157,8 @@ class NodeShell:
         self._next_heartbeat_s = 0.0
         self.state = STATE_WAITING
         self.frames_sent = 0
+        self.lockstep_inputs_missing: dict[str, int] = {}  # lockstep: input stepped without -> cycles
+        self.extra_summary: dict = {}  # the node's own figures for its summary
         self.stop_requested = False
         self.last_heard_s: dict[str, float] = {}
         if threading.current_thread() is threading.main_thread():  # (a node in a thread is stopped by its owner)
@@ -291,7 +293,16 @@ class NodeShell:
         data = {"node": self.node, "frames_sent": self.frames_sent, **self.e2e_summary()}
         if self.tx_faults:
             data["frames_injected"] = self.tx_faults.applied
+        if self.lockstep_inputs_missing:
+            data["lockstep_inputs_missing"] = dict(sorted(self.lockstep_inputs_missing.items()))
+        data.update(self.extra_summary)
         return data
+
+    def input_missing(self, what: str) -> None:
+        """Lockstep: the node steps a cycle without ``what`` of a partner that is present (lost, or
+        waited for in vain), so the run may differ from the in-process bench's (counted in the
+        summary; ``hil run`` reports it in metrics.json)."""
+        self.lockstep_inputs_missing[what] = self.lockstep_inputs_missing.get(what, 0) + 1
 
     def close(self, summary_path: str | None = None) -> None:
         self.state = STATE_STOPPING

@@ -1,17 +1,23 @@
 """``ecu-corner --corner {FL,FR,RL,RR}``: one corner ECU on the bus (a thin shell around
 ``ecu.corner_ecu.corner_step``).
 
-Each plant cycle: gather the four sensor frames of the cycle (alive counter k mod 16), the
-other corners' setpoints and the supervisor's command of cycle k-1, step, send ECU_xx_OUT with
-the cycle's counter. In lockstep (PLANT_SYNC.TimingMode) it waits for the inputs of cycle k-1
-from partners that are present: at most ``WAIT_S`` for the other corners' setpoints (on the bus
-before the plant's sensors of k already, since the plant waited for them) and ``COMMAND_WAIT_S``
-for the supervisor's command (the one input the plant does not wait for); in real time it uses
-the latest it has. With a backlog (busy, just started, or frozen) it reads on until it has caught
-up (a batch of ``NodeShell.receive_all`` that is not full) and answers the latest cycle only: a
-stale cycle's answer whose counter happened to match the plant's current cycle made the plant
-wait for a corner still working through its backlog (a second stall after a 1.5 s freeze, in one
-of five host runs).
+Each plant cycle: gather the four sensor frames of the cycle (alive counter k mod 16), the other
+corners' setpoints and the supervisor's command of cycle k-1, step, send ECU_xx_OUT with the cycle's
+counter. In lockstep (PLANT_SYNC.TimingMode) it waits for the inputs of cycle k-1 from partners that
+are present: at most ``WAIT_S`` for the other corners' setpoints (on the bus before the plant's
+sensors of k already, since the plant waited for them) and, for the supervisor's command (the one
+input the plant does not wait for, computed while the corners compute theirs), as long as the
+supervisor is present, until the command of k has come instead (k-1's was lost) or a SUP_CMD frame
+was rejected since cycle k-1 was answered, or ``COMMAND_WAIT_S`` has passed; after such a timeout it
+does not wait for commands again until one is heard (a supervisor that keeps its heartbeat but sends
+none). A cycle stepped without an input of a present partner is counted
+(``NodeShell.input_missing``): it may differ from the in-process bench's. (A fixed 0.1 s wait ran out in User-Mode Linux, where a supervisor step can take
+that long: a chassis-law run differed from the in-process one at one cycle.) In real time it uses
+the latest it has. With a backlog (busy, just started, or frozen) it reads on until it has caught up
+(a batch of ``NodeShell.receive_all`` that is not full) and answers the latest cycle only: a stale
+cycle's answer whose counter happened to match the plant's current cycle made the plant wait for a
+corner still working through its backlog (a second stall after a 1.5 s freeze, in one of five host
+runs).
 Without the supervisor's command it runs the nominal law without compensation; with stale
 sensors (after having run) it sends the passive output (0 A, PASSIVE_FALLBACK) every period on
 its own clock. A cycle whose sensor frames stay incomplete because one of them was rejected
@@ -37,7 +43,7 @@ from dbc.node_runtime import (LOCKSTEP, RECEIVE_BATCH, REALTIME, RUN_FINISHED, S
 
 PRESENCE_S = 0.5  # a partner counts as present if a control frame of it arrived this recently
 WAIT_S = 0.02  # lockstep: longest wait for another corner's setpoint of k-1 (causally there already)
-COMMAND_WAIT_S = 0.1  # lockstep: longest wait for the supervisor's command of k-1
+COMMAND_WAIT_S = 0.5  # lockstep: longest wait for the supervisor's command of k-1 (half the plant's 1 s stall timeout)
 SENSOR_WAIT_S = 0.05  # the rest of a cycle's sensor frames after one of them was rejected
 
 
@@ -89,6 +95,9 @@ class CornerNode:
         self.partial: tuple[int, float, int] | None = None  # (counter, since, cycle) of incomplete sensors
         self.answered: int | None = None  # CycleInputs.sensor_cycles of the last cycle answered
         self.rejected_at_answer = 0  # sensor frames rejected when the last cycle was answered
+        self.commands_rejected_at_answer = 0  # SUP_CMD frames rejected then
+        self.commands_waited_out = False  # a command wait timed out; no more waiting until a SUP_CMD is heard
+        self.longest_wait_s = 0.0  # lockstep: the longest wait for inputs of k-1 once the sensors of k were in
         self.has_run = False
         self.next_fallback_s = 0.0
         self.period_s = self.shell.codec.info("PLANT_SYNC").cycle_time_s
@@ -107,16 +116,40 @@ class CornerNode:
     def _recent_message(self, message: str) -> bool:
         return self.shell.message_recent(message, PRESENCE_S)
 
-    def _inputs_complete(self, counter: int, corners_waited_out: bool = False) -> bool:
+    def _corner_setpoints_missing(self, counter: int) -> bool:
+        """Another present corner's setpoint of k-1 has not come (none before the first cycle computed)."""
         prev = previous(counter)
-        for i, name in enumerate(OUTPUT_MESSAGES):
-            if (not corners_waited_out and i != self.index and self._recent_message(name)
-                    and i not in self.inputs.setpoints.get(prev, {})):
-                return False
-        supervisor_alive = self._recent_message("SUP_CMD") or self.shell.heard_recently("SUPERVISOR", PRESENCE_S)
-        if self.has_run and supervisor_alive and prev not in self.inputs.commands:
-            return False  # (the first cycle a corner computes has no command of k-1 to wait for)
-        return True
+        return self.has_run and any(i != self.index and self._recent_message(name) and i not in self.inputs.setpoints.get(prev, {})
+                   for i, name in enumerate(OUTPUT_MESSAGES))
+
+    def _supervisor_present(self) -> bool:
+        return self._recent_message("SUP_CMD") or self.shell.heard_recently("SUPERVISOR", PRESENCE_S)
+
+    def _inputs_complete(self, counter: int, corners_waited_out: bool = False) -> bool:
+        if not corners_waited_out and self._corner_setpoints_missing(counter):
+            return False
+        return not self._waiting_for_command(counter)
+
+    def _waiting_for_command(self, counter: int) -> bool:
+        """Lockstep: the supervisor's command of k-1 is still to come (see the module docstring)."""
+        if not self.has_run or self.commands_waited_out:  # (the first cycle computed has none to wait for)
+            return False
+        commands = self.inputs.commands  # (an entry for k is k's: a stale one went with k's first sensor frame)
+        if previous(counter) in commands or counter in commands:
+            return False
+        if self._command_rejections() > self.commands_rejected_at_answer:
+            return False
+        return self._supervisor_present()
+
+    def _count_missing_inputs(self, counter: int) -> None:
+        """Lockstep, about to step cycle ``counter``: count what it steps without (``NodeShell.input_missing``)."""
+        if self.has_run and previous(counter) not in self.inputs.commands and self._supervisor_present():
+            self.shell.input_missing("SUP_CMD")
+            if self._waiting_for_command(counter):
+                self.shell.input_missing("SUP_CMD_wait_timed_out")
+                self.commands_waited_out = True
+        if self._corner_setpoints_missing(counter):
+            self.shell.input_missing("ECU_OUT")
 
     def _step(self, counter: int) -> None:
         prev = previous(counter)
@@ -132,6 +165,10 @@ class CornerNode:
         self.has_run = True
         self.shell.state = STATE_RUNNING if command is not None or self.config.controller != "ftc" else STATE_DEGRADED
 
+    def _command_rejections(self) -> int:
+        counts = self.shell.monitor.per_message.get("SUP_CMD")
+        return 0 if counts is None else counts.errors + counts.not_valid_state
+
     def _sensor_rejections(self) -> int:
         """Sensor frames this node has rejected or held back (E2E) so far."""
         counts = self.shell.monitor.per_message
@@ -141,6 +178,7 @@ class CornerNode:
         """The cycle's sensors will not be complete (one was rejected): 0 A for it, on the bus."""
         self.partial, self.answered = None, cycle
         self.rejected_at_answer = self._sensor_rejections()
+        self.commands_rejected_at_answer = self._command_rejections()
         self._send(corner_ecu.passive_output(), counter)
         self.inputs.sent_setpoint(self.index, 0)
         self.shell.state = STATE_DEGRADED
@@ -157,6 +195,8 @@ class CornerNode:
                 shell.heartbeat_if_due()
                 batch = shell.receive_all(0.002)
                 for result in batch:
+                    if result.info.name == "SUP_CMD":
+                        self.commands_waited_out = False
                     counter = self.inputs.add(result.info.name, result.signals)
                     cycle = self.inputs.sensor_cycles  # of this frame (a sensor frame's counter wraps)
                     if counter is None or cycle == self.answered:
@@ -176,8 +216,14 @@ class CornerNode:
                     realtime = (self.inputs.sync or {}).get("TimingMode", LOCKSTEP) == REALTIME
                     waited = time.monotonic() - self.ready_since
                     if realtime or self._inputs_complete(self.ready, waited > WAIT_S) or waited > COMMAND_WAIT_S:
+                        if not realtime:
+                            self._count_missing_inputs(self.ready)
+                            if self.has_run and waited > self.longest_wait_s:
+                                self.longest_wait_s = waited
+                                shell.extra_summary["longest_lockstep_wait_s"] = round(waited, 4)
                         counter, self.ready = self.ready, None
                         self.answered, self.rejected_at_answer = self.ready_cycle, self._sensor_rejections()
+                        self.commands_rejected_at_answer = self._command_rejections()
                         self._step(counter)
                 elif self.has_run and self._plant_gone() and not self._run_finished():
                     now = time.monotonic()

@@ -182,6 +182,12 @@ def merged_summary(summaries: list[dict | None]) -> dict | None:
     if complete and len(summaries) > 1:
         merged["e2e_errors"] = sum(s.get("e2e_errors") or 0 for s in summaries)
         merged["e2e"] = {k: sum((s.get("e2e") or {}).get(k, 0) for s in summaries) for k in latest.get("e2e", {})}
+    waits: dict[str, int] = {}
+    for s in summaries:
+        for what, n in ((s or {}).get("lockstep_inputs_missing") or {}).items():
+            waits[what] = waits.get(what, 0) + n
+    if waits:
+        merged["lockstep_inputs_missing"] = waits
     merged["instances"] = len(summaries)
     return merged
 
@@ -357,6 +363,8 @@ def run_bench(args, out: Path, settings: dict, reference: PassiveReference | Non
         "node_failures": failures,
         "node_e2e_errors": {n: (summaries[n] or {}).get("e2e_errors") for n in senders},
         "node_e2e": {n: (summaries[n] or {}).get("e2e") for n in senders},
+        "lockstep_inputs_missing": {n: summaries[n]["lockstep_inputs_missing"] for n in senders
+                                   if (summaries[n] or {}).get("lockstep_inputs_missing")},
     })
     if injections:
         metrics["injections"] = injection_report(injections, decoded, codec, failures,
@@ -369,6 +377,11 @@ def run_bench(args, out: Path, settings: dict, reference: PassiveReference | Non
                         (reference.t_s, reference.roll_rad) if reference is not None else None)
     write_json_atomic(str(out / "metrics.json"), metrics)
     (out / "report.md").write_text(format_report(metrics, settings, plots))
+    if metrics["lockstep_inputs_missing"]:
+        missing = "; ".join(f"{node} {', '.join(f'{what} x{n}' for what, n in counts.items())}"
+                            for node, counts in metrics["lockstep_inputs_missing"].items())
+        print(f"hil run: cycles stepped without a present partner's input (lost, or waited for in vain; these "
+              f"cycles may differ from the in-process bench's): {missing}", file=sys.stderr)
     if failures:
         for failure in failures:
             last = "" if failure["last_frame_s"] is None else f", last heard at {failure['last_frame_s']:g} s simulated"

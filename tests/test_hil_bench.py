@@ -111,13 +111,15 @@ def test_the_chassis_law_over_the_bus_is_the_in_process_run_frame_for_frame(hil_
     run = hil_bench.run("--road", "T2", "--fault-corner", "FL", "--alpha", "0.2", "--fault-time", "1.5",
                         "--allocation", "chassis")
     assert run.returncode == 0, run.stderr
+    assert run.metrics["lockstep_inputs_missing"] == {}, run.stderr
     sim = PlantSimulation(road_from_spec("T2", 30.0, 3.67, None, 0), 6.0, fault=LeakFault("FL", 0.2, 1.5))
     result = InProcessBench(load_calibration(), CODEC, load_isolation_settings(), "ftc", allocation="chassis").run(sim)
     sequences = payloads_by_sender(run.log_lines)
     for i, corner in enumerate(("FL", "FR", "RL", "RR")):
         frames = sequences[f"ECU_{corner}_OUT"][:sim.n_periods]
         decoded = [CODEC.decode(CODEC.info(f"ECU_{corner}_OUT").frame_id, data, raw=True)[1] for data in frames]
-        assert [d["CurrentSetpoint"] for d in decoded] == result.setpoints_raw[:sim.n_periods, i].tolist()
+        assert [d["CurrentSetpoint"] for d in decoded] == result.setpoints_raw[:sim.n_periods, i].tolist(), \
+            f"lockstep inputs missing: {run.metrics.get('lockstep_inputs_missing')}"
     message = CODEC.database.get_message_by_name("SUP_CMD")
     states = {str(message.decode(data)["FtcState"]) for data in sequences["SUP_CMD"]}
     assert states == {"CHASSIS_CONTROL"}

@@ -99,6 +99,56 @@ def test_lockstep_in_threads_is_the_in_process_bench_frame_for_frame():
     assert reference.isolated_corner == "FL"
 
 
+def supervisor_meddled_at(nodes, cycle, how):
+    """The supervisor's step of its ``cycle``-th cycle is ``how``: "slow" (0.3 s longer) or "lost"
+    (its SUP_CMD is not sent)."""
+    supervisor = nodes.supervisor
+    step, send = supervisor._step, supervisor.shell.send
+
+    def meddled_step(counter):
+        if supervisor.cycles == cycle and how == "slow":
+            time.sleep(0.3)
+        step(counter)
+
+    def meddled_send(name, signals, **kwargs):
+        if not (name == "SUP_CMD" and supervisor.cycles == cycle and how == "lost"):
+            send(name, signals, **kwargs)
+
+    supervisor._step, supervisor.shell.send = meddled_step, meddled_send
+
+
+def test_a_slow_supervisor_step_is_waited_for_and_changes_nothing():
+    """A supervisor step that takes 0.3 s (a fixed 0.1 s wait at the corners ran out in User-Mode
+    Linux): the corners wait for its command, the run is the in-process bench's frame for frame."""
+    nodes = Nodes(allocation="chassis")
+    supervisor_meddled_at(nodes, 150, "slow")
+    try:
+        plant, summary = run_plant(nodes, simulation())
+    finally:
+        nodes.stop()
+    assert summary["completed"] and summary["stalls"] == 0
+    reference = InProcessBench(load_calibration(), CanCodec(), load_isolation_settings(), "ftc",
+                               allocation="chassis").run(simulation())
+    assert np.array_equal(plant.setpoint_log, reference.setpoints_raw[:simulation().n_periods])
+    assert all(not node.shell.lockstep_inputs_missing for node in nodes.corners.values()), [n.shell.lockstep_inputs_missing for n in nodes.corners.values()]
+
+
+def test_a_lost_command_is_counted_and_not_waited_out():
+    """The supervisor's command of one cycle never sent: each corner steps that cycle without it as soon
+    as the next command shows it lost (no timeout), counts it, and the plant does not stall."""
+    nodes = Nodes(allocation="chassis")  # (its commands move the dampers with no fault too)
+    supervisor_meddled_at(nodes, 150, "lost")
+    try:
+        plant, summary = run_plant(nodes, simulation())
+    finally:
+        nodes.stop()
+    assert summary["completed"] and summary["stalls"] == 0
+    assert all(node.shell.lockstep_inputs_missing == {"SUP_CMD": 1} for node in nodes.corners.values()), [n.shell.lockstep_inputs_missing for n in nodes.corners.values()]
+    reference = InProcessBench(load_calibration(), CanCodec(), load_isolation_settings(), "ftc",
+                               allocation="chassis").run(simulation())
+    assert not np.array_equal(plant.setpoint_log, reference.setpoints_raw[:simulation().n_periods])
+
+
 def test_when_the_supervisor_stops_the_corners_run_degraded_and_the_run_completes():
     nodes = Nodes()
     sim = simulation(3.0, LeakFault())
