@@ -7,6 +7,7 @@
     hil log --bus SPEC --out DIR [--time {wall,sim}]    record the bus: candump.log + run.mcap
     hil analyze LOG [--dbc PATH] [--out DIR] [--bitrate B]  metrics and plots from a candump log or run.mcap
     hil paper --in-process [--out DIR]                  the paper's T1/T2 study, table and figures
+    hil sweep SPEC --out DIR [--scheduler ADDR] [--workers N]  many scenarios in process on Dask
     hil busload [--dbc PATH] [--bitrate 500000] [LOG]   bus load from the DBC schedule or a candump log
     hil bus serve [--port N]                            run an embedded bus in the foreground
     hil bus start | stop | status                       a background embedded bus for separately started nodes
@@ -44,8 +45,8 @@ from hil.candump_log import LogFormatError, read_log
 from hil.log_analysis import LogContentError, analyze_file, format_report, write_plots
 from hil.paper import format_table, run_study, study_duration_s, write_study
 from hil.progress import Progress
-from hil.reference import meaningful_floors, normalised, passive_reference, verdict
-from hil.scenario import InProcessBench, metrics
+from hil.reference import in_process_run, passive_reference
+from hil.sweep import SweepError, run_sweep
 from plant_sim import dynamics
 from plant_sim.cli import add_scenario_arguments, simulation_from_args
 from plant_sim.leak_fault import FaultError
@@ -113,16 +114,8 @@ def _cmd_run(args) -> int:
     if not args.in_process:
         return _run_over_bus(args, sim)
     out = _output_dir(args.out)
-    calibration, codec, settings = load_calibration(), CanCodec(), load_isolation_settings()
-    bench = InProcessBench(calibration, codec, settings, args.controller, allocation=args.allocation)
     with Progress(sim.duration_s, "hil run (in process)") as progress:
-        result = bench.run(sim, progress.update_to)
-    data = metrics(sim, result)
-    data.update(normalised(data, passive_reference(sim, calibration, codec, settings).metrics,
-                           meaningful_floors(codec)))
-    data.update(verdict=verdict(data), controller=args.controller, allocation=args.allocation, road=sim.road.name,
-                fault_corner=sim.fault.corner, alpha=sim.fault.alpha, fault_time_s=sim.fault.onset_s,
-                mode="in-process")
+        result, data = in_process_run(sim, args.controller, args.allocation, progress.update_to)
     names = dynamics.output_names()
     keep = ["heave_m", "roll_rad", "pitch_rad", "heave_acc_mps2"] + [
         f"{p}_{c}{u}" for p, u in (("current", "_a"), ("force", "_n"), ("fdelta", "_n"), ("tyre_force", "_n"))
@@ -226,6 +219,10 @@ def _cmd_paper(args) -> int:
     return 0
 
 
+def _cmd_sweep(args) -> int:
+    return run_sweep(args.spec, Path(args.out), args.scheduler, args.workers)
+
+
 def _cmd_bus_serve(args) -> int:
     return serve(args.port, None)
 
@@ -310,6 +307,15 @@ def build_parser() -> argparse.ArgumentParser:
     log.add_argument("--ready-file", default=None, help=argparse.SUPPRESS)
     log.add_argument("--summary", default=None, help=argparse.SUPPRESS)
     log.set_defaults(handler=_cmd_log)
+    sweep = sub.add_parser("sweep", help="many scenarios in process on Dask: a grid or random draws from a TOML SPEC")
+    sweep.add_argument("spec", metavar="SPEC", help="TOML file: [grid] lists per hil run option, or [random] n, seed, "
+                       "ranges/choices (README: Sweeps)")
+    sweep.add_argument("--out", required=True, metavar="DIR", help="results.csv, summary.md and figures (resumed if there)")
+    sweep.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                       help="a running Dask scheduler, tcp://HOST:PORT (default: a local cluster on 127.0.0.1)")
+    sweep.add_argument("--workers", type=int, default=os.cpu_count() or 1, metavar="N",
+                       help="worker processes of the local cluster (default: one per CPU)")
+    sweep.set_defaults(handler=_cmd_sweep)
     analyze = sub.add_parser("analyze", help="decode a candump log, recompute the run's metrics and plots")
     analyze.add_argument("log", help="candump -L / -l log (ours or can-utils'), or an MCAP file of hil log "
                          "(also one whose logger was killed: read up to its last complete chunk)")
@@ -357,7 +363,7 @@ def main(argv: list[str] | None = None) -> int:
         return args.handler(args)
     except (UsageError, CodecError, LogFormatError, EmbeddedBusDown, ParameterError, FaultError,
             RoadError, SimulationError, CalibrationError, ControllerFileError, FdiCalibrationError,
-            LogContentError, McapFormatError) as exc:
+            LogContentError, McapFormatError, SweepError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except BrokenPipeError:  # output piped into head & co.: not an error

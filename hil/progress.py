@@ -20,8 +20,9 @@ LINE_INTERVAL_S = 2.0
 class Progress:
     """``update_to(done)`` with ``done`` in the unit of ``total``; ``close()`` (or ``with``) ends it."""
 
-    def __init__(self, total: float, description: str, unit: str = "s", stream=None):
+    def __init__(self, total: float, description: str, unit: str = "s", stream=None, decimals: int = 1):
         self.total, self.description, self.unit = float(total), description, unit
+        self.decimals = decimals  # of ``done`` in the lines and the bar
         self.stream = stream if stream is not None else sys.stderr
         self.started = time.monotonic()
         self.done = 0.0
@@ -32,7 +33,7 @@ class Progress:
             columns, rows = shutil.get_terminal_size(fallback=(100, 24))
             self._bar = tqdm(total=self.total, desc=description, unit=unit, file=self.stream, leave=True,
                              ncols=columns or 100, nrows=rows or 24,
-                             bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.1f}/{total:g} " + unit
+                             bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:." + str(decimals) + "f}/{total:g} " + unit
                                         + " [{elapsed}<{remaining}]")
         else:
             self._line("started")
@@ -56,7 +57,7 @@ class Progress:
         now = time.monotonic()
         if now - self._last_line >= LINE_INTERVAL_S:
             self._last_line = now
-            self._line(f"{done:.1f} / {self.total:g} {self.unit}")
+            self._line(f"{done:.{self.decimals}f} / {self.total:g} {self.unit}")
 
     def note(self, text: str) -> None:
         """A line of its own (above the bar on a terminal)."""

@@ -12,7 +12,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hil.scenario import InProcessBench, metrics
+from dbc.codec import CanCodec
+from ecu.calibration import load_calibration
+from ecu.fdi_calibration import load_isolation_settings
+from hil.scenario import InProcessBench, ScenarioResult, metrics
 from plant_sim import dynamics
 from plant_sim.simulation import PlantSimulation
 
@@ -71,3 +74,20 @@ def verdict(ratios: dict) -> str:
     prices = [f"{label} {ratios[name]:.2f}x" for key, (name, label) in NORMALISED.items()
               if key != "roll_rms_rad" and ratios.get(name) is not None]
     return f"roll {roll:.2f}x passive: {judgement}" + (f" ({', '.join(prices)})" if prices else "")
+
+
+def in_process_run(sim: PlantSimulation, controller: str, allocation: str,
+                   progress=None) -> tuple[ScenarioResult, dict]:
+    """One scenario in process with the stored ECU data, and its metrics.json as ``hil run
+    --in-process`` writes it (``hil sweep`` rows too): the run's metrics, each RMS over the passive
+    run's (``normalised``), the verdict and the scenario's names."""
+    calibration, codec, settings = load_calibration(), CanCodec(), load_isolation_settings()
+    bench = InProcessBench(calibration, codec, settings, controller, allocation=allocation)
+    result = bench.run(sim, progress)
+    data = metrics(sim, result)
+    data.update(normalised(data, passive_reference(sim, calibration, codec, settings).metrics,
+                           meaningful_floors(codec)))
+    data.update(verdict=verdict(data), controller=controller, allocation=allocation, road=sim.road.name,
+                fault_corner=sim.fault.corner, alpha=sim.fault.alpha, fault_time_s=sim.fault.onset_s,
+                mode="in-process")
+    return result, data
