@@ -11,10 +11,17 @@ scores: the residual's noise is the quantised slope of tanh(v) times the current
     persistence = PERSISTENCE cycles,
 written to ``ecu/fdi_calibration.json`` with the statistics they came from (the ECUs read it with
 ``ecu.fdi_calibration``).
+
+    python -m hil.fdi_thresholds [OUT.json] [--scheduler tcp://HOST:PORT | --workers N]
+
+runs the fault-free runs one after the other in this process, or, with ``--scheduler`` or
+``--workers``, as tasks on a Dask cluster (``hil.sweep.dask_client``: the running one, or a local
+one of N processes): the same scores, so the same thresholds.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 from pathlib import Path
@@ -27,6 +34,7 @@ from ecu.calibration import load_calibration
 from ecu.fault_isolation import IsolationSettings
 from ecu.fdi_calibration import FDI_CALIBRATION_PATH
 from hil.scenario import InProcessBench
+from hil.sweep import SweepError, dask_client
 from plant_sim.roads import road_from_spec
 from plant_sim.simulation import PlantSimulation
 
@@ -50,21 +58,36 @@ def pure_fault_separation(design) -> float:
     return float(min(ratios))
 
 
-def fault_free_scores(calibration, codec, allocation: str) -> dict:
-    """Largest GLR score of each fault-free run with one supervisor law (nothing isolated)."""
+def fault_free_score(calibration, codec, allocation: str, road: str, duration: float, seed: int) -> float:
+    """Largest GLR score of one fault-free run with one supervisor law (nothing isolated)."""
     never = IsolationSettings(float("inf"), float("inf"), 1 << 30)
     bench = InProcessBench(calibration, codec, never, "ftc", allocation=allocation)
-    stats = {}
-    for road, duration, seed in FAULT_FREE_RUNS:
-        sim = PlantSimulation(road_from_spec(road, 30.0, 3.67, duration, seed), duration)
-        stats[f"{allocation}: {road} seed {seed}"] = float(bench.run(sim).scores.max())
-    return stats
+    sim = PlantSimulation(road_from_spec(road, 30.0, 3.67, duration, seed), duration)
+    return float(bench.run(sim).scores.max())
 
 
-def derive(calibration, codec) -> dict:
-    stats = {}
-    for allocation in FAULT_FREE_LAWS:
-        stats.update(fault_free_scores(calibration, codec, allocation))
+def _fault_free_score_task(calibration, allocation: str, road: str, duration: float, seed: int) -> float:
+    """``fault_free_score`` on a Dask worker, with a codec of its own (the DBC's, as here)."""
+    return fault_free_score(calibration, CanCodec(), allocation, road, duration, seed)
+
+
+def fault_free_scores(calibration, codec, allocation: str, runs=FAULT_FREE_RUNS) -> dict:
+    """Largest GLR score of each fault-free run with one supervisor law, in this process."""
+    return {f"{allocation}: {road} seed {seed}": fault_free_score(calibration, codec, allocation, road, duration, seed)
+            for road, duration, seed in runs}
+
+
+def derive(calibration, codec, runs=FAULT_FREE_RUNS, client=None) -> dict:
+    """The thresholds; the runs on a Dask ``client``'s cluster if one is given, else here."""
+    if client is None:
+        stats = {}
+        for allocation in FAULT_FREE_LAWS:
+            stats.update(fault_free_scores(calibration, codec, allocation, runs))
+    else:
+        jobs = [(allocation, *run) for allocation in FAULT_FREE_LAWS for run in runs]
+        futures = [client.submit(_fault_free_score_task, calibration, *job, pure=False, retries=2) for job in jobs]
+        stats = {f"{allocation}: {road} seed {seed}": score
+                 for (allocation, road, _, seed), score in zip(jobs, client.gather(futures))}
     worst = max(stats.values())
     design = fdi.make_design(calibration, sensor_quantiser(codec).lsb)
     return {"detect_threshold": SAFETY * worst,
@@ -75,9 +98,27 @@ def derive(calibration, codec) -> dict:
             "generated_by": "python -m hil.fdi_thresholds"}
 
 
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        raise SweepError(message)
+
+
 def main(argv=None) -> int:
-    out = Path(argv[0]) if argv else FDI_CALIBRATION_PATH
-    data = derive(load_calibration(), CanCodec())
+    parser = _Parser(prog="python -m hil.fdi_thresholds", description=__doc__.splitlines()[0])
+    parser.add_argument("out", nargs="?", default=str(FDI_CALIBRATION_PATH), help="output JSON")
+    parser.add_argument("--scheduler", default=None, metavar="ADDRESS", help="a running Dask scheduler")
+    parser.add_argument("--workers", type=int, default=None, metavar="N", help="a local Dask cluster of N processes")
+    try:
+        args = parser.parse_args(argv)
+        if args.scheduler or args.workers is not None:
+            with dask_client(args.scheduler, 1 if args.workers is None else args.workers) as client:
+                data = derive(load_calibration(), CanCodec(), client=client)
+        else:
+            data = derive(load_calibration(), CanCodec())
+    except SweepError as exc:
+        print(f"python -m hil.fdi_thresholds: error: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
     out.write_text(json.dumps(data, indent=1) + "\n")
     print(f"detect_threshold {data['detect_threshold']:.1f}, separation_ratio "
           f"{data['separation_ratio']:.3f}, persistence {data['persistence']} -> {out}")

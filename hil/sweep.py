@@ -21,6 +21,7 @@ written once, when its result comes back. At the end: DIR/summary.md and its fig
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import hashlib
 import itertools
@@ -400,18 +401,26 @@ def _plots(out: Path, tables: dict) -> list[str]:
     return written
 
 
-def _client(scheduler: str | None, workers: int):
-    """(client, local cluster or None). dask.distributed is imported here, not with the module: it
-    takes about a second, which every other ``hil`` command (each run's logger too) would pay."""
+@contextlib.contextmanager
+def dask_client(scheduler: str | None, workers: int):
+    """A Dask client of the running cluster at ``scheduler``, else of a local cluster of ``workers``
+    processes (one thread each) on 127.0.0.1 without a dashboard, closed at the end.
+    dask.distributed is imported here, not with the module: it takes about a second, which every
+    other ``hil`` command (each run's logger too) would pay."""
     from dask.distributed import Client, LocalCluster
     if scheduler:
         try:
-            return Client(scheduler, timeout="15s"), None
+            client = Client(scheduler, timeout="5s")
         except (OSError, TimeoutError, ValueError) as exc:
             raise SweepError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
-    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                           dashboard_address=None, silence_logs=logging.ERROR)
-    return Client(cluster), cluster
+        with client:
+            yield client
+        return
+    if workers < 1:
+        raise SweepError(f"--workers must be >= 1, got {workers}")
+    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None, silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
+        yield client
 
 
 def run_sweep(spec_path: str, out: Path, scheduler: str | None = None, workers: int = 2, stream=None) -> int:
@@ -435,30 +444,26 @@ def run_sweep(spec_path: str, out: Path, scheduler: str | None = None, workers: 
     started = time.monotonic()
     simulated_s = 0.0
     if todo:
-        from dask.distributed import as_completed  # (see _client)
-        client, cluster = _client(scheduler, workers)
+        from dask.distributed import as_completed  # (see dask_client)
         try:
-            futures = {client.submit(run_scenario, s, key=f"hil-sweep-{scenario_key(s)}", pure=False, retries=2): s
-                       for s in todo}
-            with Progress(len(todo), "hil sweep", unit="scenarios", stream=stream, decimals=0) as progress:
-                for count, future in enumerate(as_completed(futures), start=1):
-                    try:
-                        row = future.result()
-                    except Exception as exc:  # (a task Dask gave up on, e.g. its workers kept dying)
-                        scenario = futures[future]
-                        row = {KEY_COLUMN: scenario_key(scenario), **scenario,
-                               ERROR_COLUMN: f"{type(exc).__name__}: {exc}".splitlines()[0]}
-                    results.append(row, spec_keys)
-                    simulated_s += _number(row.get("sim_s")) or 0.0
-                    progress.update_to(count)
+            with dask_client(scheduler, workers) as client:
+                futures = {client.submit(run_scenario, s, key=f"hil-sweep-{scenario_key(s)}", pure=False,
+                                         retries=2): s for s in todo}
+                with Progress(len(todo), "hil sweep", unit="scenarios", stream=stream, decimals=0) as progress:
+                    for count, future in enumerate(as_completed(futures), start=1):
+                        try:
+                            row = future.result()
+                        except Exception as exc:  # (a task Dask gave up on, e.g. its workers kept dying)
+                            scenario = futures[future]
+                            row = {KEY_COLUMN: scenario_key(scenario), **scenario,
+                                   ERROR_COLUMN: f"{type(exc).__name__}: {exc}".splitlines()[0]}
+                        results.append(row, spec_keys)
+                        simulated_s += _number(row.get("sim_s")) or 0.0
+                        progress.update_to(count)
         except KeyboardInterrupt:
             print(f"hil sweep: interrupted; {len(results.rows)} rows in {out / RESULT_FILE} (rerun to resume)",
                   file=stream)
             raise
-        finally:
-            client.close()
-            if cluster is not None:
-                cluster.close()
     wall_s = time.monotonic() - started
     keys = {scenario_key(s) for s in scenarios}
     rows = [r for r in results.rows if r[KEY_COLUMN] in keys]

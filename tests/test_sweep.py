@@ -189,3 +189,24 @@ def test_a_sweep_on_a_separate_cluster_survives_a_killed_worker(tmp_path):
                 pass
             process.wait(30)
         log.close()
+
+
+def test_the_fdi_thresholds_on_a_dask_cluster_are_the_ones_derived_here():
+    from dbc.codec import CanCodec
+    from ecu.calibration import load_calibration
+    from hil.fdi_thresholds import derive
+    from hil.sweep import dask_client
+    runs = [("iso8608:B", 2.0, 3), ("iso8608:C", 2.0, 4)]
+    here = derive(load_calibration(), CanCodec(), runs)
+    with dask_client(None, 2) as client:
+        there = derive(load_calibration(), CanCodec(), runs, client=client)
+    assert there == here and len(here["derived_from"]["max_fault_free_score"]) == 4
+
+
+def test_the_fdi_thresholds_bad_flag_is_one_line(tmp_path, capsys):
+    from hil.fdi_thresholds import main as thresholds_main
+    out = str(tmp_path / "thresholds.json")
+    assert thresholds_main([out, "--workers", "0"]) == 2
+    assert thresholds_main([out, "--scheduler", "tcp://127.0.0.1:1"]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 2 and "--workers must be >= 1" in lines[0] and "cannot reach the Dask scheduler" in lines[1]
