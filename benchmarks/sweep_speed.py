@@ -5,11 +5,17 @@
 The same random SPEC (ISO 8608 B/C roads, leaks at any corner or none, FTC) into a fresh DIR
 each time; wall time from submission to the last row (each worker's start-up and first numba
 cache load included, as a user sees it). Prints scenarios/s, simulated s per wall s and the
-2-worker/1-worker ratio (the issue asks >= 1.7 on 2 cores).
+2-worker/1-worker ratio (the issue asks >= 1.7 on 2 cores). With ``--cluster`` the same SPEC also
+goes to a scheduler and two workers started as separate processes on 127.0.0.1 (``dask scheduler``,
+``dask worker``), and the rows are compared with the local cluster's (every column but wall_s).
 """
 
 import argparse
+import csv
 import io
+import json
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -33,6 +39,7 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenarios", type=int, default=24)
     parser.add_argument("--duration", type=float, default=4.0)
+    parser.add_argument("--cluster", action="store_true", help="also on a separately started scheduler + 2 workers")
     args = parser.parse_args()
     rates = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -46,7 +53,40 @@ def main():
             print(f"{workers} worker(s): {args.scenarios} scenarios of {args.duration:g} s in {wall_s:.1f} s: "
                   f"{rates[workers]:.2f} scenarios/s, {args.scenarios * args.duration / wall_s:.1f} simulated s "
                   f"per wall s (exit {code})")
-    print(f"2 workers / 1 worker: {rates[2] / rates[1]:.2f}x   target >= 1.7x on 2 cores")
+        print(f"2 workers / 1 worker: {rates[2] / rates[1]:.2f}x   target >= 1.7x on 2 cores")
+        if args.cluster:
+            separate_cluster(spec, Path(tmp), args)
+
+
+def rows_of(out: Path) -> dict:
+    with open(out / "results.csv", newline="") as handle:
+        return {row["scenario"]: {k: v for k, v in row.items() if k != "wall_s"} for row in csv.DictReader(handle)}
+
+
+def separate_cluster(spec: Path, tmp: Path, args) -> None:
+    dask = str(Path(sys.executable).with_name("dask"))
+    scheduler_file = tmp / "scheduler.json"
+    log = open(tmp / "cluster.log", "w")
+    processes = [subprocess.Popen([dask, "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+                                   "--scheduler-file", str(scheduler_file)], stdout=log, stderr=log)]
+    try:
+        while not scheduler_file.exists():
+            time.sleep(0.2)
+        address = json.loads(scheduler_file.read_text())["address"]
+        processes += [subprocess.Popen([dask, "worker", "--scheduler-file", str(scheduler_file), "--nthreads", "1",
+                                        "--host", "127.0.0.1", "--no-dashboard"], stdout=log, stderr=log)
+                      for _ in range(2)]
+        started = time.perf_counter()
+        code = run_sweep(str(spec), tmp / "cluster", scheduler=address, stream=io.StringIO())
+        wall_s = time.perf_counter() - started
+        same = rows_of(tmp / "cluster") == rows_of(tmp / "out2")
+        print(f"separate cluster (scheduler + 2 workers at {address}): {args.scenarios} scenarios in {wall_s:.1f} s "
+              f"(exit {code}); rows identical to the local cluster's (all but wall_s): {'yes' if same else 'NO'}")
+    finally:
+        for process in processes:
+            process.kill()
+            process.wait()
+        log.close()
 
 
 if __name__ == "__main__":

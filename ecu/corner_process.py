@@ -88,6 +88,8 @@ class CornerNode:
         corner_ecu.corner_step(self.config, self.state, [0] * 16, [0] * 4, None)
         # join the bus last: frames queued while starting would be answered late
         self.shell = NodeShell(f"ECU_{corner}", args.bus, codec=codec, listen=listen, inject=args.inject)
+        self.joined_s = time.monotonic()
+        self.supervisor_heartbeat_s = codec.info("HB_SUPERVISOR").cycle_time_s
         self.inputs = CycleInputs()
         self.ready: int | None = None  # counter of a cycle whose sensors are complete
         self.ready_cycle = 0  # its CycleInputs.sensor_cycles (the counter wraps every 16 cycles)
@@ -123,7 +125,14 @@ class CornerNode:
                    for i, name in enumerate(OUTPUT_MESSAGES))
 
     def _supervisor_present(self) -> bool:
-        return self._recent_message("SUP_CMD") or self.shell.heard_recently("SUPERVISOR", PRESENCE_S)
+        """Heard within ``PRESENCE_S``; or not heard since this corner joined the bus less than two of
+        its heartbeat periods ago: unknown yet, so waited for (the plant starts once it has heard all
+        five ECUs, and a corner that joined after the supervisor's last heartbeat had not: it ran cycle
+        1 without the command of cycle 0, a chassis-law run differing from the in-process one there)."""
+        if self._recent_message("SUP_CMD") or self.shell.heard_recently("SUPERVISOR", PRESENCE_S):
+            return True
+        never_heard = "SUPERVISOR" not in self.shell.last_heard_s
+        return never_heard and time.monotonic() - self.joined_s < 2 * self.supervisor_heartbeat_s
 
     def _inputs_complete(self, counter: int, corners_waited_out: bool = False) -> bool:
         if not corners_waited_out and self._corner_setpoints_missing(counter):

@@ -99,15 +99,15 @@ def test_lockstep_in_threads_is_the_in_process_bench_frame_for_frame():
     assert reference.isolated_corner == "FL"
 
 
-def supervisor_meddled_at(nodes, cycle, how):
-    """The supervisor's step of its ``cycle``-th cycle is ``how``: "slow" (0.3 s longer) or "lost"
-    (its SUP_CMD is not sent)."""
+def supervisor_meddled_at(nodes, cycle, how, seconds=0.3):
+    """The supervisor's step of its ``cycle``-th cycle is ``how``: "slow" (``seconds`` longer) or
+    "lost" (its SUP_CMD is not sent)."""
     supervisor = nodes.supervisor
     step, send = supervisor._step, supervisor.shell.send
 
     def meddled_step(counter):
         if supervisor.cycles == cycle and how == "slow":
-            time.sleep(0.3)
+            time.sleep(seconds)
         step(counter)
 
     def meddled_send(name, signals, **kwargs):
@@ -147,6 +147,59 @@ def test_a_lost_command_is_counted_and_not_waited_out():
     reference = InProcessBench(load_calibration(), CanCodec(), load_isolation_settings(), "ftc",
                                allocation="chassis").run(simulation())
     assert not np.array_equal(plant.setpoint_log, reference.setpoints_raw[:simulation().n_periods])
+
+
+def test_a_corner_that_has_not_heard_the_supervisor_yet_waits_for_its_command(monkeypatch):
+    """Each corner joins the bus just after a supervisor heartbeat, and the plant starts as soon as
+    it has heard the last one: at cycle 1 that corner had not heard the supervisor yet (its next
+    heartbeat is 0.1 s away), whose command of cycle 0 comes 50 ms late. Unknown is not absent: it
+    waits for it, and the chassis-law run is the in-process one frame for frame (taken as absent, it
+    had differed at cycle 1: 4 of 4 runs of this test, and the chassis frame-for-frame test once on
+    a loaded host and once in UML)."""
+    nodes = Nodes(corners=(), allocation="chassis")
+    supervisor_meddled_at(nodes, 0, "slow", seconds=0.05)
+    heartbeat = threading.Event()
+    send = nodes.supervisor.shell.send
+
+    def watched_send(name, signals, **kwargs):
+        send(name, signals, **kwargs)
+        if name == "HB_SUPERVISOR":
+            heartbeat.set()
+
+    nodes.supervisor.shell.send = watched_send
+    shell = corner_process.NodeShell
+
+    def joining_after_a_heartbeat(*args, **kwargs):
+        heartbeat.clear()
+        assert heartbeat.wait(10.0)
+        return shell(*args, **kwargs)
+
+    monkeypatch.setattr(corner_process, "NodeShell", joining_after_a_heartbeat)
+    sim = simulation(0.5, LeakFault())
+    plant = make_plant(nodes, sim)
+    try:
+        for corner in CORNERS:
+            node = corner_process.CornerNode(corner_process.parse_args(["--corner", corner, "--bus", nodes.bus]))
+            nodes.corners[corner] = node
+            nodes.start(node)
+        plant, summary = run_plant(nodes, sim, plant)
+    finally:
+        nodes.stop()
+    reference = InProcessBench(load_calibration(), CanCodec(), load_isolation_settings(), "ftc",
+                               allocation="chassis").run(simulation(0.5, LeakFault()))
+    assert summary["completed"] and np.array_equal(plant.setpoint_log, reference.setpoints_raw[:sim.n_periods])
+
+
+def test_a_corner_takes_the_supervisor_as_present_until_it_has_had_time_to_hear_it():
+    node = corner_process.CornerNode(corner_process.parse_args(["--corner", "FL", "--bus", "virtual:presence"]))
+    try:
+        assert node._supervisor_present()  # just joined, nothing heard: unknown, so waited for
+        node.joined_s -= 2 * node.supervisor_heartbeat_s
+        assert not node._supervisor_present()  # two heartbeat periods without one: absent
+        node.shell.last_heard_s["SUPERVISOR"] = time.monotonic()
+        assert node._supervisor_present()
+    finally:
+        node.shell.close()
 
 
 def test_when_the_supervisor_stops_the_corners_run_degraded_and_the_run_completes():
@@ -275,6 +328,7 @@ def _scripted_corner(batches):
         node.has_run = True
 
     node.shell.receive_all, node._step = receive_all, step
+    node.joined_s -= 1.0  # long enough on the bus to know there is no supervisor (none waited for)
     return node, answered
 
 
