@@ -224,6 +224,7 @@ class ResultsFile:
         self.path = path
         self.columns: list[str] | None = None
         self.rows: list[dict] = []
+        self.pending: list[dict] = []  # error rows that came before the first row with metrics
         if path.exists():
             self._read()
 
@@ -246,22 +247,38 @@ class ResultsFile:
         return {row[KEY_COLUMN] for row in self.rows}
 
     def append(self, row: dict, spec_keys: list[str]) -> None:
+        """Write one row. The header comes from the first row with metrics (an error row before it
+        waits for it, or for ``finish``)."""
+        if self.columns is None and row.get(ERROR_COLUMN):
+            self.pending.append(row)
+            return
         if self.columns is None:
             metrics_keys = [k for k in row if k not in (KEY_COLUMN, ERROR_COLUMN, *spec_keys)]
-            self.columns = [KEY_COLUMN, *spec_keys, *metrics_keys, ERROR_COLUMN]
-            with open(self.path, "w", newline="") as handle:
-                csv.writer(handle).writerow(self.columns)
+            self._start([KEY_COLUMN, *spec_keys, *metrics_keys, ERROR_COLUMN])
         cells = {k: _cell(v) for k, v in row.items()}
-        if ERROR_COLUMN not in row or not row[ERROR_COLUMN]:
+        if not row.get(ERROR_COLUMN):
             unknown = set(cells) - set(self.columns)
             if unknown:
-                raise SweepError(f"{self.path}: rows of another sweep (no column {sorted(unknown)[0]}); "
-                                 f"choose another --out")
+                raise SweepError(f"{self.path}: its columns are another sweep's or version's (no column "
+                                 f"{sorted(unknown)[0]}); choose another --out")
         with open(self.path, "a", newline="") as handle:
             csv.DictWriter(handle, self.columns, extrasaction="ignore").writerow(cells)
             handle.flush()
             os.fsync(handle.fileno())
         self.rows.append({c: cells.get(c, "") for c in self.columns})
+
+    def _start(self, columns: list[str]) -> None:
+        self.columns = columns
+        with open(self.path, "w", newline="") as handle:
+            csv.writer(handle).writerow(self.columns)
+        pending, self.pending = self.pending, []
+        for row in pending:
+            self.append(row, [])
+
+    def finish(self, spec_keys: list[str]) -> None:
+        """Only error rows came: written under the SPEC's columns."""
+        if self.columns is None and self.pending:
+            self._start([KEY_COLUMN, *spec_keys, ERROR_COLUMN])
 
 
 def _number(text) -> float | None:
@@ -460,6 +477,7 @@ def run_sweep(spec_path: str, out: Path, scheduler: str | None = None, workers: 
                         results.append(row, spec_keys)
                         simulated_s += _number(row.get("sim_s")) or 0.0
                         progress.update_to(count)
+                results.finish(spec_keys)
         except KeyboardInterrupt:
             print(f"hil sweep: interrupted; {len(results.rows)} rows in {out / RESULT_FILE} (rerun to resume)",
                   file=stream)

@@ -210,3 +210,15 @@ def test_the_fdi_thresholds_bad_flag_is_one_line(tmp_path, capsys):
     assert thresholds_main([out, "--scheduler", "tcp://127.0.0.1:1"]) == 2
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 2 and "--workers must be >= 1" in lines[0] and "cannot reach the Dask scheduler" in lines[1]
+
+
+def test_a_scenario_that_cannot_run_is_a_row_with_its_error_and_the_header_waits_for_metrics(tmp_path):
+    from hil.sweep import ResultsFile
+    failed = run_scenario({"road": "T9"})  # (load_spec refuses it; a worker can still meet such errors)
+    assert "unknown road" in failed["error"]
+    results = ResultsFile(tmp_path / "results.csv")
+    results.append(failed, ["road"])
+    results.append(run_scenario({"road": "T2", "duration": 0.5}), ["road", "duration"])
+    rows = read_rows(tmp_path)
+    assert [r["road"] for r in rows] == ["T9", "T2"] and "roll_rms_rad" in rows[0]
+    assert "unknown road" in rows[0]["error"] and rows[0]["roll_rms_rad"] == "" and rows[1]["error"] == ""
