@@ -33,9 +33,11 @@ class PassiveReference:
     roll_rad: np.ndarray  # roll at each sample (the overlay of roll.png)
 
 
-def passive_reference(sim: PlantSimulation, calibration, codec, settings) -> PassiveReference:
-    """The same scenario in process with the passive dampers (0 A): its metrics and roll trace."""
-    result = InProcessBench(calibration, codec, settings, "passive").run(sim)
+def passive_reference(sim: PlantSimulation, calibration, codec, settings, bench=None) -> PassiveReference:
+    """The same scenario in process with the passive dampers (0 A): its metrics and roll trace
+    (``bench``: a passive ``InProcessBench`` of these data, to run on instead of a new one)."""
+    bench = bench or InProcessBench(calibration, codec, settings, "passive")
+    result = bench.run(sim)
     t = np.arange(result.table.shape[0]) * sim.ecu_period_s
     return PassiveReference(metrics(sim, result), t, result.table[:, dynamics.OUT_ROLL].copy())
 
@@ -76,17 +78,23 @@ def verdict(ratios: dict) -> str:
     return f"roll {roll:.2f}x passive: {judgement}" + (f" ({', '.join(prices)})" if prices else "")
 
 
-def in_process_run(sim: PlantSimulation, controller: str, allocation: str,
-                   progress=None) -> tuple[ScenarioResult, dict]:
+def in_process_run(sim: PlantSimulation, controller: str, allocation: str, progress=None,
+                   benches: dict | None = None) -> tuple[ScenarioResult, dict]:
     """One scenario in process with the stored ECU data, and its metrics.json as ``hil run
     --in-process`` writes it (``hil sweep`` rows too): the run's metrics, each RMS over the passive
-    run's (``normalised``), the verdict and the scenario's names."""
+    run's (``normalised``), the verdict and the scenario's names. ``benches``, (controller,
+    allocation) -> ``InProcessBench``, keeps the benches built for one scenario for the next (a
+    bench is its nodes' configuration only: 0.4 s of a 4 s scenario's 0.95 s went to building
+    two, the fixed-point designs' state bounds mostly)."""
+    benches = {} if benches is None else benches
     calibration, codec, settings = load_calibration(), CanCodec(), load_isolation_settings()
-    bench = InProcessBench(calibration, codec, settings, controller, allocation=allocation)
-    result = bench.run(sim, progress)
+    for key in ((controller, allocation), ("passive", "paper")):
+        if key not in benches:
+            benches[key] = InProcessBench(calibration, codec, settings, key[0], allocation=key[1])
+    result = benches[controller, allocation].run(sim, progress)
     data = metrics(sim, result)
-    data.update(normalised(data, passive_reference(sim, calibration, codec, settings).metrics,
-                           meaningful_floors(codec)))
+    reference = passive_reference(sim, calibration, codec, settings, benches["passive", "paper"])
+    data.update(normalised(data, reference.metrics, meaningful_floors(codec)))
     data.update(verdict=verdict(data), controller=controller, allocation=allocation, road=sim.road.name,
                 fault_corner=sim.fault.corner, alpha=sim.fault.alpha, fault_time_s=sim.fault.onset_s,
                 mode="in-process")

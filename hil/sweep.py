@@ -197,13 +197,17 @@ def _random(table: dict, where: str) -> list[dict]:
     return [{key: values[i] for key, values in draws.items()} for i in range(n)]
 
 
+_BENCHES: dict = {}  # a worker process's in-process benches, built once (hil.reference.in_process_run)
+
+
 def run_scenario(scenario: dict) -> dict:
     """One scenario's row (a Dask task): its key, SPEC values and ``hil run --in-process`` metrics;
     ``error`` says why a scenario could not run."""
     row = {KEY_COLUMN: scenario_key(scenario), **scenario}
     try:
         sim = simulation_from_args(scenario_args(scenario))
-        _, data = in_process_run(sim, scenario.get("controller", "ftc"), scenario.get("allocation", "paper"))
+        _, data = in_process_run(sim, scenario.get("controller", "ftc"), scenario.get("allocation", "paper"),
+                                 benches=_BENCHES)
     except (SweepError, *SCENARIO_ERRORS) as exc:
         return {**row, ERROR_COLUMN: str(exc)}
     return {**row, **{k: v for k, v in data.items() if k not in scenario and k != KEY_COLUMN}, ERROR_COLUMN: ""}

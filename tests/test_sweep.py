@@ -98,7 +98,8 @@ def test_a_row_is_hil_run_in_process_of_the_same_scenario(tmp_path):
                  "--fault-time", "0.5", "--allocation", "chassis", "--plant-param", "ms_kg=2235",
                  "--out", str(tmp_path / "run")]) == 0
     expected = json.loads((tmp_path / "run" / "metrics.json").read_text())
-    row = run_scenario(scenario)
+    run_scenario({"road": "T1", "duration": 1.0, "allocation": "chassis", "fault_corner": "RR", "alpha": 0.5})
+    row = run_scenario(scenario)  # (on the benches of the scenario before: a bench keeps nothing of a run)
     assert row[KEY_COLUMN] == scenario_key(scenario) and row["error"] == ""
     for key, value in expected.items():
         if key not in scenario and key != "wall_s":  # (wall_s: this machine's speed)
