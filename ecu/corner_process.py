@@ -11,13 +11,13 @@ supervisor is present, until the command of k has come instead (k-1's was lost) 
 was rejected since cycle k-1 was answered, or ``COMMAND_WAIT_S`` has passed; after such a timeout it
 does not wait for commands again until one is heard (a supervisor that keeps its heartbeat but sends
 none). A cycle stepped without an input of a present partner is counted
-(``NodeShell.input_missing``): it may differ from the in-process bench's. (A fixed 0.1 s wait ran out in User-Mode Linux, where a supervisor step can take
-that long: a chassis-law run differed from the in-process one at one cycle.) In real time it uses
-the latest it has. With a backlog (busy, just started, or frozen) it reads on until it has caught up
-(a batch of ``NodeShell.receive_all`` that is not full) and answers the latest cycle only: a stale
-cycle's answer whose counter happened to match the plant's current cycle made the plant wait for a
-corner still working through its backlog (a second stall after a 1.5 s freeze, in one of five host
-runs).
+(``NodeShell.input_missing``): it may differ from the in-process bench's. (A fixed 0.1 s wait ran
+out in User-Mode Linux, where a supervisor step can take that long: a chassis-law run differed from
+the in-process one at one cycle.) In real time it uses the latest it has. With a backlog (busy, just
+started, or frozen) it reads on until it has caught up (a batch of ``NodeShell.receive_all`` that is
+not full) and answers the latest cycle only: a stale cycle's answer whose counter happened to match
+the plant's current cycle made the plant wait for a corner still working through its backlog (a
+second stall after a 1.5 s freeze, in one of five host runs).
 Without the supervisor's command it runs the nominal law without compensation; with stale
 sensors (after having run) it sends the passive output (0 A, PASSIVE_FALLBACK) every period on
 its own clock. A cycle whose sensor frames stay incomplete because one of them was rejected
@@ -121,8 +121,9 @@ class CornerNode:
     def _corner_setpoints_missing(self, counter: int) -> bool:
         """Another present corner's setpoint of k-1 has not come (none before the first cycle computed)."""
         prev = previous(counter)
-        return self.has_run and any(i != self.index and self._recent_message(name) and i not in self.inputs.setpoints.get(prev, {})
-                   for i, name in enumerate(OUTPUT_MESSAGES))
+        got = self.inputs.setpoints.get(prev, {})
+        return self.has_run and any(i != self.index and self._recent_message(name) and i not in got
+                                    for i, name in enumerate(OUTPUT_MESSAGES))
 
     def _supervisor_present(self) -> bool:
         """Heard within ``PRESENCE_S``; or not heard since this corner joined the bus less than two of

@@ -346,8 +346,10 @@ def write_summary(out: Path, rows: list[dict], header: list[str]) -> list[str]:
                          + (f"{np.mean(delays):.3f} | {max(delays):.3f} |" if delays else "– | – |"))
         lines.append("")
     if tables["false_alarms"]:
-        lines += ["## False alarms (fault-free runs)", "", "| road | runs | runs with an isolation |", "| --- | --- | --- |"]
-        lines += [f"| {road} | {c['runs']} | {c['false_alarms']} |" for road, c in sorted(tables["false_alarms"].items())]
+        lines += ["## False alarms (fault-free runs)", "", "| road | runs | runs with an isolation |",
+                  "| --- | --- | --- |"]
+        lines += [f"| {road} | {c['runs']} | {c['false_alarms']} |"
+                  for road, c in sorted(tables["false_alarms"].items())]
         lines.append("")
     if tables["roll"]:
         lines += ["## Roll RMS / passive (same scenario, 0 A)", "",
@@ -366,6 +368,13 @@ def write_summary(out: Path, rows: list[dict], header: list[str]) -> list[str]:
     return figures
 
 
+def _save(plt, fig, path: Path, written: list[str]) -> None:
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    written.append(path.name)
+
+
 def _plots(out: Path, tables: dict) -> list[str]:
     import matplotlib
     matplotlib.use("Agg")
@@ -382,7 +391,8 @@ def _plots(out: Path, tables: dict) -> list[str]:
             if c["delays_s"]:
                 delay[i, j] = np.mean(c["delays_s"])
         fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
-        for ax, values, title, unit in ((axes[0], rate, "isolation rate", ""), (axes[1], delay, "mean isolation delay", " s")):
+        panels = ((axes[0], rate, "isolation rate", ""), (axes[1], delay, "mean isolation delay", " s"))
+        for ax, values, title, unit in panels:
             image = ax.imshow(values, cmap="viridis", aspect="auto")
             ax.set_xticks(range(len(alphas)), alphas)
             ax.set_yticks(range(len(corners)), corners)
@@ -392,10 +402,7 @@ def _plots(out: Path, tables: dict) -> list[str]:
             for (i, j), v in np.ndenumerate(values):
                 ax.text(j, i, "–" if np.isnan(v) else f"{v:.2f}{unit}", ha="center", va="center", color="w")
             fig.colorbar(image, ax=ax)
-        fig.tight_layout()
-        fig.savefig(out / "isolation.png", dpi=100)
-        plt.close(fig)
-        written.append("isolation.png")
+        _save(plt, fig, out / "isolation.png", written)
     if tables["false_alarms"]:
         roads = sorted(tables["false_alarms"])
         fig, ax = plt.subplots(figsize=(max(4, 1.2 * len(roads)), 3.5))
@@ -403,10 +410,7 @@ def _plots(out: Path, tables: dict) -> list[str]:
         ax.set_ylabel("fault-free runs with an isolation")
         ax.set_ylim(0, 1)
         ax.set_title("false alarms per road")
-        fig.tight_layout()
-        fig.savefig(out / "false_alarms.png", dpi=100)
-        plt.close(fig)
-        written.append("false_alarms.png")
+        _save(plt, fig, out / "false_alarms.png", written)
     if tables["roll"]:
         names = sorted(tables["roll"])
         fig, ax = plt.subplots(figsize=(max(4, 1.5 * len(names)), 3.5))
@@ -415,10 +419,7 @@ def _plots(out: Path, tables: dict) -> list[str]:
         ax.axhline(1.0, color="grey", lw=0.8, ls="--")
         ax.set_ylabel("roll RMS / passive")
         ax.set_title("roll per controller")
-        fig.tight_layout()
-        fig.savefig(out / "roll.png", dpi=100)
-        plt.close(fig)
-        written.append("roll.png")
+        _save(plt, fig, out / "roll.png", written)
     return written
 
 

@@ -117,36 +117,35 @@ def supervisor_meddled_at(nodes, cycle, how, seconds=0.3):
     supervisor._step, supervisor.shell.send = meddled_step, meddled_send
 
 
-def test_a_slow_supervisor_step_is_waited_for_and_changes_nothing():
-    """A supervisor step that takes 0.3 s (a fixed 0.1 s wait at the corners ran out in User-Mode
-    Linux): the corners wait for its command, the run is the in-process bench's frame for frame."""
-    nodes = Nodes(allocation="chassis")
-    supervisor_meddled_at(nodes, 150, "slow")
+def chassis_run_meddled(how):
+    """A 2 s chassis-law run with the supervisor's step of cycle 150 ``how`` (``supervisor_meddled_at``):
+    (plant summary, each corner's lockstep_inputs_missing, whether it is the in-process run frame for frame)."""
+    nodes = Nodes(allocation="chassis")  # (its commands move the dampers with no fault too)
+    supervisor_meddled_at(nodes, 150, how)
     try:
         plant, summary = run_plant(nodes, simulation())
     finally:
         nodes.stop()
-    assert summary["completed"] and summary["stalls"] == 0
     reference = InProcessBench(load_calibration(), CanCodec(), load_isolation_settings(), "ftc",
                                allocation="chassis").run(simulation())
-    assert np.array_equal(plant.setpoint_log, reference.setpoints_raw[:simulation().n_periods])
-    assert all(not node.shell.lockstep_inputs_missing for node in nodes.corners.values()), [n.shell.lockstep_inputs_missing for n in nodes.corners.values()]
+    missing = [node.shell.lockstep_inputs_missing for node in nodes.corners.values()]
+    return summary, missing, np.array_equal(plant.setpoint_log, reference.setpoints_raw[:simulation().n_periods])
+
+
+def test_a_slow_supervisor_step_is_waited_for_and_changes_nothing():
+    """A supervisor step that takes 0.3 s (a fixed 0.1 s wait at the corners ran out in User-Mode
+    Linux): the corners wait for its command, the run is the in-process bench's frame for frame."""
+    summary, missing, identical = chassis_run_meddled("slow")
+    assert summary["completed"] and summary["stalls"] == 0
+    assert identical and missing == [{}] * 4
 
 
 def test_a_lost_command_is_counted_and_not_waited_out():
     """The supervisor's command of one cycle never sent: each corner steps that cycle without it as soon
     as the next command shows it lost (no timeout), counts it, and the plant does not stall."""
-    nodes = Nodes(allocation="chassis")  # (its commands move the dampers with no fault too)
-    supervisor_meddled_at(nodes, 150, "lost")
-    try:
-        plant, summary = run_plant(nodes, simulation())
-    finally:
-        nodes.stop()
+    summary, missing, identical = chassis_run_meddled("lost")
     assert summary["completed"] and summary["stalls"] == 0
-    assert all(node.shell.lockstep_inputs_missing == {"SUP_CMD": 1} for node in nodes.corners.values()), [n.shell.lockstep_inputs_missing for n in nodes.corners.values()]
-    reference = InProcessBench(load_calibration(), CanCodec(), load_isolation_settings(), "ftc",
-                               allocation="chassis").run(simulation())
-    assert not np.array_equal(plant.setpoint_log, reference.setpoints_raw[:simulation().n_periods])
+    assert missing == [{"SUP_CMD": 1}] * 4 and not identical
 
 
 def test_a_corner_that_has_not_heard_the_supervisor_yet_waits_for_its_command(monkeypatch):
