@@ -650,6 +650,7 @@ class RxMonitor:
     per_message: dict[str, RxCounts] = field(default_factory=dict)
     cycle_counter: int | None = None  # the counter of the current plant cycle (the last PLANT_SYNC)
     cycle_seen_s: float | None = None  # when that PLANT_SYNC came (or was sent, by the plant)
+    cycle_master: bool = False  # this node sends PLANT_SYNC (the plant): its cycle is always the current one
     _state: dict[str, _RxState] = field(default_factory=dict)
 
     def receive(self, frame: can.Message, now_s: float, *, raw: bool = False) -> RxResult | None:
@@ -734,9 +735,15 @@ class RxMonitor:
     def _cycle_known(self, now_s: float) -> bool:
         """Whether there is a current plant cycle: a PLANT_SYNC within ``timeout_periods`` of its
         period (once the plant is gone, a PlantCycle frame, e.g. a corner's passive fallback on
-        its own clock, is judged as a sequence)."""
-        return (self.cycle_counter is not None
-                and not self._silent(self.cycle_seen_s, self.codec.info(SYNC_MESSAGE).cycle_time_s, now_s))
+        its own clock, is judged as a sequence); at the plant, which sends the syncs, always. (The
+        plant's own cycle had expired too: in lockstep, waiting more than 10 periods of wall clock
+        for a slow corner, it took a forged ECU_FL_OUT of the next cycle as a sequence and then
+        rejected the genuine one as repeated, a stall each cycle of a masquerade in User-Mode Linux;
+        reproduced in threads with FL answering 60 ms and RR 120 ms after the sync: 9 stalls in 10.)"""
+        if self.cycle_counter is None:
+            return False
+        return self.cycle_master or not self._silent(self.cycle_seen_s, self.codec.info(SYNC_MESSAGE).cycle_time_s,
+                                                     now_s)
 
     def _stale(self, info: MessageInfo, state: _RxState, now_s: float) -> bool:
         """No accepted frame of the message for ``timeout_periods`` of its periods (or none yet);

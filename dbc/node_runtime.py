@@ -249,6 +249,7 @@ class NodeShell:
         if name == SYNC_MESSAGE and cycle is not None:  # the plant: its own sync is the cycle clock
             self.plant_cycle = cycle
             self.monitor.cycle_counter, self.monitor.cycle_seen_s = counter_of(cycle), time.monotonic()
+            self.monitor.cycle_master = True
         self.flush_delayed()
         if not self.tx_faults:
             bus.send(frame)

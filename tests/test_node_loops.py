@@ -301,6 +301,48 @@ def test_rogue_frames_with_valid_crcs_are_rejected_counted_and_change_nothing():
     assert nodes.corners["FL"].shell.monitor.per_message["PLANT_SENSORS_FL"].wrong_sequence >= 2 * len(injected)
 
 
+def test_a_masquerade_during_a_long_cycle_is_rejected_by_the_plant_and_does_not_stall_it():
+    """A rogue client forges ECU_FL_OUT of cycle k+1 (valid CRC, the next counter) as soon as it hears
+    FL's frame of k, while FL answers 60 ms and RR 120 ms after the sync (as in User-Mode Linux):
+    the plant, whose own cycle is k however long it waits, rejects the forgery as a future cycle's
+    and takes FL's genuine frame of k+1. (Its cycle had expired after 10 periods of wall clock: it
+    took the forgery, rejected the genuine frame as repeated and stalled, 9 cycles of 10.)"""
+    nodes = Nodes()
+    sim = simulation(0.8, LeakFault())
+    plant = make_plant(nodes, sim, stall_timeout_s=0.3)
+    for corner, seconds in (("FL", 0.06), ("RR", 0.12)):
+        node = nodes.corners[corner]
+
+        def slow_step(counter, step=node._step, seconds=seconds):
+            if 100 <= plant.cycle < 110:
+                time.sleep(seconds)
+            step(counter)
+
+        node._step = slow_step
+    forged = []
+
+    def masquerade():
+        rogue_bus = can.Bus(interface="virtual", channel=nodes.bus.split(":", 1)[1])
+        codec = CanCodec()
+        info = codec.info("ECU_FL_OUT")
+        try:
+            while plant.cycle < 110:
+                frame = rogue_bus.recv(0.05)
+                if frame is None or frame.arbitration_id != info.frame_id or plant.cycle < 100:
+                    continue
+                raw = codec.decode(frame.arbitration_id, frame.data, raw=True)[1]
+                raw["Counter"] = (int(raw["Counter"]) + 1) % 16
+                rogue_bus.send(codec.encode_raw_frame(info.name, raw))
+                forged.append(plant.cycle)
+        finally:
+            rogue_bus.shutdown()
+
+    plant, summary = run_plant_meanwhile(nodes, sim, plant, masquerade)
+    counts = plant.shell.monitor.per_message["ECU_FL_OUT"]
+    assert len(forged) >= 9 and summary["completed"] and summary["stalls"] == 0
+    assert counts.wrong_sequence == len(forged) and counts.repeated == 0
+
+
 @pytest.mark.parametrize("argv, message", [(["--corner", "XX", "--bus", "virtual:x"], "unknown corner"),
                                            (["--corner", "FL", "--controller", "pid", "--bus", "virtual:x"],
                                             "unknown controller")])
