@@ -107,8 +107,8 @@ class SupervisorNode:
                 if self.ready is not None:
                     realtime = (self.inputs.sync or {}).get("TimingMode", LOCKSTEP) == REALTIME
                     if realtime or self._inputs_complete(self.ready) or time.monotonic() - self.ready_since > WAIT_S:
-                        if not realtime and not self._inputs_complete(self.ready):
-                            shell.input_missing("ECU_OUT")
+                        if not realtime and self.cycles > 0 and not self._inputs_complete(self.ready):
+                            shell.input_missing("ECU_OUT")  # (none before its first cycle)
                         counter, self.ready = self.ready, None
                         self._step(counter)
                 if self.ready is None and shell.partner_timed_out("PLANT"):
