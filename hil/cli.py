@@ -220,7 +220,10 @@ def _cmd_paper(args) -> int:
 
 
 def _cmd_sweep(args) -> int:
-    return run_sweep(args.spec, Path(args.out), args.scheduler, args.workers)
+    if args.scheduler and args.workers is not None:
+        raise UsageError("--workers sizes the local cluster: not with --scheduler (the cluster has its own workers)")
+    workers = args.workers if args.workers is not None else os.cpu_count() or 1
+    return run_sweep(args.spec, Path(args.out), args.scheduler, workers)
 
 
 def _cmd_bus_serve(args) -> int:
@@ -313,8 +316,8 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--out", required=True, metavar="DIR", help="results.csv, summary.md and figures (resumed if there)")
     sweep.add_argument("--scheduler", default=None, metavar="ADDRESS",
                        help="a running Dask scheduler, tcp://HOST:PORT (default: a local cluster on 127.0.0.1)")
-    sweep.add_argument("--workers", type=int, default=os.cpu_count() or 1, metavar="N",
-                       help="worker processes of the local cluster (default: one per CPU)")
+    sweep.add_argument("--workers", type=int, default=None, metavar="N",
+                       help="worker processes of the local cluster (default: one per CPU; not with --scheduler)")
     sweep.set_defaults(handler=_cmd_sweep)
     analyze = sub.add_parser("analyze", help="decode a candump log, recompute the run's metrics and plots")
     analyze.add_argument("log", help="candump -L / -l log (ours or can-utils'), or an MCAP file of hil log "

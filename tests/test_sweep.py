@@ -87,8 +87,10 @@ def test_a_bad_flag_is_one_line(tmp_path, capsys):
     spec = write(tmp_path, short_spec(["FL"]))
     assert main(["sweep", spec, "--out", str(tmp_path / "o"), "--workers", "0"]) == 2
     assert main(["sweep", spec, "--out", str(tmp_path / "no" / "such" / "dir")]) == 2
+    assert main(["sweep", spec, "--out", str(tmp_path / "o"), "--workers", "2", "--scheduler", "tcp://127.0.0.1:1"]) == 2
     lines = capsys.readouterr().err.strip().splitlines()
-    assert len(lines) == 2 and "--workers must be >= 1" in lines[0] and "parent directory" in lines[1]
+    assert len(lines) == 3 and "--workers must be >= 1" in lines[0] and "parent directory" in lines[1]
+    assert "not with --scheduler" in lines[2] and not (tmp_path / "o").exists()
 
 
 def test_a_row_is_hil_run_in_process_of_the_same_scenario(tmp_path):
