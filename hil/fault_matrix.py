@@ -163,8 +163,7 @@ class MatrixRun:
     cases: tuple[Case, ...]
     exit_code: int = 0
     # also run on vcan0 inside User-Mode Linux by CI (a representative subset, CI's time in mind: the
-    # receive checks and a process death with the files after it; not corner-death: a restarted
-    # node's start-up there outlasts the run, measured: RL not heard again by 4 s)
+    # receive checks, a process death with the files after it, and a corner restarted before a leak)
     uml: bool = False
     run_checks: tuple[Check, ...] = ()
 
@@ -249,17 +248,18 @@ def matrix() -> list[MatrixRun]:
                  (failure_recorded("PLANT"), files_readable(), reaction("HB_ECU_FL.NodeState RUNNING -> DEGRADED"))),
         ), exit_code=EXIT_NODE_FAILED),
         MatrixRun("leak-and-restart", ("--road", "T2", "--fault-corner", "FL", "--alpha", "0.2",
-                                       "--fault-time", "1.5", "--duration", "3.5"), (
+                                       "--fault-time", "1.5", "--duration", "8"), (
             Case("kill:ECU_RR@0.5", "an RR restart before the FL leak: no false alarm", (no_false_alarm("FL"),)),
             Case("restart:ECU_RR@0.7", "RR heard again", (heard_again(), no_false_alarm("FL"))),
             # counted by the nodes that are surely up: the restarted RR's start-up is wall-clock
             # time (heard again between 2.65 and 3.5 s simulated in four host runs, the later the
-            # faster the run; a window at 2.6 s once closed 0.01 s before it was back)
+            # faster the run; a window at 2.6 s once closed 0.01 s before it was back; in UML at
+            # 3.77 s, hence the 8 s run)
             Case("crc:PLANT_SENSORS_RR@2.6+0.05", "damaged sensor frames after the isolation: rejected by the "
                  "nodes that ran through, the isolation stays FL",
                  (rejected("PLANT_SENSORS_RR", "crc_errors", ("ECU_FL", "ECU_FR", "ECU_RL", "SUPERVISOR")),
                   no_false_alarm("FL"))),
-        ), exit_code=EXIT_NODE_FAILED, run_checks=(isolated("FL"), completed())),
+        ), exit_code=EXIT_NODE_FAILED, uml=True, run_checks=(isolated("FL"), completed())),
         MatrixRun("sensor-frames", (*FAULT_FREE, "--duration", "3.5"), (
             Case("crc:PLANT_SENSORS_FL@0.5+0.05", "damaged sensor frames: rejected by every receiver; no corner "
                  "can compute those cycles (each needs all four), so each answers them with 0 A "
