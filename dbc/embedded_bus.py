@@ -517,8 +517,15 @@ class EmbeddedBusClient(can.BusABC):
             self._inbuf += chunk
 
     def send(self, msg: can.Message, timeout=None) -> None:
+        self._write(encode_record(msg))
+
+    def send_many(self, msgs) -> None:
+        """Several frames in one write (the hub still forwards them one by one, in this order)."""
+        self._write(b"".join(encode_record(msg) for msg in msgs))
+
+    def _write(self, records: bytes) -> None:
         try:
-            self._sock.sendall(encode_record(msg))
+            self._sock.sendall(records)
         except (OSError, ValueError) as exc:
             raise EmbeddedBusDown(f"embedded bus at {self.url} went away: {_describe(exc)}") from None
 

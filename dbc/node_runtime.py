@@ -11,6 +11,7 @@ installs no signal handler: its owner sets ``stop_requested``.)
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import signal
@@ -126,6 +127,7 @@ class NodeShell:
         self.tx_faults = TxFaults([i for i in injections if i.kind in SENDER_KINDS], self.codec,
                                   seed=NODES.index(node))
         self._delayed: list[tuple[float, can.BusABC, can.Message]] = []
+        self._batch: list[tuple[can.BusABC, can.Message]] | None = None  # inside batch(): frames queued
         self.plant_cycle = -1  # the plant cycle last seen on the bus (PLANT_SYNC): the bench's clock
         self._plant_counter: int | None = None
         self.cycle_s = self.codec.info(SYNC_MESSAGE).cycle_time_s
@@ -252,16 +254,47 @@ class NodeShell:
             self.monitor.cycle_master = True
         self.flush_delayed()
         if not self.tx_faults:
-            bus.send(frame)
-            self.frames_sent += 1
+            self._transmit(bus, frame)
             return frame
         for delay_s, outgoing in self.tx_faults.apply(name, frame, max(self.plant_cycle, 0) * self.cycle_s):
             if delay_s > 0:
                 self._delayed.append((time.monotonic() + delay_s, bus, outgoing))
             else:
-                bus.send(outgoing)
-                self.frames_sent += 1
+                self._transmit(bus, outgoing)
         return frame
+
+    @contextlib.contextmanager
+    def batch(self):
+        """Frames sent inside are queued and leave at the end, in their order, each bus's run of
+        consecutive frames in one write where the bus can (``send_many``: the embedded bus), so a
+        cycle's frames cost the hub and every receiver one wake-up instead of one per frame.
+        Per-frame order and content are those of sending them one by one."""
+        if self._batch is not None:  # nested: the outer batch sends
+            yield
+            return
+        self._batch = []
+        try:
+            yield
+        finally:
+            queued, self._batch = self._batch, None
+            start = 0
+            for end in range(1, len(queued) + 1):
+                if end == len(queued) or queued[end][0] is not queued[start][0]:
+                    bus = queued[start][0]
+                    frames = [frame for _, frame in queued[start:end]]
+                    if len(frames) > 1 and hasattr(bus, "send_many"):
+                        bus.send_many(frames)
+                    else:
+                        for frame in frames:
+                            bus.send(frame)
+                    start = end
+
+    def _transmit(self, bus: can.BusABC, frame: can.Message) -> None:
+        if self._batch is not None:
+            self._batch.append((bus, frame))
+        else:
+            bus.send(frame)
+        self.frames_sent += 1
 
     def flush_delayed(self) -> None:
         """Send the frames a ``delay`` injection held back whose time has come."""
@@ -271,8 +304,7 @@ class NodeShell:
         due = [entry for entry in self._delayed if entry[0] <= now]
         self._delayed = [entry for entry in self._delayed if entry[0] > now]
         for _, bus, frame in due:
-            bus.send(frame)
-            self.frames_sent += 1
+            self._transmit(bus, frame)
 
     def heartbeat_if_due(self) -> None:
         now = time.monotonic()

@@ -174,17 +174,18 @@ class PlantNode:
                 cycle_start = time.monotonic()
                 self.jitter_s.append(cycle_start - scheduled)
             raw = np.rint(self.quantise(sample.sensors) / self.quantise.lsb).astype(np.int64)
-            self._sync(k, RUN_RUNNING)
-            if k % self.speed_every == 0:  # before the sensors: the supervisor has it at its first step
-                shell.send("VEHICLE_SPEED", {"VehicleSpeed": self.speed_raw})
-            for i, corner in enumerate(CORNERS):
-                shell.send(f"PLANT_SENSORS_{corner}", {s: int(raw[4 * g + i]) for g, s in enumerate(SENSOR_SIGNALS)},
-                           cycle=k)
-            if k % self.truth_every == 0:
-                shell.send("TRUTH_SYNC", {"Cycle": k % self.truth_cycle_modulo})
-                for name, signals in truth_frames(sample.truth).items():
-                    shell.send(name, signals, raw=False)
-            shell.heartbeat_if_due()
+            with shell.batch():  # the cycle's frames in one write per bus
+                self._sync(k, RUN_RUNNING)
+                if k % self.speed_every == 0:  # before the sensors: the supervisor has it at its first step
+                    shell.send("VEHICLE_SPEED", {"VehicleSpeed": self.speed_raw})
+                for i, corner in enumerate(CORNERS):
+                    shell.send(f"PLANT_SENSORS_{corner}",
+                               {s: int(raw[4 * g + i]) for g, s in enumerate(SENSOR_SIGNALS)}, cycle=k)
+                if k % self.truth_every == 0:
+                    shell.send("TRUTH_SYNC", {"Cycle": k % self.truth_cycle_modulo})
+                    for name, signals in truth_frames(sample.truth).items():
+                        shell.send(name, signals, raw=False)
+                shell.heartbeat_if_due()
             deadline = (started + (k + 1) * self.period_s if self.mode == REALTIME
                         else time.monotonic() + self.stall_timeout_s)
             setpoints = self._collect(k, deadline)

@@ -157,6 +157,52 @@ def test_frames_keep_their_fields_across_the_hub(embedded_server):
     receiver.shutdown()
 
 
+def test_send_many_is_one_write_and_arrives_as_the_frames_one_by_one(embedded_server, monkeypatch):
+    sender = open_bus(f"embedded:{embedded_server.url}")
+    receiver = open_bus(f"embedded:{embedded_server.url}")
+    time.sleep(0.1)
+    sent = [can.Message(arbitration_id=0x100 + i, is_extended_id=False, data=bytes([i] * (i % 9)), timestamp=i)
+            for i in range(20)]
+    writes = []
+    real_write = sender._write
+    monkeypatch.setattr(sender, "_write", lambda records: (writes.append(len(records)), real_write(records)))
+    sender.send_many(sent)
+    got = [receiver.recv(1.0) for _ in sent]
+    assert len(writes) == 1
+    for a, b in zip(sent, got):
+        assert b is not None and a.equals(b, timestamp_delta=None), (a, b)
+    assert receiver.recv(0.1) is None
+    sender.shutdown()
+    receiver.shutdown()
+
+
+class _RecordingBus:
+    def __init__(self, batching: bool):
+        self.calls = []
+        if batching:
+            self.send_many = lambda frames: self.calls.append(("many", [f.arbitration_id for f in frames]))
+
+    def send(self, frame):
+        self.calls.append(("one", frame.arbitration_id))
+
+
+def test_a_node_batch_sends_each_buses_run_of_frames_together_in_order(embedded_server):
+    shell = NodeShell("PLANT", f"embedded:{embedded_server.url}")
+    ecu, bench, plain = _RecordingBus(True), _RecordingBus(True), _RecordingBus(False)
+    info = shell.codec.info
+    with shell.batch():
+        for bus, name in ((ecu, "PLANT_SYNC"), (ecu, "HB_PLANT"), (bench, "TRUTH_SYNC"), (ecu, "HB_PLANT"),
+                          (plain, "PLANT_SYNC"), (plain, "HB_PLANT")):
+            shell._transmit(bus, can.Message(arbitration_id=info(name).frame_id, is_extended_id=False))
+        assert ecu.calls == bench.calls == plain.calls == []  # nothing leaves before the batch ends
+    sync, hb, truth = (info(n).frame_id for n in ("PLANT_SYNC", "HB_PLANT", "TRUTH_SYNC"))
+    assert ecu.calls == [("many", [sync, hb]), ("one", hb)]
+    assert bench.calls == [("one", truth)]
+    assert plain.calls == [("one", sync), ("one", hb)]  # a bus without send_many: frame by frame
+    assert shell.frames_sent == 6
+    shell.close()
+
+
 def test_filters_given_at_construction_take_effect(embedded_server):
     receiver = open_bus(f"embedded:{embedded_server.url}",
                         can_filters=[{"can_id": 0x101, "can_mask": 0x7FF, "extended": False}])
