@@ -2,7 +2,8 @@
 
 * Frames are addressed by message name; IDs, lengths, scales and layouts come from
   ``suspension.dbc`` only.
-* E2E protection (AUTOSAR profile 2, computed by ``cantools.autosar.end_to_end``): for every
+* E2E protection (AUTOSAR profile 2: ``profile2_crc``, table-driven, the same values as
+  ``cantools.autosar.end_to_end.compute_profile2_crc``, a test compares them): for every
   message whose DBC attribute ``E2EProfile`` is ``P02`` the codec fills the 4-bit ``Counter``
   (per message, per codec instance) and the ``CRC`` (CRC8H2F over bytes 1.. plus the message's
   ``E2EDataID``; the same data ID for all 16 counter values). Callers never pass them.
@@ -32,7 +33,6 @@ from typing import Callable
 import can
 import cantools
 import numpy as np
-from cantools.autosar.end_to_end import compute_profile2_crc
 
 DEFAULT_DBC_PATH = Path(__file__).with_name("suspension.dbc")
 E2E_SIGNALS = ("CRC", "Counter")
@@ -213,6 +213,29 @@ class E2EState(enum.Enum):
     INVALID = "invalid"
 
 
+def _crc8h2f_table() -> bytes:
+    """CRC8H2F (AUTOSAR: polynomial 0x2F, MSB first) of every byte value."""
+    table = []
+    for byte in range(256):
+        crc = byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x2F) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+        table.append(crc)
+    return bytes(table)
+
+
+_CRC8H2F = _crc8h2f_table()
+
+
+def profile2_crc(data: bytes | bytearray, data_id: int) -> int:
+    """AUTOSAR E2E profile 2 CRC of a frame: CRC8H2F (start 0xFF, final XOR 0xFF) over bytes 1..
+    of ``data`` and then the message's data ID (byte 0 holds the CRC itself)."""
+    crc, table = 0xFF, _CRC8H2F
+    for byte in data[1:]:
+        crc = table[crc ^ byte]
+    return table[crc ^ (data_id & 0xFF)] ^ 0xFF
+
+
 class CanCodec:
     """Encode/decode by message name with E2E fill. One instance per node (it owns tx counters)."""
 
@@ -223,6 +246,8 @@ class CanCodec:
         self._by_id = {}
         # per message: (signal, raw low, raw high, physical low, physical high, tolerance)
         self._range_limits: dict[str, list[tuple[str, float, float, float, float, float]]] = {}
+        # per message, the signals a caller gives: (name, raw limits, physical limits, unit)
+        self._tx_plan: dict[str, tuple[tuple[str, tuple, tuple, str | None], ...]] = {}
         self.network_names = _networks(self.database)
         for message in self.database.messages:
             data_id = None
@@ -252,6 +277,10 @@ class CanCodec:
             self._range_limits[message.name] = [
                 (sig.name, *self._limits(sig, True), *self._limits(sig, False), abs(sig.scale) * 1e-6)
                 for sig in message.signals if sig.minimum is not None or sig.maximum is not None]
+            skip = E2E_SIGNALS if data_id is not None else ()
+            self._tx_plan[message.name] = tuple(
+                (sig.name, self._limits(sig, True), self._limits(sig, False), sig.unit)
+                for sig in message.signals if sig.name not in skip)
             self._by_name[message.name] = (message, info)
             self._by_id[(message.frame_id, message.is_extended_frame)] = (message, info)
         self._tx_counters: dict[str, int] = {}
@@ -345,12 +374,13 @@ class CanCodec:
         would saturate; clamped names are in ``last_saturated``).
         """
         message, info = self._entry(name)
-        expected = self.signal_names(name)
-        if info.e2e_data_id is not None and any(s in signals for s in E2E_SIGNALS):
-            raise CodecError(f"{name}: CRC and Counter are filled by the codec, not by callers")
-        missing = [s for s in expected if s not in signals]
-        extra = [s for s in signals if s not in expected]
-        if missing or extra:
+        plan = self._tx_plan[name]
+        if len(signals) != len(plan) or any(sig_name not in signals for sig_name, *_ in plan):
+            expected = [sig_name for sig_name, *_ in plan]
+            if info.e2e_data_id is not None and any(s in signals for s in E2E_SIGNALS):
+                raise CodecError(f"{name}: CRC and Counter are filled by the codec, not by callers")
+            missing = [s for s in expected if s not in signals]
+            extra = [s for s in signals if s not in expected]
             parts = []
             if missing:
                 parts.append(f"missing {', '.join(missing)}")
@@ -359,15 +389,14 @@ class CanCodec:
             raise CodecError(f"{name}: {'; '.join(parts)}")
         values = {}
         self.last_saturated.clear()
-        for sig_name in expected:
-            sig = message.get_signal_by_name(sig_name)
+        for sig_name, raw_limits, physical_limits, sig_unit in plan:
             value = signals[sig_name]
             if isinstance(value, float) and not math.isfinite(value):
                 raise CodecError(f"{name}.{sig_name} = {value} is not a finite number")
-            low, high = self._limits(sig, raw)
+            low, high = raw_limits if raw else physical_limits
             if not low <= value <= high:
                 if not saturate:
-                    unit = "" if raw or not sig.unit else f" {sig.unit}"
+                    unit = "" if raw or not sig_unit else f" {sig_unit}"
                     kind = " (raw)" if raw else ""
                     raise CodecError(f"{name}.{sig_name} = {value:g}{unit}{kind} is outside "
                                      f"[{low:g}, {high:g}]{unit}")
@@ -384,7 +413,7 @@ class CanCodec:
         except Exception as exc:
             raise CodecError(f"{name}: cannot encode: {exc}") from None
         if info.e2e_data_id is not None:
-            data[0] = compute_profile2_crc(bytes(data), info.e2e_data_id)
+            data[0] = profile2_crc(data, info.e2e_data_id)
         return can.Message(arbitration_id=info.frame_id, is_extended_id=info.is_extended,
                            data=bytes(data), dlc=info.length, timestamp=timestamp)
 
@@ -402,7 +431,7 @@ class CanCodec:
         except Exception as exc:
             raise CodecError(f"{name}: cannot encode: {exc}") from None
         if info.e2e_data_id is not None:
-            data[0] = compute_profile2_crc(bytes(data), info.e2e_data_id)
+            data[0] = profile2_crc(data, info.e2e_data_id)
         return can.Message(arbitration_id=info.frame_id, is_extended_id=info.is_extended, data=bytes(data),
                            dlc=info.length)
 
@@ -447,7 +476,7 @@ class CanCodec:
         """Whether a protected frame's CRC matches (True for unprotected messages)."""
         if info.e2e_data_id is None:
             return True
-        return compute_profile2_crc(bytes(data[:info.length]), info.e2e_data_id) == data[0]
+        return profile2_crc(data[:info.length], info.e2e_data_id) == data[0]
 
 
 @dataclass(frozen=True)
@@ -659,7 +688,9 @@ class RxMonitor:
         if info is None or frame.is_error_frame or frame.is_remote_frame:
             self.counts.unknown_ids += 1
             return None
-        state = self._state.setdefault(info.name, _RxState())
+        state = self._state.get(info.name)
+        if state is None:
+            state = self._state[info.name] = _RxState()
         gap = 0
         if len(frame.data) != info.length:
             status, signals = E2EStatus.LENGTH_ERROR, {}
@@ -674,20 +705,25 @@ class RxMonitor:
                 status = E2EStatus.UNPROTECTED
             else:
                 status, gap = self._sequence(info, int(signals[COUNTER_SIGNAL]), state, now_s)
-        counts = self.per_message.setdefault(info.name, RxCounts())
+        counts = self.per_message.get(info.name)
+        if counts is None:
+            counts = self.per_message[info.name] = RxCounts()
         machine, entered_invalid = E2EState.VALID, False
         if info.e2e_data_id is not None:
             before = state.machine
             machine = self._state_machine(info, state, status, now_s)
             entered_invalid = machine is E2EState.INVALID and before is not E2EState.INVALID
         result = RxResult(info, signals, status, machine)
+        tally_name = _TALLY[status]
+        resync = status is E2EStatus.OK_SOME_LOST and gap == 0
+        held_back = status in _ACCEPTED and machine is not E2EState.VALID  # intact, not valid
         for tally in (self.counts, counts):
-            setattr(tally, _TALLY[status], getattr(tally, _TALLY[status]) + 1)
-            tally.lost_frames += gap
-            if status is E2EStatus.OK_SOME_LOST and gap == 0:
-                tally.resyncs += 1
-            tally.invalid_entries += entered_invalid
-            tally.not_valid_state += status in _ACCEPTED and not result.valid
+            setattr(tally, tally_name, getattr(tally, tally_name) + 1)
+            if gap or resync or entered_invalid or held_back:
+                tally.lost_frames += gap
+                tally.resyncs += resync
+                tally.invalid_entries += entered_invalid
+                tally.not_valid_state += held_back
         if result.valid:
             state.last_valid_s = now_s
             state.timed_out = False
@@ -706,9 +742,12 @@ class RxMonitor:
             if status in _ERRORS:
                 return state.machine
             state.machine, state.window = E2EState.INIT, []
-        state.window = [*state.window, status][-config.window_size:]
-        ok = sum(s in _ACCEPTED for s in state.window)
-        errors = sum(s in _ERRORS for s in state.window)
+        window = state.window
+        window.append(status)
+        if len(window) > config.window_size:
+            del window[:len(window) - config.window_size]
+        ok = sum(s in _ACCEPTED for s in window)
+        errors = sum(s in _ERRORS for s in window)
         if state.machine is E2EState.INIT:
             if errors > config.max_error_init:
                 state.machine = E2EState.INVALID

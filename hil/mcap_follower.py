@@ -77,6 +77,10 @@ def main(argv=None) -> int:
         os.nice(19)
     except OSError:
         pass
+    try:  # Linux: run only on a core nothing else wants (a nice-19 process still cost the bench 10 %)
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    except (AttributeError, OSError):
+        pass
     try:
         follow(Path(args.log), Path(args.mcap), CanCodec(args.dbc) if args.dbc else CanCodec(),
                json.loads(args.settings), lambda: _writer_gone(sys.stdin))

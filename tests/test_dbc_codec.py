@@ -476,3 +476,17 @@ def test_a_frame_that_names_the_plant_cycle_is_used_only_for_the_current_cycle_o
     sync(13)
     assert out(11) is E2EStatus.WRONG_SEQUENCE  # older than the one used
     assert out(13) is E2EStatus.OK
+
+
+def test_the_codecs_crc_is_cantools_profile2_crc_for_every_message_and_random_payloads():
+    """The codec's table-driven CRC (fast path for every frame sent and received) is the profile 2
+    CRC cantools computes, for every protected message's length and data ID and for every data ID."""
+    from dbc.codec import profile2_crc
+    rng = np.random.default_rng(3)
+    protected = [info for info in CODEC.messages() if info.e2e_data_id is not None]
+    assert protected
+    cases = [(info.length, info.e2e_data_id) for info in protected] + [(8, data_id) for data_id in range(256)]
+    for length, data_id in cases:
+        for _ in range(20):
+            payload = bytes(rng.integers(0, 256, length, dtype=np.uint8))
+            assert profile2_crc(payload, data_id) == compute_profile2_crc(payload, data_id), (length, data_id)
