@@ -106,6 +106,26 @@ def _matches(filters, can_id: int, extended: bool) -> bool:
     return False
 
 
+def _exact_ids(filters) -> frozenset | None:
+    """The (id, extended) pairs a filter list passes, if every filter names one exact ID (its type
+    given, its mask the whole ID): the hub then tests a frame with one set look-up; else None."""
+    if not filters:
+        return None
+    for f in filters:  # a malformed one raises (the hub drops the client at its hello)
+        if not isinstance(f["can_id"], int) or not isinstance(f["can_mask"], int):
+            raise TypeError("a filter's can_id and can_mask must be integers")
+    ids = set()
+    for f in filters:
+        if "extended" not in f:
+            return None
+        extended = bool(f["extended"])
+        full = 0x1FFFFFFF if extended else 0x7FF
+        if f["can_mask"] & full != full:
+            return None
+        ids.add((f["can_id"] & full, extended))
+    return frozenset(ids)
+
+
 def _close_quietly(sock) -> None:
     try:
         sock.shutdown(socket.SHUT_RDWR)
@@ -125,6 +145,7 @@ class _Client:
         self.outbuf = bytearray()
         self.hello_done = False
         self.filters = None
+        self.exact_ids: frozenset | None = None  # _exact_ids(filters)
         self.receive_own = False
         self.network = ""
         self.writing = False
@@ -232,9 +253,12 @@ class EmbeddedBusServer:
             record = bytes(buffer[offset:end])
             can_id, flags = struct.unpack_from("<IB", record, 8)
             extended = bool(flags & FLAG_EXTENDED)
+            key = (can_id, extended)
             for other in self.clients:
                 if (other is not client or other.receive_own) and other.hello_done \
-                        and other.network == client.network and _matches(other.filters, can_id, extended):
+                        and other.network == client.network \
+                        and (key in other.exact_ids if other.exact_ids is not None
+                             else _matches(other.filters, can_id, extended)):
                     other.outbuf += record
             self.frames_forwarded += 1
             offset = end
@@ -249,11 +273,12 @@ class EmbeddedBusServer:
         try:
             hello = json.loads(bytes(client.inbuf[:line_end]))
             client.filters = hello.get("filters") or None
+            client.exact_ids = _exact_ids(client.filters)  # (a filter without can_id/can_mask: dropped)
             client.receive_own = bool(hello.get("receive_own_messages", False))
             client.network = str(hello.get("network") or "")
             if hello.get("version") != PROTOCOL_VERSION:
                 raise ValueError("version")
-        except (ValueError, AttributeError, TypeError):
+        except (ValueError, AttributeError, TypeError, KeyError):
             self._drop(client)
             return False
         del client.inbuf[:line_end + 1]

@@ -203,6 +203,25 @@ def test_a_node_batch_sends_each_buses_run_of_frames_together_in_order(embedded_
     shell.close()
 
 
+def test_a_hello_with_a_malformed_filter_is_dropped_and_the_hub_serves_on(embedded_server):
+    import socket
+    host, port, _ = hub_module.parse_url(embedded_server.url)
+    rogue = socket.create_connection((host, port), timeout=2.0)
+    rogue.sendall(json.dumps({"version": 1, "filters": [{"can_mask": 0x7FF}]}).encode() + b"\n")
+    assert rogue.recv(16) == b""  # closed by the hub, no OK
+    rogue.close()
+    sender = open_bus(f"embedded:{embedded_server.url}")
+    receiver = EmbeddedBusClient(embedded_server.url, can_filters=[{"can_id": 0x123, "can_mask": 0x7FF,
+                                                                    "extended": False}])
+    time.sleep(0.1)
+    for can_id in (0x124, 0x123):
+        sender.send(can.Message(arbitration_id=can_id, is_extended_id=False, data=b"\x01"))
+    got = receiver.recv(1.0)
+    assert got is not None and got.arbitration_id == 0x123 and receiver.recv(0.1) is None
+    sender.shutdown()
+    receiver.shutdown()
+
+
 def test_filters_given_at_construction_take_effect(embedded_server):
     receiver = open_bus(f"embedded:{embedded_server.url}",
                         can_filters=[{"can_id": 0x101, "can_mask": 0x7FF, "extended": False}])
