@@ -1,6 +1,7 @@
 """In-process closed loop speed: plant + four fixed-point LPV corners + integer FDI + supervisor.
 
-    python benchmarks/in_process_speed.py      (T1, FTC, front-left leak; best of 3)
+    python benchmarks/in_process_speed.py      (T1, FTC, front-left leak; best of 3, then the
+                                                per-stage time of one more run)
 """
 
 import time
@@ -26,7 +27,13 @@ def main():
             best = min(best, time.perf_counter() - started)
         label = controller if controller != "ftc" else f"ftc ({allocation})"
         print(f"T1 20 s, {label:<14}: {20.0 / best:6.1f}x real time ({best / 4000 * 1e6:.0f} us per 5 ms cycle)"
-              + ("   target >= 50x" if controller == "ftc" else ""))
+              + ("   target >= 200x (<= 25 us per cycle)" if controller == "ftc" else ""))
+        # one more run with the stage clock (its own overhead included, about 1 us per cycle)
+        stage_s: dict[str, float] = {}
+        sim = PlantSimulation(road_from_spec("T1", 30.0, 3.67, None, 0), 20.0, fault=LeakFault("FL", 0.5, 0.0))
+        bench.run(sim, stage_s=stage_s)
+        print("    per cycle: " + ", ".join(f"{stage} {seconds / 4000 * 1e6:.1f} us"
+                                          for stage, seconds in sorted(stage_s.items(), key=lambda kv: -kv[1])))
 
 
 if __name__ == "__main__":

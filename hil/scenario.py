@@ -45,6 +45,24 @@ class ScenarioResult:
     setpoints_raw: np.ndarray  # (n+1, 4) CurrentSetpoint counts per cycle
 
 
+class StageClock:
+    """Per-stage wall time of a run (``InProcessBench.run(stage_s=...)``): each call charges the
+    time since the previous one to the named stage, in seconds."""
+
+    def __init__(self, stage_s: dict[str, float]):
+        self.stage_s = stage_s
+        self.last = time.perf_counter()
+
+    def __call__(self, stage: str) -> None:
+        now = time.perf_counter()
+        self.stage_s[stage] = self.stage_s.get(stage, 0.0) + now - self.last
+        self.last = now
+
+
+def _no_clock(stage: str) -> None:
+    pass
+
+
 class InProcessBench:
     """The five ECU step functions of one run, wired as on the bus but called directly."""
 
@@ -65,9 +83,13 @@ class InProcessBench:
         """The plant's sensors as raw CAN counts (the codec's rounding and saturation)."""
         return np.rint(self.quantise(sensors) / self.quantise.lsb).astype(np.int64)
 
-    def run(self, sim: PlantSimulation, progress: Callable[[float], None] | None = None) -> ScenarioResult:
-        """The whole run; ``progress(simulated seconds)`` is called once per simulated second."""
+    def run(self, sim: PlantSimulation, progress: Callable[[float], None] | None = None,
+            stage_s: dict[str, float] | None = None) -> ScenarioResult:
+        """The whole run; ``progress(simulated seconds)`` is called once per simulated second.
+        ``stage_s``: filled with the seconds spent per stage (sensors, fdi, corners, supervisor,
+        plant, bookkeeping), for ``benchmarks/in_process_speed.py``."""
         started = time.perf_counter()
+        lap = StageClock(stage_s) if stage_s is not None else _no_clock
         report_every = max(1, int(round(1.0 / sim.ecu_period_s)))
         n = sim.n_periods
         table = np.empty((n + 1, dynamics.N_OUTPUTS))
@@ -89,29 +111,37 @@ class InProcessBench:
         wire = self.wire
         out = None
         for k in range(n):
+            lap("bookkeeping")
             raw = self.sensors_raw(sample.sensors)
             setpoints = np.zeros(4, dtype=np.int64)
             reported = np.zeros(4, dtype=np.int64)
+            lap("sensors")
             # the five nodes' integer FDI of this cycle has the same inputs: computed once here
             held_a, held_raw = held_currents(self.supervisor.damper.lag, held_a, previous_setpoints,
                                              wire.current_lsb_a, wire.current_raw_max)
             shared = (fdi_fixed_point.fdi_step(self.supervisor.fdi, raw, held_raw)
                       if self.controller == "ftc" and not self.supervisor.float_fdi else None)
+            lap("fdi")
             for i, config in enumerate(self.corners):
                 corner_states[i], corner_out = corner_ecu.corner_step(config, corner_states[i], raw,
                                                                       previous_setpoints, command, shared)
                 setpoints[i], reported[i] = corner_out.setpoint_raw, corner_out.fault_estimate_raw
                 status_log[k, i] = corner_out.compensation_status
                 residual_log[k, i] = corner_out.residual_norm_raw * wire.residual_lsb
+            lap("corners")
             if command is not None:
                 forces_log[k] = np.array(command.compensation_force_raw) * wire.force_lsb_n
             estimates[k] = reported * wire.estimate_lsb_n
+            lap("bookkeeping")
             sup_state, out = supervisor_ecu.supervisor_step(self.supervisor, sup_state, raw, previous_setpoints,
                                                             sample.t_s, shared, speed_raw)
+            lap("supervisor")
             score_log[k] = out.scores
             setpoint_log[k] = setpoints
             command, previous_setpoints = out.command, setpoints
+            lap("bookkeeping")
             state, sample = sim.step(state, setpoints * wire.current_lsb_a)
+            lap("plant")
             table[k + 1] = sample.truth
             if progress is not None and (k + 1) % report_every == 0:
                 progress((k + 1) * sim.ecu_period_s)
