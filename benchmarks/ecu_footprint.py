@@ -1,0 +1,126 @@
+"""Footprint of the generated C ECU code (issue 16; prints, asserts nothing):
+
+    python benchmarks/ecu_footprint.py
+
+So far the corner's integer LPV law (``python -m ecu.codegen``): ROM and RAM bytes (``size`` of the
+object for this machine at -O2 and for a 32-bit target, -m32 -ffreestanding -Os; the step's stack
+frame from gcc's -fstack-usage; the state struct), nanoseconds per step in C (a loop of 10^6 steps
+over recorded-like inputs, compiled -O2) and in Python (the run time's numba kernel, and its plain
+Python form), and the operation count per step, to judge the worst-case time on a 100-200 MHz MCU
+against the 5 ms period.
+"""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from ecu import codegen, lpv_fixed_point  # noqa: E402
+
+HARNESS = r"""#define _POSIX_C_SOURCE 199309L
+#include <stdio.h>
+#include <time.h>
+#include "lpv_corner.h"
+int main(void) {
+    lpv_corner_state s = {{0}, 0};
+    struct timespec t0, t1;
+    long i; int32_t total = 0; const long n = 1000000;
+    clock_gettime(CLOCK_MONOTONIC, &t0);
+    for (i = 0; i < n; i++) {
+        int32_t z = (int32_t)((i * 37) % 2001) - 1000, r = (int32_t)((i * 91) % 1601) - 800;
+        total += lpv_corner_step(&LPV_CORNER_FL, &s, z, r, (int32_t)(i % 64) * 128);
+    }
+    clock_gettime(CLOCK_MONOTONIC, &t1);
+    printf("%.1f %d\n", ((t1.tv_sec - t0.tv_sec) * 1e9 + (t1.tv_nsec - t0.tv_nsec)) / n, (int)(total & 1));
+    return 0;
+}
+"""
+
+
+def size_of(obj: Path) -> tuple[int, int, int]:
+    """(text, data, bss) bytes of an object file (Berkeley format: const tables count as text)."""
+    line = subprocess.run(["size", str(obj)], check=True, capture_output=True, text=True).stdout.splitlines()[1]
+    text, data, bss = (int(v) for v in line.split()[:3])
+    return text, data, bss
+
+
+def python_ns_per_step(fx, plain: bool) -> float:
+    state = lpv_fixed_point.initial_state(fx)
+    n = 2000 if plain else 20000
+    kernel = lpv_fixed_point._step_kernel.py_func if plain else None
+    lpv_fixed_point.step(fx, state, 0, 0, 0)  # (numba's first call loads the compiled kernel)
+    started = time.perf_counter()
+    for i in range(n):
+        z, r, c = (i * 37) % 2001 - 1000, (i * 91) % 1601 - 800, (i % 64) * 128
+        if plain:
+            x, w, _ = kernel(fx.stacked, fx.A.shape[1], fx.kernel_params(), lpv_fixed_point.TANH_Q15,
+                             lpv_fixed_point.TANH_RATIO_Q15, state.x, np.int64(state.w_q20), np.int64(z),
+                             np.int64(r), np.int64(c))
+            state = lpv_fixed_point.FixedPointState(x=x, w_q20=int(w))
+        else:
+            state, _ = lpv_fixed_point.step(fx, state, z, r, c)
+    return (time.perf_counter() - started) / n * 1e9
+
+
+def main() -> int:
+    gcc = shutil.which("gcc")
+    if gcc is None:
+        print("ecu_footprint: gcc not found (apt-get install gcc)", file=sys.stderr)
+        return 2
+    corners = codegen.stored_corners()
+    fx = corners["FL"]
+    n = fx.A.shape[1]
+    with tempfile.TemporaryDirectory() as tmp_dir:
+        tmp = Path(tmp_dir)
+        codegen.generate(tmp, corners)
+        src = tmp / codegen.SOURCE_NAME
+        flags = ["-std=c99", "-Wall", "-Wextra", "-Werror"]
+        subprocess.run([gcc, *flags, "-O2", "-fstack-usage", "-c", str(src), "-o", str(tmp / "host.o")],
+                       check=True, cwd=tmp)
+        host = size_of(tmp / "host.o")
+        stack = [line for line in (tmp / "host.su").read_text().splitlines() if "lpv_corner_step" in line]
+        stack_bytes = int(stack[0].split()[-2]) if stack else None
+        m32 = subprocess.run([gcc, *flags, "-m32", "-ffreestanding", "-Os", "-c", str(src), "-o", str(tmp / "m32.o")],
+                             capture_output=True, text=True)
+        target = size_of(tmp / "m32.o") if m32.returncode == 0 else None
+        (tmp / "harness.c").write_text(HARNESS)
+        subprocess.run([gcc, *flags, "-O2", "-I", str(tmp), str(tmp / "harness.c"), str(src), "-o", str(tmp / "bench")],
+                       check=True)
+        c_ns = float(subprocess.run([str(tmp / "bench")], check=True, capture_output=True, text=True).stdout.split()[0])
+    python_step_ns = python_ns_per_step(fx, plain=False)
+    plain_ns = python_ns_per_step(fx, plain=True)
+    coefficients = (n + 1) * (n + 2)
+    # counted from the generated step: blending 4 per coefficient, A x n^2, B y 2n, C x n, and 18 in
+    # scheduling, weights, output and filter; adds: blending with its rounding 4 per coefficient
+    multiplies = 4 * coefficients + n * n + 3 * n + 18
+    adds = 4 * coefficients + n * n + 3 * n + 20
+    state_bytes = 4 * n + 4
+    print(f"corner LPV law ({n} states, 4 vertices, {4 * coefficients} coefficients per corner, 4 corners' "
+          f"tables in one object; generated by python -m ecu.codegen):")
+    print(f"  ROM, this machine -O2: text {host[0]} B, data {host[1]} B, bss {host[2]} B")
+    if target is not None:
+        print(f"  ROM, 32-bit target -m32 -ffreestanding -Os: text {target[0]} B, data {target[1]} B, bss {target[2]} B"
+              f" (of it {4 * 4 * coefficients * 4} B coefficient tables, "
+              f"{2 * 4 * len(lpv_fixed_point.TANH_Q15)} B tanh tables)")
+    else:
+        print(f"  32-bit target: gcc -m32 failed: {m32.stderr.strip().splitlines()[-1:]}")
+    print(f"  RAM: state {state_bytes} B per corner; step stack frame {stack_bytes} B (-fstack-usage, -O2)")
+    print(f"  time per step: C {c_ns:.0f} ns; Python run time (numba kernel + call) {python_step_ns:.0f} ns "
+          f"({python_step_ns / c_ns:.0f}x); plain Python {plain_ns:.0f} ns ({plain_ns / c_ns:.0f}x)")
+    print(f"  operations per step: about {multiplies} multiplies (64-bit), {adds} adds, 4 table look-ups "
+          f"with interpolation, 1 division (past a table's end only); at one 64-bit multiply-add per 4 cycles "
+          f"on a 150 MHz Cortex-M4 about {multiplies * 4 / 150:.0f} us of the 5 000 us period")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
