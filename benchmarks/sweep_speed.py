@@ -4,7 +4,8 @@
 
 The same random SPEC (ISO 8608 B/C roads, leaks at any corner or none, FTC) into a fresh DIR
 each time; wall time from submission to the last row (each worker's start-up and first numba
-cache load included, as a user sees it). Prints scenarios/s, simulated s per wall s and the
+cache load included, as a user sees it; the summary and its plots after the last row, about a
+second, not: they do not depend on the workers). Prints scenarios/s, simulated s per wall s and the
 2-worker/1-worker ratio (the issue asks >= 1.7 on 2 cores). With ``--cluster`` the same SPEC also
 goes to a scheduler and two workers started as separate processes on 127.0.0.1 (``dask scheduler``,
 ``dask worker``), and the rows are compared with the local cluster's (every column but wall_s).
@@ -46,9 +47,10 @@ def main():
         spec = Path(tmp) / "spec.toml"
         spec.write_text(SPEC.format(n=args.scenarios, duration=args.duration))
         for workers in (1, 2):
-            started = time.perf_counter()
-            code = run_sweep(str(spec), Path(tmp) / f"out{workers}", workers=workers, stream=io.StringIO())
-            wall_s = time.perf_counter() - started
+            timings: dict = {}
+            code = run_sweep(str(spec), Path(tmp) / f"out{workers}", workers=workers, stream=io.StringIO(),
+                             timings=timings)
+            wall_s = timings["rows_s"]
             rates[workers] = args.scenarios / wall_s
             print(f"{workers} worker(s): {args.scenarios} scenarios of {args.duration:g} s in {wall_s:.1f} s: "
                   f"{rates[workers]:.2f} scenarios/s, {args.scenarios * args.duration / wall_s:.1f} simulated s "

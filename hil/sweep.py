@@ -445,8 +445,11 @@ def dask_client(scheduler: str | None, workers: int):
         yield client
 
 
-def run_sweep(spec_path: str, out: Path, scheduler: str | None = None, workers: int = 2, stream=None) -> int:
-    """The sweep (module docstring); returns the exit code (0, or 1 if a scenario could not run)."""
+def run_sweep(spec_path: str, out: Path, scheduler: str | None = None, workers: int = 2, stream=None,
+              timings: dict | None = None) -> int:
+    """The sweep (module docstring); returns the exit code (0, or 1 if a scenario could not run).
+    ``timings``, if given, gets ``rows_s``: seconds from the start to the last row (cluster start
+    included, summary and plots not)."""
     stream = stream if stream is not None else sys.stderr
     if workers < 1:
         raise SweepError(f"--workers must be >= 1, got {workers}")
@@ -488,6 +491,8 @@ def run_sweep(spec_path: str, out: Path, scheduler: str | None = None, workers: 
                   file=stream)
             raise
     wall_s = time.monotonic() - started
+    if timings is not None:
+        timings["rows_s"] = wall_s
     keys = {scenario_key(s) for s in scenarios}
     rows = [r for r in results.rows if r[KEY_COLUMN] in keys]
     errors = sum(1 for r in rows if r.get(ERROR_COLUMN))
