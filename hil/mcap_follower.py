@@ -6,9 +6,11 @@ candump.log as the logger writes it and puts every whole line into run.mcap.
 The logger flushes candump.log once per cycle; this process reads what is there, encodes it
 (``hil.bus_logger.McapRecorder``: decoded channels, raw frames, events) and hands each batch to
 the operating system, so run.mcap grows in chunks during the run and a reader sees a file
-readable up to its last complete chunk. At nice 19 it takes only the CPU the bench leaves idle
-(measured on this 2-core machine: encoding inside the logger process cost the lockstep bench a
-quarter of its speed, 0.87x against 1.18x real time on T1). Its standard input is a pipe from the
+readable up to its last complete chunk. During the run it has Linux's SCHED_IDLE policy and
+takes only the CPU the bench leaves idle (measured on this 2-core machine: encoding inside the
+logger process cost the lockstep bench a quarter of its speed, 0.87x against 1.18x real time on
+T1; at nice 19 alone the follower still cost it 10 %: 1.89x against 2.08x with it stopped); once
+the logger has gone, back to the normal policy at nice 19 for the backlog. Its standard input is a pipe from the
 logger: when that closes (the logger finished, or was killed) it reads the log to its last whole
 line, finishes the file (summary, footer) and exits.
 """
@@ -38,15 +40,22 @@ def _writer_gone(stream) -> bool:
     return bool(readable) and os.read(stream.fileno(), 1) == b""
 
 
-def follow(log_path: Path, mcap_path: Path, codec: CanCodec, settings: dict, writer_gone) -> int:
-    """Put every whole line of ``log_path`` into ``mcap_path`` until ``writer_gone()``; returns frames."""
+def follow(log_path: Path, mcap_path: Path, codec: CanCodec, settings: dict, writer_gone,
+           on_writer_gone=None) -> int:
+    """Put every whole line of ``log_path`` into ``mcap_path`` until ``writer_gone()``; returns frames.
+    ``on_writer_gone()`` is called once, as soon as the writer is seen gone (the backlog follows)."""
     recorder = McapRecorder(mcap_path, codec, settings)
     frames, pending, line_no = 0, "", 0
+    gone = False
     with open(log_path, encoding="ascii", errors="replace") as handle:
         while True:
+            if not gone and writer_gone():  # (before the read: an empty read after it is the end)
+                gone = True
+                if on_writer_gone is not None:
+                    on_writer_gone()
             text = handle.read(READ_BYTES)
             if not text:
-                if writer_gone():
+                if gone:
                     break  # (a partial last line of a killed logger is left out, as hil run trims it)
                 time.sleep(POLL_S)
                 continue
@@ -63,6 +72,16 @@ def follow(log_path: Path, mcap_path: Path, codec: CanCodec, settings: dict, wri
     return frames
 
 
+def _leave_idle_policy() -> None:
+    """The run is over: back to the normal policy (at nice 19), so that other busy processes cannot
+    starve the backlog's end; where the kernel refuses (an unprivileged process needs RLIMIT_NICE
+    for it) it stays idle-only, which delays the file, not the bench."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (AttributeError, OSError):
+        pass
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="hil.mcap_follower", description=__doc__.splitlines()[0])
     parser.add_argument("log")
@@ -77,13 +96,13 @@ def main(argv=None) -> int:
         os.nice(19)
     except OSError:
         pass
-    try:  # Linux: run only on a core nothing else wants (a nice-19 process still cost the bench 10 %)
+    try:  # Linux: during the run only on a core nothing else wants (nice 19 still cost the bench 10 %)
         os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
     except (AttributeError, OSError):
         pass
     try:
         follow(Path(args.log), Path(args.mcap), CanCodec(args.dbc) if args.dbc else CanCodec(),
-               json.loads(args.settings), lambda: _writer_gone(sys.stdin))
+               json.loads(args.settings), lambda: _writer_gone(sys.stdin), _leave_idle_policy)
     except (OSError, LogFormatError, CodecError, ValueError) as exc:
         print(f"hil.mcap_follower: error: {exc}", file=sys.stderr)
         return 2

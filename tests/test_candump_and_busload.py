@@ -307,6 +307,43 @@ def test_run_mcap_is_written_while_recording_and_a_killed_logger_leaves_it_reada
     assert [(f.can_id, f.data) for f in partial] == [(f.can_id, f.data) for f in frames[:len(partial)]]
 
 
+def test_the_follower_is_idle_priority_while_the_logger_runs(tmp_path):
+    follower = _follow(tmp_path, 200)
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not (tmp_path / "run.mcap").exists():
+            time.sleep(0.05)
+        assert os.sched_getscheduler(follower.pid) == os.SCHED_IDLE
+    finally:
+        follower.stdin.close()
+        assert follower.wait(timeout=60) == 0
+
+
+def test_the_follower_keeps_lines_written_just_before_the_logger_left(tmp_path):
+    """The logger's last lines and its pipe closing can fall between the follower's empty read and
+    its look at the pipe; the follower looks first, so an empty read after that is the end."""
+    from hil.mcap_follower import follow
+    logger = BusLogger([(None, "vcan0"), (None, "vcan1")], CanCodec(), tmp_path, "sim", {})
+    _logged_cycles(logger, 10)
+    logger.log.flush()
+    calls, left = [], []
+
+    def writer_gone():
+        calls.append(1)
+        if len(calls) == 3:  # the logger writes its last cycles and closes right now
+            _logged_cycles(logger, 20)
+            logger.log.flush()
+            return True
+        return len(calls) > 3
+
+    frames = follow(tmp_path / "candump.log", tmp_path / "run.mcap", CanCodec(), {}, writer_gone,
+                    lambda: left.append(1))
+    logger.log.close()
+    assert frames == 150 and left == [1]
+    with open(tmp_path / "run.mcap", "rb") as handle:
+        assert len(read_mcap_frames(handle)[0]) == 150
+
+
 def test_analyze_reads_an_unfinished_mcap_and_says_so_and_refuses_a_broken_one(tmp_path):
     follower = _follow(tmp_path, 1200)
     killed = tmp_path / "killed.mcap"
