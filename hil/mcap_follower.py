@@ -10,9 +10,9 @@ readable up to its last complete chunk. During the run it has Linux's SCHED_IDLE
 takes only the CPU the bench leaves idle (measured on this 2-core machine: encoding inside the
 logger process cost the lockstep bench a quarter of its speed, 0.87x against 1.18x real time on
 T1; at nice 19 alone the follower still cost it 10 %: 1.89x against 2.08x with it stopped); once
-the logger has gone, back to the normal policy at nice 19 for the backlog. Its standard input is a pipe from the
-logger: when that closes (the logger finished, or was killed) it reads the log to its last whole
-line, finishes the file (summary, footer) and exits.
+the logger has gone, back to the normal policy at nice 19 for the backlog. Its standard input is
+a pipe from the logger: when that closes (the logger finished, or was killed) it reads the log
+to its last whole line, finishes the file (summary, footer) and exits.
 """
 
 from __future__ import annotations
