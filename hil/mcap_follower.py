@@ -6,13 +6,14 @@ candump.log as the logger writes it and puts every whole line into run.mcap.
 The logger flushes candump.log once per cycle; this process reads what is there, encodes it
 (``hil.bus_logger.McapRecorder``: decoded channels, raw frames, events) and hands each batch to
 the operating system, so run.mcap grows in chunks during the run and a reader sees a file
-readable up to its last complete chunk. During the run it has Linux's SCHED_IDLE policy and
-takes only the CPU the bench leaves idle (measured on this 2-core machine: encoding inside the
-logger process cost the lockstep bench a quarter of its speed, 0.87x against 1.18x real time on
-T1; at nice 19 alone the follower still cost it 10 %: 1.89x against 2.08x with it stopped); once
-the logger has gone, back to the normal policy at nice 19 for the backlog. Its standard input is
-a pipe from the logger: when that closes (the logger finished, or was killed) it reads the log
-to its last whole line, finishes the file (summary, footer) and exits.
+readable up to its last complete chunk. During the run it has Linux's SCHED_IDLE policy (where
+it may leave it again: root, or RLIMIT_NICE >= 1; else nice 19 alone) and takes only the CPU the
+bench leaves idle (measured on this 2-core machine: encoding inside the logger process cost the
+lockstep bench a quarter of its speed, 0.87x against 1.18x real time on T1; at nice 19 alone the
+follower still cost it 10 %: 1.89x against 2.08x with it stopped); once the logger has gone, back
+to the normal policy at nice 19 for the backlog. Its standard input is a pipe from the logger:
+when that closes (the logger finished, or was killed) it reads the log to its last whole line,
+finishes the file (summary, footer) and exits.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import select
 import signal
 import sys
@@ -72,10 +74,21 @@ def follow(log_path: Path, mcap_path: Path, codec: CanCodec, settings: dict, wri
     return frames
 
 
+def _can_leave_idle_policy() -> bool:
+    """Whether the kernel will let this process back from SCHED_IDLE to the normal policy at nice
+    19: as root, or with an RLIMIT_NICE of at least 1 (sched(7)). Without that the follower stays
+    at nice 19 only: idle-only to the end, other busy processes could starve the run's last step."""
+    if os.geteuid() == 0:
+        return True
+    try:
+        return resource.getrlimit(resource.RLIMIT_NICE)[0] >= 1
+    except (AttributeError, OSError, ValueError):
+        return False
+
+
 def _leave_idle_policy() -> None:
     """The run is over: back to the normal policy (at nice 19), so that other busy processes cannot
-    starve the backlog's end; where the kernel refuses (an unprivileged process needs RLIMIT_NICE
-    for it) it stays idle-only, which delays the file, not the bench."""
+    starve the backlog's end."""
     try:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     except (AttributeError, OSError):
@@ -96,10 +109,11 @@ def main(argv=None) -> int:
         os.nice(19)
     except OSError:
         pass
-    try:  # Linux: during the run only on a core nothing else wants (nice 19 still cost the bench 10 %)
-        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-    except (AttributeError, OSError):
-        pass
+    if _can_leave_idle_policy():  # Linux: during the run only on a core nothing else wants (nice 19
+        try:  # still cost the bench 10 %)
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        except (AttributeError, OSError):
+            pass
     try:
         follow(Path(args.log), Path(args.mcap), CanCodec(args.dbc) if args.dbc else CanCodec(),
                json.loads(args.settings), lambda: _writer_gone(sys.stdin), _leave_idle_policy)

@@ -308,12 +308,16 @@ def test_run_mcap_is_written_while_recording_and_a_killed_logger_leaves_it_reada
 
 
 def test_the_follower_is_idle_priority_while_the_logger_runs(tmp_path):
+    """SCHED_IDLE where it can leave it again at the end (root, or RLIMIT_NICE >= 1), else nice 19."""
+    from hil.mcap_follower import _can_leave_idle_policy
     follower = _follow(tmp_path, 200)
     try:
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline and not (tmp_path / "run.mcap").exists():
             time.sleep(0.05)
-        assert os.sched_getscheduler(follower.pid) == os.SCHED_IDLE
+        expected = os.SCHED_IDLE if _can_leave_idle_policy() else os.SCHED_OTHER
+        assert os.sched_getscheduler(follower.pid) == expected
+        assert os.getpriority(os.PRIO_PROCESS, follower.pid) == 19
     finally:
         follower.stdin.close()
         assert follower.wait(timeout=60) == 0
