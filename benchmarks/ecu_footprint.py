@@ -19,8 +19,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
@@ -54,21 +52,20 @@ def size_of(obj: Path) -> tuple[int, int, int]:
 
 
 def python_ns_per_step(fx, plain: bool) -> float:
+    """``lpv_fixed_point.step`` per call: its numba kernel, or (``plain``) the kernel's Python form."""
     state = lpv_fixed_point.initial_state(fx)
     n = 2000 if plain else 20000
-    kernel = lpv_fixed_point._step_kernel.py_func if plain else None
-    lpv_fixed_point.step(fx, state, 0, 0, 0)  # (numba's first call loads the compiled kernel)
-    started = time.perf_counter()
-    for i in range(n):
-        z, r, c = (i * 37) % 2001 - 1000, (i * 91) % 1601 - 800, (i % 64) * 128
-        if plain:
-            x, w, _ = kernel(fx.stacked, fx.A.shape[1], fx.kernel_params(), lpv_fixed_point.TANH_Q15,
-                             lpv_fixed_point.TANH_RATIO_Q15, state.x, np.int64(state.w_q20), np.int64(z),
-                             np.int64(r), np.int64(c))
-            state = lpv_fixed_point.FixedPointState(x=x, w_q20=int(w))
-        else:
-            state, _ = lpv_fixed_point.step(fx, state, z, r, c)
-    return (time.perf_counter() - started) / n * 1e9
+    compiled = lpv_fixed_point._step_kernel
+    if plain:
+        lpv_fixed_point._step_kernel = compiled.py_func
+    try:
+        lpv_fixed_point.step(fx, state, 0, 0, 0)  # (numba's first call loads the compiled kernel)
+        started = time.perf_counter()
+        for i in range(n):
+            state, _ = lpv_fixed_point.step(fx, state, (i * 37) % 2001 - 1000, (i * 91) % 1601 - 800, (i % 64) * 128)
+        return (time.perf_counter() - started) / n * 1e9
+    finally:
+        lpv_fixed_point._step_kernel = compiled
 
 
 def main() -> int:

@@ -300,9 +300,8 @@ class CanCodec:
 
     def signal_names(self, name: str) -> list[str]:
         """Signals the caller provides (E2E signals excluded for protected messages)."""
-        message, info = self._entry(name)
-        skip = E2E_SIGNALS if info.e2e_data_id is not None else ()
-        return [s.name for s in message.signals if s.name not in skip]
+        self._entry(name)  # (an unknown name: CodecError)
+        return [sig_name for sig_name, *_ in self._tx_plan[name]]
 
     def signals(self, name: str) -> list[SignalInfo]:
         """Every signal of a message (E2E ones included) with unit, comment, range and value table."""
@@ -376,7 +375,7 @@ class CanCodec:
         message, info = self._entry(name)
         plan = self._tx_plan[name]
         if len(signals) != len(plan) or any(sig_name not in signals for sig_name, *_ in plan):
-            expected = [sig_name for sig_name, *_ in plan]
+            expected = self.signal_names(name)
             if info.e2e_data_id is not None and any(s in signals for s in E2E_SIGNALS):
                 raise CodecError(f"{name}: CRC and Counter are filled by the codec, not by callers")
             missing = [s for s in expected if s not in signals]

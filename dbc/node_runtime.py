@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import itertools
 import json
 import os
 import signal
@@ -277,17 +278,13 @@ class NodeShell:
             yield
         finally:
             queued, self._batch = self._batch, None
-            start = 0
-            for end in range(1, len(queued) + 1):
-                if end == len(queued) or queued[end][0] is not queued[start][0]:
-                    bus = queued[start][0]
-                    frames = [frame for _, frame in queued[start:end]]
-                    if len(frames) > 1 and hasattr(bus, "send_many"):
-                        bus.send_many(frames)
-                    else:
-                        for frame in frames:
-                            bus.send(frame)
-                    start = end
+            for bus, run in itertools.groupby(queued, key=lambda entry: entry[0]):  # (buses compare by identity)
+                frames = [frame for _, frame in run]
+                if len(frames) > 1 and hasattr(bus, "send_many"):
+                    bus.send_many(frames)
+                else:
+                    for frame in frames:
+                        bus.send(frame)
 
     def _transmit(self, bus: can.BusABC, frame: can.Message) -> None:
         if self._batch is not None:

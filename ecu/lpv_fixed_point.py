@@ -29,6 +29,12 @@ from ecu.lpv_controller import FILTER_LIMIT, LpvCornerController
 from ecu.q_format import (INT32_MAX, INT32_MIN, ONE_Q15, Q15, QV, STATE_HEADROOM_BITS, TABLE_STEP_SHIFT,
                           TANH_Q15, TANH_RATIO_Q15, exponent_for, quantise)
 
+# FixedPointCorner.kernel_params() in this order (the kernel's params[0..15]; ecu.codegen's struct)
+KERNEL_PARAMS = ("qa", "qb", "qc", "qd", "qx", "kv_zdot", "kv_z", "filter_a_q30", "filter_b_q30", "w_limit_q20",
+                 "rho1_min_q15", "rho1_span_inv_q15", "rho2_min_q15", "rho2_span_inv_q15", "current_unit_q15",
+                 "current_raw_max")
+
+
 @dataclass(frozen=True)
 class FixedPointCorner:
     """Integer coefficients of one corner (derived deterministically from the float design)."""
@@ -63,10 +69,7 @@ class FixedPointCorner:
         return self._params
 
     def __post_init__(self):
-        params = np.array([self.qa, self.qb, self.qc, self.qd, self.qx, self.kv_zdot, self.kv_z,
-                           self.filter_a_q30, self.filter_b_q30, self.w_limit_q20, self.rho1_min_q15,
-                           self.rho1_span_inv_q15, self.rho2_min_q15, self.rho2_span_inv_q15,
-                           self.current_unit_q15, self.current_raw_max], dtype=np.int64)
+        params = np.array([getattr(self, name) for name in KERNEL_PARAMS], dtype=np.int64)
         object.__setattr__(self, "_params", params)
         top = np.concatenate([self.A, self.B], axis=2)
         bottom = np.concatenate([self.C, self.D], axis=2)

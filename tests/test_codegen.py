@@ -45,10 +45,14 @@ def test_the_generated_c_compiles_warning_free_also_for_a_32_bit_target(generate
     assert done.returncode == 0, done.stderr
 
 
-def _state_type(n: int):
+def _c_step(lib, n: int):
+    """(the C step function with its ctypes signature, the state struct type) for ``n`` states."""
     class State(ctypes.Structure):
         _fields_ = [("x", ctypes.c_int32 * n), ("w_q20", ctypes.c_int32)]
-    return State
+    step = lib.lpv_corner_step
+    step.restype = ctypes.c_int32
+    step.argtypes = [ctypes.c_void_p, ctypes.POINTER(State), ctypes.c_int32, ctypes.c_int32, ctypes.c_int32]
+    return step, State
 
 
 def _recorded_law_calls(monkeypatch, road: str, fault: LeakFault, duration_s: float) -> list:
@@ -81,15 +85,12 @@ def test_the_c_law_is_the_python_law_on_every_recorded_cycle(generated, monkeypa
         assert np.array_equal(stored[corner].kernel_params(), fx.kernel_params())
         coeffs[id(fx)] = ctypes.byref(ctypes.c_char.in_dll(lib, f"LPV_CORNER_{corner}"))
     n = bench.corners[0].fixed_law.A.shape[1]
-    state_type = _state_type(n)
-    lib.lpv_corner_step.restype = ctypes.c_int32
-    lib.lpv_corner_step.argtypes = [ctypes.c_void_p, ctypes.POINTER(state_type), ctypes.c_int32, ctypes.c_int32,
-                                    ctypes.c_int32]
+    c_step, state_type = _c_step(lib, n)
     assert len(calls) == 4 * 600
     compensating = 0
     for cycle, (fx, before, (zdef, zdefdot, comp), (after, current)) in enumerate(calls):
         c_state = state_type((ctypes.c_int32 * n)(*before.x.tolist()), before.w_q20)
-        c_current = lib.lpv_corner_step(coeffs[id(fx)], ctypes.byref(c_state), zdef, zdefdot, comp)
+        c_current = c_step(coeffs[id(fx)], ctypes.byref(c_state), zdef, zdefdot, comp)
         assert (c_current, list(c_state.x), c_state.w_q20) == (current, after.x.tolist(), after.w_q20), cycle
         compensating += comp != 0
     if fault.corner is not None:
@@ -105,11 +106,7 @@ def test_saturation_and_table_ends_match_on_random_inputs_over_the_whole_dbc_ran
     low_r, high_r = codec.signal_raw_range("PLANT_SENSORS_FL", "SuspDeflectionRate")
     rng = np.random.default_rng(5)
     fx = stored["RR"]
-    n = fx.A.shape[1]
-    state_type = _state_type(n)
-    lib.lpv_corner_step.restype = ctypes.c_int32
-    lib.lpv_corner_step.argtypes = [ctypes.c_void_p, ctypes.POINTER(state_type), ctypes.c_int32, ctypes.c_int32,
-                                    ctypes.c_int32]
+    c_step, state_type = _c_step(lib, fx.A.shape[1])
     coeffs = ctypes.byref(ctypes.c_char.in_dll(lib, "LPV_CORNER_RR"))
     state = lpv_fixed_point.initial_state(fx)
     c_state = state_type()
@@ -118,7 +115,7 @@ def test_saturation_and_table_ends_match_on_random_inputs_over_the_whole_dbc_ran
         zdef, rate = int(rng.integers(low_z, high_z + 1)), int(rng.integers(low_r, high_r + 1))
         comp = int(rng.integers(-ONE_Q15, 3 * ONE_Q15))
         state, current = lpv_fixed_point.step(fx, state, zdef, rate, comp)
-        c_current = lib.lpv_corner_step(coeffs, ctypes.byref(c_state), zdef, rate, comp)
+        c_current = c_step(coeffs, ctypes.byref(c_state), zdef, rate, comp)
         assert (c_current, list(c_state.x), c_state.w_q20) == (current, state.x.tolist(), state.w_q20)
         saturated += abs(state.w_q20) == fx.w_limit_q20
     assert saturated > 0  # the anti-windup clamp was reached
