@@ -2,7 +2,7 @@
 
     python benchmarks/ecu_footprint.py
 
-So far the corner's integer LPV law (``python -m ecu.codegen``): ROM and RAM bytes (``size`` of the
+The corner's integer LPV law and the whole corner ECU step (``python -m ecu.codegen``): ROM and RAM bytes (``size`` of the
 object for this machine at -O2 and for a 32-bit target, -m32 -ffreestanding -Os; the step's stack
 frame from gcc's -fstack-usage; the state struct), nanoseconds per step in C (a loop of 10^6 steps
 over recorded-like inputs, compiled -O2) and in Python (the run time's numba kernel, and its plain
@@ -22,7 +22,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from ecu import codegen, lpv_fixed_point  # noqa: E402
+import numpy as np  # noqa: E402
+
+from ecu import codegen, corner_ecu, lpv_fixed_point  # noqa: E402
 
 HARNESS = r"""#define _POSIX_C_SOURCE 199309L
 #include <stdio.h>
@@ -42,6 +44,53 @@ int main(void) {
     return 0;
 }
 """
+
+
+CORNER_HARNESS = r"""#define _POSIX_C_SOURCE 199309L
+#include <stdio.h>
+#include <string.h>
+#include <time.h>
+#include "corner_ecu.h"
+int main(void) {
+    corner_ecu_state s;
+    corner_ecu_inputs in;
+    corner_ecu_outputs out;
+    struct timespec t0, t1;
+    long i; int j; int32_t total = 0; const long n = 1000000;
+    memset(&s, 0, sizeof s);
+    memset(&in, 0, sizeof in);
+    in.command_valid = 1;
+    in.isolated_corner = 1;
+    clock_gettime(CLOCK_MONOTONIC, &t0);
+    for (i = 0; i < n; i++) {
+        for (j = 0; j < 16; j++) {
+            in.sensors[j] = (int32_t)((i * (37 + j)) % 2001) - 1000;
+        }
+        in.ftc_state = (i / 1000) % 2 ? CORNER_ECU_FTC_CHASSIS : CORNER_ECU_FTC_COMPENSATING_CONSTRAINED;
+        in.comp_force[0] = (int32_t)(i % 201) - 100;
+        in.previous_setpoints[0] = out.setpoint;
+        corner_ecu_step(&CORNER_ECU_FL, &s, &in, &out);
+        total += out.setpoint;
+    }
+    clock_gettime(CLOCK_MONOTONIC, &t1);
+    printf("%.1f %d %u\n", ((t1.tv_sec - t0.tv_sec) * 1e9 + (t1.tv_nsec - t0.tv_nsec)) / n, (int)(total & 1),
+           (unsigned)sizeof s);
+    return 0;
+}
+"""
+
+
+def corner_step_python_ns(configs) -> float:
+    """``corner_ecu.corner_step`` per call (FTC, the corner's own FDI, SUP_CMD naming it, constrained)."""
+    config = configs["FL"]
+    state = corner_ecu.initial_state(config)
+    n = 5000
+    started = time.perf_counter()
+    for i in range(n):
+        sensors = np.array([(i * (37 + j)) % 2001 - 1000 for j in range(16)])
+        command = corner_ecu.SupervisorCommand(corner_ecu.FTC_COMPENSATING_CONSTRAINED, 1, (i % 201 - 100, 0, 0, 0))
+        state, _ = corner_ecu.corner_step(config, state, sensors, np.zeros(4, dtype=np.int64), command)
+    return (time.perf_counter() - started) / n * 1e9
 
 
 def size_of(obj: Path) -> tuple[int, int, int]:
@@ -93,6 +142,22 @@ def main() -> int:
         subprocess.run([gcc, *flags, "-O2", "-I", str(tmp), str(tmp / "harness.c"), str(src), "-o", str(tmp / "bench")],
                        check=True)
         c_ns = float(subprocess.run([str(tmp / "bench")], check=True, capture_output=True, text=True).stdout.split()[0])
+        configs = codegen.stored_corner_configs()
+        codegen.generate(tmp, corners, configs)
+        corner_src = tmp / codegen.CORNER_SOURCE_NAME
+        subprocess.run([gcc, *flags, "-O2", "-fstack-usage", "-c", str(corner_src), "-o", str(tmp / "corner.o")],
+                       check=True, cwd=tmp)
+        corner_stack = [line for line in (tmp / "corner.su").read_text().splitlines() if "corner_ecu_step" in line]
+        corner_stack_bytes = int(corner_stack[0].split()[-2]) if corner_stack else None
+        corner_m32 = subprocess.run([gcc, *flags, "-m32", "-ffreestanding", "-Os", "-c", str(corner_src), "-o",
+                                     str(tmp / "corner32.o")], capture_output=True, text=True)
+        corner_target = size_of(tmp / "corner32.o") if corner_m32.returncode == 0 else None
+        (tmp / "corner_harness.c").write_text(CORNER_HARNESS)
+        subprocess.run([gcc, *flags, "-O2", "-I", str(tmp), str(tmp / "corner_harness.c"), str(corner_src), str(src),
+                        "-o", str(tmp / "corner_bench")], check=True)
+        corner_run = subprocess.run([str(tmp / "corner_bench")], check=True, capture_output=True, text=True).stdout
+        corner_c_ns, corner_state_bytes = float(corner_run.split()[0]), int(corner_run.split()[2])
+    corner_python_ns = corner_step_python_ns(configs)
     python_step_ns = python_ns_per_step(fx, plain=False)
     plain_ns = python_ns_per_step(fx, plain=True)
     coefficients = (n + 1) * (n + 2)
@@ -116,6 +181,23 @@ def main() -> int:
     print(f"  operations per step: about {multiplies} multiplies (64-bit), {adds} adds, 4 table look-ups "
           f"with interpolation, 1 division (past a table's end only); at one 64-bit multiply-add per 4 cycles "
           f"on a 150 MHz Cortex-M4 about {multiplies * 4 / 150:.0f} us of the 5 000 us period")
+    m = configs["FL"].fdi.ky.shape[0]
+    # counted from corner_ecu.c: the FDI (whitening 16m + 4m multiplies, 4 of tanh * current, this
+    # corner's projection and estimate 2m, its square), the held currents, eq. 29 / the chassis
+    # current and the loss ratio (about 20), 5 table look-ups (the FDI's 4, the corner's own)
+    corner_multiplies = multiplies + 20 * m + 4 + 2 * m + 1 + 20
+    print("corner ECU step (corner_ecu.c: the law above, the corner's integer FDI, held currents, eq. 29 or the "
+          "chassis-law current, loss ratio, ECU_xx_OUT):")
+    if corner_target is not None:
+        print(f"  ROM, 32-bit target -m32 -ffreestanding -Os: text {corner_target[0]} B, data {corner_target[1]} B "
+              f"(FDI tables, the four corners' configurations) on top of the law's object")
+    print(f"  RAM: state {corner_state_bytes} B per corner (sizeof corner_ecu_state here: law, compensation current, "
+          f"loss sums, held currents); step stack frame {corner_stack_bytes} B (-fstack-usage, -O2) besides the law's")
+    print(f"  time per step: C {corner_c_ns:.0f} ns; Python run time (corner_ecu.corner_step) {corner_python_ns:.0f} ns "
+          f"({corner_python_ns / corner_c_ns:.0f}x)")
+    print(f"  operations per step: about {corner_multiplies} multiplies, 2 divisions (eq. 29 or the chassis current, "
+          f"the residual norm), 1 integer square root; on a 150 MHz Cortex-M4 about "
+          f"{corner_multiplies * 4 / 150:.0f} us of the 5 000 us period")
     return 0
 
 

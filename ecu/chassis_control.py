@@ -67,7 +67,7 @@ current to 0..Imax (``ecu.current_allocation.chassis_current_a``), so a force wh
 damper cannot make this period becomes 0 A, never a negative current. With an MR current lag
 in the calibration (``current_time_constant_s``) the law's model carries each damper's current
 as a state (the mean force over a period mixes the current reached and the new setpoint), the
-dampers' currents are modelled from the setpoints on the bus (``current_allocation.held_currents``)
+dampers' currents are modelled from the setpoints on the bus (``current_fixed_point.held_currents_q16``)
 for the estimator and the FDI alike. Weights and filter
 constants are calibration data (``[chassis]`` in ``ecu/calibration.toml``), chosen on a training
 set that excludes T1 and T2 (``benchmarks/chassis_tuning.py``).
@@ -511,15 +511,18 @@ def box_qp(H: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, start: 
 
 
 def chassis_step(design: ChassisDesign, state: ChassisState, sensors: np.ndarray, held_currents_a: np.ndarray,
-                 alpha: np.ndarray, lost_force_n: np.ndarray, speed_mps: float = 0.0
-                 ) -> tuple[ChassisState, ChassisOutput]:
+                 alpha: np.ndarray, lost_force_n: np.ndarray, speed_mps: float = 0.0,
+                 applied_setpoints_a: np.ndarray | None = None) -> tuple[ChassisState, ChassisOutput]:
     """One supervisor cycle k (module docstring).
 
     ``sensors``: the 16 sensors of cycle k (physical units); ``held_currents_a``: the dampers'
-    currents at t_k (the setpoints of k-1, or with a current lag ``current_allocation.held_currents``);
+    currents at t_k (the setpoints of k-1, or with a current lag ``current_fixed_point.held_currents_q16``);
     ``alpha``: estimated remaining share of each damper (1 = healthy); ``lost_force_n``: F_hat of an
     isolated leak at t_k (0 elsewhere); ``speed_mps``: the vehicle speed (the rear road preview;
-    0: none).
+    0: none); ``applied_setpoints_a``: the setpoints the corners make of the previous command at
+    these sensors, if known (the supervisor computes them as the corners do, in integers:
+    ``ecu.supervisor_ecu.corner_chassis_setpoints_a``; else the float reference
+    ``current_allocation.chassis_current_a``).
     """
     d = design.damper
     zdef, zdefdot = sensors[ZDEF], sensors[ZDEFDOT]
@@ -528,7 +531,9 @@ def chassis_step(design: ChassisDesign, state: ChassisState, sensors: np.ndarray
     # forces over [t_k, t_k+1): the corners turn last cycle's command into setpoints with rho1(t_k);
     # with a current lag the mean current over the period follows from the current at t_k
     floor = design.gains.rho1_floor
-    setpoints_now = np.array([chassis_current_a(d, state.command_n[j], zdef[j], zdefdot[j], floor) for j in range(4)])
+    if applied_setpoints_a is None:
+        applied_setpoints_a = [chassis_current_a(d, state.command_n[j], zdef[j], zdefdot[j], floor) for j in range(4)]
+    setpoints_now = np.asarray(applied_setpoints_a, dtype=float)
     u_now = r1 * d.lag.mean_current(held_currents_a, setpoints_now)
     passive_now = design.b1_nspm * zdefdot + design.b2_npm * zdef
     lost_now = (1.0 - alpha) * (passive_now + d.fc_npa * u_now)

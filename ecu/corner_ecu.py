@@ -9,16 +9,19 @@ Per cycle, for corner i:
 * nominal current from the LPV/H-inf law (section IV; fixed point ``ecu.lpv_fixed_point``, or the
   float reference ``ecu.lpv_controller`` with ``float_law``), the compensation current of the
   previous cycle scheduling rho2 (eq. 28);
-* plus the compensation current for the force SUP_CMD asks of this corner (eq. 29,
-  ``ecu.current_allocation``); a leaking corner (SUP_CMD names it) scales by its own estimated
+* plus the compensation current for the force SUP_CMD asks of this corner (eq. 29 in integers,
+  ``ecu.current_fixed_point``; float reference ``ecu.current_allocation``); a leaking corner (SUP_CMD names it) scales by its own estimated
   remaining share when the constrained allocation is in use;
 * its own fault estimate F_hat_i and the GLR score of its hypothesis from the integer parity FDI
   (s = 0, eq. 14-18, ``ecu.fdi_fixed_point``) on the same bus data every node has;
 * with the chassis law (SUP_CMD FtcState CHASSIS_CONTROL) the command is the whole MR force of
   this damper at full authority instead: the current is F*coth(v)/fc within 0..Imax
-  (``ecu.chassis_control``), the LPV state runs on as the fallback;
+  (``ecu.current_fixed_point.chassis_setpoint_raw``), the LPV state runs on as the fallback;
 * ECU_xx_OUT: CornerMode, CurrentSetpoint, FaultEstimate and ResidualNorm =
   sqrt(score_i / detection threshold) (>= 1: the hypothesis is above the threshold).
+
+All of it is integer arithmetic on the raw counts but the LPV law with ``float_law``: C reproduces
+it bit for bit (``ecu.codegen``'s corner_ecu.c, tests/test_codegen.py).
 
 Safe outputs: ``passive_output`` (0 A, PASSIVE_FALLBACK) when the corner's sensors are stale.
 """
@@ -31,12 +34,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dbc.codec import load_database, value_table, wire_layout
+from ecu import current_fixed_point as cfp
 from ecu import fdi, fdi_fixed_point, lpv_controller, lpv_fixed_point
 from ecu.calibration import CORNERS, Calibration
 from ecu.chassis_control import ChassisGains
-from ecu.current_allocation import (CompensationStatus, DamperModel, allocate_current, chassis_current_a,
-                                    held_currents)
-from ecu.fault_isolation import IsolationSettings, loss_ratio_step, nominal_damper_force_n, remaining_share
+from ecu.current_allocation import CompensationStatus, DamperModel
+from ecu.fault_isolation import (IsolationSettings, LossRatioIntegers, loss_ratio_step, make_loss_ratio_integers,
+                                 nominal_force_int_n, remaining_share_q15)
+from ecu.q_format import ONE_Q15
 
 CONTROLLERS = ("passive", "lpv", "ftc")
 ZDEF, ZDEFDOT = fdi.ZDEF, fdi.ZDEFDOT
@@ -115,7 +120,13 @@ class CornerConfig:
     float_law_ctrl: lpv_controller.LpvCornerController | None
     fdi: fdi_fixed_point.FixedPointFdi | None
     detect_threshold_q: int
-    chassis_rho1_floor: float = 0.0  # [chassis] rho1_floor: how a chassis-law force request becomes current
+    currents: cfp.CurrentIntegers  # eq. 29, the chassis-law current, the held currents in integers
+    loss: LossRatioIntegers  # the loss ratio's eq. (4) in integers
+    k_estimate_q20: int  # FaultEstimate counts per newton, Q20
+
+    def __post_init__(self):
+        object.__setattr__(self, "_current_params", self.currents.params())
+        object.__setattr__(self, "_loss_params", self.loss.params())
 
     @property
     def residual_scale(self) -> int:
@@ -126,12 +137,12 @@ class CornerConfig:
 @dataclass(frozen=True, slots=True)
 class CornerState:
     law: object  # FixedPointState or LpvState
-    compensation_current_a: float = 0.0  # held over the period just ended
-    loss_num: float = 0.0  # running loss-ratio estimate while this corner is isolated
-    loss_den: float = 0.0
+    compensation_q8: int = 0  # eq. 29's compensation current held over the period just ended, counts Q8
+    loss_num: int = 0  # running loss-ratio sums (N^2) while this corner is isolated
+    loss_den: int = 0
     # the four dampers' currents at the last sample, modelled from the setpoints on the bus
-    # (ecu.current_allocation.held_currents: with the calibration's current lag, not the setpoints)
-    held_currents_a: np.ndarray = field(default_factory=lambda: np.zeros(4))
+    # (ecu.current_fixed_point.held_currents_q16: with the calibration's current lag, not the setpoints)
+    held_q16: np.ndarray = field(default_factory=lambda: np.zeros(4, dtype=np.int64))
 
 
 @dataclass(frozen=True, slots=True)
@@ -173,7 +184,17 @@ def make_corner_config(corner: str, calibration: Calibration, codec, settings: I
     threshold_q = fdi_fixed_point.score_threshold_q(threshold) if math.isfinite(threshold) else 0
     floor = ChassisGains.from_table(calibration.chassis).rho1_floor if controller == "ftc" else 0.0
     return CornerConfig(corner, CORNERS.index(corner), controller, float_law, wire, damper, dict(d),
-                        fixed, float_ctrl, fx, threshold_q, floor)
+                        fixed, float_ctrl, fx, threshold_q, current_integers(wire, damper, floor),
+                        make_loss_ratio_integers(d, wire.zdef_lsb_m, wire.zdefdot_lsb_mps, wire.current_lsb_a),
+                        round((1 << 20) / wire.estimate_lsb_n))
+
+
+def current_integers(wire: WireScales, damper: DamperModel, rho1_floor: float = 0.0) -> cfp.CurrentIntegers:
+    """The corner's current arithmetic (``ecu.current_fixed_point``) on this bus's signal scales."""
+    ints = cfp.make_current_integers(damper, wire.zdef_lsb_m, wire.zdefdot_lsb_mps, wire.current_lsb_a,
+                                     wire.current_raw_max, wire.force_lsb_n, rho1_floor)
+    cfp.check_ranges(ints, max(abs(x) for x in wire.force_raw_range))
+    return ints
 
 
 def initial_state(config: CornerConfig) -> CornerState:
@@ -201,58 +222,69 @@ def residual_norm_raw(config: CornerConfig, score_q: int) -> int:
 def corner_step(config: CornerConfig, state: CornerState, sensors_raw: np.ndarray,
                 previous_setpoints_raw: np.ndarray, command: SupervisorCommand | None,
                 fdi_out: fdi_fixed_point.FdiIntegers | None = None) -> tuple[CornerState, CornerOutput]:
-    """One cycle of corner ``config.corner`` (see the module docstring).
+    """One cycle of corner ``config.corner`` (see the module docstring), in integers on the raw
+    counts (``ecu.current_fixed_point``, the loss ratio of ``ecu.fault_isolation``) but for the LPV
+    law with ``float_law`` (the float reference).
 
     ``fdi_out``: ``fdi_fixed_point.fdi_step`` of these same inputs, if already computed (the
     in-process bench computes it once for the five nodes; an ECU computes its own)."""
     if config.controller == "passive":
         return state, CornerOutput(MODE_NOMINAL, 0, 0, 0)
     wire, i = config.wire, config.index
+    p = config._current_params
     zdef_raw, rate_raw = int(sensors_raw[ZDEF.start + i]), int(sensors_raw[ZDEFDOT.start + i])
-    zdef, zdefdot = zdef_raw * wire.zdef_lsb_m, rate_raw * wire.zdefdot_lsb_mps
-    i0 = config.damper.nominal_mean_current_a
+    comp_q8 = state.compensation_q8
     if config.fixed_law is not None:
-        comp_q15 = round(state.compensation_current_a / i0 * 2 ** 15)  # half to even, as np.rint
-        law, nominal_raw = lpv_fixed_point.step(config.fixed_law, state.law, zdef_raw, rate_raw, comp_q15)
-        nominal = nominal_raw * wire.current_lsb_a
+        law, nominal_raw = lpv_fixed_point.step(config.fixed_law, state.law, zdef_raw, rate_raw,
+                                                cfp.comp_in_mean_current_q15(p, comp_q8))
     else:
-        law, nominal = lpv_controller.step(config.float_law_ctrl, state.law, zdef, zdefdot,
-                                           state.compensation_current_a)
-    force = 0.0
+        law, nominal_a = lpv_controller.step(config.float_law_ctrl, state.law, zdef_raw * wire.zdef_lsb_m,
+                                             rate_raw * wire.zdefdot_lsb_mps, comp_q8 * wire.current_lsb_a / 256.0)
+        nominal_raw = to_raw(nominal_a, wire.current_lsb_a, (0, wire.current_raw_max))
+    force_raw = 0
     isolated_here = False
     if command is not None:
-        force = command.compensation_force_raw[i] * wire.force_lsb_n
+        force_raw = int(command.compensation_force_raw[i])
         isolated_here = command.isolated_corner == i + 1
-    held_a, held_raw = held_currents(config.damper.lag, state.held_currents_a, previous_setpoints_raw,
-                                     wire.current_lsb_a, wire.current_raw_max)
+    held_q16, held_raw = cfp.held_currents_q16(p, state.held_q16, np.asarray(previous_setpoints_raw, dtype=np.int64))
+    tanh_q15 = int(lpv_fixed_point.signed_tanh_q15(cfp.v_q20(p, zdef_raw, rate_raw)))
     # FDI of this corner (stateless for s = 0)
-    estimate_n = residual = 0.0
+    estimate_n = 0
+    residual = 0.0
     residual_raw = 0
     loss_num, loss_den = state.loss_num, state.loss_den
     if config.fdi is not None:
         out = fdi_out if fdi_out is not None else fdi_fixed_point.fdi_step(config.fdi, sensors_raw, held_raw)
-        estimate_n = float(out.estimates_n[i])
+        estimate_n = int(out.estimates_n[i])
         residual = float(out.residuals_q[i]) / 2.0 ** fdi_fixed_point.QE
         residual_raw = residual_norm_raw(config, out.scores_q[i])
         if isolated_here:
-            nominal_force = float(nominal_damper_force_n(config.damper_table, zdef, zdefdot, held_a[i]))
-            loss_num, loss_den = loss_ratio_step(loss_num, loss_den, estimate_n, nominal_force)
+            nominal_force = nominal_force_int_n(config._loss_params, zdef_raw, rate_raw, held_q16[i], tanh_q15)
+            loss_num, loss_den = (int(x) for x in loss_ratio_step(loss_num, loss_den, estimate_n, nominal_force))
+    estimate_raw = fault_estimate_raw(config, estimate_n)
+    nominal = nominal_raw * wire.current_lsb_a
     if command is not None and command.ftc_state == FTC_CHASSIS:
         # the chassis law asks for the whole MR force (full authority); the LPV keeps its state
         # running as the fallback should the command go stale
-        total = chassis_current_a(config.damper, force, zdef, zdefdot, config.chassis_rho1_floor)
-        setpoint_raw = to_raw(total, wire.current_lsb_a, (0, wire.current_raw_max))
-        output = CornerOutput(MODE_CHASSIS, setpoint_raw,
-                              to_raw(estimate_n, wire.estimate_lsb_n, wire.estimate_raw_range), residual_raw, nominal,
-                              total - nominal, CompensationStatus.NONE.value, estimate_n, residual)
-        return CornerState(law, 0.0, loss_num, loss_den, held_a), output
-    authority = 1.0
+        setpoint_raw = int(cfp.chassis_setpoint_raw(p, force_raw, tanh_q15))
+        output = CornerOutput(MODE_CHASSIS, setpoint_raw, estimate_raw, residual_raw, nominal,
+                              setpoint_raw * wire.current_lsb_a - nominal, CompensationStatus.NONE.value,
+                              float(estimate_n), residual)
+        return CornerState(law, 0, loss_num, loss_den, held_q16), output
+    authority_q15 = ONE_Q15
     if isolated_here and command.ftc_state == FTC_COMPENSATING_CONSTRAINED:
-        authority = remaining_share(loss_num, loss_den)
-    cmd = allocate_current(config.damper, nominal, force, zdef, zdefdot, authority)
-    setpoint_raw = to_raw(cmd.total_current_a, wire.current_lsb_a, (0, wire.current_raw_max))
-    mode = MODE_COMPENSATING if cmd.status is not CompensationStatus.NONE else MODE_NOMINAL
-    output = CornerOutput(mode, setpoint_raw, to_raw(estimate_n, wire.estimate_lsb_n, wire.estimate_raw_range),
-                          residual_raw, nominal, cmd.compensation_current_a, cmd.status.value, estimate_n,
-                          residual)
-    return CornerState(law, cmd.compensation_current_a, loss_num, loss_den, held_a), output
+        authority_q15 = int(remaining_share_q15(config._loss_params, loss_num, loss_den))
+    comp_q8, status = cfp.compensation_q8(p, nominal_raw, force_raw, tanh_q15, authority_q15)
+    comp_q8 = int(comp_q8)
+    setpoint_raw = int(cfp.total_setpoint_raw(p, nominal_raw, comp_q8))
+    mode = MODE_COMPENSATING if status != cfp.STATUS_NONE else MODE_NOMINAL
+    output = CornerOutput(mode, setpoint_raw, estimate_raw, residual_raw, nominal, comp_q8 * wire.current_lsb_a / 256.0,
+                          cfp.status_of(status).value, float(estimate_n), residual)
+    return CornerState(law, comp_q8, loss_num, loss_den, held_q16), output
+
+
+def fault_estimate_raw(config: CornerConfig, estimate_n: int) -> int:
+    """F_hat (whole newtons) in FaultEstimate counts: times the Q20 reciprocal of its LSB, rounded
+    half up, saturated to the signal's range."""
+    low, high = config.wire.estimate_raw_range
+    return min(max((estimate_n * config.k_estimate_q20 + (1 << 19)) >> 20, low), high)

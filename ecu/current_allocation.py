@@ -22,8 +22,6 @@ import enum
 import math
 from dataclasses import dataclass
 
-import numpy as np
-
 
 class CompensationStatus(enum.Enum):
     NONE = "none"  # no compensation requested
@@ -152,19 +150,3 @@ def chassis_current_a(damper: DamperModel, force_n: float, zdef_m: float, zdefdo
     if current <= 0.0:
         return 0.0
     return min(current, damper.imax_a)
-
-
-def held_currents(lag: CurrentLag, actual_before_a: np.ndarray, setpoints_raw: np.ndarray, current_lsb_a: float,
-                  current_raw_max: int) -> tuple[np.ndarray, np.ndarray]:
-    """The four dampers' currents at t_k, as the ECUs model them from the setpoints of k-1 on the bus.
-
-    ``actual_before_a``: the modelled currents at t_k-1. Returns (currents A, the same in setpoint
-    counts for the integer FDI). Without a lag they are the setpoints of k-1, counts unchanged;
-    every node runs this same arithmetic on the same bus data, so all agree to the bit.
-    """
-    setpoints_raw = np.asarray(setpoints_raw, dtype=np.int64)
-    setpoints_a = setpoints_raw * current_lsb_a
-    if lag.decay == 0.0:
-        return setpoints_a, setpoints_raw
-    actual = lag.next_current(np.asarray(actual_before_a, dtype=float), setpoints_a)
-    return actual, np.clip(np.rint(actual / current_lsb_a), 0, current_raw_max).astype(np.int64)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from ecu.calibration import CORNERS
@@ -43,19 +44,70 @@ def nominal_damper_force_n(damper: dict, zdef_m: np.ndarray, zdefdot_mps: np.nda
 
 
 MAX_REMAINING_LOSS = 0.95  # a leak estimate never claims more than 95 % of the force lost
+# the loss ratio's sums are halved together when the denominator reaches 2^LOSS_SUM_BITS (N^2):
+# a running least squares that forgets only past an hour or so of samples, and stays in int64
+LOSS_SUM_BITS = 40
 
 
-def loss_ratio_step(loss_num: float, loss_den: float, estimate_n: float, nominal_force_n: float) -> tuple[float, float]:
+@dataclass(frozen=True)
+class LossRatioIntegers:
+    """Eq. (4) with the calibration in integers on raw counts: the healthy force in whole newtons."""
+
+    kb1_q16: int  # b1 * SuspDeflectionRate LSB, N per count, Q16
+    kb2_q16: int  # b2 * SuspDeflection LSB
+    kfc_q12: int  # fc * CurrentSetpoint LSB, N per count at tanh = 1, Q12
+
+    def params(self) -> np.ndarray:
+        return np.array([self.kb1_q16, self.kb2_q16, self.kfc_q12, round(MAX_REMAINING_LOSS * (1 << 15))],
+                        dtype=np.int64)
+
+
+def make_loss_ratio_integers(damper: dict, zdef_lsb_m: float, zdefdot_lsb_mps: float,
+                             current_lsb_a: float) -> LossRatioIntegers:
+    return LossRatioIntegers(round(damper["b1_nspm"] * zdefdot_lsb_mps * (1 << 16)),
+                             round(damper["b2_npm"] * zdef_lsb_m * (1 << 16)),
+                             round(damper["fc_npa"] * current_lsb_a * (1 << 12)))
+
+
+@numba.njit(cache=True)
+def nominal_force_int_n(p, zdef_raw, zdefdot_raw, held_q16, tanh_q15):
+    """Eq. (4) at the sample in whole newtons (rounded half up): b1*zdot + b2*z + I*fc*tanh(v),
+    I the held current in counts Q16 (``ecu.current_fixed_point``), tanh(v) in Q15."""
+    passive = (p[0] * zdefdot_raw + p[1] * zdef_raw + (1 << 15)) >> 16
+    mr = (held_q16 * p[2] * tanh_q15 + (1 << 42)) >> 43  # Q16 * Q12 * Q15
+    return passive + mr
+
+
+@numba.njit(cache=True)
+def loss_ratio_step(loss_num, loss_den, estimate_n, nominal_force_n):
     """One sample of the isolated damper's running least-squares loss ratio (eq. 7:
-    F_delta = (1 - alpha) F_sa): num += F_hat F_nominal, den += F_nominal^2. Corner and supervisor
-    both run it, from the first cycle the corners know of the isolation (the cycle after the
-    supervisor isolates), so their estimates agree sample for sample."""
-    return loss_num + estimate_n * nominal_force_n, loss_den + nominal_force_n ** 2
+    F_delta = (1 - alpha) F_sa), in integers (N^2): num += F_hat F_nominal, den += F_nominal^2,
+    both halved (floor) when den reaches 2^LOSS_SUM_BITS. Corner and supervisor both run it, from
+    the first cycle the corners know of the isolation (the cycle after the supervisor isolates),
+    so their estimates agree sample for sample."""
+    num = loss_num + estimate_n * nominal_force_n
+    den = loss_den + nominal_force_n * nominal_force_n
+    if den >= (np.int64(1) << LOSS_SUM_BITS):
+        num, den = num >> 1, den >> 1
+    return num, den
 
 
-def remaining_share(loss_num: float, loss_den: float) -> float:
-    """alpha of the isolated damper from its loss ratio (1 before any sample)."""
-    return 1.0 - min(max(loss_num / loss_den, 0.0), MAX_REMAINING_LOSS) if loss_den > 0 else 1.0
+@numba.njit(cache=True)
+def remaining_share_q15(p, loss_num, loss_den):
+    """alpha of the isolated damper in Q15 from its loss ratio (2^15 before any sample): 1 - the
+    ratio num/den (floor, Q15) within [0, MAX_REMAINING_LOSS]."""
+    if loss_den <= 0:
+        return np.int64(1 << 15)
+    ratio = (loss_num << 15) // loss_den
+    return (1 << 15) - min(max(ratio, 0), p[3])
+
+
+def remaining_share(loss_num: int, loss_den: int) -> float:
+    """alpha of the isolated damper (1 before any sample), as the ECUs compute it (Q15)."""
+    return remaining_share_q15(_SHARE_PARAMS, np.int64(loss_num), np.int64(loss_den)) / float(1 << 15)
+
+
+_SHARE_PARAMS = LossRatioIntegers(0, 0, 0).params()
 
 
 @dataclass(frozen=True)

@@ -223,12 +223,18 @@ def _step_kernel(stacked, n, params, tanh_table, ratio_table, x, w, zdef_raw, zd
 
 
 @numba.njit(cache=True)
+def signed_tanh_q15(v_q20):
+    """tanh(v) in Q15 for v in Q20 (the kernel's table, sign restored)."""
+    t = _lookup(TANH_Q15, v_q20, False)
+    return t if v_q20 >= 0 else -t
+
+
+@numba.njit(cache=True)
 def signed_tanh_q15_array(v_q20):
     """tanh(v) in Q15 for an int64 array v in Q20 (the kernel's table)."""
     out = np.empty(v_q20.shape[0], dtype=np.int64)
     for i in range(v_q20.shape[0]):
-        t = _lookup(TANH_Q15, v_q20[i], False)
-        out[i] = t if v_q20[i] >= 0 else -t
+        out[i] = signed_tanh_q15(v_q20[i])
     return out
 
 

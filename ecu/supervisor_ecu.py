@@ -31,14 +31,17 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dbc.codec import KMH_TO_MPS
-from ecu import chassis_control, fdi, fdi_fixed_point
+from ecu import chassis_control
+from ecu import current_fixed_point as cfp
+from ecu import fdi, fdi_fixed_point, lpv_fixed_point
 from ecu.calibration import CORNERS, Calibration
 from ecu.constrained_allocation import ConstrainedAllocator
 from ecu.corner_ecu import (CONTROLLERS, FTC_CHASSIS, FTC_COMPENSATING_CONSTRAINED, FTC_COMPENSATING_EQ25,
-                            FTC_MONITORING, ZDEF, ZDEFDOT, SupervisorCommand, WireScales, to_raw)
-from ecu.current_allocation import DamperModel, held_currents, inverse_mr_current_a
-from ecu.fault_isolation import IsolationSettings, IsolationState, admissible_hypotheses, isolation_step, \
-    loss_ratio_step, nominal_damper_force_n, remaining_share
+                            FTC_MONITORING, ZDEF, ZDEFDOT, SupervisorCommand, WireScales, current_integers, to_raw)
+from ecu.current_allocation import DamperModel, inverse_mr_current_a
+from ecu.fault_isolation import (IsolationSettings, IsolationState, LossRatioIntegers, admissible_hypotheses,
+                                 isolation_step, loss_ratio_step, make_loss_ratio_integers, nominal_damper_force_n,
+                                 nominal_force_int_n, remaining_share_q15)
 from ecu.reallocation import compensation_forces_n, compensation_matrix_from
 
 # eq. (25) on the healthy dampers / ecu.constrained_allocation / ecu.chassis_control (body control + leak)
@@ -58,23 +61,31 @@ class SupervisorConfig:
     design: object  # float parity design (float_fdi)
     realloc: np.ndarray
     allocator: ConstrainedAllocator
+    currents: cfp.CurrentIntegers  # the corners' current arithmetic (held currents, the chassis-law current)
+    loss: LossRatioIntegers
     chassis: chassis_control.ChassisDesign | None = None
+
+    def __post_init__(self):
+        object.__setattr__(self, "_current_params", self.currents.params())
+        object.__setattr__(self, "_loss_params", self.loss.params())
 
 
 @dataclass(frozen=True, slots=True)
 class SupervisorState:
     isolation: IsolationState = IsolationState()
     float_fdi: object = None
-    loss_num: float = 0.0
-    loss_den: float = 0.0
+    loss_num: int = 0  # the isolated damper's loss-ratio sums (N^2), as its corner runs them
+    loss_den: int = 0
     forces_n: np.ndarray = field(default_factory=lambda: np.zeros(4))  # commanded at k-1 (applied at k)
     forces_before_n: np.ndarray = field(default_factory=lambda: np.zeros(4))  # commanded at k-2
     zdef_m: np.ndarray = field(default_factory=lambda: np.zeros(4))  # sensors of k-1
     zdefdot_mps: np.ndarray = field(default_factory=lambda: np.zeros(4))
     remaining: float = 1.0  # estimated remaining share of the isolated damper
     chassis: chassis_control.ChassisState | None = None
-    # the dampers' currents at the last sample, modelled from the setpoints (ecu.current_allocation.held_currents)
-    held_currents_a: np.ndarray = field(default_factory=lambda: np.zeros(4))
+    # the dampers' currents at the last sample, modelled from the setpoints
+    # (ecu.current_fixed_point.held_currents_q16: counts Q16)
+    held_q16: np.ndarray = field(default_factory=lambda: np.zeros(4, dtype=np.int64))
+    command_raw: tuple[int, int, int, int] = (0, 0, 0, 0)  # CompForce counts of the command of k-1
 
 
 @dataclass(frozen=True, slots=True)
@@ -100,9 +111,13 @@ def make_supervisor_config(calibration: Calibration, codec, settings: IsolationS
     fx = fdi_fixed_point.design_fixed_point(design, wire.sensor_lsb, wire.current_lsb_a, d["a1_spm"], d["a2_pm"])
     chassis = (chassis_control.make_design(calibration)
                if allocation == "chassis" and controller == "ftc" else None)
+    floor = chassis_control.ChassisGains.from_table(calibration.chassis).rho1_floor if controller == "ftc" else 0.0
     return SupervisorConfig(controller, allocation, float_fdi, wire, settings, damper, dict(d), fx, design,
                             compensation_matrix_from(calibration),
-                            ConstrainedAllocator(calibration.vehicle, d, damper.nominal_mean_current_a), chassis)
+                            ConstrainedAllocator(calibration.vehicle, d, damper.nominal_mean_current_a),
+                            current_integers(wire, damper, floor),
+                            make_loss_ratio_integers(d, wire.zdef_lsb_m, wire.zdefdot_lsb_mps, wire.current_lsb_a),
+                            chassis)
 
 
 def initial_state(config: SupervisorConfig) -> SupervisorState:
@@ -150,8 +165,8 @@ def supervisor_step(config: SupervisorConfig, state: SupervisorState, sensors_ra
     previous_setpoints_raw = np.asarray(previous_setpoints_raw, dtype=np.int64)
     zdef, zdefdot = sensors_raw[ZDEF] * wire.sensor_lsb[ZDEF], sensors_raw[ZDEFDOT] * wire.sensor_lsb[ZDEFDOT]
     previous_currents = previous_setpoints_raw * wire.current_lsb_a
-    held_a, held_raw = held_currents(config.damper.lag, state.held_currents_a, previous_setpoints_raw,
-                                     wire.current_lsb_a, wire.current_raw_max)
+    held_q16, held_raw = cfp.held_currents_q16(config._current_params, state.held_q16, previous_setpoints_raw)
+    held_a = cfp.held_currents_a(config.currents, held_q16)
     float_state = state.float_fdi
     if config.float_fdi:  # s = 0: the current of cycle k does not enter the residual
         float_state, out = fdi.fdi_step(config.design, config.settings, config.damper_table, float_state,
@@ -167,18 +182,17 @@ def supervisor_step(config: SupervisorConfig, state: SupervisorState, sensors_ra
                 estimates, nominal_damper_force_n(config.damper_table, zdef, zdefdot, held_a))
         isolation = isolation_step(config.settings, state.isolation, scores, t_s, admissible)
     if config.chassis is not None:
-        return _chassis_cycle(config, state, isolation, float_state, sensors_raw * wire.sensor_lsb, zdef, zdefdot,
-                              held_a, scores, estimates, vehicle_speed_raw * wire.speed_lsb_kmh * KMH_TO_MPS)
+        return _chassis_cycle(config, state, isolation, float_state, sensors_raw, held_q16, scores, estimates,
+                              vehicle_speed_raw * wire.speed_lsb_kmh * KMH_TO_MPS)
     if isolation.isolated is None:  # monitoring: no command to compute
         return (SupervisorState(isolation, float_state, state.loss_num, state.loss_den, np.zeros(4), state.forces_n,
-                                zdef, zdefdot, state.remaining, held_currents_a=held_a),
+                                zdef, zdefdot, state.remaining, held_q16=held_q16),
                 SupervisorOutput(idle_command(), scores, estimates, None, None))
     forces = np.zeros(4)
     ftc_state = FTC_MONITORING
     if isolation.isolated is not None:
         c = CORNERS.index(isolation.isolated)
-        loss_num, loss_den, remaining = _loss_ratio_update(config.damper_table, state, c, estimates[c], zdef, zdefdot,
-                                                           held_a)
+        loss_num, loss_den, remaining = _loss_ratio_update(config, state, c, estimates[c], sensors_raw, held_q16)
         if config.allocation == "paper":
             ftc_state = FTC_COMPENSATING_EQ25
             forces = compensation_forces_n(config.realloc, isolation.isolated, estimates[c])
@@ -202,41 +216,56 @@ def supervisor_step(config: SupervisorConfig, state: SupervisorState, sensors_ra
                                 forces_raw)
     new_state = SupervisorState(isolation, float_state, loss_num, loss_den,
                                 np.array(forces_raw, dtype=float) * wire.force_lsb_n, state.forces_n,
-                                zdef, zdefdot, remaining, held_currents_a=held_a)
+                                zdef, zdefdot, remaining, held_q16=held_q16, command_raw=forces_raw)
     return new_state, SupervisorOutput(command, scores, estimates, isolation.isolated, isolation.isolated_at_s)
 
 
-def _loss_ratio_update(damper_table: dict, state: SupervisorState, c: int, estimate_n: float, zdef, zdefdot,
-                       held_currents_a) -> tuple[float, float, float]:
+def _loss_ratio_update(config: SupervisorConfig, state: SupervisorState, c: int, estimate_n: float,
+                       sensors_raw: np.ndarray, held_q16: np.ndarray) -> tuple[int, int, float]:
     """The isolated damper's loss ratio as its corner runs it (``fault_isolation.loss_ratio_step``,
-    from the cycle after the isolation, when SUP_CMD names it): (num, den, remaining share alpha)."""
+    in integers, from the cycle after the isolation, when SUP_CMD names it): (num, den, remaining
+    share alpha)."""
     loss_num, loss_den = state.loss_num, state.loss_den
     if state.isolation.isolated is not None:  # isolated before this cycle: the corner knows it now
-        nominal_force = nominal_damper_force_n(damper_table, zdef, zdefdot, held_currents_a)
-        loss_num, loss_den = loss_ratio_step(loss_num, loss_den, estimate_n, float(nominal_force[c]))
-    return loss_num, loss_den, remaining_share(loss_num, loss_den)
+        zdef_raw, rate_raw = int(sensors_raw[ZDEF.start + c]), int(sensors_raw[ZDEFDOT.start + c])
+        tanh_q15 = lpv_fixed_point.signed_tanh_q15(cfp.v_q20(config._current_params, zdef_raw, rate_raw))
+        nominal_force = nominal_force_int_n(config._loss_params, zdef_raw, rate_raw, held_q16[c], tanh_q15)
+        loss_num, loss_den = (int(x) for x in loss_ratio_step(loss_num, loss_den, int(estimate_n), nominal_force))
+    share = remaining_share_q15(config._loss_params, loss_num, loss_den) / float(1 << 15)
+    return loss_num, loss_den, share
 
 
-def _chassis_cycle(config: SupervisorConfig, state: SupervisorState, isolation, float_state, sensors, zdef, zdefdot,
-                   held_currents_a, scores, estimates, speed_mps) -> tuple[SupervisorState, SupervisorOutput]:
-    # held_currents_a: the dampers' modelled currents at t_k
+def corner_chassis_setpoints_a(config: SupervisorConfig, command_raw, sensors_raw: np.ndarray) -> np.ndarray:
+    """The currents the corners set for a chassis-law command at these sensors
+    (``ecu.current_fixed_point.chassis_setpoint_raw``, as each corner computes it), in amperes."""
+    p = config._current_params
+    counts = [cfp.chassis_setpoint_raw(p, int(command_raw[j]), lpv_fixed_point.signed_tanh_q15(
+        cfp.v_q20(p, int(sensors_raw[ZDEF.start + j]), int(sensors_raw[ZDEFDOT.start + j])))) for j in range(4)]
+    return np.array(counts, dtype=float) * config.wire.current_lsb_a
+
+
+def _chassis_cycle(config: SupervisorConfig, state: SupervisorState, isolation, float_state, sensors_raw, held_q16,
+                   scores, estimates, speed_mps) -> tuple[SupervisorState, SupervisorOutput]:
     """The chassis law (``ecu.chassis_control``) every cycle; an isolated leak enters as its F_hat and alpha."""
     wire = config.wire
+    sensors = sensors_raw * wire.sensor_lsb
+    zdef, zdefdot = sensors[ZDEF], sensors[ZDEFDOT]
+    held_a = cfp.held_currents_a(config.currents, held_q16)  # the dampers' modelled currents at t_k
     alpha, lost = np.ones(4), np.zeros(4)
     loss_num, loss_den, remaining = state.loss_num, state.loss_den, state.remaining
     isolated_code = 0
     if isolation.isolated is not None:
         c = CORNERS.index(isolation.isolated)
-        loss_num, loss_den, remaining = _loss_ratio_update(config.damper_table, state, c, estimates[c], zdef, zdefdot,
-                                                           held_currents_a)
+        loss_num, loss_den, remaining = _loss_ratio_update(config, state, c, estimates[c], sensors_raw, held_q16)
         alpha[c], lost[c] = remaining, estimates[c]
         isolated_code = c + 1
-    chassis_state, out = chassis_control.chassis_step(config.chassis, state.chassis, sensors, held_currents_a, alpha,
-                                                      lost, speed_mps)
+    applied = corner_chassis_setpoints_a(config, state.command_raw, sensors_raw)
+    chassis_state, out = chassis_control.chassis_step(config.chassis, state.chassis, sensors, held_a, alpha,
+                                                      lost, speed_mps, applied)
     forces_raw = tuple(to_raw(f, wire.force_lsb_n, wire.force_raw_range) for f in out.command_n)
     sent_n = np.array(forces_raw, dtype=float) * wire.force_lsb_n
     chassis_state = dataclasses.replace(chassis_state, command_n=sent_n)
     new_state = SupervisorState(isolation, float_state, loss_num, loss_den, sent_n, state.forces_n, zdef, zdefdot,
-                                remaining, chassis_state, held_currents_a)
+                                remaining, chassis_state, held_q16, forces_raw)
     return new_state, SupervisorOutput(SupervisorCommand(FTC_CHASSIS, isolated_code, forces_raw), scores, estimates,
                                        isolation.isolated, isolation.isolated_at_s)

@@ -6,11 +6,16 @@ run time of the ECUs) over fault-free roads
 sees without a fault (the LPV corners alone: ``paper`` and ``constrained`` only act once a leak is
 isolated; ``chassis`` acts on every cycle, with currents up to Imax, which raises the fault-free
 scores: the residual's noise is the quantised slope of tanh(v) times the current), and sets
-    detect_threshold = SAFETY * the largest GLR score seen,
+    detect_threshold = SAFETY * the largest GLR score held for PERSISTENCE cycles (``persistent_score``),
     separation_ratio = sqrt(smallest noise-free true/best-wrong score ratio of the design),
     persistence = PERSISTENCE cycles,
 written to ``ecu/fdi_calibration.json`` with the statistics they came from (the ECUs read it with
-``ecu.fdi_calibration``).
+``ecu.fdi_calibration``). The statistic is the one the decision uses: the chassis law's largest
+single-cycle scores are lone spikes (a damper at up to 6 A whose velocity passes near zero at the
+sample, where the quantised rate moves tanh(v) most), measured over ISO A/B/C seeds 3, 4, 7, 9, 13:
+up to 3 005 for one cycle but at most 416 held for 3 cycles (the LPV corners: 304 and 192), and an
+extreme of lone spikes moves by x2 with any change of the law's arithmetic (ISO C seed 4: 1 376 ->
+2 390 when the corners' currents became integer), while the held score does not.
 
     python -m hil.fdi_thresholds [OUT.json] [--scheduler tcp://HOST:PORT | --workers N]
 
@@ -58,12 +63,23 @@ def pure_fault_separation(design) -> float:
     return float(min(ratios))
 
 
+def persistent_score(scores: np.ndarray, persistence: int = PERSISTENCE) -> float:
+    """The largest score held for ``persistence`` consecutive cycles: max over k of the smallest,
+    over cycles k .. k+persistence-1, of the cycle's largest hypothesis score. Isolation needs
+    ``persistence`` such cycles above the threshold (and the same best corner, the separation and
+    the gate: so this bounds what a fault-free run could isolate from above)."""
+    best = np.asarray(scores).max(axis=1)
+    if best.shape[0] < persistence:
+        return 0.0
+    return float(np.lib.stride_tricks.sliding_window_view(best, persistence).min(axis=1).max())
+
+
 def fault_free_score(calibration, codec, allocation: str, road: str, duration: float, seed: int) -> float:
-    """Largest GLR score of one fault-free run with one supervisor law (nothing isolated)."""
+    """``persistent_score`` of one fault-free run with one supervisor law (nothing isolated)."""
     never = IsolationSettings(float("inf"), float("inf"), 1 << 30)
     bench = InProcessBench(calibration, codec, never, "ftc", allocation=allocation)
     sim = PlantSimulation(road_from_spec(road, 30.0, 3.67, duration, seed), duration)
-    return float(bench.run(sim).scores.max())
+    return persistent_score(bench.run(sim).scores)
 
 
 def _fault_free_score_task(calibration, allocation: str, road: str, duration: float, seed: int) -> float:
@@ -72,7 +88,7 @@ def _fault_free_score_task(calibration, allocation: str, road: str, duration: fl
 
 
 def fault_free_scores(calibration, codec, allocation: str, runs=FAULT_FREE_RUNS) -> dict:
-    """Largest GLR score of each fault-free run with one supervisor law, in this process."""
+    """``fault_free_score`` of each fault-free run with one supervisor law, in this process."""
     return {f"{allocation}: {road} seed {seed}": fault_free_score(calibration, codec, allocation, road, duration, seed)
             for road, duration, seed in runs}
 
@@ -93,7 +109,7 @@ def derive(calibration, codec, runs=FAULT_FREE_RUNS, client=None) -> dict:
     return {"detect_threshold": SAFETY * worst,
             "separation_ratio": float(np.sqrt(pure_fault_separation(design))),
             "persistence": PERSISTENCE,
-            "derived_from": {"max_fault_free_score": stats, "safety_factor": SAFETY,
+            "derived_from": {"max_persistent_fault_free_score": stats, "safety_factor": SAFETY,
                              "pure_fault_separation": pure_fault_separation(design)},
             "generated_by": "python -m hil.fdi_thresholds"}
 

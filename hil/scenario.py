@@ -21,8 +21,9 @@ from typing import Callable
 import numpy as np
 
 from ecu import corner_ecu, fdi_fixed_point, supervisor_ecu
+from ecu import current_fixed_point as cfp
 from ecu.calibration import CORNERS, Calibration
-from ecu.current_allocation import CompensationStatus, held_currents
+from ecu.current_allocation import CompensationStatus
 from ecu.fault_isolation import IsolationSettings
 from ecu.lpv_controller import load_controllers
 from dbc.codec import sensor_quantiser
@@ -105,7 +106,8 @@ class InProcessBench:
         corner_states = [corner_ecu.initial_state(c) for c in self.corners]
         sup_state = supervisor_ecu.initial_state(self.supervisor)
         previous_setpoints = np.zeros(4, dtype=np.int64)
-        held_a = np.zeros(4)  # the dampers' currents as the ECUs model them (current lag)
+        held_q16 = np.zeros(4, dtype=np.int64)  # the dampers' currents as the ECUs model them (current lag)
+        current_params = self.supervisor.currents.params()
         command = None  # SUP_CMD of the previous cycle (none before the first)
         speed_raw = vehicle_speed_raw(self.codec, sim)  # VEHICLE_SPEED, as the plant sends it before cycle 0's sensors
         wire = self.wire
@@ -117,8 +119,7 @@ class InProcessBench:
             reported = np.zeros(4, dtype=np.int64)
             lap("sensors")
             # the five nodes' integer FDI of this cycle has the same inputs: computed once here
-            held_a, held_raw = held_currents(self.supervisor.damper.lag, held_a, previous_setpoints,
-                                             wire.current_lsb_a, wire.current_raw_max)
+            held_q16, held_raw = cfp.held_currents_q16(current_params, held_q16, previous_setpoints)
             shared = (fdi_fixed_point.fdi_step(self.supervisor.fdi, raw, held_raw)
                       if self.controller == "ftc" and not self.supervisor.float_fdi else None)
             lap("fdi")

@@ -321,9 +321,11 @@ def test_bad_chassis_calibration_is_one_clear_error(key, value, message):
 @pytest.mark.parametrize("allocation", ["paper", "chassis"])
 def test_a_known_current_lag_keeps_the_fdi_residuals_at_their_fault_free_level(allocation):
     """Plant with a 15 ms MR current lag, no leak: ECUs that model it (current_time_constant_s) keep
-    the GLR scores below the detection threshold; taking the setpoints as the currents puts them
-    far above it (measured 12 770 with the LPV, 622 000 with the chassis law, threshold ~7 000)."""
+    the GLR scores held for the persistence (what the threshold bounds: hil.fdi_thresholds) below
+    the detection threshold; taking the setpoints as the currents puts them far above it (measured:
+    177 / 9 834 with the LPV, 155 / 90 829 with the chassis law, threshold 832)."""
     from ecu.fault_isolation import IsolationSettings
+    from hil.fdi_thresholds import persistent_score
     from plant_sim.vehicle_parameters import VehicleParameters
     threshold = load_isolation_settings().detect_threshold
     never = IsolationSettings(float("inf"), float("inf"), 1 << 30)
@@ -331,17 +333,24 @@ def test_a_known_current_lag_keeps_the_fdi_residuals_at_their_fault_free_level(a
     for ecu_tau in (0.0, 0.015):
         calibration = dataclasses.replace(CALIBRATION, damper=dict(CALIBRATION.damper, current_time_constant_s=ecu_tau))
         sim = PlantSimulation(road_from_spec("iso8608:C", 30.0, 3.67, 6.0, 11), 6.0, VehicleParameters(damper_tau_s=0.015))
-        scores[ecu_tau] = InProcessBench(calibration, CODEC, never, "ftc", allocation=allocation).run(sim).scores.max()
+        scores[ecu_tau] = persistent_score(
+            InProcessBench(calibration, CODEC, never, "ftc", allocation=allocation).run(sim).scores)
     assert scores[0.015] < 0.5 * threshold
     assert scores[0.0] > threshold
 
 
 def test_held_currents_follow_the_lag_and_are_the_setpoints_without_one():
-    from ecu.current_allocation import CurrentLag, held_currents
-    setpoints = np.array([0, 2000, 1000, 500])
-    currents, raw = held_currents(CurrentLag(), np.array([1.0, 1.0, 1.0, 1.0]), setpoints, 0.003, 2000)
-    np.testing.assert_array_equal(raw, setpoints)
-    lag = CurrentLag.from_time_constant(0.015, 0.005)
-    currents, raw = held_currents(lag, np.zeros(4), setpoints, 0.003, 2000)
-    np.testing.assert_allclose(currents, setpoints * 0.003 * (1 - np.exp(-1 / 3)))
-    np.testing.assert_array_equal(raw, np.rint(currents / 0.003))
+    from ecu.current_allocation import CurrentLag
+    from ecu import current_fixed_point as cfp
+    setpoints = np.array([0, 2000, 1000, 500], dtype=np.int64)
+    start = np.full(4, 333 << cfp.Q_HELD, dtype=np.int64)
+    for tau_s in (0.0, 0.015):
+        damper = dataclasses.replace(DAMPER, lag=CurrentLag.from_time_constant(tau_s, 0.005))
+        ints = cfp.make_current_integers(damper, 4e-5, 0.0016, 0.003, 2000, 10.0)
+        held, raw = cfp.held_currents_q16(ints.params(), start, setpoints)
+        expected = setpoints + (333 - setpoints) * damper.lag.decay  # counts
+        np.testing.assert_allclose(held / 2.0 ** cfp.Q_HELD, expected, atol=1e-6)
+        np.testing.assert_array_equal(raw, np.rint(expected))
+        np.testing.assert_allclose(cfp.held_currents_a(ints, held), expected * 0.003, atol=1e-9)
+        if tau_s == 0.0:
+            np.testing.assert_array_equal(raw, setpoints)

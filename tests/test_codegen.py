@@ -1,8 +1,10 @@
-"""Generated C of the corner's integer LPV law (issue 16): warning-free, and bit-exact with the Python
-run time on every cycle of recorded runs (software in the loop: the inputs each corner's law got in
-in-process FTC runs, replayed into the C step through ctypes)."""
+"""Generated C of the corner ECU (issue 16): its integer LPV law and its whole cycle, warning-free, and
+bit-exact with the Python run time on every cycle of recorded runs (software in the loop: the inputs
+each corner's law and each corner ECU got in in-process FTC runs, replayed into the C step through
+ctypes)."""
 
 import ctypes
+import dataclasses
 import shutil
 import subprocess
 
@@ -10,7 +12,7 @@ import numpy as np
 import pytest
 
 from dbc.codec import CanCodec
-from ecu import codegen, lpv_fixed_point
+from ecu import codegen, corner_ecu, lpv_fixed_point
 from ecu.calibration import CORNERS, load_calibration
 from ecu.q_format import ONE_Q15
 from ecu.fdi_calibration import load_isolation_settings
@@ -24,22 +26,26 @@ pytestmark = pytest.mark.skipif(GCC is None, reason="gcc not installed")
 WARNINGS = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-O2"]
 
 
+SOURCES = (codegen.SOURCE_NAME, codegen.CORNER_SOURCE_NAME)
+
+
 @pytest.fixture(scope="module")
 def generated(tmp_path_factory):
     out = tmp_path_factory.mktemp("codegen")
     assert codegen.main(["--out", str(out)]) == 0
-    library = out / "liblpv_corner.so"
-    subprocess.run([GCC, *WARNINGS, "-shared", "-fPIC", str(out / codegen.SOURCE_NAME), "-o", str(library)],
+    library = out / "libcorner_ecu.so"
+    subprocess.run([GCC, *WARNINGS, "-shared", "-fPIC", *(str(out / name) for name in SOURCES), "-o", str(library)],
                    check=True, capture_output=True, text=True)
     return out, ctypes.CDLL(str(library))
 
 
-def test_the_generated_c_compiles_warning_free_also_for_a_32_bit_target(generated):
+@pytest.mark.parametrize("source", SOURCES)
+def test_the_generated_c_compiles_warning_free_also_for_a_32_bit_target(generated, source):
     out, _ = generated
-    text = (out / codegen.SOURCE_NAME).read_text() + (out / codegen.HEADER_NAME).read_text()
+    text = "".join(path.read_text() for path in out.iterdir() if path.suffix in (".c", ".h"))
     assert "double" not in text and "float" not in text and "malloc" not in text and "math.h" not in text
-    done = subprocess.run([GCC, *WARNINGS, "-m32", "-ffreestanding", "-c", str(out / codegen.SOURCE_NAME),
-                           "-o", str(out / "lpv32.o")], capture_output=True, text=True)
+    done = subprocess.run([GCC, *WARNINGS, "-m32", "-ffreestanding", "-c", str(out / source),
+                           "-o", str(out / "object32.o")], capture_output=True, text=True)
     if done.returncode != 0 and "unrecognized" in done.stderr:
         pytest.skip("this gcc has no -m32")
     assert done.returncode == 0, done.stderr
@@ -127,3 +133,144 @@ def test_bad_out_is_one_line_and_exit_2(tmp_path, capsys):
     assert codegen.main(["--out", str(target)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("ecu.codegen: error:") and "\n" not in err
+
+
+class _CornerC:
+    """ctypes mirrors of corner_ecu.h's structs and its step, for one build."""
+
+    def __init__(self, lib, n_states: int):
+        class Law(ctypes.Structure):
+            _fields_ = [("x", ctypes.c_int32 * n_states), ("w_q20", ctypes.c_int32)]
+
+        class State(ctypes.Structure):
+            _fields_ = [("law", Law), ("comp_q8", ctypes.c_int64), ("loss_num", ctypes.c_int64),
+                        ("loss_den", ctypes.c_int64), ("held_q16", ctypes.c_int64 * 4)]
+
+        class Inputs(ctypes.Structure):
+            _fields_ = [("sensors", ctypes.c_int32 * 16), ("previous_setpoints", ctypes.c_int32 * 4),
+                        ("command_valid", ctypes.c_int32), ("ftc_state", ctypes.c_int32),
+                        ("isolated_corner", ctypes.c_int32), ("comp_force", ctypes.c_int32 * 4)]
+
+        class Outputs(ctypes.Structure):
+            _fields_ = [("mode", ctypes.c_int32), ("setpoint", ctypes.c_int32), ("fault_estimate", ctypes.c_int32),
+                        ("residual_norm", ctypes.c_int32)]
+
+        self.State, self.Inputs, self.Outputs = State, Inputs, Outputs
+        self.step = lib.corner_ecu_step
+        self.step.restype = None
+        self.configs = {c: ctypes.byref(ctypes.c_char.in_dll(lib, f"CORNER_ECU_{c}")) for c in CORNERS}
+
+    def inputs(self, sensors, setpoints, command):
+        valid = command is not None
+        command = command or corner_ecu.SupervisorCommand(0, 0, (0, 0, 0, 0))
+        return self.Inputs((ctypes.c_int32 * 16)(*map(int, sensors)), (ctypes.c_int32 * 4)(*map(int, setpoints)),
+                           int(valid), command.ftc_state, command.isolated_corner,
+                           (ctypes.c_int32 * 4)(*command.compensation_force_raw))
+
+    def run(self, corner, state, inputs):
+        out = self.Outputs()
+        self.step(self.configs[corner], ctypes.byref(state), ctypes.byref(inputs), ctypes.byref(out))
+        return out.mode, out.setpoint, out.fault_estimate, out.residual_norm
+
+
+def _recorded_corner_cycles(monkeypatch, road, fault, allocation, duration_s, calibration=None):
+    """Every corner step of an in-process FTC run: (corner, sensors, previous setpoints, command, outputs)."""
+    calibration = calibration or load_calibration()
+    bench = InProcessBench(calibration, CanCodec(), load_isolation_settings(), "ftc", allocation=allocation)
+    cycles = []
+    real_step = corner_ecu.corner_step
+
+    def recording_step(config, state, sensors, setpoints, command, fdi_out=None):
+        result = real_step(config, state, sensors, setpoints, command, fdi_out)
+        out = result[1]
+        cycles.append((config.corner, np.array(sensors), np.array(setpoints), command,
+                       (out.mode, out.setpoint_raw, out.fault_estimate_raw, out.residual_norm_raw)))
+        return result
+
+    monkeypatch.setattr(corner_ecu, "corner_step", recording_step)
+    bench.run(PlantSimulation(road_from_spec(road, 30.0, 3.67, None, 3), duration_s, fault=fault))
+    monkeypatch.undo()
+    return cycles
+
+
+@pytest.mark.parametrize("road, fault, allocation", [
+    ("T1", LeakFault("FL", 0.5, 0.0), "paper"),
+    ("T2", LeakFault("FL", 0.2, 1.5), "constrained"),
+    ("T2", LeakFault("FL", 0.2, 1.5), "chassis"),
+    ("iso8608:C", LeakFault(None, 1.0, 0.0), "chassis"),
+    ("iso8608:C", LeakFault("RR", 0.3, 1.0), "paper")], ids=["T1-paper", "T2-constrained", "T2-chassis",
+                                                           "isoC-chassis", "isoC-RR-paper"])
+def test_the_c_corner_ecu_is_the_python_corner_step_on_every_recorded_cycle(generated, monkeypatch, road, fault,
+                                                                             allocation):
+    """Software in the loop: the raw CAN inputs each corner got, replayed into the C step from its
+    initial state; every ECU_xx_OUT field equal on every cycle."""
+    _, lib = generated
+    stored = codegen.stored_corners()
+    c = _CornerC(lib, stored["FL"].A.shape[1])
+    cycles = _recorded_corner_cycles(monkeypatch, road, fault, allocation, 3.0)
+    assert len(cycles) == 4 * 600
+    states = {corner: c.State() for corner in CORNERS}
+    modes = set()
+    for k, (corner, sensors, setpoints, command, outputs) in enumerate(cycles):
+        got = c.run(corner, states[corner], c.inputs(sensors, setpoints, command))
+        assert got == outputs, (k // 4, corner)
+        modes.add(outputs[0])
+    expected_mode = {"chassis": corner_ecu.MODE_CHASSIS}.get(allocation, corner_ecu.MODE_COMPENSATING)
+    assert expected_mode in modes or fault.corner is None and allocation != "chassis"
+
+
+def test_the_c_corner_ecu_with_a_current_lag_in_the_calibration(generated, monkeypatch):
+    """The held currents' lag arithmetic: a calibration with current_time_constant_s (the C
+    configuration is generated from it)."""
+    out, _ = generated
+    calibration = load_calibration()
+    lagged = dataclasses.replace(calibration, damper=dict(calibration.damper, current_time_constant_s=0.015))
+    settings = load_isolation_settings()
+    configs = {corner: corner_ecu.make_corner_config(corner, lagged, CanCodec(), settings) for corner in CORNERS}
+    lag_dir = out / "lagged"
+    codegen.generate(lag_dir, codegen.stored_corners(), configs)
+    library = lag_dir / "liblagged.so"
+    subprocess.run([GCC, *WARNINGS, "-shared", "-fPIC", *(str(lag_dir / name) for name in SOURCES), "-o",
+                    str(library)], check=True, capture_output=True, text=True)
+    c = _CornerC(ctypes.CDLL(str(library)), configs["FL"].fixed_law.A.shape[1])
+    cycles = _recorded_corner_cycles(monkeypatch, "T2", LeakFault("FL", 0.2, 1.5), "chassis", 2.0, lagged)
+    states = {corner: c.State() for corner in CORNERS}
+    for k, (corner, sensors, setpoints, command, outputs) in enumerate(cycles):
+        assert c.run(corner, states[corner], c.inputs(sensors, setpoints, command)) == outputs, (k // 4, corner)
+
+
+def test_the_c_corner_ecu_on_random_inputs_over_the_whole_dbc_range(generated):
+    """Inputs no run reaches: full-range sensors and forces, every FtcState, the isolated corner
+    anywhere, missing commands; one state carried through (loss ratio sums included)."""
+    _, lib = generated
+    stored = codegen.stored_corners()
+    c = _CornerC(lib, stored["FL"].A.shape[1])
+    configs = codegen.stored_corner_configs()
+    codec = CanCodec()
+    sensor_ranges = [codec.signal_raw_range("PLANT_SENSORS_FL", name) for name in corner_ecu.SENSOR_SIGNALS]
+    force_low, force_high = codec.signal_raw_range("SUP_CMD", "CompForceFL")
+    rng = np.random.default_rng(11)
+    near_halving = (1 << 40) - (1 << 27)
+    for corner, start_sums in (("FL", (0, 0)), ("RR", (-(1 << 39) - 1, near_halving)),
+                               ("FR", (-(1 << 39) - 2, near_halving)), ("RL", (-(1 << 38) - 3, near_halving))):
+        config = configs[corner]
+        state, c_state = corner_ecu.initial_state(config), c.State()
+        # sums just below the halving (fault_isolation.LOSS_SUM_BITS), negative numerators
+        state = dataclasses.replace(state, loss_num=start_sums[0], loss_den=start_sums[1])
+        c_state.loss_num, c_state.loss_den = start_sums
+        for _ in range(800):
+            scale = rng.choice([0.02, 0.2, 1.0])
+            sensors = np.array([int(rng.integers(lo, hi + 1) * scale) for lo, hi in sensor_ranges for _ in range(4)])
+            setpoints = rng.integers(0, 2001, 4)
+            command = None if rng.random() < 0.1 else corner_ecu.SupervisorCommand(
+                int(rng.choice([corner_ecu.FTC_MONITORING, corner_ecu.FTC_COMPENSATING_EQ25,
+                                corner_ecu.FTC_COMPENSATING_CONSTRAINED, corner_ecu.FTC_CHASSIS])),
+                int(rng.choice([0, config.index + 1, 1 + (config.index + 1) % 4])),
+                tuple(int(rng.integers(force_low, force_high + 1) * rng.choice([0.0, 0.05, 1.0])) for _ in range(4)))
+            state, out = corner_ecu.corner_step(config, state, sensors, setpoints, command)
+            got = c.run(corner, c_state, c.inputs(sensors, setpoints, command))
+            assert got == (out.mode, out.setpoint_raw, out.fault_estimate_raw, out.residual_norm_raw)
+            assert (c_state.loss_num, c_state.loss_den, c_state.comp_q8) == (state.loss_num, state.loss_den,
+                                                                             state.compensation_q8)
+        # the loss ratio ran (and its sums were halved)
+        assert state.loss_den < start_sums[1] if start_sums[1] else state.loss_den > 0

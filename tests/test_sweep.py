@@ -203,7 +203,7 @@ def test_the_fdi_thresholds_on_a_dask_cluster_are_the_ones_derived_here():
     here = derive(load_calibration(), CanCodec(), runs)
     with dask_client(None, 2) as client:
         there = derive(load_calibration(), CanCodec(), runs, client=client)
-    assert there == here and len(here["derived_from"]["max_fault_free_score"]) == 4
+    assert there == here and len(here["derived_from"]["max_persistent_fault_free_score"]) == 4
 
 
 def test_the_fdi_thresholds_bad_flag_is_one_line(tmp_path, capsys):
