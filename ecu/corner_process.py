@@ -1,5 +1,5 @@
 """``ecu-corner --corner {FL,FR,RL,RR}``: one corner ECU on the bus (a thin shell around
-``ecu.corner_ecu.corner_step``).
+``ecu.corner_ecu.corner_step``, or with ``--impl c`` the generated C of it: ``ecu.corner_c``).
 
 Each plant cycle: gather the four sensor frames of the cycle (alive counter k mod 16), the other
 corners' setpoints and the supervisor's command of cycle k-1, step, send ECU_xx_OUT with the cycle's
@@ -34,7 +34,7 @@ import sys
 import time
 
 from dbc.codec import CanCodec
-from ecu import corner_ecu
+from ecu import corner_c, corner_ecu
 from ecu.bus_inputs import OUTPUT_MESSAGES, SENSOR_MESSAGES, CycleInputs, previous
 from ecu.calibration import CORNERS, CalibrationError, load_calibration
 from ecu.fdi_calibration import load_isolation_settings
@@ -45,6 +45,7 @@ PRESENCE_S = 0.5  # a partner counts as present if a control frame of it arrived
 WAIT_S = 0.02  # lockstep: longest wait for another corner's setpoint of k-1 (causally there already)
 COMMAND_WAIT_S = 0.5  # lockstep: longest wait for the supervisor's command of k-1 (half the plant's 1 s stall timeout)
 SENSOR_WAIT_S = 0.05  # the rest of a cycle's sensor frames after one of them was rejected
+IMPLEMENTATIONS = ("python", "c")
 
 
 def parse_args(argv):
@@ -53,6 +54,9 @@ def parse_args(argv):
     parser.add_argument("--bus", default=None, help="bus spec (socketcan:vcan0, embedded[:PORT], auto)")
     parser.add_argument("--float", dest="float_law", action="store_true",
                         help="run the float reference LPV law instead of the fixed-point one")
+    parser.add_argument("--impl", default="python", choices=IMPLEMENTATIONS,
+                        help="python: the step in Python (default); c: the generated C step (ecu.codegen, built "
+                             "with gcc at start)")
     parser.add_argument("--controller", default="ftc", help="passive, lpv or ftc (default ftc)")
     parser.add_argument("--calibration", default=None, help="ECU calibration TOML (default ecu/calibration.toml)")
     parser.add_argument("--summary", default=None, metavar="FILE.json", help="write the node's counters here at exit")
@@ -84,10 +88,17 @@ class CornerNode:
             raise NodeError(str(exc)) from None
         self.state = corner_ecu.initial_state(self.config)
         self.summary_path = args.summary
-        # compile the integer law now, not in the first cycle (lockstep stall guard)
-        corner_ecu.corner_step(self.config, self.state, [0] * 16, [0] * 4, None)
+        self.c_step = None
+        if args.impl == "c":  # build and check the generated C before joining the bus
+            try:
+                self.c_step = corner_c.CCornerStep(self.config, args.calibration)
+            except (corner_c.CornerCError, ValueError, OSError) as exc:
+                raise NodeError(str(exc)) from None
+        else:  # compile the integer law now, not in the first cycle (lockstep stall guard)
+            corner_ecu.corner_step(self.config, self.state, [0] * 16, [0] * 4, None)
         # join the bus last: frames queued while starting would be answered late
         self.shell = NodeShell(f"ECU_{corner}", args.bus, codec=codec, listen=listen, inject=args.inject)
+        self.shell.extra_summary["impl"] = args.impl
         self.joined_s = time.monotonic()
         self.supervisor_heartbeat_s = codec.info("HB_SUPERVISOR").cycle_time_s
         self.inputs = CycleInputs()
@@ -168,8 +179,11 @@ class CornerNode:
         command = self.inputs.commands.get(prev)
         if command is None and realtime and not self.shell.partner_timed_out("SUPERVISOR"):
             command = self.inputs.latest_command
-        self.state, out = corner_ecu.corner_step(self.config, self.state, self.inputs.sensor_vector(counter),
-                                                 setpoints, command)
+        sensors = self.inputs.sensor_vector(counter)
+        if self.c_step is not None:
+            out = self.c_step.step(sensors, setpoints, command)
+        else:
+            self.state, out = corner_ecu.corner_step(self.config, self.state, sensors, setpoints, command)
         self._send(out, counter)
         self.inputs.sent_setpoint(self.index, out.setpoint_raw)
         self.has_run = True

@@ -276,6 +276,7 @@ def run_bench(args, out: Path, settings: dict, reference: PassiveReference | Non
         for corner in CORNERS:
             bench.start(f"ECU_{corner}", _python("ecu.corner_process", "--corner", corner, *common,
                                                  *(["--float"] if args.float_law else []),
+                                                 *(["--impl", "c"] if args.ecu_impl == "c" else []),
                                                  *own_faults[f"ECU_{corner}"]))
         bench.start("SUPERVISOR", _python("ecu.supervisor_process", *common, "--allocation", args.allocation,
                                           *own_faults["SUPERVISOR"]))

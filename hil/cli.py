@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import os
 import signal
+import shutil
 import sys
 import time
 
@@ -111,6 +112,11 @@ def _cmd_run(args) -> int:
         raise UsageError(str(exc)) from None
     if args.inject and args.in_process:
         raise UsageError("--inject acts on the bus and its nodes: not with --in-process")
+    if args.ecu_impl == "c" and (args.in_process or args.float_law):
+        raise UsageError("--ecu-impl c runs the generated C corner ECUs on the bus: not with "
+                         + ("--in-process" if args.in_process else "--float (the Python float reference)"))
+    if args.ecu_impl == "c" and shutil.which("gcc") is None:
+        raise UsageError("--ecu-impl c needs gcc to build the generated C (apt-get install gcc)")
     if not args.in_process:
         return _run_over_bus(args, sim)
     out = _output_dir(args.out)
@@ -151,7 +157,8 @@ def _run_over_bus(args, sim) -> int:
     settings = {"controller": args.controller, "allocation": args.allocation, "road": sim.road.name,
                 "duration_s": sim.duration_s, "speed_kmh": args.speed, "fault_corner": sim.fault.corner,
                 "alpha": sim.fault.alpha, "fault_time_s": sim.fault.onset_s, "seed": args.seed,
-                "plant_param": " ".join(args.plant_param), "mode": args.mode, "float_law": args.float_law}
+                "plant_param": " ".join(args.plant_param), "mode": args.mode, "float_law": args.float_law,
+                "ecu_impl": args.ecu_impl}
     calibration, codec = load_calibration(), CanCodec()
     reference = passive_reference(sim, calibration, codec, load_isolation_settings())
     try:
@@ -292,6 +299,9 @@ def build_parser() -> argparse.ArgumentParser:
                           "(vcan0 -> vcan1, embedded -> the same hub's /bench)")
     run.add_argument("--mode", default="lockstep", help="over the bus: lockstep (default) or realtime")
     run.add_argument("--float", dest="float_law", action="store_true", help="corners run the float LPV law")
+    run.add_argument("--ecu-impl", choices=("python", "c"), default="python",
+                     help="over the bus: the corner ECUs' step in Python (default) or the generated C "
+                          "(ecu-corner --impl c; the supervisor stays Python)")
     run.add_argument("--timeout", type=float, default=900.0, metavar="S", help="give up after S of wall clock")
     run.add_argument("--inject", action="append", default=[], metavar="SPEC",
                      help="over the bus: a fault injected at simulation time T, KIND:ARGUMENTS@T[+DUR] "

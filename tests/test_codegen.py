@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from dbc.codec import CanCodec
-from ecu import codegen, corner_ecu, lpv_fixed_point
+from ecu import codegen, corner_c, corner_ecu, lpv_fixed_point
 from ecu.calibration import CORNERS, load_calibration
 from ecu.q_format import ONE_Q15
 from ecu.fdi_calibration import load_isolation_settings
@@ -136,25 +136,10 @@ def test_bad_out_is_one_line_and_exit_2(tmp_path, capsys):
 
 
 class _CornerC:
-    """ctypes mirrors of corner_ecu.h's structs and its step, for one build."""
+    """corner_ecu.h's structs (ecu.corner_c.c_structs) and its step, for one build."""
 
     def __init__(self, lib, n_states: int):
-        class Law(ctypes.Structure):
-            _fields_ = [("x", ctypes.c_int32 * n_states), ("w_q20", ctypes.c_int32)]
-
-        class State(ctypes.Structure):
-            _fields_ = [("law", Law), ("comp_q8", ctypes.c_int64), ("loss_num", ctypes.c_int64),
-                        ("loss_den", ctypes.c_int64), ("held_q16", ctypes.c_int64 * 4)]
-
-        class Inputs(ctypes.Structure):
-            _fields_ = [("sensors", ctypes.c_int32 * 16), ("previous_setpoints", ctypes.c_int32 * 4),
-                        ("command_valid", ctypes.c_int32), ("ftc_state", ctypes.c_int32),
-                        ("isolated_corner", ctypes.c_int32), ("comp_force", ctypes.c_int32 * 4)]
-
-        class Outputs(ctypes.Structure):
-            _fields_ = [("mode", ctypes.c_int32), ("setpoint", ctypes.c_int32), ("fault_estimate", ctypes.c_int32),
-                        ("residual_norm", ctypes.c_int32)]
-
+        State, _, Inputs, Outputs = corner_c.c_structs(n_states)
         self.State, self.Inputs, self.Outputs = State, Inputs, Outputs
         self.step = lib.corner_ecu_step
         self.step.restype = None

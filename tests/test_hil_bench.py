@@ -17,6 +17,7 @@ import can
 import pytest
 
 from dbc.codec import CanCodec
+from ecu import corner_ecu
 from ecu.calibration import load_calibration
 from ecu.fdi_calibration import load_isolation_settings
 from hil.bus_run import Bench
@@ -123,6 +124,41 @@ def test_the_chassis_law_over_the_bus_is_the_in_process_run_frame_for_frame(hil_
     message = CODEC.database.get_message_by_name("SUP_CMD")
     states = {str(message.decode(data)["FtcState"]) for data in sequences["SUP_CMD"]}
     assert states == {"CHASSIS_CONTROL"}
+    assert run.metrics["isolated_corner"] == result.isolated_corner == "FL"
+    assert run.metrics["frames_lost"] == 0 and run.metrics["e2e_errors"] == 0
+
+
+@pytest.mark.skipif(shutil.which("gcc") is None, reason="gcc not installed")
+def test_the_generated_c_corner_ecus_over_the_bus_are_the_python_run_frame_for_frame(hil_bench):
+    """--ecu-impl c (issue 16): the four corner ECUs step the generated C (ecu-corner --impl c); every
+    ECU_xx_OUT field of every cycle equals the in-process bench's Python corner step, chassis law with
+    the FL leak (every corner path: the chassis current, the FDI, the loss ratio of the isolated one)."""
+    run = hil_bench.run("--road", "T2", "--fault-corner", "FL", "--alpha", "0.2", "--fault-time", "1.5",
+                        "--allocation", "chassis", "--ecu-impl", "c")
+    assert run.returncode == 0, run.stderr
+    assert run.metrics["lockstep_inputs_missing"] == {}, run.stderr
+    for corner in ("FL", "FR", "RL", "RR"):  # each corner process ran the C step
+        assert json.loads((run.out / "nodes" / f"ECU_{corner}.json").read_text())["impl"] == "c"
+    sim = PlantSimulation(road_from_spec("T2", 30.0, 3.67, None, 0), 6.0, fault=LeakFault("FL", 0.2, 1.5))
+    bench = InProcessBench(load_calibration(), CODEC, load_isolation_settings(), "ftc", allocation="chassis")
+    expected = {corner: [] for corner in ("FL", "FR", "RL", "RR")}
+    real_step = corner_ecu.corner_step
+
+    def recording_step(config, *args):
+        state, out = real_step(config, *args)
+        expected[config.corner].append({"CornerMode": out.mode, "CurrentSetpoint": out.setpoint_raw,
+                                        "FaultEstimate": out.fault_estimate_raw, "ResidualNorm": out.residual_norm_raw})
+        return state, out
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(corner_ecu, "corner_step", recording_step)
+        result = bench.run(sim)
+    sequences = payloads_by_sender(run.log_lines)
+    for corner in ("FL", "FR", "RL", "RR"):
+        frames = sequences[f"ECU_{corner}_OUT"][:sim.n_periods]
+        decoded = [CODEC.decode(CODEC.info(f"ECU_{corner}_OUT").frame_id, data, raw=True)[1] for data in frames]
+        fields = [{name: d[name] for name in expected[corner][0]} for d in decoded]
+        assert fields == expected[corner][:sim.n_periods], corner
     assert run.metrics["isolated_corner"] == result.isolated_corner == "FL"
     assert run.metrics["frames_lost"] == 0 and run.metrics["e2e_errors"] == 0
 

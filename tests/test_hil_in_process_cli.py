@@ -55,6 +55,9 @@ def test_a_run_too_short_for_the_road_to_reach_the_car_gives_no_ratio(tmp_path):
     (["--in-process", "--road", "T2", "--controller", "pid"], "invalid choice"),
     (["--in-process", "--road", "T2", "--fault-corner", "XL", "--alpha", "0.5"], "unknown corner"),
     (["--in-process", "--road", "T2", "--fault-corner", "FL", "--alpha", "-1"], "alpha must be in [0, 1]"),
+    (["--in-process", "--road", "T2", "--ecu-impl", "c"], "not with --in-process"),
+    (["--road", "T2", "--ecu-impl", "c", "--float"], "not with --float"),
+    (["--road", "T2", "--ecu-impl", "rust"], "invalid choice"),
 ])
 def test_bad_run_input_is_one_line_exit_2(tmp_path, args, message):
     result = hil("run", *args, "--out", str(tmp_path / "x"))

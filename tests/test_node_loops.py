@@ -12,7 +12,7 @@ from cantools.autosar.end_to_end import compute_profile2_crc
 
 from dbc.codec import CanCodec
 from dbc.node_runtime import RECEIVE_BATCH, STATE_DEGRADED
-from ecu import corner_process, supervisor_process
+from ecu import corner_c, corner_process, supervisor_process
 from ecu.calibration import CORNERS, load_calibration
 from ecu.fdi_calibration import load_isolation_settings
 from hil.scenario import InProcessBench
@@ -348,7 +348,11 @@ def test_a_masquerade_during_a_long_cycle_is_rejected_by_the_plant_and_does_not_
 
 @pytest.mark.parametrize("argv, message", [(["--corner", "XX", "--bus", "virtual:x"], "unknown corner"),
                                            (["--corner", "FL", "--controller", "pid", "--bus", "virtual:x"],
-                                            "unknown controller")])
+                                            "unknown controller"),
+                                           (["--corner", "FL", "--impl", "java", "--bus", "virtual:x"],
+                                            "invalid choice"),
+                                           (["--corner", "FL", "--impl", "c", "--float", "--bus", "virtual:x"],
+                                            "--float is the Python float reference")])
 def test_a_bad_corner_flag_is_one_line(argv, message):
     with pytest.raises(corner_process.NodeError, match=message):
         corner_process.CornerNode(corner_process.parse_args(argv))
@@ -414,3 +418,35 @@ def test_a_corner_with_a_full_batch_behind_it_answers_only_once_caught_up():
     node, answered = _scripted_corner([full, [f for k in range(60, 62) for f in _cycle_frames(k)]])
     _run_scripted(node)
     assert answered == [61 % 16]
+
+
+def test_impl_c_without_gcc_is_one_line(monkeypatch):
+    monkeypatch.setattr(corner_c.shutil, "which", lambda name: None)
+    with pytest.raises(corner_process.NodeError, match="needs gcc"):
+        corner_process.CornerNode(corner_process.parse_args(["--corner", "FL", "--impl", "c", "--bus", "virtual:x"]))
+
+
+def test_impl_c_refuses_a_c_step_that_differs_from_the_python_run_time(monkeypatch):
+    """The start-up self-check: a build of another calibration (here: its FDI threshold) is refused."""
+    from dbc.codec import CanCodec
+    from ecu import corner_ecu
+    from ecu.calibration import load_calibration
+    from ecu.fdi_calibration import load_isolation_settings
+    config = corner_ecu.make_corner_config("FL", load_calibration(), CanCodec(), load_isolation_settings())
+    library = corner_c.build_library(None)
+    corner_c.CCornerStep(config, library=library)  # the process's own: accepted
+    real_structs = corner_c.c_structs
+
+    def skewed(n_states):  # the C sees another threshold than the Python config holds
+        state, config_type, inputs, outputs = real_structs(n_states)
+        original = config_type.__init__
+
+        def init(self, *fields):
+            fields = list(fields)
+            fields[6] = fields[6] * 2  # detect_threshold_q
+            original(self, *fields)
+        return state, type("Skewed", (config_type,), {"__init__": init}), inputs, outputs
+
+    monkeypatch.setattr(corner_c, "c_structs", skewed)
+    with pytest.raises(corner_c.CornerCError, match="differs from the Python run time"):
+        corner_c.CCornerStep(config, library=library)
