@@ -13,6 +13,11 @@ F_hat_i / F_nominal,i between MIN_LOSS_RATIO and MAX_LOSS_RATIO, F_nominal compu
 calibration and the measurements. Without this gate dampers a few percent off their
 calibration raised false alarms (measured: b1 +-10 %, fc +-5 % on all four corners); with it,
 leaks milder than alpha = 1 - MIN_LOSS_RATIO = 0.75 are not isolated.
+
+Once isolated, the damper's remaining share alpha comes from a running least-squares loss ratio
+(eq. 7) that the leaking corner and the supervisor both run, in integers on the raw counts
+(``LossRatioIntegers``, ``nominal_force_int_n``, ``loss_ratio_step``, ``remaining_share_q15``:
+the same arithmetic in the generated C, ``ecu.codegen``).
 """
 
 from __future__ import annotations
@@ -100,14 +105,6 @@ def remaining_share_q15(p, loss_num, loss_den):
         return np.int64(1 << 15)
     ratio = (loss_num << 15) // loss_den
     return (1 << 15) - min(max(ratio, 0), p[3])
-
-
-def remaining_share(loss_num: int, loss_den: int) -> float:
-    """alpha of the isolated damper (1 before any sample), as the ECUs compute it (Q15)."""
-    return remaining_share_q15(_SHARE_PARAMS, np.int64(loss_num), np.int64(loss_den)) / float(1 << 15)
-
-
-_SHARE_PARAMS = LossRatioIntegers(0, 0, 0).params()
 
 
 @dataclass(frozen=True)
