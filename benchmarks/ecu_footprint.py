@@ -24,7 +24,7 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from ecu import codegen, corner_ecu, lpv_fixed_point  # noqa: E402
+from ecu import codegen, corner_ecu, lpv_fixed_point, supervisor_ecu  # noqa: E402
 
 HARNESS = r"""#define _POSIX_C_SOURCE 199309L
 #include <stdio.h>
@@ -80,6 +80,47 @@ int main(void) {
 """
 
 
+SUPERVISOR_HARNESS = r"""#define _POSIX_C_SOURCE 199309L
+#include <stdio.h>
+#include <string.h>
+#include <time.h>
+#include "supervisor_ecu.h"
+int main(void) {
+    supervisor_ecu_state s;
+    supervisor_ecu_inputs in;
+    supervisor_ecu_outputs out;
+    struct timespec t0, t1;
+    long i; int j; int32_t total = 0; const long n = 1000000;
+    supervisor_ecu_init(&s);
+    memset(&in, 0, sizeof in);
+    clock_gettime(CLOCK_MONOTONIC, &t0);
+    for (i = 0; i < n; i++) {
+        for (j = 0; j < 16; j++) {
+            in.sensors[j] = (int32_t)((i * (37 + j)) % 401) - 200;
+        }
+        in.previous_setpoints[j % 4] = (int32_t)(i % 2001);
+        supervisor_ecu_step(&SUPERVISOR_ECU, &s, &in, &out);
+        total += out.comp_force[1];
+    }
+    clock_gettime(CLOCK_MONOTONIC, &t1);
+    printf("%.1f %d %u\n", ((t1.tv_sec - t0.tv_sec) * 1e9 + (t1.tv_nsec - t0.tv_nsec)) / n, (int)(total & 1),
+           (unsigned)sizeof s);
+    return 0;
+}
+"""
+
+
+def supervisor_step_python_ns(config) -> float:
+    """``supervisor_ecu.supervisor_step`` per call (integer FDI, allocation paper, monitoring)."""
+    state = supervisor_ecu.initial_state(config)
+    n = 5000
+    started = time.perf_counter()
+    for i in range(n):
+        sensors = np.array([(i * (37 + j)) % 401 - 200 for j in range(16)])
+        state, _ = supervisor_ecu.supervisor_step(config, state, sensors, np.full(4, i % 2001), i * 0.005)
+    return (time.perf_counter() - started) / n * 1e9
+
+
 def corner_step_python_ns(configs) -> float:
     """``corner_ecu.corner_step`` per call (FTC, the corner's own FDI, SUP_CMD naming it, constrained)."""
     config = configs["FL"]
@@ -91,6 +132,23 @@ def corner_step_python_ns(configs) -> float:
         command = corner_ecu.SupervisorCommand(corner_ecu.FTC_COMPENSATING_CONSTRAINED, 1, (i % 201 - 100, 0, 0, 0))
         state, _ = corner_ecu.corner_step(config, state, sensors, np.zeros(4, dtype=np.int64), command)
     return (time.perf_counter() - started) / n * 1e9
+
+
+def step_figures(gcc: str, flags: list, tmp: Path, source: str, function: str, harness: str, law_source: Path):
+    """(stack frame bytes of ``function`` at -O2, (text, data, bss) for the 32-bit target or None,
+    ns per step of the harness, the state's sizeof) of one generated step."""
+    src, stem = tmp / source, Path(source).stem
+    subprocess.run([gcc, *flags, "-O2", "-fstack-usage", "-c", str(src), "-o", str(tmp / f"{stem}.o")],
+                   check=True, cwd=tmp)
+    stack = [line for line in (tmp / f"{stem}.su").read_text().splitlines() if function in line]
+    m32 = subprocess.run([gcc, *flags, "-m32", "-ffreestanding", "-Os", "-c", str(src), "-o", str(tmp / f"{stem}32.o")],
+                         capture_output=True, text=True)
+    (tmp / f"{stem}_harness.c").write_text(harness)
+    subprocess.run([gcc, *flags, "-O2", "-I", str(tmp), str(tmp / f"{stem}_harness.c"), str(src), str(law_source),
+                    "-o", str(tmp / f"{stem}_bench")], check=True)
+    run = subprocess.run([str(tmp / f"{stem}_bench")], check=True, capture_output=True, text=True).stdout.split()
+    return (int(stack[0].split()[-2]) if stack else None, size_of(tmp / f"{stem}32.o") if m32.returncode == 0 else None,
+            float(run[0]), int(run[2]))
 
 
 def size_of(obj: Path) -> tuple[int, int, int]:
@@ -143,21 +201,14 @@ def main() -> int:
                        check=True)
         c_ns = float(subprocess.run([str(tmp / "bench")], check=True, capture_output=True, text=True).stdout.split()[0])
         configs = codegen.stored_corner_configs()
-        codegen.generate(tmp, corners, configs)
-        corner_src = tmp / codegen.CORNER_SOURCE_NAME
-        subprocess.run([gcc, *flags, "-O2", "-fstack-usage", "-c", str(corner_src), "-o", str(tmp / "corner.o")],
-                       check=True, cwd=tmp)
-        corner_stack = [line for line in (tmp / "corner.su").read_text().splitlines() if "corner_ecu_step" in line]
-        corner_stack_bytes = int(corner_stack[0].split()[-2]) if corner_stack else None
-        corner_m32 = subprocess.run([gcc, *flags, "-m32", "-ffreestanding", "-Os", "-c", str(corner_src), "-o",
-                                     str(tmp / "corner32.o")], capture_output=True, text=True)
-        corner_target = size_of(tmp / "corner32.o") if corner_m32.returncode == 0 else None
-        (tmp / "corner_harness.c").write_text(CORNER_HARNESS)
-        subprocess.run([gcc, *flags, "-O2", "-I", str(tmp), str(tmp / "corner_harness.c"), str(corner_src), str(src),
-                        "-o", str(tmp / "corner_bench")], check=True)
-        corner_run = subprocess.run([str(tmp / "corner_bench")], check=True, capture_output=True, text=True).stdout
-        corner_c_ns, corner_state_bytes = float(corner_run.split()[0]), int(corner_run.split()[2])
+        supervisor_config = codegen.stored_supervisor_config()
+        codegen.generate(tmp, corners, configs, supervisor_config)
+        corner_stack_bytes, corner_target, corner_c_ns, corner_state_bytes = step_figures(
+            gcc, flags, tmp, codegen.CORNER_SOURCE_NAME, "corner_ecu_step", CORNER_HARNESS, src)
+        sup_stack_bytes, sup_target, sup_c_ns, sup_state_bytes = step_figures(
+            gcc, flags, tmp, codegen.SUPERVISOR_SOURCE_NAME, "supervisor_ecu_step", SUPERVISOR_HARNESS, src)
     corner_python_ns = corner_step_python_ns(configs)
+    sup_python_ns = supervisor_step_python_ns(supervisor_config)
     python_step_ns = python_ns_per_step(fx, plain=False)
     plain_ns = python_ns_per_step(fx, plain=True)
     coefficients = (n + 1) * (n + 2)
@@ -198,6 +249,14 @@ def main() -> int:
     print(f"  operations per step: about {corner_multiplies} multiplies, 2 divisions (eq. 29 or the chassis current, "
           f"the residual norm), 1 integer square root; on a 150 MHz Cortex-M4 about "
           f"{corner_multiplies * 4 / 150:.0f} us of the 5 000 us period")
+    print("supervisor ECU step (supervisor_ecu.c: held currents, the integer FDI of the four hypotheses, the eq. 7 "
+          "gate, isolation, loss ratio, eq. 25, SUP_CMD; allocation paper):")
+    if sup_target is not None:
+        print(f"  ROM, 32-bit target -m32 -ffreestanding -Os: text {sup_target[0]} B, data {sup_target[1]} B "
+              f"(+ the tanh table of lpv_corner.o: {4 * len(lpv_fixed_point.TANH_Q15)} B)")
+    print(f"  RAM: state {sup_state_bytes} B (sizeof supervisor_ecu_state here); step stack frame {sup_stack_bytes} B")
+    print(f"  time per step: C {sup_c_ns:.0f} ns; Python run time (supervisor_ecu.supervisor_step) {sup_python_ns:.0f} ns "
+          f"({sup_python_ns / sup_c_ns:.0f}x)")
     return 0
 
 

@@ -2,13 +2,16 @@
 
     python -m ecu.codegen --out DIR [--calibration PATH]
 
-So far the corner ECU (the supervisor's step is not generated yet): the corner's LPV/H-infinity law
-(``ecu.lpv_fixed_point``, the integer step every corner ECU runs) in ``lpv_corner.h`` /
+So far the corner ECU and the supervisor with the paper's allocation: the corner's LPV/H-infinity
+law (``ecu.lpv_fixed_point``, the integer step every corner ECU runs) in ``lpv_corner.h`` /
 ``lpv_corner.c``, the corner's whole cycle (``ecu.corner_ecu.corner_step``: the law, this corner's
 integer FDI, held currents, eq. 29 or the chassis-law current, the loss ratio, ECU_xx_OUT counts)
 in ``corner_ecu.h`` / ``corner_ecu.c`` (``corner_ecu_step(config, state, inputs, outputs)``, one
-``const corner_ecu_config`` per corner, FDI tables in ROM), the shared integer helpers in
-``ecu_arith.h``; of the law:
+``const corner_ecu_config`` per corner, FDI tables in ROM), the supervisor's cycle
+(``ecu.supervisor_ecu.supervisor_step`` with the integer FDI and eq. 25: held currents, the FDI's
+four hypotheses, the eq. 7 gate, isolation, loss ratio, SUP_CMD counts) in ``supervisor_ecu.h`` /
+``supervisor_ecu.c`` (the constrained allocation and the chassis law compute in floats: not
+generated yet), the shared integer helpers in ``ecu_arith.h``; of the law:
 
 * ``lpv_corner_step(coeffs, state, zdef_raw, zdefdot_raw, comp_q15)``: one 5 ms period on the raw
   CAN counts of SuspDeflection / SuspDeflectionRate, returning the raw CurrentSetpoint; the same
@@ -35,10 +38,10 @@ from pathlib import Path
 import numpy as np
 
 from dbc.codec import CanCodec
-from ecu import corner_ecu, fdi_fixed_point
+from ecu import corner_ecu, fdi_fixed_point, supervisor_ecu
 from ecu import current_fixed_point as cfp
 from ecu.calibration import CORNERS, CalibrationError, load_calibration
-from ecu.fault_isolation import LOSS_SUM_BITS
+from ecu.fault_isolation import LOSS_SUM_BITS, SCORE_SATURATION
 from ecu.fdi_calibration import load_isolation_settings
 from ecu.lpv_controller import load_controllers
 from ecu.lpv_fixed_point import KERNEL_PARAMS, FixedPointCorner, fixed_point_corners
@@ -365,14 +368,81 @@ void corner_ecu_step(const corner_ecu_config *config, corner_ecu_state *state, c
 """
 
 
-def corner_source(configs: dict) -> str:
-    """corner_ecu.c: ``ecu.corner_ecu.corner_step`` of the integer run time, operation for operation."""
-    first = configs[CORNERS[0]]
-    fx = first.fdi
+def _fdi_tables(fx) -> str:
+    """The integer FDI's tables as C (``ecu.fdi_fixed_point.FixedPointFdi``), ROM."""
     for name, table in (("FDI Ky", fx.ky), ("FDI Ku", fx.ku), ("FDI bases", fx.bases),
                         ("FDI estimate rows", fx.estimate_rows)):
         _fits_int32(name, table)
     rows = lambda a: ",\n".join("    {" + _int_list(r) + "}" for r in np.asarray(a))
+    return f"""static const int32_t FDI_KY[M][16] = {{
+{rows(fx.ky)}
+}};
+static const int32_t FDI_KU[M][4] = {{
+{rows(fx.ku)}
+}};
+static const int32_t FDI_BASES[4][M] = {{
+{rows(fx.bases)}
+}};
+static const int32_t FDI_ESTIMATE[4][M] = {{
+{rows(fx.estimate_rows)}
+}};
+
+/* eq. (4) at the sample in whole newtons (fault_isolation.nominal_force_int_n) */
+static int64_t nominal_force(const int64_t *lp, int64_t zdef, int64_t rate, int64_t held_q16, int64_t tanh_v)
+{{
+    const int64_t passive = floor_shift(lp[0] * rate + lp[1] * zdef + ((int64_t)1 << 15), 16);
+    return passive + floor_shift(held_q16 * lp[2] * tanh_v + ((int64_t)1 << 42), 43);
+}}
+
+/* one sample of the loss ratio's sums (fault_isolation.loss_ratio_step) */
+static void loss_ratio_step(int64_t *num, int64_t *den, int64_t estimate, int64_t f_nominal)
+{{
+    *num += estimate * f_nominal;
+    *den += f_nominal * f_nominal;
+    if (*den >= ((int64_t)1 << {LOSS_SUM_BITS})) {{
+        *num = floor_shift(*num, 1);
+        *den >>= 1;
+    }}
+}}
+"""
+
+
+def _held_currents() -> str:
+    """C of ``current_fixed_point.held_currents_q16`` (s->held_q16, held_raw; p = the current constants)."""
+    return f"""    for (j = 0; j < 4; j++) {{ /* held currents (current_fixed_point.held_currents_q16) */
+        const int64_t set = (int64_t)in->previous_setpoints[j] * ((int64_t)1 << {cfp.Q_HELD});
+        if (p[6] == 0) {{
+            s->held_q16[j] = set;
+            held_raw[j] = in->previous_setpoints[j];
+        }} else {{
+            s->held_q16[j] = set + floor_shift((s->held_q16[j] - set) * p[6] + ((int64_t)1 << {cfp.Q_DECAY - 1}),
+                                               {cfp.Q_DECAY});
+            held_raw[j] = clamp(floor_shift(s->held_q16[j] + ((int64_t)1 << {cfp.Q_HELD - 1}), {cfp.Q_HELD}), 0, p[4]);
+        }}
+    }}
+"""
+
+
+def _whitened_residual(fx, indent: str) -> str:
+    """C of the FDI's whitened residual e (``fdi_fixed_point.fdi_step``) from the sensors and held_raw."""
+    body = f"""for (r = 0; r < M; r++) {{
+    int64_t ey = 0, eu = 0;
+    for (j = 0; j < 16; j++) {{
+        ey += (int64_t)FDI_KY[r][j] * in->sensors[j];
+    }}
+    for (j = 0; j < 4; j++) {{
+        const int64_t v = {fx.kv_zdot} * (int64_t)in->sensors[12 + j] + {fx.kv_z} * (int64_t)in->sensors[8 + j];
+        eu += (int64_t)FDI_KU[r][j] * (lpv_signed_tanh_q15(v) * held_raw[j]);
+    }}
+    e[r] = sr(ey, {fx.qy} - QE) - sr(eu, {fx.qu} - QE);
+}}
+"""
+    return "".join(indent + line + "\n" for line in body.splitlines())
+
+
+def corner_source(configs: dict) -> str:
+    """corner_ecu.c: ``ecu.corner_ecu.corner_step`` of the integer run time, operation for operation."""
+    fx = configs[CORNERS[0]].fdi
     blocks = []
     for corner in CORNERS:
         cfg = configs[corner]
@@ -396,19 +466,7 @@ def corner_source(configs: dict) -> str:
 #define QE {fdi_fixed_point.QE}
 #define M CORNER_ECU_FDI_ROWS
 
-static const int32_t FDI_KY[M][16] = {{
-{rows(fx.ky)}
-}};
-static const int32_t FDI_KU[M][4] = {{
-{rows(fx.ku)}
-}};
-static const int32_t FDI_BASES[4][M] = {{
-{rows(fx.bases)}
-}};
-static const int32_t FDI_ESTIMATE[4][M] = {{
-{rows(fx.estimate_rows)}
-}};
-
+{_fdi_tables(fx)}
 void corner_ecu_step(const corner_ecu_config *c, corner_ecu_state *s, const corner_ecu_inputs *in,
                      corner_ecu_outputs *out)
 {{
@@ -432,32 +490,10 @@ void corner_ecu_step(const corner_ecu_config *c, corner_ecu_state *s, const corn
         force = in->comp_force[i];
         isolated_here = in->isolated_corner == i + 1;
     }}
-    for (j = 0; j < 4; j++) {{ /* held currents (current_fixed_point.held_currents_q16) */
-        const int64_t set = (int64_t)in->previous_setpoints[j] * ((int64_t)1 << {cfp.Q_HELD});
-        if (p[6] == 0) {{
-            s->held_q16[j] = set;
-            held_raw[j] = in->previous_setpoints[j];
-        }} else {{
-            s->held_q16[j] = set + floor_shift((s->held_q16[j] - set) * p[6] + ((int64_t)1 << {cfp.Q_DECAY - 1}),
-                                               {cfp.Q_DECAY});
-            held_raw[j] = clamp(floor_shift(s->held_q16[j] + ((int64_t)1 << {cfp.Q_HELD - 1}), {cfp.Q_HELD}), 0, p[4]);
-        }}
-    }}
-    tanh_v = lpv_signed_tanh_q15(p[0] * rate + p[1] * zdef);
+{_held_currents()}    tanh_v = lpv_signed_tanh_q15(p[0] * rate + p[1] * zdef);
     if (c->controller == CORNER_ECU_FTC) {{ /* fdi_fixed_point.fdi_step, this corner's rows */
         int64_t e[M], projection = 0, score;
-        for (r = 0; r < M; r++) {{
-            int64_t ey = 0, eu = 0;
-            for (j = 0; j < 16; j++) {{
-                ey += (int64_t)FDI_KY[r][j] * in->sensors[j];
-            }}
-            for (j = 0; j < 4; j++) {{
-                const int64_t v = {fx.kv_zdot} * (int64_t)in->sensors[12 + j] + {fx.kv_z} * (int64_t)in->sensors[8 + j];
-                eu += (int64_t)FDI_KU[r][j] * (lpv_signed_tanh_q15(v) * held_raw[j]);
-            }}
-            e[r] = sr(ey, {fx.qy} - QE) - sr(eu, {fx.qu} - QE);
-        }}
-        for (r = 0; r < M; r++) {{
+{_whitened_residual(fx, "        ")}        for (r = 0; r < M; r++) {{
             projection += (int64_t)FDI_BASES[i][r] * e[r];
             estimate += (int64_t)FDI_ESTIMATE[i][r] * e[r];
         }}
@@ -471,14 +507,8 @@ void corner_ecu_step(const corner_ecu_config *c, corner_ecu_state *s, const corn
             }}
         }}
         if (isolated_here) {{ /* fault_isolation.nominal_force_int_n, loss_ratio_step */
-            const int64_t passive = floor_shift(lp[0] * rate + lp[1] * zdef + ((int64_t)1 << 15), 16);
-            const int64_t f_nominal = passive + floor_shift(s->held_q16[i] * lp[2] * tanh_v + ((int64_t)1 << 42), 43);
-            s->loss_num += estimate * f_nominal;
-            s->loss_den += f_nominal * f_nominal;
-            if (s->loss_den >= ((int64_t)1 << {LOSS_SUM_BITS})) {{
-                s->loss_num = floor_shift(s->loss_num, 1);
-                s->loss_den >>= 1;
-            }}
+            const int64_t f_nominal = nominal_force(lp, zdef, rate, s->held_q16[i], tanh_v);
+            loss_ratio_step(&s->loss_num, &s->loss_den, estimate, f_nominal);
         }}
     }}
     out->fault_estimate = (int32_t)clamp(floor_shift(estimate * c->k_estimate_q20 + ((int64_t)1 << 19), 20),
@@ -526,9 +556,216 @@ void corner_ecu_step(const corner_ecu_config *c, corner_ecu_state *s, const corn
 """
 
 
-def generate(out: Path, corners: dict[str, FixedPointCorner], corner_configs: dict | None = None) -> list[Path]:
-    """Write the C files for ``corners`` (and, with ``corner_configs``, the whole corner step) into
-    ``out``; returns their paths."""
+SUPERVISOR_HEADER_NAME, SUPERVISOR_SOURCE_NAME = "supervisor_ecu.h", "supervisor_ecu.c"
+
+
+def _supervisor_constants() -> dict[str, int]:
+    return {"FTC_MONITORING": corner_ecu.FTC_MONITORING, "FTC_COMPENSATING_EQ25": corner_ecu.FTC_COMPENSATING_EQ25}
+
+
+def supervisor_header(n_fdi: int) -> str:
+    defines = "\n".join(f"#define SUPERVISOR_ECU_{name} {value}" for name, value in _supervisor_constants().items())
+    return f"""/* Generated by python -m ecu.codegen from the stored calibration, FDI design and thresholds and the
+   DBC: do not edit. The supervisor ECU's cycle of ecu/supervisor_ecu.py (supervisor_step) for the
+   paper's allocation (eq. 25), in integers. */
+#ifndef SUPERVISOR_ECU_H
+#define SUPERVISOR_ECU_H
+
+#include <stdint.h>
+
+{defines}
+#define SUPERVISOR_ECU_PASSIVE 0
+#define SUPERVISOR_ECU_LPV 1
+#define SUPERVISOR_ECU_FTC 2
+#define SUPERVISOR_ECU_FDI_ROWS {n_fdi}
+
+typedef struct {{
+    int32_t controller; /* SUPERVISOR_ECU_PASSIVE, _LPV or _FTC */
+    int64_t currents[{len(cfp.PARAM_NAMES)}]; /* ecu.current_fixed_point.PARAM_NAMES (v, the current lag) */
+    int64_t loss[4];     /* ecu.fault_isolation.LossRatioIntegers.params() */
+    int64_t threshold_q, separation_q16, persistence; /* ecu.fault_isolation.IsolationIntegers */
+    int64_t min_ratio_num, min_ratio_den, max_ratio_num, max_ratio_den;
+    int64_t realloc_q20[4][4]; /* eq. 25: CompForce counts per newton, [corner][isolated corner], Q20 */
+    int64_t force_min, force_max;
+}} supervisor_ecu_config;
+
+typedef struct {{
+    int64_t held_q16[4];
+    int64_t loss_num, loss_den;
+    int32_t candidate, run_length; /* -1: no candidate */
+    int32_t isolated;              /* -1: none, else 0..3 (latched) */
+}} supervisor_ecu_state;
+
+typedef struct {{
+    int32_t sensors[16];           /* PLANT_SENSORS_xx raw counts, the DBC's order x 4 corners */
+    int32_t previous_setpoints[4]; /* ECU_xx_OUT.CurrentSetpoint of k-1 */
+}} supervisor_ecu_inputs;
+
+typedef struct {{
+    int32_t ftc_state, isolated_corner; /* SUP_CMD raw counts */
+    int32_t comp_force[4];
+}} supervisor_ecu_outputs;
+
+/* The initial state (no candidate, nothing isolated, zero currents and sums). */
+void supervisor_ecu_init(supervisor_ecu_state *state);
+
+/* One 5 ms cycle: updates *state, fills *outputs (SUP_CMD). */
+void supervisor_ecu_step(const supervisor_ecu_config *config, supervisor_ecu_state *state,
+                         const supervisor_ecu_inputs *inputs, supervisor_ecu_outputs *outputs);
+
+extern const supervisor_ecu_config SUPERVISOR_ECU;
+
+#endif
+"""
+
+
+def supervisor_config_values(config) -> list:
+    """The C configuration's fields in order, from a ``supervisor_ecu.SupervisorConfig``."""
+    iso = config.isolation
+    low, high = config.wire.force_raw_range
+    return [CONTROLLER_CODES[config.controller], config.currents.params().tolist(), config.loss.params().tolist(),
+            iso.threshold_q, iso.separation_q16, iso.persistence, *iso.min_ratio, *iso.max_ratio,
+            config.realloc_q20.tolist(), low, high]
+
+
+CONTROLLER_CODES = {"passive": 0, "lpv": 1, "ftc": 2}  # corner_ecu.h / supervisor_ecu.h *_PASSIVE, _LPV, _FTC
+
+
+def supervisor_source(config) -> str:
+    """supervisor_ecu.c: ``ecu.supervisor_ecu.supervisor_step`` (integer FDI, allocation paper), operation for operation."""
+    if config.allocation != "paper" or config.float_fdi:
+        raise CodegenError("the supervisor's C covers the integer FDI with --allocation paper so far")
+    fx = config.fdi
+    values = supervisor_config_values(config)
+    c_values = ",\n    ".join("{" + ", ".join("{" + _int_list(r) + "}" for r in v) + "}" if isinstance(v, list) and v
+                               and isinstance(v[0], list) else ("{" + _int_list(v) + "}" if isinstance(v, list) else str(v))
+                               for v in values)
+    return f"""/* Generated by python -m ecu.codegen: do not edit. ecu/supervisor_ecu.py supervisor_step (integer run
+   time, allocation paper): the held currents (ecu/current_fixed_point.py), the integer parity FDI
+   (ecu/fdi_fixed_point.py), the eq. 7 gate, the isolation decision and the loss ratio
+   (ecu/fault_isolation.py), eq. 25 (ecu/reallocation.py) and SUP_CMD. tanh(v) from lpv_corner.c's table. */
+#include "supervisor_ecu.h"
+#include "lpv_corner.h"
+#include "ecu_arith.h"
+
+#define QE {fdi_fixed_point.QE}
+#define M SUPERVISOR_ECU_FDI_ROWS
+#define SCORE_SATURATION ((int64_t){SCORE_SATURATION})
+
+{_fdi_tables(fx)}
+const supervisor_ecu_config SUPERVISOR_ECU = {{
+    {c_values}
+}};
+
+void supervisor_ecu_init(supervisor_ecu_state *s)
+{{
+    int j;
+    for (j = 0; j < 4; j++) {{
+        s->held_q16[j] = 0;
+    }}
+    s->loss_num = s->loss_den = 0;
+    s->candidate = -1;
+    s->run_length = 0;
+    s->isolated = -1;
+}}
+
+void supervisor_ecu_step(const supervisor_ecu_config *c, supervisor_ecu_state *s, const supervisor_ecu_inputs *in,
+                         supervisor_ecu_outputs *out)
+{{
+    const int64_t *p = c->currents;
+    const int64_t *lp = c->loss;
+    int64_t held_raw[4], tanh_v[4], e[M], score[4], estimate[4], top, second, max_score;
+    const int was_isolated = s->isolated >= 0;
+    int j, r, best, strong;
+
+    out->ftc_state = SUPERVISOR_ECU_FTC_MONITORING;
+    out->isolated_corner = 0;
+    for (j = 0; j < 4; j++) {{
+        out->comp_force[j] = 0;
+    }}
+    if (c->controller != SUPERVISOR_ECU_FTC) {{
+        return;
+    }}
+{_held_currents()}    for (j = 0; j < 4; j++) {{
+        tanh_v[j] = lpv_signed_tanh_q15(p[0] * in->sensors[12 + j] + p[1] * in->sensors[8 + j]);
+    }}
+    /* fdi_fixed_point.fdi_step */
+{_whitened_residual(fx, "    ")}    max_score = 0;
+    for (j = 0; j < 4; j++) {{
+        int64_t projection = 0, est = 0;
+        for (r = 0; r < M; r++) {{
+            projection += (int64_t)FDI_BASES[j][r] * e[r];
+            est += (int64_t)FDI_ESTIMATE[j][r] * e[r];
+        }}
+        projection = sr(projection, {fx.qb});
+        score[j] = projection * projection;
+        estimate[j] = sr(est, {fx.qf} + QE);
+        if (j == 0 || score[j] > max_score) {{
+            max_score = score[j];
+        }}
+    }}
+    if (!was_isolated) {{ /* fault_isolation.isolation_step_int */
+        best = 0;
+        for (j = 1; j < 4; j++) {{
+            if (score[j] >= score[best]) {{
+                best = j;
+            }}
+        }}
+        second = -1;
+        for (j = 0; j < 4; j++) {{
+            if (j != best && (second < 0 || score[j] > second)) {{
+                second = score[j];
+            }}
+        }}
+        top = score[best] < SCORE_SATURATION ? score[best] : SCORE_SATURATION;
+        second = second < SCORE_SATURATION ? second : SCORE_SATURATION;
+        strong = top > c->threshold_q && top * ((int64_t)1 << 16) > c->separation_q16 * (second > 0 ? second : 0);
+        if (strong && max_score > c->threshold_q) {{ /* the eq. 7 gate (admissible_int) vetoes the best */
+            const int64_t zdef = in->sensors[8 + best], rate = in->sensors[12 + best];
+            const int64_t nom = nominal_force(lp, zdef, rate, s->held_q16[best], tanh_v[best]);
+            const int64_t est = estimate[best];
+            if (nom > 0) {{
+                strong = est * c->min_ratio_den >= c->min_ratio_num * nom && est * c->max_ratio_den <= c->max_ratio_num * nom;
+            }} else if (nom < 0) {{
+                strong = est * c->min_ratio_den <= c->min_ratio_num * nom && est * c->max_ratio_den >= c->max_ratio_num * nom;
+            }} else {{
+                strong = 0;
+            }}
+        }}
+        if (!strong) {{
+            s->candidate = -1;
+            s->run_length = 0;
+        }} else {{
+            s->run_length = s->candidate == best ? s->run_length + 1 : 1;
+            s->candidate = best;
+            if (s->run_length >= c->persistence) {{
+                s->isolated = best;
+            }}
+        }}
+    }}
+    if (s->isolated < 0) {{
+        return;
+    }}
+    if (was_isolated) {{ /* the loss ratio as the isolated corner runs it (fault_isolation.loss_ratio_step) */
+        const int i = s->isolated;
+        const int64_t zdef = in->sensors[8 + i], rate = in->sensors[12 + i];
+        const int64_t f_nominal = nominal_force(lp, zdef, rate, s->held_q16[i], tanh_v[i]);
+        loss_ratio_step(&s->loss_num, &s->loss_den, estimate[i], f_nominal);
+    }}
+    out->ftc_state = SUPERVISOR_ECU_FTC_COMPENSATING_EQ25;
+    out->isolated_corner = s->isolated + 1;
+    for (j = 0; j < 4; j++) {{ /* eq. 25 (supervisor_ecu.eq25_forces_raw) */
+        out->comp_force[j] = (int32_t)clamp(floor_shift(c->realloc_q20[j][s->isolated] * estimate[s->isolated]
+                                                        + ((int64_t)1 << 19), 20), c->force_min, c->force_max);
+    }}
+}}
+"""
+
+
+def generate(out: Path, corners: dict[str, FixedPointCorner], corner_configs: dict | None = None,
+             supervisor_config=None) -> list[Path]:
+    """Write the C files for ``corners`` (and, with ``corner_configs``, the whole corner step; with
+    ``supervisor_config``, the supervisor's step) into ``out``; returns their paths."""
     first = corners[CORNERS[0]]
     texts = {HEADER_NAME: header(first.A.shape[1], first.stacked.shape[1]), SOURCE_NAME: source(corners),
              ARITH_NAME: arith_header()}
@@ -538,6 +775,9 @@ def generate(out: Path, corners: dict[str, FixedPointCorner], corner_configs: di
                 raise CodegenError(f"corner {corner}'s configuration has another LPV law than the stored one")
         texts[CORNER_HEADER_NAME] = corner_header(corner_configs[CORNERS[0]].fdi.ky.shape[0])
         texts[CORNER_SOURCE_NAME] = corner_source(corner_configs)
+    if supervisor_config is not None:
+        texts[SUPERVISOR_HEADER_NAME] = supervisor_header(supervisor_config.fdi.ky.shape[0])
+        texts[SUPERVISOR_SOURCE_NAME] = supervisor_source(supervisor_config)
     out.mkdir(parents=True, exist_ok=True)
     paths = []
     for name, text in texts.items():
@@ -565,6 +805,12 @@ def stored_corner_configs(calibration_path: str | None = None) -> dict:
                                                   controllers=controllers) for corner in CORNERS}
 
 
+def stored_supervisor_config(calibration_path: str | None = None):
+    """The supervisor ECU's configuration (FTC, integer FDI, allocation paper) from the stored files."""
+    return supervisor_ecu.make_supervisor_config(load_calibration(calibration_path), CanCodec(), load_isolation_settings(),
+                                                 "ftc", "paper")
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m ecu.codegen", description=__doc__.splitlines()[0])
     parser.add_argument("--out", required=True, help="directory for the generated .h and .c files")
@@ -575,7 +821,8 @@ def main(argv=None) -> int:
         print(f"ecu.codegen: error: --out {out} exists and is not a directory", file=sys.stderr)
         return 2
     try:
-        paths = generate(out, stored_corners(args.calibration), stored_corner_configs(args.calibration))
+        paths = generate(out, stored_corners(args.calibration), stored_corner_configs(args.calibration),
+                         stored_supervisor_config(args.calibration))
     except (CalibrationError, CodegenError, ValueError, OSError) as exc:
         print(f"ecu.codegen: error: {exc}", file=sys.stderr)
         return 2

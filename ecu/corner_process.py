@@ -1,5 +1,5 @@
 """``ecu-corner --corner {FL,FR,RL,RR}``: one corner ECU on the bus (a thin shell around
-``ecu.corner_ecu.corner_step``, or with ``--impl c`` the generated C of it: ``ecu.corner_c``).
+``ecu.corner_ecu.corner_step``, or with ``--impl c`` the generated C of it: ``ecu.generated_c``).
 
 Each plant cycle: gather the four sensor frames of the cycle (alive counter k mod 16), the other
 corners' setpoints and the supervisor's command of cycle k-1, step, send ECU_xx_OUT with the cycle's
@@ -34,7 +34,7 @@ import sys
 import time
 
 from dbc.codec import CanCodec
-from ecu import corner_c, corner_ecu
+from ecu import generated_c, corner_ecu
 from ecu.bus_inputs import OUTPUT_MESSAGES, SENSOR_MESSAGES, CycleInputs, previous
 from ecu.calibration import CORNERS, CalibrationError, load_calibration
 from ecu.fdi_calibration import load_isolation_settings
@@ -91,8 +91,8 @@ class CornerNode:
         self.c_step = None
         if args.impl == "c":  # build and check the generated C before joining the bus
             try:
-                self.c_step = corner_c.CCornerStep(self.config, args.calibration)
-            except (corner_c.CornerCError, ValueError, OSError) as exc:
+                self.c_step = generated_c.CCornerStep(self.config, args.calibration)
+            except (generated_c.GeneratedCError, ValueError, OSError) as exc:
                 raise NodeError(str(exc)) from None
         else:  # compile the integer law now, not in the first cycle (lockstep stall guard)
             corner_ecu.corner_step(self.config, self.state, [0] * 16, [0] * 4, None)

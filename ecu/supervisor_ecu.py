@@ -39,10 +39,10 @@ from ecu.constrained_allocation import ConstrainedAllocator
 from ecu.corner_ecu import (CONTROLLERS, FTC_CHASSIS, FTC_COMPENSATING_CONSTRAINED, FTC_COMPENSATING_EQ25,
                             FTC_MONITORING, ZDEF, ZDEFDOT, SupervisorCommand, WireScales, current_integers, to_raw)
 from ecu.current_allocation import DamperModel, inverse_mr_current_a
-from ecu.fault_isolation import (IsolationSettings, IsolationState, LossRatioIntegers, admissible_hypotheses,
-                                 isolation_step, loss_ratio_step, make_loss_ratio_integers, nominal_damper_force_n,
+from ecu.fault_isolation import (IsolationIntegers, IsolationSettings, IsolationState, LossRatioIntegers,
+                                 admissible_int, isolation_step_int, loss_ratio_step, make_loss_ratio_integers,
                                  nominal_force_int_n, remaining_share_q15)
-from ecu.reallocation import compensation_forces_n, compensation_matrix_from
+from ecu.reallocation import compensation_matrix_from
 
 # eq. (25) on the healthy dampers / ecu.constrained_allocation / ecu.chassis_control (body control + leak)
 ALLOCATIONS = ("paper", "constrained", "chassis")
@@ -68,6 +68,11 @@ class SupervisorConfig:
     def __post_init__(self):
         object.__setattr__(self, "_current_params", self.currents.params())
         object.__setattr__(self, "_loss_params", self.loss.params())
+        # the integer decision, from the settings (also when dataclasses.replace swaps them)
+        object.__setattr__(self, "isolation", IsolationIntegers.from_settings(self.settings, 2 * fdi_fixed_point.QE))
+        # eq. (25) in CompForce counts per newton of F_hat, Q20
+        object.__setattr__(self, "realloc_q20", np.rint(self.realloc * (1 << 20) / self.wire.force_lsb_n
+                                                         ).astype(np.int64))
 
 
 @dataclass(frozen=True, slots=True)
@@ -177,10 +182,10 @@ def supervisor_step(config: SupervisorConfig, state: SupervisorState, sensors_ra
         scores = out.scores_q / 2.0 ** (2 * fdi_fixed_point.QE)
         estimates = out.estimates_n.astype(float)
         admissible = None  # the gate only matters for a score above the threshold
-        if state.isolation.isolated is None and scores.max() > config.settings.detect_threshold:
-            admissible = admissible_hypotheses(
-                estimates, nominal_damper_force_n(config.damper_table, zdef, zdefdot, held_a))
-        isolation = isolation_step(config.settings, state.isolation, scores, t_s, admissible)
+        if state.isolation.isolated is None and int(out.scores_q.max()) > config.isolation.threshold_q:
+            admissible = admissible_int(config.isolation, out.estimates_n, nominal_forces_int_n(config, sensors_raw,
+                                                                                                held_q16))
+        isolation = isolation_step_int(config.isolation, state.isolation, out.scores_q, t_s, admissible)
     if config.chassis is not None:
         return _chassis_cycle(config, state, isolation, float_state, sensors_raw, held_q16, scores, estimates,
                               vehicle_speed_raw * wire.speed_lsb_kmh * KMH_TO_MPS)
@@ -188,36 +193,51 @@ def supervisor_step(config: SupervisorConfig, state: SupervisorState, sensors_ra
         return (SupervisorState(isolation, float_state, state.loss_num, state.loss_den, np.zeros(4), state.forces_n,
                                 zdef, zdefdot, state.remaining, held_q16=held_q16),
                 SupervisorOutput(idle_command(), scores, estimates, None, None))
-    forces = np.zeros(4)
-    ftc_state = FTC_MONITORING
-    if isolation.isolated is not None:
-        c = CORNERS.index(isolation.isolated)
-        loss_num, loss_den, remaining = _loss_ratio_update(config, state, c, estimates[c], sensors_raw, held_q16)
-        if config.allocation == "paper":
-            ftc_state = FTC_COMPENSATING_EQ25
-            forces = compensation_forces_n(config.realloc, isolation.isolated, estimates[c])
-        else:
-            ftc_state = FTC_COMPENSATING_CONSTRAINED
-            authority = np.ones(4)
-            authority[c] = state.remaining
-            # cycle k-1 as the corners computed it: setpoint = nominal + compensation for F(k-2)
-            shadow = np.array([shadow_compensation_a(config.damper, previous_currents[j], state.forces_before_n[j],
-                                                     state.zdef_m[j], state.zdefdot_mps[j], authority[j])
-                               for j in range(4)])
-            nominal_currents = np.clip(previous_currents - shadow, 0.0, config.damper.imax_a)
-            # F_hat measures the loss at the current actually held, which includes the leaking
-            # damper's own compensation; the target is the loss at nominal current.
-            d = config.damper
-            tanh_c = np.tanh(d.a1_spm * zdefdot[c] + d.a2_pm * zdef[c])
-            nominal_loss = estimates[c] - (1.0 - remaining) * d.fc_npa * tanh_c * shadow[c]
-            forces = config.allocator.forces(c, nominal_loss, remaining, zdef, zdefdot, nominal_currents)
-    forces_raw = tuple(to_raw(f, wire.force_lsb_n, wire.force_raw_range) for f in forces)
-    command = SupervisorCommand(ftc_state, 0 if isolation.isolated is None else CORNERS.index(isolation.isolated) + 1,
-                                forces_raw)
+    c = CORNERS.index(isolation.isolated)
+    # an isolated leak: its loss ratio, then the compensation of the allocation
+    loss_num, loss_den, remaining = _loss_ratio_update(config, state, c, estimates[c], sensors_raw, held_q16)
+    if config.allocation == "paper":
+        ftc_state = FTC_COMPENSATING_EQ25
+        forces_raw = eq25_forces_raw(config, c, int(estimates[c]))
+    else:
+        ftc_state = FTC_COMPENSATING_CONSTRAINED
+        authority = np.ones(4)
+        authority[c] = state.remaining
+        # cycle k-1 as the corners computed it: setpoint = nominal + compensation for F(k-2)
+        shadow = np.array([shadow_compensation_a(config.damper, previous_currents[j], state.forces_before_n[j],
+                                                 state.zdef_m[j], state.zdefdot_mps[j], authority[j])
+                           for j in range(4)])
+        nominal_currents = np.clip(previous_currents - shadow, 0.0, config.damper.imax_a)
+        # F_hat measures the loss at the current actually held, which includes the leaking
+        # damper's own compensation; the target is the loss at nominal current.
+        d = config.damper
+        tanh_c = np.tanh(d.a1_spm * zdefdot[c] + d.a2_pm * zdef[c])
+        nominal_loss = estimates[c] - (1.0 - remaining) * d.fc_npa * tanh_c * shadow[c]
+        forces = config.allocator.forces(c, nominal_loss, remaining, zdef, zdefdot, nominal_currents)
+        forces_raw = tuple(to_raw(f, wire.force_lsb_n, wire.force_raw_range) for f in forces)
+    command = SupervisorCommand(ftc_state, c + 1, forces_raw)
     new_state = SupervisorState(isolation, float_state, loss_num, loss_den,
                                 np.array(forces_raw, dtype=float) * wire.force_lsb_n, state.forces_n,
                                 zdef, zdefdot, remaining, held_q16=held_q16, command_raw=forces_raw)
     return new_state, SupervisorOutput(command, scores, estimates, isolation.isolated, isolation.isolated_at_s)
+
+
+def nominal_forces_int_n(config: SupervisorConfig, sensors_raw: np.ndarray, held_q16: np.ndarray) -> np.ndarray:
+    """Eq. (4) with the calibration at every corner, in whole newtons (the gate's, in integers)."""
+    p = config._current_params
+    out = np.zeros(4, dtype=np.int64)
+    for j in range(4):
+        zdef_raw, rate_raw = int(sensors_raw[ZDEF.start + j]), int(sensors_raw[ZDEFDOT.start + j])
+        tanh_q15 = lpv_fixed_point.signed_tanh_q15(cfp.v_q20(p, zdef_raw, rate_raw))
+        out[j] = nominal_force_int_n(config._loss_params, zdef_raw, rate_raw, held_q16[j], tanh_q15)
+    return out
+
+
+def eq25_forces_raw(config: SupervisorConfig, corner_index: int, estimate_n: int) -> tuple[int, int, int, int]:
+    """Eq. (25) in CompForce counts: R[:, i] * F_hat_i (Q20 coefficients, rounded half up), saturated."""
+    low, high = config.wire.force_raw_range
+    return tuple(min(max((int(r) * estimate_n + (1 << 19)) >> 20, low), high)
+                 for r in config.realloc_q20[:, corner_index])
 
 
 def _loss_ratio_update(config: SupervisorConfig, state: SupervisorState, c: int, estimate_n: float,

@@ -1,5 +1,6 @@
 """``ecu-supervisor``: the supervisor ECU on the bus (a thin shell around
-``ecu.supervisor_ecu.supervisor_step``).
+``ecu.supervisor_ecu.supervisor_step``, or with ``--impl c`` its generated C: ``ecu.generated_c``,
+the paper's allocation only so far).
 
 Each plant cycle k: gather the four sensor frames (alive counter k mod 16) and the corners'
 CurrentSetpoints of cycle k-1, step, send SUP_CMD with the cycle's counter; the corners apply it
@@ -14,7 +15,7 @@ import sys
 import time
 
 from dbc.codec import CanCodec
-from ecu import supervisor_ecu
+from ecu import generated_c, supervisor_ecu
 from ecu.bus_inputs import SENSOR_MESSAGES, OUTPUT_MESSAGES, CycleInputs, previous
 from ecu.calibration import CORNERS, CalibrationError, load_calibration
 from ecu.fdi_calibration import FdiCalibrationError, load_isolation_settings
@@ -32,6 +33,9 @@ def parse_args(argv):
     parser.add_argument("--controller", default="ftc", help="passive, lpv or ftc (default ftc; only ftc compensates)")
     parser.add_argument("--allocation", default="paper", help="paper (eq. 25), constrained or chassis (body control + leak)")
     parser.add_argument("--float-fdi", action="store_true", help="float parity FDI (reference) instead of integers")
+    parser.add_argument("--impl", default="python", choices=("python", "c"),
+                        help="python: the step in Python (default); c: the generated C step (ecu.codegen, built with "
+                             "gcc at start; --allocation paper only so far)")
     parser.add_argument("--calibration", default=None, help="ECU calibration TOML (default ecu/calibration.toml)")
     parser.add_argument("--summary", default=None, metavar="FILE.json", help="write the node's counters here at exit")
     parser.add_argument("--inject", action="append", default=[], metavar="SPEC",
@@ -60,10 +64,17 @@ class SupervisorNode:
             raise NodeError(str(exc)) from None
         self.state = supervisor_ecu.initial_state(self.config)
         self.summary_path = args.summary
-        # compile the integer FDI now, not in the first cycle (the corners would run without commands)
-        supervisor_ecu.supervisor_step(self.config, self.state, [0] * 16, [0] * 4, 0.0)
+        self.c_step = None
+        if args.impl == "c":  # build and check the generated C before joining the bus
+            try:
+                self.c_step = generated_c.CSupervisorStep(self.config, args.calibration)
+            except (generated_c.GeneratedCError, ValueError, OSError) as exc:
+                raise NodeError(str(exc)) from None
+        else:  # compile the integer FDI now, not in the first cycle (the corners would run without commands)
+            supervisor_ecu.supervisor_step(self.config, self.state, [0] * 16, [0] * 4, 0.0)
         # join the bus last: frames queued while starting would be answered late
         self.shell = NodeShell("SUPERVISOR", args.bus, codec=codec, listen=listen, inject=args.inject)
+        self.shell.extra_summary["impl"] = args.impl
         self.inputs = CycleInputs()
         self.period_s = self.shell.codec.info("PLANT_SYNC").cycle_time_s
         self.ready: int | None = None
@@ -80,9 +91,13 @@ class SupervisorNode:
         prev = self.inputs.held_setpoints(counter)
         cycle = self.inputs.sync_cycle if self.inputs.sync_cycle is not None else self.cycles
         t_s = cycle * self.period_s  # labels the isolation time
-        self.state, out = supervisor_ecu.supervisor_step(self.config, self.state, self.inputs.sensor_vector(counter),
-                                                         prev, t_s, vehicle_speed_raw=self.inputs.vehicle_speed_raw)
-        c = out.command
+        if self.c_step is not None:
+            c = self.c_step.step(self.inputs.sensor_vector(counter), prev)
+        else:
+            self.state, out = supervisor_ecu.supervisor_step(self.config, self.state,
+                                                             self.inputs.sensor_vector(counter), prev, t_s,
+                                                             vehicle_speed_raw=self.inputs.vehicle_speed_raw)
+            c = out.command
         signals = {"FtcState": c.ftc_state, "IsolatedCorner": c.isolated_corner}
         signals.update({f"CompForce{name}": c.compensation_force_raw[i] for i, name in enumerate(CORNERS)})
         self.shell.send("SUP_CMD", signals, cycle=counter)

@@ -278,7 +278,10 @@ def run_bench(args, out: Path, settings: dict, reference: PassiveReference | Non
                                                  *(["--float"] if args.float_law else []),
                                                  *(["--impl", "c"] if args.ecu_impl == "c" else []),
                                                  *own_faults[f"ECU_{corner}"]))
+        # the supervisor's generated C covers the paper's allocation so far: with another it stays Python
+        supervisor_c = ["--impl", "c"] if args.ecu_impl == "c" and args.allocation == "paper" else []
         bench.start("SUPERVISOR", _python("ecu.supervisor_process", *common, "--allocation", args.allocation,
+                                          *supervisor_c,
                                           *own_faults["SUPERVISOR"]))
         if any(i.kind not in SENDER_KINDS for i in injections):
             injector = Injector(bus, injections, ProcessActions(bench.kill, bench.restart, bench.pause, bench.resume),

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from dbc.codec import CanCodec
-from ecu import codegen, corner_c, corner_ecu, lpv_fixed_point
+from ecu import codegen, generated_c, corner_ecu, lpv_fixed_point, supervisor_ecu
 from ecu.calibration import CORNERS, load_calibration
 from ecu.q_format import ONE_Q15
 from ecu.fdi_calibration import load_isolation_settings
@@ -26,7 +26,8 @@ pytestmark = pytest.mark.skipif(GCC is None, reason="gcc not installed")
 WARNINGS = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-O2"]
 
 
-SOURCES = (codegen.SOURCE_NAME, codegen.CORNER_SOURCE_NAME)
+CORNER_SOURCES = (codegen.SOURCE_NAME, codegen.CORNER_SOURCE_NAME)
+SOURCES = (*CORNER_SOURCES, codegen.SUPERVISOR_SOURCE_NAME)
 
 
 @pytest.fixture(scope="module")
@@ -136,10 +137,10 @@ def test_bad_out_is_one_line_and_exit_2(tmp_path, capsys):
 
 
 class _CornerC:
-    """corner_ecu.h's structs (ecu.corner_c.c_structs) and its step, for one build."""
+    """corner_ecu.h's structs (ecu.generated_c.c_structs) and its step, for one build."""
 
     def __init__(self, lib, n_states: int):
-        State, _, Inputs, Outputs = corner_c.c_structs(n_states)
+        State, _, Inputs, Outputs = generated_c.c_structs(n_states)
         self.State, self.Inputs, self.Outputs = State, Inputs, Outputs
         self.step = lib.corner_ecu_step
         self.step.restype = None
@@ -215,7 +216,7 @@ def test_the_c_corner_ecu_with_a_current_lag_in_the_calibration(generated, monke
     lag_dir = out / "lagged"
     codegen.generate(lag_dir, codegen.stored_corners(), configs)
     library = lag_dir / "liblagged.so"
-    subprocess.run([GCC, *WARNINGS, "-shared", "-fPIC", *(str(lag_dir / name) for name in SOURCES), "-o",
+    subprocess.run([GCC, *WARNINGS, "-shared", "-fPIC", *(str(lag_dir / name) for name in CORNER_SOURCES), "-o",
                     str(library)], check=True, capture_output=True, text=True)
     c = _CornerC(ctypes.CDLL(str(library)), configs["FL"].fixed_law.A.shape[1])
     cycles = _recorded_corner_cycles(monkeypatch, "T2", LeakFault("FL", 0.2, 1.5), "chassis", 2.0, lagged)
@@ -259,3 +260,111 @@ def test_the_c_corner_ecu_on_random_inputs_over_the_whole_dbc_range(generated):
                                                                              state.compensation_q8)
         # the loss ratio ran (and its sums were halved)
         assert state.loss_den < start_sums[1] if start_sums[1] else state.loss_den > 0
+
+
+class _SupervisorC:
+    """supervisor_ecu.h's structs and its step (ctypes), for one build."""
+
+    class State(ctypes.Structure):
+        _fields_ = [("held_q16", ctypes.c_int64 * 4), ("loss_num", ctypes.c_int64), ("loss_den", ctypes.c_int64),
+                    ("candidate", ctypes.c_int32), ("run_length", ctypes.c_int32), ("isolated", ctypes.c_int32)]
+
+    class Inputs(ctypes.Structure):
+        _fields_ = [("sensors", ctypes.c_int32 * 16), ("previous_setpoints", ctypes.c_int32 * 4)]
+
+    class Outputs(ctypes.Structure):
+        _fields_ = [("ftc_state", ctypes.c_int32), ("isolated_corner", ctypes.c_int32),
+                    ("comp_force", ctypes.c_int32 * 4)]
+
+    def __init__(self, lib):
+        self.lib = lib
+        self.config = ctypes.byref(ctypes.c_char.in_dll(lib, "SUPERVISOR_ECU"))
+
+    def initial_state(self):
+        state = self.State()
+        self.lib.supervisor_ecu_init(ctypes.byref(state))
+        return state
+
+    def run(self, state, sensors, setpoints):
+        inputs = self.Inputs((ctypes.c_int32 * 16)(*map(int, sensors)), (ctypes.c_int32 * 4)(*map(int, setpoints)))
+        out = self.Outputs()
+        self.lib.supervisor_ecu_step(self.config, ctypes.byref(state), ctypes.byref(inputs), ctypes.byref(out))
+        return out.ftc_state, out.isolated_corner, tuple(out.comp_force)
+
+
+def _recorded_supervisor_cycles(monkeypatch, road, fault, duration_s):
+    """Every supervisor step of an in-process FTC run with eq. (25): (sensors, previous setpoints, SUP_CMD)."""
+    bench = InProcessBench(load_calibration(), CanCodec(), load_isolation_settings(), "ftc", allocation="paper")
+    cycles = []
+    real_step = supervisor_ecu.supervisor_step
+
+    def recording_step(config, state, sensors, setpoints, *args, **kwargs):
+        new_state, out = real_step(config, state, sensors, setpoints, *args, **kwargs)
+        command = out.command
+        cycles.append((np.array(sensors), np.array(setpoints),
+                       (command.ftc_state, command.isolated_corner, tuple(command.compensation_force_raw)),
+                       (new_state.loss_num, new_state.loss_den)))
+        return new_state, out
+
+    monkeypatch.setattr(supervisor_ecu, "supervisor_step", recording_step)
+    bench.run(PlantSimulation(road_from_spec(road, 30.0, 3.67, None, 3), duration_s, fault=fault))
+    monkeypatch.undo()
+    return cycles
+
+
+@pytest.mark.parametrize("road, fault", [("T1", LeakFault("FL", 0.5, 0.0)), ("T2", LeakFault("FL", 0.2, 1.5)),
+                                         ("iso8608:C", LeakFault("RR", 0.3, 1.0)), ("iso8608:C", LeakFault(None, 1.0, 0.0))],
+                         ids=["T1", "T2", "isoC-RR", "isoC-fault-free"])
+def test_the_c_supervisor_ecu_is_the_python_supervisor_step_on_every_recorded_cycle(generated, monkeypatch, road,
+                                                                                     fault):
+    """Software in the loop, allocation paper: SUP_CMD (FtcState, IsolatedCorner, CompForce x4) and the
+    loss-ratio sums equal on every cycle, from the C's initial state."""
+    _, lib = generated
+    c = _SupervisorC(lib)
+    cycles = _recorded_supervisor_cycles(monkeypatch, road, fault, 3.0)
+    assert len(cycles) == 600
+    state = c.initial_state()
+    for k, (sensors, setpoints, command, sums) in enumerate(cycles):
+        assert c.run(state, sensors, setpoints) == command, k
+        assert (state.loss_num, state.loss_den) == sums, k
+    isolated = {command[1] for *_, command, _ in cycles}
+    assert isolated == ({0, CORNERS.index(fault.corner) + 1} if fault.corner else {0})
+
+
+def test_the_c_supervisor_ecu_on_random_and_noisy_inputs_with_a_low_threshold(generated, monkeypatch):
+    """A threshold far below the stored one (so scores cross it often): full-range random sensors and
+    setpoints (the eq. 7 gate and the separation veto them), and a recorded T2 leak run with random
+    noise on every sensor, restarted at random cycles (isolations, the loss ratio, eq. 25)."""
+    out, _ = generated
+    settings = dataclasses.replace(load_isolation_settings(), detect_threshold=50.0)
+    config = supervisor_ecu.make_supervisor_config(load_calibration(), CanCodec(), settings, "ftc", "paper")
+    low_dir = out / "low-threshold"
+    codegen.generate(low_dir, codegen.stored_corners(), None, config)
+    library = low_dir / "libsupervisor.so"
+    subprocess.run([GCC, *WARNINGS, "-shared", "-fPIC", str(low_dir / codegen.SOURCE_NAME),
+                    str(low_dir / codegen.SUPERVISOR_SOURCE_NAME), "-o", str(library)], check=True,
+                   capture_output=True, text=True)
+    c = _SupervisorC(ctypes.CDLL(str(library)))
+    codec = CanCodec()
+    sensor_ranges = [codec.signal_raw_range("PLANT_SENSORS_FL", name) for name in corner_ecu.SENSOR_SIGNALS]
+    recorded = _recorded_supervisor_cycles(monkeypatch, "T2", LeakFault("FL", 0.2, 1.0), 2.0)
+    rng = np.random.default_rng(3)
+    vetoed = isolations = 0
+    for run in range(24):
+        state, c_state = supervisor_ecu.initial_state(config), c.initial_state()
+        start = int(rng.integers(0, 300))
+        for k in range(80):
+            if run % 2:  # recorded, with noise
+                sensors, setpoints, *_ = recorded[start + k]
+                sensors = sensors + rng.integers(-3, 4, 16)
+            else:
+                scale = [0.002, 0.01, 0.05][run % 3]
+                sensors = np.array([int(rng.integers(lo, hi + 1) * scale) for lo, hi in sensor_ranges for _ in range(4)])
+                setpoints = rng.integers(0, 2001, 4)
+            state, py = supervisor_ecu.supervisor_step(config, state, sensors, setpoints, k * 0.005)
+            command = (py.command.ftc_state, py.command.isolated_corner, tuple(py.command.compensation_force_raw))
+            assert c.run(c_state, sensors, setpoints) == command, (run, k)
+            assert (c_state.loss_num, c_state.loss_den) == (state.loss_num, state.loss_den)
+            vetoed += state.isolation.isolated is None and py.scores.max() > 50.0 and state.isolation.candidate is None
+        isolations += state.isolation.isolated is not None
+    assert vetoed > 0 and isolations > 0  # both branches of the decision taken

@@ -17,7 +17,7 @@ import can
 import pytest
 
 from dbc.codec import CanCodec
-from ecu import corner_ecu
+from ecu import corner_ecu, supervisor_ecu
 from ecu.calibration import load_calibration
 from ecu.fdi_calibration import load_isolation_settings
 from hil.bus_run import Bench
@@ -129,18 +129,21 @@ def test_the_chassis_law_over_the_bus_is_the_in_process_run_frame_for_frame(hil_
 
 
 @pytest.mark.skipif(shutil.which("gcc") is None, reason="gcc not installed")
-def test_the_generated_c_corner_ecus_over_the_bus_are_the_python_run_frame_for_frame(hil_bench):
-    """--ecu-impl c (issue 16): the four corner ECUs step the generated C (ecu-corner --impl c); every
-    ECU_xx_OUT field of every cycle equals the in-process bench's Python corner step, chassis law with
-    the FL leak (every corner path: the chassis current, the FDI, the loss ratio of the isolated one)."""
+@pytest.mark.parametrize("allocation", ["paper", "chassis"])
+def test_the_generated_c_ecus_over_the_bus_are_the_python_run_frame_for_frame(hil_bench, allocation):
+    """--ecu-impl c (issue 16): the four corner ECUs step the generated C (ecu-corner --impl c), with
+    the paper's allocation the supervisor too (ecu-supervisor --impl c); every ECU_xx_OUT field and
+    every SUP_CMD of every cycle equal the in-process bench's Python steps, T2 with the FL leak (the
+    corner's eq. 29 or chassis current, FDI, loss ratio; the supervisor's isolation and eq. 25)."""
     run = hil_bench.run("--road", "T2", "--fault-corner", "FL", "--alpha", "0.2", "--fault-time", "1.5",
-                        "--allocation", "chassis", "--ecu-impl", "c")
+                        "--allocation", allocation, "--ecu-impl", "c")
     assert run.returncode == 0, run.stderr
     assert run.metrics["lockstep_inputs_missing"] == {}, run.stderr
-    for corner in ("FL", "FR", "RL", "RR"):  # each corner process ran the C step
-        assert json.loads((run.out / "nodes" / f"ECU_{corner}.json").read_text())["impl"] == "c"
+    for node in ("ECU_FL", "ECU_FR", "ECU_RL", "ECU_RR", "SUPERVISOR"):  # which processes ran the C step
+        expected_impl = "python" if node == "SUPERVISOR" and allocation != "paper" else "c"
+        assert json.loads((run.out / "nodes" / f"{node}.json").read_text())["impl"] == expected_impl, node
     sim = PlantSimulation(road_from_spec("T2", 30.0, 3.67, None, 0), 6.0, fault=LeakFault("FL", 0.2, 1.5))
-    bench = InProcessBench(load_calibration(), CODEC, load_isolation_settings(), "ftc", allocation="chassis")
+    bench = InProcessBench(load_calibration(), CODEC, load_isolation_settings(), "ftc", allocation=allocation)
     expected = {corner: [] for corner in ("FL", "FR", "RL", "RR")}
     real_step = corner_ecu.corner_step
 
@@ -150,8 +153,17 @@ def test_the_generated_c_corner_ecus_over_the_bus_are_the_python_run_frame_for_f
                                         "FaultEstimate": out.fault_estimate_raw, "ResidualNorm": out.residual_norm_raw})
         return state, out
 
+    supervisor_commands = []
+    real_supervisor_step = supervisor_ecu.supervisor_step
+
+    def recording_supervisor_step(*args, **kwargs):
+        state, out = real_supervisor_step(*args, **kwargs)
+        supervisor_commands.append(out.command)
+        return state, out
+
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(corner_ecu, "corner_step", recording_step)
+        patch.setattr(supervisor_ecu, "supervisor_step", recording_supervisor_step)
         result = bench.run(sim)
     sequences = payloads_by_sender(run.log_lines)
     for corner in ("FL", "FR", "RL", "RR"):
@@ -159,6 +171,12 @@ def test_the_generated_c_corner_ecus_over_the_bus_are_the_python_run_frame_for_f
         decoded = [CODEC.decode(CODEC.info(f"ECU_{corner}_OUT").frame_id, data, raw=True)[1] for data in frames]
         fields = [{name: d[name] for name in expected[corner][0]} for d in decoded]
         assert fields == expected[corner][:sim.n_periods], corner
+    commands = [CODEC.decode(CODEC.info("SUP_CMD").frame_id, data, raw=True)[1]
+                for data in sequences["SUP_CMD"][:sim.n_periods - 1]]
+    sent = [(c["FtcState"], c["IsolatedCorner"], tuple(c[f"CompForce{x}"] for x in ("FL", "FR", "RL", "RR")))
+            for c in commands]
+    assert sent == [(c.ftc_state, c.isolated_corner, tuple(c.compensation_force_raw))
+                    for c in supervisor_commands[:sim.n_periods - 1]]
     assert run.metrics["isolated_corner"] == result.isolated_corner == "FL"
     assert run.metrics["frames_lost"] == 0 and run.metrics["e2e_errors"] == 0
 

@@ -12,7 +12,7 @@ from cantools.autosar.end_to_end import compute_profile2_crc
 
 from dbc.codec import CanCodec
 from dbc.node_runtime import RECEIVE_BATCH, STATE_DEGRADED
-from ecu import corner_c, corner_process, supervisor_process
+from ecu import generated_c, corner_process, supervisor_process
 from ecu.calibration import CORNERS, load_calibration
 from ecu.fdi_calibration import load_isolation_settings
 from hil.scenario import InProcessBench
@@ -421,7 +421,7 @@ def test_a_corner_with_a_full_batch_behind_it_answers_only_once_caught_up():
 
 
 def test_impl_c_without_gcc_is_one_line(monkeypatch):
-    monkeypatch.setattr(corner_c.shutil, "which", lambda name: None)
+    monkeypatch.setattr(generated_c.shutil, "which", lambda name: None)
     with pytest.raises(corner_process.NodeError, match="needs gcc"):
         corner_process.CornerNode(corner_process.parse_args(["--corner", "FL", "--impl", "c", "--bus", "virtual:x"]))
 
@@ -433,9 +433,9 @@ def test_impl_c_refuses_a_c_step_that_differs_from_the_python_run_time(monkeypat
     from ecu.calibration import load_calibration
     from ecu.fdi_calibration import load_isolation_settings
     config = corner_ecu.make_corner_config("FL", load_calibration(), CanCodec(), load_isolation_settings())
-    library = corner_c.build_library(None)
-    corner_c.CCornerStep(config, library=library)  # the process's own: accepted
-    real_structs = corner_c.c_structs
+    library = generated_c.build_library(None)
+    generated_c.CCornerStep(config, library=library)  # the process's own: accepted
+    real_structs = generated_c.c_structs
 
     def skewed(n_states):  # the C sees another threshold than the Python config holds
         state, config_type, inputs, outputs = real_structs(n_states)
@@ -447,6 +447,6 @@ def test_impl_c_refuses_a_c_step_that_differs_from_the_python_run_time(monkeypat
             original(self, *fields)
         return state, type("Skewed", (config_type,), {"__init__": init}), inputs, outputs
 
-    monkeypatch.setattr(corner_c, "c_structs", skewed)
-    with pytest.raises(corner_c.CornerCError, match="differs from the Python run time"):
-        corner_c.CCornerStep(config, library=library)
+    monkeypatch.setattr(generated_c, "c_structs", skewed)
+    with pytest.raises(generated_c.GeneratedCError, match="differs from the Python run time"):
+        generated_c.CCornerStep(config, library=library)

@@ -1,0 +1,220 @@
+"""The ECUs' generated C steps in an ECU process: ``ecu-corner --impl c``, ``ecu-supervisor --impl c`` (issue 16).
+
+``build_library`` generates ``lpv_corner.c``, ``corner_ecu.c`` and ``supervisor_ecu.c``
+(``ecu.codegen``, from the same calibration, controllers, FDI design and thresholds the process
+runs) and builds them with gcc into a shared library in a temporary directory (removed once
+loaded). ``CCornerStep(config, calibration_path)`` steps the C ``corner_ecu_step`` through ctypes: same inputs as ``ecu.corner_ecu.corner_step`` (raw CAN
+counts), the four wire fields of ECU_xx_OUT back as a ``CornerOutput``. The C configuration is
+filled from the process's own ``CornerConfig`` (controller, current and loss-ratio constants,
+threshold, signal ranges), only the law's coefficient tables come from the library (checked
+equal to the config's). ``CSupervisorStep`` likewise for ``supervisor_ecu_step`` (the integer FDI
+with the paper's allocation, eq. 25: the supervisor's C covers no other allocation yet), SUP_CMD
+back as a ``SupervisorCommand``. At start each steps C and Python side by side over a few hundred
+synthetic cycles and refuses to run if any output differs (a stale or foreign build).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from ecu import codegen, corner_ecu, supervisor_ecu
+from ecu import current_fixed_point as cfp
+
+CFLAGS = ("-std=c99", "-O2", "-shared", "-fPIC")
+SELF_CHECK_CYCLES = 300
+_NO_COMMAND = corner_ecu.SupervisorCommand(0, 0, (0, 0, 0, 0))  # (its fields unread: command_valid = 0)
+
+
+class GeneratedCError(Exception):
+    """A generated C step cannot be built or disagrees with the Python run time (one line)."""
+
+
+def c_structs(n_states: int):
+    """ctypes mirrors of corner_ecu.h's state, configuration, inputs and outputs structs."""
+    class Law(ctypes.Structure):
+        _fields_ = [("x", ctypes.c_int32 * n_states), ("w_q20", ctypes.c_int32)]
+
+    class State(ctypes.Structure):
+        _fields_ = [("law", Law), ("comp_q8", ctypes.c_int64), ("loss_num", ctypes.c_int64),
+                    ("loss_den", ctypes.c_int64), ("held_q16", ctypes.c_int64 * 4)]
+
+    class Config(ctypes.Structure):
+        _fields_ = [("index", ctypes.c_int32), ("controller", ctypes.c_int32), ("law", ctypes.c_void_p),
+                    ("currents", ctypes.c_int64 * len(cfp.PARAM_NAMES)), ("loss", ctypes.c_int64 * 4),
+                    ("k_estimate_q20", ctypes.c_int64), ("detect_threshold_q", ctypes.c_int64),
+                    ("residual_scale", ctypes.c_int64), ("estimate_min", ctypes.c_int64),
+                    ("estimate_max", ctypes.c_int64), ("residual_max", ctypes.c_int64)]
+
+    class Inputs(ctypes.Structure):
+        _fields_ = [("sensors", ctypes.c_int32 * 16), ("previous_setpoints", ctypes.c_int32 * 4),
+                    ("command_valid", ctypes.c_int32), ("ftc_state", ctypes.c_int32),
+                    ("isolated_corner", ctypes.c_int32), ("comp_force", ctypes.c_int32 * 4)]
+
+    class Outputs(ctypes.Structure):
+        _fields_ = [("mode", ctypes.c_int32), ("setpoint", ctypes.c_int32), ("fault_estimate", ctypes.c_int32),
+                    ("residual_norm", ctypes.c_int32)]
+
+    return State, Config, Inputs, Outputs
+
+
+def build_library(calibration_path: str | None, gcc: str | None = None) -> ctypes.CDLL:
+    """Generate the corner C from the stored files (``calibration_path``: the ECU calibration) and load it."""
+    gcc = gcc or shutil.which("gcc")
+    if gcc is None:
+        raise GeneratedCError("--impl c needs gcc to build the generated C (apt-get install gcc)")
+    with tempfile.TemporaryDirectory(prefix="ecu-corner-c-") as tmp:
+        out = Path(tmp)
+        codegen.generate(out, codegen.stored_corners(calibration_path), codegen.stored_corner_configs(calibration_path),
+                         codegen.stored_supervisor_config(calibration_path))
+        library = out / "libecu.so"
+        sources = (codegen.SOURCE_NAME, codegen.CORNER_SOURCE_NAME, codegen.SUPERVISOR_SOURCE_NAME)
+        done = subprocess.run([gcc, *CFLAGS, *(str(out / name) for name in sources), "-o", str(library)],
+                              capture_output=True, text=True)
+        if done.returncode != 0:
+            last = (done.stderr.strip().splitlines() or ["no message"])[-1]
+            raise GeneratedCError(f"gcc could not build the generated C: {last}")
+        return ctypes.CDLL(str(library))  # (the file may go once loaded)
+
+
+class CCornerStep:
+    """``corner_step`` of one corner ECU, computed by the generated C."""
+
+    def __init__(self, config: corner_ecu.CornerConfig, calibration_path: str | None = None,
+                 library: ctypes.CDLL | None = None):
+        if config.float_law:
+            raise GeneratedCError("--impl c runs the integer law; --float is the Python float reference")
+        self.config = config
+        self.library = library if library is not None else build_library(calibration_path)
+        law = codegen.stored_corners(calibration_path)[config.corner]  # the law the library was made with
+        if config.fixed_law is not None and not np.array_equal(law.stacked, config.fixed_law.stacked):
+            raise GeneratedCError(f"the generated C's LPV law of {config.corner} is not the one this ECU runs")
+        self.State, Config, self.Inputs, self.Outputs = c_structs(law.A.shape[1])
+        stored = Config.in_dll(self.library, f"CORNER_ECU_{config.corner}")
+        wire = config.wire
+        self.c_config = Config(config.index, codegen.CONTROLLER_CODES[config.controller], stored.law,
+                               (ctypes.c_int64 * len(cfp.PARAM_NAMES))(*config.currents.params().tolist()),
+                               (ctypes.c_int64 * 4)(*config.loss.params().tolist()), config.k_estimate_q20,
+                               config.detect_threshold_q, config.residual_scale, *wire.estimate_raw_range,
+                               wire.residual_raw_range[1])
+        self._step = self.library.corner_ecu_step
+        self._step.restype = None
+        self._step.argtypes = [ctypes.c_void_p] * 4
+        self.state = self.State()
+        self._self_check()
+        self.state = self.State()
+
+    def step(self, sensors_raw, previous_setpoints_raw, command: corner_ecu.SupervisorCommand | None
+             ) -> corner_ecu.CornerOutput:
+        valid = command is not None
+        command = command or _NO_COMMAND
+        inputs = self.Inputs((ctypes.c_int32 * 16)(*(int(v) for v in sensors_raw)),
+                             (ctypes.c_int32 * 4)(*(int(v) for v in previous_setpoints_raw)), int(valid),
+                             command.ftc_state, command.isolated_corner,
+                             (ctypes.c_int32 * 4)(*command.compensation_force_raw))
+        out = self.Outputs()
+        self._step(ctypes.byref(self.c_config), ctypes.byref(self.state), ctypes.byref(inputs), ctypes.byref(out))
+        return corner_ecu.CornerOutput(out.mode, out.setpoint, out.fault_estimate, out.residual_norm)
+
+    def _self_check(self) -> None:
+        """C and Python side by side over synthetic cycles (every FtcState, this corner isolated)."""
+        config = self.config
+        state = corner_ecu.initial_state(config)
+        rng = np.random.default_rng(0)
+        states = (corner_ecu.FTC_MONITORING, corner_ecu.FTC_COMPENSATING_EQ25, corner_ecu.FTC_COMPENSATING_CONSTRAINED,
+                  corner_ecu.FTC_CHASSIS)
+        for k in range(SELF_CHECK_CYCLES):
+            sensors = rng.integers(-400, 401, 16)
+            setpoints = rng.integers(0, 2001, 4)
+            command = None if k % 10 == 0 else corner_ecu.SupervisorCommand(
+                states[(k // 25) % 4], config.index + 1 if k > 100 else 0, tuple(int(f) for f in rng.integers(-300, 301, 4)))
+            state, expected = corner_ecu.corner_step(config, state, sensors, setpoints, command)
+            got = self.step(sensors, setpoints, command)
+            if (got.mode, got.setpoint_raw, got.fault_estimate_raw, got.residual_norm_raw) != (
+                    expected.mode, expected.setpoint_raw, expected.fault_estimate_raw, expected.residual_norm_raw):
+                raise GeneratedCError(f"the generated C corner step of {config.corner} differs from the Python run time "
+                                   f"at self-check cycle {k}")
+
+
+
+def supervisor_structs():
+    """ctypes mirrors of supervisor_ecu.h's state, configuration, inputs and outputs structs."""
+    class State(ctypes.Structure):
+        _fields_ = [("held_q16", ctypes.c_int64 * 4), ("loss_num", ctypes.c_int64), ("loss_den", ctypes.c_int64),
+                    ("candidate", ctypes.c_int32), ("run_length", ctypes.c_int32), ("isolated", ctypes.c_int32)]
+
+    class Config(ctypes.Structure):
+        _fields_ = [("controller", ctypes.c_int32), ("currents", ctypes.c_int64 * len(cfp.PARAM_NAMES)),
+                    ("loss", ctypes.c_int64 * 4), ("threshold_q", ctypes.c_int64), ("separation_q16", ctypes.c_int64),
+                    ("persistence", ctypes.c_int64), ("min_ratio_num", ctypes.c_int64),
+                    ("min_ratio_den", ctypes.c_int64), ("max_ratio_num", ctypes.c_int64),
+                    ("max_ratio_den", ctypes.c_int64), ("realloc_q20", (ctypes.c_int64 * 4) * 4),
+                    ("force_min", ctypes.c_int64), ("force_max", ctypes.c_int64)]
+
+    class Inputs(ctypes.Structure):
+        _fields_ = [("sensors", ctypes.c_int32 * 16), ("previous_setpoints", ctypes.c_int32 * 4)]
+
+    class Outputs(ctypes.Structure):
+        _fields_ = [("ftc_state", ctypes.c_int32), ("isolated_corner", ctypes.c_int32),
+                    ("comp_force", ctypes.c_int32 * 4)]
+
+    return State, Config, Inputs, Outputs
+
+
+class CSupervisorStep:
+    """``supervisor_step`` of the supervisor ECU (integer FDI, allocation paper), computed by the generated C."""
+
+    def __init__(self, config: supervisor_ecu.SupervisorConfig, calibration_path: str | None = None,
+                 library: ctypes.CDLL | None = None):
+        if config.allocation != "paper" or config.float_fdi:
+            raise GeneratedCError("--impl c: the supervisor's generated C covers the integer FDI with --allocation paper "
+                               "so far")
+        self.config = config
+        self.library = library if library is not None else build_library(calibration_path)
+        self.State, Config, self.Inputs, self.Outputs = supervisor_structs()
+        values = codegen.supervisor_config_values(config)
+        fields = []
+        for (name, kind), value in zip(Config._fields_, values):
+            if isinstance(value, list) and value and isinstance(value[0], list):
+                fields.append(kind(*(kind._type_(*row) for row in value)))
+            elif isinstance(value, list):
+                fields.append(kind(*value))
+            else:
+                fields.append(value)
+        self.c_config = Config(*fields)
+        self._step = self.library.supervisor_ecu_step
+        self._step.restype = None
+        self._step.argtypes = [ctypes.c_void_p] * 4
+        self._init = self.library.supervisor_ecu_init
+        self._init.argtypes = [ctypes.c_void_p]
+        self.state = self._initial_state()
+        self._self_check()
+        self.state = self._initial_state()
+
+    def _initial_state(self):
+        state = self.State()
+        self._init(ctypes.byref(state))
+        return state
+
+    def step(self, sensors_raw, previous_setpoints_raw) -> corner_ecu.SupervisorCommand:
+        inputs = self.Inputs((ctypes.c_int32 * 16)(*(int(v) for v in sensors_raw)),
+                             (ctypes.c_int32 * 4)(*(int(v) for v in previous_setpoints_raw)))
+        out = self.Outputs()
+        self._step(ctypes.byref(self.c_config), ctypes.byref(self.state), ctypes.byref(inputs), ctypes.byref(out))
+        return corner_ecu.SupervisorCommand(out.ftc_state, out.isolated_corner, tuple(out.comp_force))
+
+    def _self_check(self) -> None:
+        """C and Python side by side over synthetic cycles (small random sensors and setpoints)."""
+        state = supervisor_ecu.initial_state(self.config)
+        rng = np.random.default_rng(0)
+        for k in range(SELF_CHECK_CYCLES):
+            sensors, setpoints = rng.integers(-200, 201, 16), rng.integers(0, 2001, 4)
+            state, expected = supervisor_ecu.supervisor_step(self.config, state, sensors, setpoints, k * 0.005)
+            if self.step(sensors, setpoints) != expected.command:
+                raise GeneratedCError(f"the generated C supervisor step differs from the Python run time at self-check "
+                                   f"cycle {k}")
