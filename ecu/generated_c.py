@@ -64,14 +64,18 @@ def c_structs(n_states: int):
 
 
 def build_library(calibration_path: str | None, gcc: str | None = None) -> ctypes.CDLL:
-    """Generate the corner C from the stored files (``calibration_path``: the ECU calibration) and load it."""
+    """Generate the ECUs' C from the stored files (``calibration_path``: the ECU calibration), build it, load it."""
     gcc = gcc or shutil.which("gcc")
     if gcc is None:
         raise GeneratedCError("--impl c needs gcc to build the generated C (apt-get install gcc)")
-    with tempfile.TemporaryDirectory(prefix="ecu-corner-c-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="ecu-c-") as tmp:
         out = Path(tmp)
-        codegen.generate(out, codegen.stored_corners(calibration_path), codegen.stored_corner_configs(calibration_path),
-                         codegen.stored_supervisor_config(calibration_path))
+        try:
+            codegen.generate(out, codegen.stored_corners(calibration_path),
+                             codegen.stored_corner_configs(calibration_path),
+                             codegen.stored_supervisor_config(calibration_path))
+        except codegen.CodegenError as exc:
+            raise GeneratedCError(f"cannot generate the C: {exc}") from None
         library = out / "libecu.so"
         sources = (codegen.SOURCE_NAME, codegen.CORNER_SOURCE_NAME, codegen.SUPERVISOR_SOURCE_NAME)
         done = subprocess.run([gcc, *CFLAGS, *(str(out / name) for name in sources), "-o", str(library)],
