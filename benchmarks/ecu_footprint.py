@@ -26,88 +26,54 @@ import numpy as np  # noqa: E402
 
 from ecu import codegen, corner_ecu, lpv_fixed_point, supervisor_ecu  # noqa: E402
 
-HARNESS = r"""#define _POSIX_C_SOURCE 199309L
-#include <stdio.h>
-#include <time.h>
-#include "lpv_corner.h"
-int main(void) {
-    lpv_corner_state s = {{0}, 0};
-    struct timespec t0, t1;
-    long i; int32_t total = 0; const long n = 1000000;
-    clock_gettime(CLOCK_MONOTONIC, &t0);
-    for (i = 0; i < n; i++) {
-        int32_t z = (int32_t)((i * 37) % 2001) - 1000, r = (int32_t)((i * 91) % 1601) - 800;
-        total += lpv_corner_step(&LPV_CORNER_FL, &s, z, r, (int32_t)(i % 64) * 128);
-    }
-    clock_gettime(CLOCK_MONOTONIC, &t1);
-    printf("%.1f %d\n", ((t1.tv_sec - t0.tv_sec) * 1e9 + (t1.tv_nsec - t0.tv_nsec)) / n, (int)(total & 1));
-    return 0;
-}
-"""
-
-
-CORNER_HARNESS = r"""#define _POSIX_C_SOURCE 199309L
+def _harness(header: str, declarations: str, setup: str, body: str, state: str) -> str:
+    """A C timing loop of 10^6 steps: prints ns per step, a checksum bit and sizeof ``state``."""
+    return rf"""#define _POSIX_C_SOURCE 199309L
 #include <stdio.h>
 #include <string.h>
 #include <time.h>
-#include "corner_ecu.h"
-int main(void) {
-    corner_ecu_state s;
-    corner_ecu_inputs in;
-    corner_ecu_outputs out;
+#include "{header}"
+int main(void) {{
+    {declarations}
     struct timespec t0, t1;
     long i; int j; int32_t total = 0; const long n = 1000000;
-    memset(&s, 0, sizeof s);
-    memset(&in, 0, sizeof in);
-    in.command_valid = 1;
-    in.isolated_corner = 1;
+    {setup}
     clock_gettime(CLOCK_MONOTONIC, &t0);
-    for (i = 0; i < n; i++) {
-        for (j = 0; j < 16; j++) {
+    for (i = 0; i < n; i++) {{
+        {body}
+    }}
+    clock_gettime(CLOCK_MONOTONIC, &t1);
+    (void)j;
+    printf("%.1f %d %u\n", ((t1.tv_sec - t0.tv_sec) * 1e9 + (t1.tv_nsec - t0.tv_nsec)) / n, (int)(total & 1),
+           (unsigned)sizeof {state});
+    return 0;
+}}
+"""
+
+
+HARNESS = _harness("lpv_corner.h", "lpv_corner_state s = {{0}, 0};", "", """int32_t z = (int32_t)((i * 37) % 2001) - 1000, r = (int32_t)((i * 91) % 1601) - 800;
+        total += lpv_corner_step(&LPV_CORNER_FL, &s, z, r, (int32_t)(i % 64) * 128);""", "s")
+CORNER_HARNESS = _harness("corner_ecu.h", "corner_ecu_state s; corner_ecu_inputs in; corner_ecu_outputs out;",
+                          """memset(&s, 0, sizeof s);
+    memset(&in, 0, sizeof in);
+    memset(&out, 0, sizeof out);
+    in.command_valid = 1;
+    in.isolated_corner = 1;""", """for (j = 0; j < 16; j++) {
             in.sensors[j] = (int32_t)((i * (37 + j)) % 2001) - 1000;
         }
         in.ftc_state = (i / 1000) % 2 ? CORNER_ECU_FTC_CHASSIS : CORNER_ECU_FTC_COMPENSATING_CONSTRAINED;
         in.comp_force[0] = (int32_t)(i % 201) - 100;
         in.previous_setpoints[0] = out.setpoint;
         corner_ecu_step(&CORNER_ECU_FL, &s, &in, &out);
-        total += out.setpoint;
-    }
-    clock_gettime(CLOCK_MONOTONIC, &t1);
-    printf("%.1f %d %u\n", ((t1.tv_sec - t0.tv_sec) * 1e9 + (t1.tv_nsec - t0.tv_nsec)) / n, (int)(total & 1),
-           (unsigned)sizeof s);
-    return 0;
-}
-"""
-
-
-SUPERVISOR_HARNESS = r"""#define _POSIX_C_SOURCE 199309L
-#include <stdio.h>
-#include <string.h>
-#include <time.h>
-#include "supervisor_ecu.h"
-int main(void) {
-    supervisor_ecu_state s;
-    supervisor_ecu_inputs in;
-    supervisor_ecu_outputs out;
-    struct timespec t0, t1;
-    long i; int j; int32_t total = 0; const long n = 1000000;
-    supervisor_ecu_init(&s);
-    memset(&in, 0, sizeof in);
-    clock_gettime(CLOCK_MONOTONIC, &t0);
-    for (i = 0; i < n; i++) {
-        for (j = 0; j < 16; j++) {
+        total += out.setpoint;""", "s")
+SUPERVISOR_HARNESS = _harness("supervisor_ecu.h", "supervisor_ecu_state s; supervisor_ecu_inputs in; supervisor_ecu_outputs out;",
+                              """supervisor_ecu_init(&s);
+    memset(&in, 0, sizeof in);""", """for (j = 0; j < 16; j++) {
             in.sensors[j] = (int32_t)((i * (37 + j)) % 401) - 200;
         }
-        in.previous_setpoints[j % 4] = (int32_t)(i % 2001);
+        in.previous_setpoints[i % 4] = (int32_t)(i % 2001);
         supervisor_ecu_step(&SUPERVISOR_ECU, &s, &in, &out);
-        total += out.comp_force[1];
-    }
-    clock_gettime(CLOCK_MONOTONIC, &t1);
-    printf("%.1f %d %u\n", ((t1.tv_sec - t0.tv_sec) * 1e9 + (t1.tv_nsec - t0.tv_nsec)) / n, (int)(total & 1),
-           (unsigned)sizeof s);
-    return 0;
-}
-"""
+        total += out.comp_force[1];""", "s")
 
 
 def supervisor_step_python_ns(config) -> float:

@@ -3,13 +3,14 @@
 ``build_library`` generates ``lpv_corner.c``, ``corner_ecu.c`` and ``supervisor_ecu.c``
 (``ecu.codegen``, from the same calibration, controllers, FDI design and thresholds the process
 runs) and builds them with gcc into a shared library in a temporary directory (removed once
-loaded). ``CCornerStep(config, calibration_path)`` steps the C ``corner_ecu_step`` through ctypes: same inputs as ``ecu.corner_ecu.corner_step`` (raw CAN
-counts), the four wire fields of ECU_xx_OUT back as a ``CornerOutput``. The C configuration is
-filled from the process's own ``CornerConfig`` (controller, current and loss-ratio constants,
-threshold, signal ranges), only the law's coefficient tables come from the library (checked
-equal to the config's). ``CSupervisorStep`` likewise for ``supervisor_ecu_step`` (the integer FDI
-with the paper's allocation, eq. 25: the supervisor's C covers no other allocation yet), SUP_CMD
-back as a ``SupervisorCommand``. At start each steps C and Python side by side over a few hundred
+loaded). ``CCornerStep(config, calibration_path)`` steps the C ``corner_ecu_step`` through ctypes:
+same inputs as ``ecu.corner_ecu.corner_step`` (raw CAN counts), the four wire fields of ECU_xx_OUT
+back as a ``CornerOutput``. The C configuration is filled from the process's own ``CornerConfig``
+(controller, current and loss-ratio constants, threshold, signal ranges), only the law's
+coefficient tables come from the library. ``CSupervisorStep`` likewise for ``supervisor_ecu_step``
+(the integer FDI with the paper's allocation, eq. 25: the supervisor's C covers no other
+allocation yet), SUP_CMD back as a ``SupervisorCommand``. At start each steps C and Python side by
+side over a few hundred
 synthetic cycles and refuses to run if any output differs (a stale or foreign build).
 """
 
@@ -95,9 +96,9 @@ class CCornerStep:
             raise GeneratedCError("--impl c runs the integer law; --float is the Python float reference")
         self.config = config
         self.library = library if library is not None else build_library(calibration_path)
-        law = codegen.stored_corners(calibration_path)[config.corner]  # the law the library was made with
-        if config.fixed_law is not None and not np.array_equal(law.stacked, config.fixed_law.stacked):
-            raise GeneratedCError(f"the generated C's LPV law of {config.corner} is not the one this ECU runs")
+        # the law's state size (a passive corner has no law: the stored one's); a library built with
+        # another law than the config's fails the self-check below
+        law = config.fixed_law if config.fixed_law is not None else codegen.stored_corners(calibration_path)[config.corner]
         self.State, Config, self.Inputs, self.Outputs = c_structs(law.A.shape[1])
         stored = Config.in_dll(self.library, f"CORNER_ECU_{config.corner}")
         wire = config.wire
