@@ -57,7 +57,8 @@ WEIGHTS = ("roll_weight", "roll_rate_weight", "pitch_rate_weight", "heave_rate_w
 # ISO C at 30 km/h reached 1.33 / 1.17; with the road preview and 1.15 it reached 1.29 / 1.10,
 # with 1.10 1.21 / 1.05)
 HEAVE_LIMIT, TYRE_LIMIT = 1.10, 1.05
-ESTIMATOR = ("road_time_constant_s", "body_rate_highpass_s", "body_attitude_blend_s", "road_preview_s")
+ESTIMATOR = ("road_time_constant_s", "body_rate_highpass_s", "body_attitude_blend_s", "body_rate_anchor_s",
+             "road_preview_s")
 
 
 @dataclasses.dataclass(frozen=True)

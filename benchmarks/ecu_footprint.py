@@ -12,6 +12,7 @@ against the 5 ms period.
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 import subprocess
 import sys
@@ -24,7 +25,8 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from ecu import codegen, corner_ecu, lpv_fixed_point, supervisor_ecu  # noqa: E402
+from ecu import codegen, constrained_allocation, corner_ecu, lpv_fixed_point, supervisor_ecu  # noqa: E402
+from ecu.fault_isolation import IsolationState  # noqa: E402
 
 def _harness(header: str, declarations: str, setup: str, body: str, state: str) -> str:
     """A C timing loop of 10^6 steps: prints ns per step, a checksum bit and sizeof ``state``."""
@@ -66,19 +68,25 @@ CORNER_HARNESS = _harness("corner_ecu.h", "corner_ecu_state s; corner_ecu_inputs
         in.previous_setpoints[0] = out.setpoint;
         corner_ecu_step(&CORNER_ECU_FL, &s, &in, &out);
         total += out.setpoint;""", "s")
-SUPERVISOR_HARNESS = _harness("supervisor_ecu.h", "supervisor_ecu_state s; supervisor_ecu_inputs in; supervisor_ecu_outputs out;",
-                              """supervisor_ecu_init(&s);
-    memset(&in, 0, sizeof in);""", """for (j = 0; j < 16; j++) {
+SUPERVISOR_CYCLE = """for (j = 0; j < 16; j++) {
             in.sensors[j] = (int32_t)((i * (37 + j)) % 401) - 200;
         }
         in.previous_setpoints[i % 4] = (int32_t)(i % 2001);
         supervisor_ecu_step(&SUPERVISOR_ECU, &s, &in, &out);
-        total += out.comp_force[1];""", "s")
+        total += out.comp_force[1];"""
+SUPERVISOR_STATE = "supervisor_ecu_state s; supervisor_ecu_inputs in; supervisor_ecu_outputs out;"
+# monitoring (no leak isolated), and the worst case: FL isolated, the loss ratio and the constrained allocation
+SUPERVISOR_HARNESS = _harness("supervisor_ecu.h", SUPERVISOR_STATE, """supervisor_ecu_init(&s);
+    memset(&in, 0, sizeof in);""", SUPERVISOR_CYCLE, "s")
+SUPERVISOR_ISOLATED_HARNESS = _harness("supervisor_ecu.h", SUPERVISOR_STATE, """supervisor_ecu_init(&s);
+    s.isolated = 0;
+    memset(&in, 0, sizeof in);""", SUPERVISOR_CYCLE, "s")
 
 
-def supervisor_step_python_ns(config) -> float:
-    """``supervisor_ecu.supervisor_step`` per call (integer FDI, allocation paper, monitoring)."""
-    state = supervisor_ecu.initial_state(config)
+def supervisor_step_python_ns(config, isolated: str | None = None) -> float:
+    """``supervisor_ecu.supervisor_step`` per call (integer FDI; monitoring, or with ``isolated`` that
+    corner's leak isolated: the loss ratio and the configuration's allocation every cycle)."""
+    state = dataclasses.replace(supervisor_ecu.initial_state(config), isolation=IsolationState(isolated=isolated))
     n = 5000
     started = time.perf_counter()
     for i in range(n):
@@ -167,14 +175,17 @@ def main() -> int:
                        check=True)
         c_ns = float(subprocess.run([str(tmp / "bench")], check=True, capture_output=True, text=True).stdout.split()[0])
         configs = codegen.stored_corner_configs()
-        supervisor_config = codegen.stored_supervisor_config()
+        supervisor_config = codegen.stored_supervisor_config(allocation="constrained")
         codegen.generate(tmp, corners, configs, supervisor_config)
         corner_stack_bytes, corner_target, corner_c_ns, corner_state_bytes = step_figures(
             gcc, flags, tmp, codegen.CORNER_SOURCE_NAME, "corner_ecu_step", CORNER_HARNESS, src)
         sup_stack_bytes, sup_target, sup_c_ns, sup_state_bytes = step_figures(
             gcc, flags, tmp, codegen.SUPERVISOR_SOURCE_NAME, "supervisor_ecu_step", SUPERVISOR_HARNESS, src)
+        sup_isolated_c_ns = step_figures(gcc, flags, tmp, codegen.SUPERVISOR_SOURCE_NAME, "supervisor_ecu_step",
+                                         SUPERVISOR_ISOLATED_HARNESS, src)[2]
     corner_python_ns = corner_step_python_ns(configs)
     sup_python_ns = supervisor_step_python_ns(supervisor_config)
+    sup_isolated_python_ns = supervisor_step_python_ns(supervisor_config, "FL")
     python_step_ns = python_ns_per_step(fx, plain=False)
     plain_ns = python_ns_per_step(fx, plain=True)
     coefficients = (n + 1) * (n + 2)
@@ -216,13 +227,22 @@ def main() -> int:
           f"the residual norm), 1 integer square root; on a 150 MHz Cortex-M4 about "
           f"{corner_multiplies * 4 / 150:.0f} us of the 5 000 us period")
     print("supervisor ECU step (supervisor_ecu.c: held currents, the integer FDI of the four hypotheses, the eq. 7 "
-          "gate, isolation, loss ratio, eq. 25, SUP_CMD; allocation paper):")
+          "gate, isolation, loss ratio, eq. 25 or the constrained allocation, SUP_CMD):")
     if sup_target is not None:
         print(f"  ROM, 32-bit target -m32 -ffreestanding -Os: text {sup_target[0]} B, data {sup_target[1]} B "
               f"(+ the tanh table of lpv_corner.o: {4 * len(lpv_fixed_point.TANH_Q15)} B)")
     print(f"  RAM: state {sup_state_bytes} B (sizeof supervisor_ecu_state here); step stack frame {sup_stack_bytes} B")
-    print(f"  time per step: C {sup_c_ns:.0f} ns; Python run time (supervisor_ecu.supervisor_step) {sup_python_ns:.0f} ns "
-          f"({sup_python_ns / sup_c_ns:.0f}x)")
+    print(f"  time per step, monitoring: C {sup_c_ns:.0f} ns; Python run time (supervisor_ecu.supervisor_step) "
+          f"{sup_python_ns:.0f} ns ({sup_python_ns / sup_c_ns:.0f}x)")
+    print(f"  time per step, a leak isolated, constrained allocation ({constrained_allocation.SWEEPS} sweeps): C "
+          f"{sup_isolated_c_ns:.0f} ns; Python {sup_isolated_python_ns:.0f} ns "
+          f"({sup_isolated_python_ns / sup_isolated_c_ns:.0f}x)")
+    # counted from supervisor_ecu.c's constrained_forces: per sweep and damper 4 multiplies for the
+    # step's numerator, 3 for the residual, 1 division; intervals, target and forces about 40
+    sweeps = constrained_allocation.SWEEPS
+    print(f"  operations of the constrained allocation: about {sweeps * 4 * 7 + 40} multiplies and {sweeps * 4 + 4} "
+          f"divisions (64-bit: a library call on a Cortex-M4, ~100 cycles each), about "
+          f"{(4 * (sweeps * 4 * 7 + 40) + 100 * (sweeps * 4 + 4)) / 150:.0f} us at 150 MHz")
     return 0
 
 

@@ -17,6 +17,11 @@ included, within what each semi-active damper can deliver. Three pure pieces:
     the rate integrator leaky (first-order high-pass, ``body_rate_highpass_s``): the sensors'
     quantisation makes the integral a random walk (measured open loop on T1 with 0/6 A currents:
     roll-rate error 1e-4 rad/s mean with exact sensors, up to 7e-4 with the DBC's resolution);
+    and anchored to the attitude filter's innovation (below, gain Ts / tau^2, tau =
+    ``body_rate_anchor_s``, 0: off), a second-order complementary filter whose attitude carries no
+    steady error from a rate drift (first order: drift x blend time constant; measured in closed
+    loop on an 18 s chirp with one LSB of accelerometer noise: roll estimate 2.6 mrad off on
+    average against 1.5-2 mrad RMS of roll, while the attitude over the road plane was within 0.03);
   - heave, roll and pitch by a complementary filter (time constant ``body_attitude_blend_s``):
     above 1/tau the trapezoid integral of the rates, below it the body's attitude over the road
     plane, z_s - z_r = z_def + F_t / k_t at each corner by least squares over eq. 5's arms. Nothing
@@ -100,7 +105,8 @@ COST_SCALES = {"roll": 0.005, "roll_rate": 0.05, "pitch_rate": 0.05, "heave_rate
                "roll_acc": 1.0, "pitch_acc": 1.0, "tyre": 1000.0, "force": 1000.0}
 WEIGHT_KEYS = ("roll_weight", "roll_rate_weight", "pitch_rate_weight", "heave_rate_weight", "heave_acc_weight",
                "roll_acc_weight", "pitch_acc_weight", "tyre_force_weight", "force_weight")
-GAIN_KEYS = WEIGHT_KEYS + ("road_time_constant_s", "body_rate_highpass_s", "body_attitude_blend_s", "rho1_floor",
+GAIN_KEYS = WEIGHT_KEYS + ("road_time_constant_s", "body_rate_highpass_s", "body_attitude_blend_s",
+                           "body_rate_anchor_s", "rho1_floor",
                            "horizon_steps", "qp_passes", "qp_sweeps", "road_preview_s")
 # the front road estimates kept for the rear axle's preview: the rear wheels see them one
 # wheelbase / speed later, so this history bounds the lowest speed with a preview
@@ -129,6 +135,7 @@ class ChassisGains:
     road_time_constant_s: float
     body_rate_highpass_s: float
     body_attitude_blend_s: float
+    body_rate_anchor_s: float  # the rates' anchor to the attitude over the road plane (0: none; estimate_state)
     rho1_floor: float  # the corners size currents with |tanh(v)| >= this (current_allocation.chassis_current_a)
     horizon_steps: int  # the MPC's horizon in periods (1: one-step)
     qp_passes: int  # box QPs per cycle, each with the intervals re-predicted along the previous pass's plan
@@ -214,6 +221,7 @@ class ChassisDesign:
     momentum_inverse: np.ndarray  # 3x3: (J - body_loads diag(m_us) corner_map)^-1
     rate_leak: float  # per-period factor of the body-rate integrator
     attitude_blend: float
+    rate_anchor: float  # per-period gain from the attitude filter's innovation to the rates, Ts / tau^2
     F: np.ndarray  # 18x18 augmented transition (road: leaky random walk)
     G: np.ndarray  # 18x4 per A of rho1*I (MR force / fc)
     Gf: np.ndarray  # 18x4 per N of lost force
@@ -347,7 +355,8 @@ def make_design(calibration: Calibration) -> ChassisDesign:
         np.array([v["ks_front_npm"]] * 2 + [v["ks_rear_npm"]] * 2), v["kt_npm"], mus, corner_map, -corner_map.T,
         inertia @ corner_pinv, corner_pinv, -least_norm, np.eye(4) - least_norm @ corner_map.T, np.linalg.inv(inertia + corner_map.T @ np.diag(mus) @ corner_map),
         float(np.exp(-ts / gains.body_rate_highpass_s)),
-        float(np.exp(-ts / gains.body_attitude_blend_s)), F, G, Gf,
+        float(np.exp(-ts / gains.body_attitude_blend_s)),
+        ts / gains.body_rate_anchor_s ** 2 if gains.body_rate_anchor_s > 0 else 0.0, F, G, Gf,
         zdef_rows, zdefdot_rows, cost, accommodation_cost, zdef_plan, zdefdot_plan,
         v["lf_m"] + v["lr_m"], preview_steps, int(round(PREVIEW_HISTORY_S / ts)), lam, road_input)
 
@@ -482,8 +491,12 @@ def estimate_state(design: ChassisDesign, state: ChassisState, sensors: np.ndarr
     # road plane, z_s - z_r = z_def + F_t / k_t at each corner (the mean level an MR damper's
     # rectified force sets, which no inertial sensor sees)
     over_road = design.attitude_from_corners @ (zdef + tyre_force / design.kt_npm)
-    attitude = (design.attitude_blend * (state.body_attitude + 0.5 * design.ts_s * (state.body_rate + rate))
-                + (1.0 - design.attitude_blend) * over_road)
+    predicted = state.body_attitude + 0.5 * design.ts_s * (state.body_rate + rate)
+    attitude = design.attitude_blend * predicted + (1.0 - design.attitude_blend) * over_road
+    # the same innovation anchors the rates (second-order complementary filter): a drift of the
+    # momentum integral, which random-walks on accelerometer noise, would otherwise enter the
+    # attitude as drift x blend time constant
+    rate = rate + design.rate_anchor * (over_road - predicted)
     corner_pos, corner_vel = design.corner_map @ attitude, design.corner_map @ rate
     x = np.empty(N_AUG)
     x[BODY], x[BODY_RATE] = attitude, rate

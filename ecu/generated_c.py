@@ -151,7 +151,9 @@ def supervisor_structs():
     """ctypes mirrors of supervisor_ecu.h's state, configuration, inputs and outputs structs."""
     class State(ctypes.Structure):
         _fields_ = [("held_q16", ctypes.c_int64 * 4), ("loss_num", ctypes.c_int64), ("loss_den", ctypes.c_int64),
-                    ("candidate", ctypes.c_int32), ("run_length", ctypes.c_int32), ("isolated", ctypes.c_int32)]
+                    ("candidate", ctypes.c_int32), ("run_length", ctypes.c_int32), ("isolated", ctypes.c_int32),
+                    ("command", ctypes.c_int32 * 4), ("command_before", ctypes.c_int32 * 4),
+                    ("tanh_before", ctypes.c_int64 * 4), ("remaining_q15", ctypes.c_int64)]
 
     class Config(ctypes.Structure):
         _fields_ = [("controller", ctypes.c_int32), ("currents", ctypes.c_int64 * len(cfp.PARAM_NAMES)),
@@ -159,7 +161,9 @@ def supervisor_structs():
                     ("persistence", ctypes.c_int64), ("min_ratio_num", ctypes.c_int64),
                     ("min_ratio_den", ctypes.c_int64), ("max_ratio_num", ctypes.c_int64),
                     ("max_ratio_den", ctypes.c_int64), ("realloc_q20", (ctypes.c_int64 * 4) * 4),
-                    ("force_min", ctypes.c_int64), ("force_max", ctypes.c_int64)]
+                    ("force_min", ctypes.c_int64), ("force_max", ctypes.c_int64), ("allocation", ctypes.c_int32),
+                    ("a_q16", (ctypes.c_int64 * 4) * 3), ("col_norm2_q32", ctypes.c_int64 * 4),
+                    ("constrained", ctypes.c_int64 * len(codegen.constrained_param_names()))]
 
     class Inputs(ctypes.Structure):
         _fields_ = [("sensors", ctypes.c_int32 * 16), ("previous_setpoints", ctypes.c_int32 * 4)]
@@ -171,27 +175,37 @@ def supervisor_structs():
     return State, Config, Inputs, Outputs
 
 
+# the supervisor allocations its generated C computes (the chassis law stays Python so far)
+C_SUPERVISOR_ALLOCATIONS = tuple(codegen.SUPERVISOR_ALLOCATION_CODES)
+
+
+def supervisor_c_config(config: supervisor_ecu.SupervisorConfig):
+    """A ``supervisor_ecu_config`` struct (ctypes) holding this Python configuration's values."""
+    Config = supervisor_structs()[1]
+    fields = []
+    for (name, kind), value in zip(Config._fields_, codegen.supervisor_config_values(config)):
+        if isinstance(value, list) and value and isinstance(value[0], list):
+            fields.append(kind(*(kind._type_(*row) for row in value)))
+        elif isinstance(value, list):
+            fields.append(kind(*value))
+        else:
+            fields.append(value)
+    return Config(*fields)
+
+
 class CSupervisorStep:
-    """``supervisor_step`` of the supervisor ECU (integer FDI, allocation paper), computed by the generated C."""
+    """``supervisor_step`` of the supervisor ECU (integer FDI, allocation paper or constrained), computed by the
+    generated C."""
 
     def __init__(self, config: supervisor_ecu.SupervisorConfig, calibration_path: str | None = None,
                  library: ctypes.CDLL | None = None):
-        if config.allocation != "paper" or config.float_fdi:
+        if config.allocation not in codegen.SUPERVISOR_ALLOCATION_CODES or config.float_fdi:
             raise GeneratedCError("--impl c: the supervisor's generated C covers the integer FDI with --allocation paper "
-                               "so far")
+                                  "or constrained so far")
         self.config = config
         self.library = library if library is not None else build_library(calibration_path)
-        self.State, Config, self.Inputs, self.Outputs = supervisor_structs()
-        values = codegen.supervisor_config_values(config)
-        fields = []
-        for (name, kind), value in zip(Config._fields_, values):
-            if isinstance(value, list) and value and isinstance(value[0], list):
-                fields.append(kind(*(kind._type_(*row) for row in value)))
-            elif isinstance(value, list):
-                fields.append(kind(*value))
-            else:
-                fields.append(value)
-        self.c_config = Config(*fields)
+        self.State, _, self.Inputs, self.Outputs = supervisor_structs()
+        self.c_config = supervisor_c_config(config)
         self._step = self.library.supervisor_ecu_step
         self._step.restype = None
         self._step.argtypes = [ctypes.c_void_p] * 4

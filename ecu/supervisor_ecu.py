@@ -18,30 +18,30 @@ Per cycle:
 
 The constrained allocation needs each corner's nominal (LPV) current and the leaking corner's own
 compensation current, which the bus does not carry: the supervisor reconstructs those of cycle
-k-1 from the setpoint each corner sent and the force it had asked of it
-(``shadow_compensation_a``).
+k-1 from the setpoint each corner sent and the force it had asked of it, as the corner computed
+it (``ecu.constrained_allocation.shadow_compensation_raw``, in integers like the allocation).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from dbc.codec import KMH_TO_MPS
-from ecu import chassis_control
+from ecu import chassis_control, constrained_allocation
 from ecu import current_fixed_point as cfp
 from ecu import fdi, fdi_fixed_point, lpv_fixed_point
 from ecu.calibration import CORNERS, Calibration
-from ecu.constrained_allocation import ConstrainedAllocator
+from ecu.constrained_allocation import ConstrainedIntegers, make_constrained_integers
 from ecu.corner_ecu import (CONTROLLERS, FTC_CHASSIS, FTC_COMPENSATING_CONSTRAINED, FTC_COMPENSATING_EQ25,
                             FTC_MONITORING, ZDEF, ZDEFDOT, SupervisorCommand, WireScales, current_integers, to_raw)
-from ecu.current_allocation import DamperModel, inverse_mr_current_a
+from ecu.current_allocation import DamperModel
 from ecu.fault_isolation import (IsolationIntegers, IsolationSettings, IsolationState, LossRatioIntegers,
                                  admissible_int, isolation_step_int, loss_ratio_step, make_loss_ratio_integers,
                                  nominal_force_int_n, remaining_share_q15)
+from ecu.q_format import ONE_Q15
 from ecu.reallocation import compensation_matrix_from
 
 # eq. (25) on the healthy dampers / ecu.constrained_allocation / ecu.chassis_control (body control + leak)
@@ -60,7 +60,7 @@ class SupervisorConfig:
     fdi: fdi_fixed_point.FixedPointFdi
     design: object  # float parity design (float_fdi)
     realloc: np.ndarray
-    allocator: ConstrainedAllocator
+    constrained: ConstrainedIntegers
     currents: cfp.CurrentIntegers  # the corners' current arithmetic (held currents, the chassis-law current)
     loss: LossRatioIntegers
     chassis: chassis_control.ChassisDesign | None = None
@@ -68,6 +68,7 @@ class SupervisorConfig:
     def __post_init__(self):
         object.__setattr__(self, "_current_params", self.currents.params())
         object.__setattr__(self, "_loss_params", self.loss.params())
+        object.__setattr__(self, "_constrained_params", self.constrained.params())
         # the integer decision, from the settings (also when dataclasses.replace swaps them)
         object.__setattr__(self, "isolation", IsolationIntegers.from_settings(self.settings, 2 * fdi_fixed_point.QE))
         # eq. (25) in CompForce counts per newton of F_hat, Q20
@@ -81,11 +82,9 @@ class SupervisorState:
     float_fdi: object = None
     loss_num: int = 0  # the isolated damper's loss-ratio sums (N^2), as its corner runs them
     loss_den: int = 0
-    forces_n: np.ndarray = field(default_factory=lambda: np.zeros(4))  # commanded at k-1 (applied at k)
-    forces_before_n: np.ndarray = field(default_factory=lambda: np.zeros(4))  # commanded at k-2
-    zdef_m: np.ndarray = field(default_factory=lambda: np.zeros(4))  # sensors of k-1
-    zdefdot_mps: np.ndarray = field(default_factory=lambda: np.zeros(4))
-    remaining: float = 1.0  # estimated remaining share of the isolated damper
+    command_before_raw: tuple[int, int, int, int] = (0, 0, 0, 0)  # CompForce counts of the command of k-2
+    tanh_before_q15: np.ndarray = field(default_factory=lambda: np.zeros(4, dtype=np.int64))  # tanh(v) at k-1
+    remaining: float = 1.0  # estimated remaining share of the isolated damper (a Q15 value)
     chassis: chassis_control.ChassisState | None = None
     # the dampers' currents at the last sample, modelled from the setpoints
     # (ecu.current_fixed_point.held_currents_q16: counts Q16)
@@ -119,7 +118,7 @@ def make_supervisor_config(calibration: Calibration, codec, settings: IsolationS
     floor = chassis_control.ChassisGains.from_table(calibration.chassis).rho1_floor if controller == "ftc" else 0.0
     return SupervisorConfig(controller, allocation, float_fdi, wire, settings, damper, dict(d), fx, design,
                             compensation_matrix_from(calibration),
-                            ConstrainedAllocator(calibration.vehicle, d, damper.nominal_mean_current_a),
+                            make_constrained_integers(calibration.vehicle, damper, wire.current_lsb_a, wire.force_lsb_n),
                             current_integers(wire, damper, floor),
                             make_loss_ratio_integers(d, wire.zdef_lsb_m, wire.zdefdot_lsb_mps, wire.current_lsb_a),
                             chassis)
@@ -135,27 +134,6 @@ def idle_command() -> SupervisorCommand:
     return SupervisorCommand(FTC_MONITORING, 0, (0, 0, 0, 0))
 
 
-def shadow_compensation_a(damper: DamperModel, setpoint_a: float, force_n: float, zdef_m: float,
-                          zdefdot_mps: float, authority: float = 1.0) -> float:
-    """The compensation current a corner added to reach ``setpoint_a`` for ``force_n`` (eq. 29 inverted).
-
-    ``ecu.current_allocation.allocate_current`` clips the request within [-In, min(Ic_max, Imax - In)];
-    where a limit was hit the nominal current In is not observable and is taken as In0 (at 0 A) or
-    as the largest one the limit allows (at Imax).
-    """
-    if force_n == 0.0:
-        return 0.0
-    requested = inverse_mr_current_a(damper, force_n, zdef_m, zdefdot_mps, authority)
-    imax, ic_max = damper.imax_a, damper.compensation_max_a
-    if setpoint_a <= 0.0 and requested < 0.0:
-        return -min(damper.nominal_mean_current_a, -requested)
-    if setpoint_a >= imax and requested > 0.0:
-        return min(requested, ic_max)
-    compensation = min(requested, ic_max) if math.isfinite(requested) else 0.0
-    nominal = min(max(setpoint_a - compensation, 0.0), imax)
-    return setpoint_a - nominal
-
-
 def supervisor_step(config: SupervisorConfig, state: SupervisorState, sensors_raw: np.ndarray,
                     previous_setpoints_raw: np.ndarray, t_s: float,
                     fdi_out: fdi_fixed_point.FdiIntegers | None = None,
@@ -168,8 +146,6 @@ def supervisor_step(config: SupervisorConfig, state: SupervisorState, sensors_ra
     wire = config.wire
     sensors_raw = np.asarray(sensors_raw, dtype=np.int64)
     previous_setpoints_raw = np.asarray(previous_setpoints_raw, dtype=np.int64)
-    zdef, zdefdot = sensors_raw[ZDEF] * wire.sensor_lsb[ZDEF], sensors_raw[ZDEFDOT] * wire.sensor_lsb[ZDEFDOT]
-    previous_currents = previous_setpoints_raw * wire.current_lsb_a
     held_q16, held_raw = cfp.held_currents_q16(config._current_params, state.held_q16, previous_setpoints_raw)
     held_a = cfp.held_currents_a(config.currents, held_q16)
     float_state = state.float_fdi
@@ -189,9 +165,13 @@ def supervisor_step(config: SupervisorConfig, state: SupervisorState, sensors_ra
     if config.chassis is not None:
         return _chassis_cycle(config, state, isolation, float_state, sensors_raw, held_q16, scores, estimates,
                               vehicle_speed_raw * wire.speed_lsb_kmh * KMH_TO_MPS)
+    p = config._current_params
+    tanh_q15 = np.array([lpv_fixed_point.signed_tanh_q15(cfp.v_q20(p, int(sensors_raw[ZDEF.start + j]),
+                                                                    int(sensors_raw[ZDEFDOT.start + j])))
+                         for j in range(4)], dtype=np.int64)
     if isolation.isolated is None:  # monitoring: no command to compute
-        return (SupervisorState(isolation, float_state, state.loss_num, state.loss_den, np.zeros(4), state.forces_n,
-                                zdef, zdefdot, state.remaining, held_q16=held_q16),
+        return (SupervisorState(isolation, float_state, state.loss_num, state.loss_den, state.command_raw, tanh_q15,
+                                state.remaining, held_q16=held_q16),
                 SupervisorOutput(idle_command(), scores, estimates, None, None))
     c = CORNERS.index(isolation.isolated)
     # an isolated leak: its loss ratio, then the compensation of the allocation
@@ -201,25 +181,32 @@ def supervisor_step(config: SupervisorConfig, state: SupervisorState, sensors_ra
         forces_raw = eq25_forces_raw(config, c, int(estimates[c]))
     else:
         ftc_state = FTC_COMPENSATING_CONSTRAINED
-        authority = np.ones(4)
-        authority[c] = state.remaining
-        # cycle k-1 as the corners computed it: setpoint = nominal + compensation for F(k-2)
-        shadow = np.array([shadow_compensation_a(config.damper, previous_currents[j], state.forces_before_n[j],
-                                                 state.zdef_m[j], state.zdefdot_mps[j], authority[j])
-                           for j in range(4)])
-        nominal_currents = np.clip(previous_currents - shadow, 0.0, config.damper.imax_a)
-        # F_hat measures the loss at the current actually held, which includes the leaking
-        # damper's own compensation; the target is the loss at nominal current.
-        d = config.damper
-        tanh_c = np.tanh(d.a1_spm * zdefdot[c] + d.a2_pm * zdef[c])
-        nominal_loss = estimates[c] - (1.0 - remaining) * d.fc_npa * tanh_c * shadow[c]
-        forces = config.allocator.forces(c, nominal_loss, remaining, zdef, zdefdot, nominal_currents)
-        forces_raw = tuple(to_raw(f, wire.force_lsb_n, wire.force_raw_range) for f in forces)
+        forces_raw = constrained_forces_raw(config, state, c, int(estimates[c]), remaining, tanh_q15,
+                                            previous_setpoints_raw)
     command = SupervisorCommand(ftc_state, c + 1, forces_raw)
-    new_state = SupervisorState(isolation, float_state, loss_num, loss_den,
-                                np.array(forces_raw, dtype=float) * wire.force_lsb_n, state.forces_n,
-                                zdef, zdefdot, remaining, held_q16=held_q16, command_raw=forces_raw)
+    new_state = SupervisorState(isolation, float_state, loss_num, loss_den, state.command_raw, tanh_q15, remaining,
+                                held_q16=held_q16, command_raw=forces_raw)
     return new_state, SupervisorOutput(command, scores, estimates, isolation.isolated, isolation.isolated_at_s)
+
+
+def constrained_forces_raw(config: SupervisorConfig, state: SupervisorState, c: int, estimate_n: int,
+                           remaining: float, tanh_q15: np.ndarray, previous_setpoints_raw: np.ndarray
+                           ) -> tuple[int, int, int, int]:
+    """The constrained allocation (``ecu.constrained_allocation``, in integers) for the leak at corner
+    ``c``: cycle k-1 as the corners computed it (setpoint = nominal + compensation for the command
+    of k-2, the leaking corner at its remaining share of k-1), then this cycle's forces."""
+    p, k = config._current_params, config.constrained
+    authority = [ONE_Q15] * 4
+    authority[c] = int(state.remaining * ONE_Q15)
+    shadow = np.array([constrained_allocation.shadow_compensation_raw(
+        p, k.nominal_default_raw, int(previous_setpoints_raw[j]), int(state.command_before_raw[j]),
+        int(state.tanh_before_q15[j]), authority[j]) for j in range(4)], dtype=np.int64)
+    nominal = np.clip(previous_setpoints_raw - shadow, 0, config.wire.current_raw_max)
+    low, high = config.wire.force_raw_range
+    forces = constrained_allocation.constrained_forces_raw(
+        k.a_q16, k.col_norm2_q32, config._constrained_params, config.wire.current_raw_max, low, high, c, estimate_n,
+        int(remaining * ONE_Q15), tanh_q15, nominal, int(shadow[c]))
+    return tuple(int(f) for f in forces)
 
 
 def nominal_forces_int_n(config: SupervisorConfig, sensors_raw: np.ndarray, held_q16: np.ndarray) -> np.ndarray:
@@ -269,7 +256,6 @@ def _chassis_cycle(config: SupervisorConfig, state: SupervisorState, isolation, 
     """The chassis law (``ecu.chassis_control``) every cycle; an isolated leak enters as its F_hat and alpha."""
     wire = config.wire
     sensors = sensors_raw * wire.sensor_lsb
-    zdef, zdefdot = sensors[ZDEF], sensors[ZDEFDOT]
     held_a = cfp.held_currents_a(config.currents, held_q16)  # the dampers' modelled currents at t_k
     alpha, lost = np.ones(4), np.zeros(4)
     loss_num, loss_den, remaining = state.loss_num, state.loss_den, state.remaining
@@ -285,7 +271,7 @@ def _chassis_cycle(config: SupervisorConfig, state: SupervisorState, isolation, 
     forces_raw = tuple(to_raw(f, wire.force_lsb_n, wire.force_raw_range) for f in out.command_n)
     sent_n = np.array(forces_raw, dtype=float) * wire.force_lsb_n
     chassis_state = dataclasses.replace(chassis_state, command_n=sent_n)
-    new_state = SupervisorState(isolation, float_state, loss_num, loss_den, sent_n, state.forces_n, zdef, zdefdot,
-                                remaining, chassis_state, held_q16, forces_raw)
+    new_state = SupervisorState(isolation, float_state, loss_num, loss_den, state.command_raw,
+                                state.tanh_before_q15, remaining, chassis_state, held_q16, forces_raw)
     return new_state, SupervisorOutput(SupervisorCommand(FTC_CHASSIS, isolated_code, forces_raw), scores, estimates,
                                        isolation.isolated, isolation.isolated_at_s)

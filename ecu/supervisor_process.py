@@ -35,7 +35,7 @@ def parse_args(argv):
     parser.add_argument("--float-fdi", action="store_true", help="float parity FDI (reference) instead of integers")
     parser.add_argument("--impl", default="python", choices=("python", "c"),
                         help="python: the step in Python (default); c: the generated C step (ecu.codegen, built with "
-                             "gcc at start; --allocation paper only so far)")
+                             "gcc at start; --allocation paper or constrained so far)")
     parser.add_argument("--calibration", default=None, help="ECU calibration TOML (default ecu/calibration.toml)")
     parser.add_argument("--summary", default=None, metavar="FILE.json", help="write the node's counters here at exit")
     parser.add_argument("--inject", action="append", default=[], metavar="SPEC",

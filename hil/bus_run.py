@@ -26,6 +26,7 @@ from pathlib import Path
 
 import can
 
+from ecu import generated_c
 from ecu.calibration import CORNERS
 from dbc.bus import PYTHON_CAN_CONFIGURATION, BusError, network_spec, parse_bus_spec
 from dbc.codec import CanCodec
@@ -278,8 +279,10 @@ def run_bench(args, out: Path, settings: dict, reference: PassiveReference | Non
                                                  *(["--float"] if args.float_law else []),
                                                  *(["--impl", "c"] if args.ecu_impl == "c" else []),
                                                  *own_faults[f"ECU_{corner}"]))
-        # the supervisor's generated C covers the paper's allocation so far: with another it stays Python
-        supervisor_c = ["--impl", "c"] if args.ecu_impl == "c" and args.allocation == "paper" else []
+        # the supervisor's generated C covers the paper's and the constrained allocation so far: with
+        # the chassis law it stays Python
+        supervisor_c = (["--impl", "c"] if args.ecu_impl == "c" and args.allocation in generated_c.C_SUPERVISOR_ALLOCATIONS
+                        else [])
         bench.start("SUPERVISOR", _python("ecu.supervisor_process", *common, "--allocation", args.allocation,
                                           *supervisor_c,
                                           *own_faults["SUPERVISOR"]))

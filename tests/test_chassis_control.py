@@ -172,6 +172,34 @@ def test_the_attitude_over_the_road_needs_no_damper_model():
     assert DESIGN.corner_map.T @ road_change == pytest.approx(np.zeros(3), abs=1e-12)
 
 
+def test_the_rate_anchor_keeps_a_rate_drift_out_of_the_attitude():
+    """A standing car whose sprung accelerometers read a constant roll bias: the momentum integral
+    drifts, the leak holds it at bias x tau_hp, and the first-order attitude filter passes it on
+    x tau_blend. The anchor (body_rate_anchor_s) feeds the attitude innovation back into the rates:
+    steady errors 1/tau_hp / (1/tau_hp + tau_blend/tau_a^2) of the unanchored ones (0.33 at the
+    calibration's 11.2, 1.4 s and an anchor of 2.8 s); measured in closed loop, it took the 18 s
+    noisy training chirp's mean roll estimate error from -2.6 to -1.8 mrad."""
+    gains = dataclasses.replace(DESIGN.gains, body_rate_anchor_s=2.8)
+    sensors = np.zeros(16)
+    sensors[chassis_control.ACC_S] = 0.01 * np.array([1.0, -1.0, 1.0, -1.0])  # left up, right down
+    steady = {}
+    for anchor in (gains.body_rate_anchor_s, 0.0):
+        design = _design_with(body_rate_anchor_s=anchor)
+        state = chassis_control.initial_state(design)
+        r1 = chassis_control.rho1(design, sensors[chassis_control.ZDEF], sensors[chassis_control.ZDEFDOT])
+        for _ in range(int(120 / design.ts_s)):
+            _, rate, attitude, loads = chassis_control.estimate_state(design, state, sensors, np.zeros(4),
+                                                                       np.zeros(4), r1)
+            state = dataclasses.replace(state, body_rate=rate, body_attitude=attitude, tyre_loads=loads)
+        steady[anchor] = (rate[1], attitude[1])
+    hp, blend, tau = gains.body_rate_highpass_s, gains.body_attitude_blend_s, gains.body_rate_anchor_s
+    expected = (1 / hp) / (1 / hp + blend / tau ** 2)
+    with_anchor, without = steady[gains.body_rate_anchor_s], steady[0.0]
+    assert abs(without[0]) > 1e-3  # the bias drives the unanchored rate
+    assert with_anchor[0] / without[0] == pytest.approx(expected, rel=0.1)
+    assert with_anchor[1] / without[1] == pytest.approx(expected, rel=0.1)
+
+
 def _preview_design(seconds: float):
     return chassis_control.make_design(
         dataclasses.replace(CALIBRATION, chassis=dict(CALIBRATION.chassis, road_preview_s=seconds)))
@@ -308,6 +336,7 @@ def test_chassis_law_reduces_roll_on_a_held_out_road_without_fault(noise):
                                                   ("horizon_steps", 2.5, "horizon_steps must be a whole number"),
                                                   ("qp_passes", 0, "qp_passes must be >= 1"),
                                                   ("body_rate_highpass_s", "abc", "must be a number"),
+                                                  ("body_rate_anchor_s", -1.0, "must be a number >= 0"),
                                                   ("road_preview_s", -0.1, "road_preview_s must be a number >= 0")])
 def test_bad_chassis_calibration_is_one_clear_error(key, value, message):
     bad = dataclasses.replace(CALIBRATION, chassis=dict(CALIBRATION.chassis, **{key: value}))

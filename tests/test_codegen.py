@@ -263,22 +263,15 @@ def test_the_c_corner_ecu_on_random_inputs_over_the_whole_dbc_range(generated):
 
 
 class _SupervisorC:
-    """supervisor_ecu.h's structs and its step (ctypes), for one build."""
+    """supervisor_ecu.h's step (ctypes, the structs of ``ecu.generated_c``) for one build: with the
+    generated ``const SUPERVISOR_ECU`` configuration, or with a Python configuration's values."""
 
-    class State(ctypes.Structure):
-        _fields_ = [("held_q16", ctypes.c_int64 * 4), ("loss_num", ctypes.c_int64), ("loss_den", ctypes.c_int64),
-                    ("candidate", ctypes.c_int32), ("run_length", ctypes.c_int32), ("isolated", ctypes.c_int32)]
-
-    class Inputs(ctypes.Structure):
-        _fields_ = [("sensors", ctypes.c_int32 * 16), ("previous_setpoints", ctypes.c_int32 * 4)]
-
-    class Outputs(ctypes.Structure):
-        _fields_ = [("ftc_state", ctypes.c_int32), ("isolated_corner", ctypes.c_int32),
-                    ("comp_force", ctypes.c_int32 * 4)]
-
-    def __init__(self, lib):
+    def __init__(self, lib, config=None):
         self.lib = lib
-        self.config = ctypes.byref(ctypes.c_char.in_dll(lib, "SUPERVISOR_ECU"))
+        self.State, _, self.Inputs, self.Outputs = generated_c.supervisor_structs()
+        self._config = generated_c.supervisor_c_config(config) if config is not None else None
+        self.config = (ctypes.byref(self._config) if config is not None
+                       else ctypes.byref(ctypes.c_char.in_dll(lib, "SUPERVISOR_ECU")))
 
     def initial_state(self):
         state = self.State()
@@ -292,9 +285,9 @@ class _SupervisorC:
         return out.ftc_state, out.isolated_corner, tuple(out.comp_force)
 
 
-def _recorded_supervisor_cycles(monkeypatch, road, fault, duration_s):
-    """Every supervisor step of an in-process FTC run with eq. (25): (sensors, previous setpoints, SUP_CMD)."""
-    bench = InProcessBench(load_calibration(), CanCodec(), load_isolation_settings(), "ftc", allocation="paper")
+def _recorded_supervisor_cycles(monkeypatch, road, fault, duration_s, allocation="paper"):
+    """Every supervisor step of an in-process FTC run: (sensors, previous setpoints, SUP_CMD, loss sums)."""
+    bench = InProcessBench(load_calibration(), CanCodec(), load_isolation_settings(), "ftc", allocation=allocation)
     cycles = []
     real_step = supervisor_ecu.supervisor_step
 
@@ -312,16 +305,22 @@ def _recorded_supervisor_cycles(monkeypatch, road, fault, duration_s):
     return cycles
 
 
-@pytest.mark.parametrize("road, fault", [("T1", LeakFault("FL", 0.5, 0.0)), ("T2", LeakFault("FL", 0.2, 1.5)),
-                                         ("iso8608:C", LeakFault("RR", 0.3, 1.0)), ("iso8608:C", LeakFault(None, 1.0, 0.0))],
-                         ids=["T1", "T2", "isoC-RR", "isoC-fault-free"])
+@pytest.mark.parametrize("road, fault, allocation", [
+    ("T1", LeakFault("FL", 0.5, 0.0), "paper"), ("T2", LeakFault("FL", 0.2, 1.5), "paper"),
+    ("iso8608:C", LeakFault("RR", 0.3, 1.0), "paper"), ("iso8608:C", LeakFault(None, 1.0, 0.0), "paper"),
+    ("T1", LeakFault("FL", 0.5, 0.0), "constrained"), ("T2", LeakFault("FL", 0.2, 1.5), "constrained"),
+    ("iso8608:C", LeakFault("RR", 0.3, 1.0), "constrained")],
+    ids=["T1", "T2", "isoC-RR", "isoC-fault-free", "T1-constrained", "T2-constrained", "isoC-RR-constrained"])
 def test_the_c_supervisor_ecu_is_the_python_supervisor_step_on_every_recorded_cycle(generated, monkeypatch, road,
-                                                                                     fault):
-    """Software in the loop, allocation paper: SUP_CMD (FtcState, IsolatedCorner, CompForce x4) and the
-    loss-ratio sums equal on every cycle, from the C's initial state."""
+                                                                                     fault, allocation):
+    """Software in the loop: SUP_CMD (FtcState, IsolatedCorner, CompForce x4) and the loss-ratio sums
+    equal on every cycle, from the C's initial state; eq. (25) with the generated ROM configuration,
+    the constrained allocation with the Python configuration's values in the C struct."""
     _, lib = generated
-    c = _SupervisorC(lib)
-    cycles = _recorded_supervisor_cycles(monkeypatch, road, fault, 3.0)
+    config = (None if allocation == "paper" else supervisor_ecu.make_supervisor_config(
+        load_calibration(), CanCodec(), load_isolation_settings(), "ftc", allocation))
+    c = _SupervisorC(lib, config)
+    cycles = _recorded_supervisor_cycles(monkeypatch, road, fault, 3.0, allocation)
     assert len(cycles) == 600
     state = c.initial_state()
     for k, (sensors, setpoints, command, sums) in enumerate(cycles):
@@ -331,23 +330,24 @@ def test_the_c_supervisor_ecu_is_the_python_supervisor_step_on_every_recorded_cy
     assert isolated == ({0, CORNERS.index(fault.corner) + 1} if fault.corner else {0})
 
 
-def test_the_c_supervisor_ecu_on_random_and_noisy_inputs_with_a_low_threshold(generated, monkeypatch):
+@pytest.mark.parametrize("allocation", ["paper", "constrained"])
+def test_the_c_supervisor_ecu_on_random_and_noisy_inputs_with_a_low_threshold(generated, monkeypatch, allocation):
     """A threshold far below the stored one (so scores cross it often): full-range random sensors and
     setpoints (the eq. 7 gate and the separation veto them), and a recorded T2 leak run with random
-    noise on every sensor, restarted at random cycles (isolations, the loss ratio, eq. 25)."""
+    noise on every sensor, restarted at random cycles (isolations, the loss ratio, the allocation)."""
     out, _ = generated
     settings = dataclasses.replace(load_isolation_settings(), detect_threshold=50.0)
-    config = supervisor_ecu.make_supervisor_config(load_calibration(), CanCodec(), settings, "ftc", "paper")
-    low_dir = out / "low-threshold"
+    config = supervisor_ecu.make_supervisor_config(load_calibration(), CanCodec(), settings, "ftc", allocation)
+    low_dir = out / f"low-threshold-{allocation}"
     codegen.generate(low_dir, codegen.stored_corners(), None, config)
     library = low_dir / "libsupervisor.so"
     subprocess.run([GCC, *WARNINGS, "-shared", "-fPIC", str(low_dir / codegen.SOURCE_NAME),
                     str(low_dir / codegen.SUPERVISOR_SOURCE_NAME), "-o", str(library)], check=True,
                    capture_output=True, text=True)
-    c = _SupervisorC(ctypes.CDLL(str(library)))
+    c = _SupervisorC(ctypes.CDLL(str(library)))  # the configuration generated into ROM
     codec = CanCodec()
     sensor_ranges = [codec.signal_raw_range("PLANT_SENSORS_FL", name) for name in corner_ecu.SENSOR_SIGNALS]
-    recorded = _recorded_supervisor_cycles(monkeypatch, "T2", LeakFault("FL", 0.2, 1.0), 2.0)
+    recorded = _recorded_supervisor_cycles(monkeypatch, "T2", LeakFault("FL", 0.2, 1.0), 2.0, allocation)
     rng = np.random.default_rng(3)
     vetoed = isolations = 0
     for run in range(24):
