@@ -201,10 +201,11 @@ def constrained_forces_raw(config: SupervisorConfig, state: SupervisorState, c: 
     shadow = np.array([constrained_allocation.shadow_compensation_raw(
         p, k.nominal_default_raw, int(previous_setpoints_raw[j]), int(state.command_before_raw[j]),
         int(state.tanh_before_q15[j]), authority[j]) for j in range(4)], dtype=np.int64)
-    nominal = np.clip(previous_setpoints_raw - shadow, 0, config.wire.current_raw_max)
+    imax_raw = config.currents.current_raw_max
+    nominal = np.clip(previous_setpoints_raw - shadow, 0, imax_raw)
     low, high = config.wire.force_raw_range
     forces = constrained_allocation.constrained_forces_raw(
-        k.a_q16, k.col_norm2_q32, config._constrained_params, config.wire.current_raw_max, low, high, c, estimate_n,
+        k.a_q16, k.col_norm2_q32, config._constrained_params, imax_raw, low, high, c, estimate_n,
         int(remaining * ONE_Q15), tanh_q15, nominal, int(shadow[c]))
     return tuple(int(f) for f in forces)
 
