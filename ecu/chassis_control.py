@@ -17,11 +17,13 @@ included, within what each semi-active damper can deliver. Three pure pieces:
     the rate integrator leaky (first-order high-pass, ``body_rate_highpass_s``): the sensors'
     quantisation makes the integral a random walk (measured open loop on T1 with 0/6 A currents:
     roll-rate error 1e-4 rad/s mean with exact sensors, up to 7e-4 with the DBC's resolution);
-    and anchored to the attitude filter's innovation (below, gain Ts / tau^2, tau =
-    ``body_rate_anchor_s``, 0: off), a second-order complementary filter whose attitude carries no
-    steady error from a rate drift (first order: drift x blend time constant; measured in closed
-    loop on an 18 s chirp with one LSB of accelerometer noise: roll estimate 2.6 mrad off on
-    average against 1.5-2 mrad RMS of roll, while the attitude over the road plane was within 0.03);
+    optionally anchored to the attitude filter's innovation (below, gain Ts / tau^2, tau =
+    ``body_rate_anchor_s``; 0, the calibration's: off), a second-order complementary filter that
+    shrinks the steady errors a rate drift leaves (first order: the rate's drift x the blend time
+    constant in the attitude; anchored: 1/tau_hp / (1/tau_hp + tau_blend/tau^2) of that; measured in
+    closed loop on an 18 s chirp with one LSB of accelerometer noise: roll estimate 2.6 mrad off on
+    average against 1.5-2 mrad RMS of roll, while the attitude over the road plane was within 0.03;
+    its closed-loop effect, measured and not adopted: README, the chassis law);
   - heave, roll and pitch by a complementary filter (time constant ``body_attitude_blend_s``):
     above 1/tau the trapezoid integral of the rates, below it the body's attitude over the road
     plane, z_s - z_r = z_def + F_t / k_t at each corner by least squares over eq. 5's arms. Nothing

@@ -199,7 +199,7 @@ class CSupervisorStep:
 
     def __init__(self, config: supervisor_ecu.SupervisorConfig, calibration_path: str | None = None,
                  library: ctypes.CDLL | None = None):
-        if config.allocation not in codegen.SUPERVISOR_ALLOCATION_CODES or config.float_fdi:
+        if config.allocation not in C_SUPERVISOR_ALLOCATIONS or config.float_fdi:
             raise GeneratedCError("--impl c: the supervisor's generated C covers the integer FDI with --allocation paper "
                                   "or constrained so far")
         self.config = config

@@ -358,6 +358,13 @@ def test_a_bad_corner_flag_is_one_line(argv, message):
         corner_process.CornerNode(corner_process.parse_args(argv))
 
 
+def test_the_supervisor_c_step_with_the_chassis_law_is_one_line():
+    """Its generated C covers eq. (25) and the constrained allocation, not yet the chassis law."""
+    with pytest.raises(supervisor_process.NodeError, match="paper or constrained so far"):
+        supervisor_process.SupervisorNode(supervisor_process.parse_args(
+            ["--impl", "c", "--allocation", "chassis", "--bus", "virtual:x"]))
+
+
 def _scripted_corner(batches):
     """A corner node whose receive_all returns ``batches`` (lists of frames) one by one, then stops
     it; returns the node and the list the counters of the cycles it steps are appended to."""
