@@ -599,7 +599,7 @@ typedef struct {{
     /* the constrained allocation (ecu.constrained_allocation.ConstrainedIntegers) */
     int64_t a_q16[3][4];
     int64_t col_norm2_q32[4];
-    int64_t constrained[{len(constrained_param_names())}]; /* ConstrainedIntegers.params() */
+    int64_t constrained[{len(constrained_allocation.PARAM_NAMES)}]; /* constrained_allocation.PARAM_NAMES */
 }} supervisor_ecu_config;
 
 typedef struct {{
@@ -736,10 +736,6 @@ def supervisor_config_values(config) -> list:
             config.realloc_q20.tolist(), low, high, SUPERVISOR_ALLOCATION_CODES[config.allocation],
             k.a_q16.tolist(), k.col_norm2_q32.tolist(), k.params().tolist()]
 
-
-def constrained_param_names() -> tuple[str, ...]:
-    """ConstrainedIntegers.params()'s entries (mu, N per count, counts per N, In0, sweeps)."""
-    return ("mu_q32", "newton_per_count_q16", "counts_per_newton_q24", "nominal_default_raw", "sweeps")
 
 
 CONTROLLER_CODES = {"passive": 0, "lpv": 1, "ftc": 2}  # corner_ecu.h / supervisor_ecu.h *_PASSIVE, _LPV, _FTC

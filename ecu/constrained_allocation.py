@@ -101,9 +101,11 @@ class ConstrainedIntegers:
     sweeps: int
 
     def params(self) -> np.ndarray:
-        """The scalar constants in ``constrained_forces_raw``'s order."""
-        return np.array([self.mu_q32, self.newton_per_count_q16, self.counts_per_newton_q24,
-                         self.nominal_default_raw, self.sweeps], dtype=np.int64)
+        """The scalar constants in PARAM_NAMES order (``constrained_forces_raw``'s ``params``)."""
+        return np.array([getattr(self, name) for name in PARAM_NAMES], dtype=np.int64)
+
+
+PARAM_NAMES = ("mu_q32", "newton_per_count_q16", "counts_per_newton_q24", "nominal_default_raw", "sweeps")
 
 
 def make_constrained_integers(vehicle: dict, damper, current_lsb_a: float, force_lsb_n: float,

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ecu import codegen, corner_ecu, supervisor_ecu
+from ecu import codegen, constrained_allocation, corner_ecu, supervisor_ecu
 from ecu import current_fixed_point as cfp
 
 CFLAGS = ("-std=c99", "-O2", "-shared", "-fPIC")
@@ -163,7 +163,7 @@ def supervisor_structs():
                     ("max_ratio_den", ctypes.c_int64), ("realloc_q20", (ctypes.c_int64 * 4) * 4),
                     ("force_min", ctypes.c_int64), ("force_max", ctypes.c_int64), ("allocation", ctypes.c_int32),
                     ("a_q16", (ctypes.c_int64 * 4) * 3), ("col_norm2_q32", ctypes.c_int64 * 4),
-                    ("constrained", ctypes.c_int64 * len(codegen.constrained_param_names()))]
+                    ("constrained", ctypes.c_int64 * len(constrained_allocation.PARAM_NAMES))]
 
     class Inputs(ctypes.Structure):
         _fields_ = [("sensors", ctypes.c_int32 * 16), ("previous_setpoints", ctypes.c_int32 * 4)]
