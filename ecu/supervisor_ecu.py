@@ -165,10 +165,13 @@ def supervisor_step(config: SupervisorConfig, state: SupervisorState, sensors_ra
     if config.chassis is not None:
         return _chassis_cycle(config, state, isolation, float_state, sensors_raw, held_q16, scores, estimates,
                               vehicle_speed_raw * wire.speed_lsb_kmh * KMH_TO_MPS)
-    p = config._current_params
-    tanh_q15 = np.array([lpv_fixed_point.signed_tanh_q15(cfp.v_q20(p, int(sensors_raw[ZDEF.start + j]),
-                                                                    int(sensors_raw[ZDEFDOT.start + j])))
-                         for j in range(4)], dtype=np.int64)
+    # tanh(v) of every corner: the constrained allocation's, this cycle and (kept) the next
+    tanh_q15 = state.tanh_before_q15
+    if config.allocation == "constrained":
+        p = config._current_params
+        tanh_q15 = np.array([lpv_fixed_point.signed_tanh_q15(cfp.v_q20(p, int(sensors_raw[ZDEF.start + j]),
+                                                                        int(sensors_raw[ZDEFDOT.start + j])))
+                             for j in range(4)], dtype=np.int64)
     if isolation.isolated is None:  # monitoring: no command to compute
         return (SupervisorState(isolation, float_state, state.loss_num, state.loss_den, state.command_raw, tanh_q15,
                                 state.remaining, held_q16=held_q16),
