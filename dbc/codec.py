@@ -669,11 +669,13 @@ class RxMonitor:
     makes the message unusable until it has been clean for a while (counted: ``invalid_entries``,
     and intact frames not used meanwhile ``not_valid_state``). Data is used only while VALID.
     When no intact frame has come for ``timeout_periods`` periods, the machine starts again from
-    NODATA (a restarted sender is taken back as at start).
+    NODATA (a restarted sender is taken back as at start). Every such window is wall-clock time;
+    ``timeout_scale`` stretches them all on a host slower than the target (``--timeout-scale``).
     """
 
     codec: CanCodec
     timeout_periods: int = TIMEOUT_PERIODS
+    timeout_scale: float = 1.0  # wall-clock windows x this on a host slower than the target (NodeShell)
     counts: RxCounts = field(default_factory=RxCounts)
     per_message: dict[str, RxCounts] = field(default_factory=dict)
     cycle_counter: int | None = None  # the counter of the current plant cycle (the last PLANT_SYNC)
@@ -765,10 +767,11 @@ class RxMonitor:
         return E2EState.NODATA if state is None else state.machine
 
     def _silent(self, last_s: float | None, period_s: float | None, now_s: float) -> bool:
-        """More than ``timeout_periods`` periods since ``last_s`` (always, if nothing came yet)."""
+        """More than ``timeout_periods`` periods (x ``timeout_scale``) since ``last_s`` (always, if
+        nothing came yet)."""
         if last_s is None:
             return True
-        return now_s - last_s > self.timeout_periods * (period_s or 0.0) + 1e-9
+        return now_s - last_s > self.timeout_periods * (period_s or 0.0) * self.timeout_scale + 1e-9
 
     def _cycle_known(self, now_s: float) -> bool:
         """Whether there is a current plant cycle: a PLANT_SYNC within ``timeout_periods`` of its

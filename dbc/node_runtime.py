@@ -14,6 +14,7 @@ import argparse
 import contextlib
 import itertools
 import json
+import math
 import os
 import signal
 import sys
@@ -100,6 +101,30 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 RECEIVE_BATCH = 256  # frames per NodeShell.receive_all at most
+TIMEOUT_SCALE_ENV = "HIL_TIMEOUT_SCALE"  # the default of every node's --timeout-scale
+
+
+def timeout_scale(text: str) -> float:
+    """``--timeout-scale`` (or $HIL_TIMEOUT_SCALE): a finite factor >= 1."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r} (the flag or ${TIMEOUT_SCALE_ENV})") from None
+    if not (math.isfinite(value) and value >= 1.0):
+        raise argparse.ArgumentTypeError(f"must be a finite factor >= 1, got {text!r} (the flag or ${TIMEOUT_SCALE_ENV})")
+    return value
+
+
+def add_timeout_scale_argument(parser: argparse.ArgumentParser) -> None:
+    """``--timeout-scale F``: every wall-clock window of a node x F (lockstep waits for partners,
+    presence windows, E2E and partner timeouts, the plant's stall timeout), for a host much slower
+    than the target, where a partner's answer can take longer than the windows are meant for
+    (User-Mode Linux: one system call ~90 us, a lockstep cycle 0.1-0.25 s of wall clock: the plant's
+    1 s stall timeout and the E2E windows of 10 periods ran out, stalls and cycles stepped without
+    an input). Default: $HIL_TIMEOUT_SCALE, else 1."""
+    parser.add_argument("--timeout-scale", type=timeout_scale, default=os.environ.get(TIMEOUT_SCALE_ENV, "1"),
+                        metavar="F", help=f"every wall-clock timeout x F on a slow host (default "
+                                          f"${TIMEOUT_SCALE_ENV}, else 1)")
 
 
 class NodeShell:
@@ -112,7 +137,7 @@ class NodeShell:
 
     def __init__(self, node: str, bus_spec: str | None, codec: CanCodec | None = None,
                  listen: tuple[str, ...] | None = None, other_networks: dict[str, str | None] | None = None,
-                 inject: list[str] | None = None):
+                 inject: list[str] | None = None, timeout_scale: float = 1.0):
         if node not in NODES:
             raise NodeError(f"unknown node {node!r}")
         self.node = node
@@ -132,7 +157,8 @@ class NodeShell:
         self.plant_cycle = -1  # the plant cycle last seen on the bus (PLANT_SYNC): the bench's clock
         self._plant_counter: int | None = None
         self.cycle_s = self.codec.info(SYNC_MESSAGE).cycle_time_s
-        self.monitor = RxMonitor(self.codec)
+        self.timeout_scale = timeout_scale  # (add_timeout_scale_argument): the node's own windows use it too
+        self.monitor = RxMonitor(self.codec, timeout_scale=timeout_scale)
         self.partners = tuple(n for n in NODES if n != node)
         filters = None
         if listen is not None:

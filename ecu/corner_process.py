@@ -25,7 +25,8 @@ its own clock. A cycle whose sensor frames stay incomplete because one of them w
 passive output after ``SENSOR_WAIT_S``, its counter the cycle's: the plant applies 0 A there as
 it would after a stall, every node's FDI sees the same 0 A, and the plant need not wait out its
 stall guard (the corner's law and FDI do not step that cycle, as when it was skipped).
-Heartbeats report missing partners.
+Heartbeats report missing partners. Every such window (and the E2E timeouts) is wall-clock time, x
+``--timeout-scale`` on a slow host.
 """
 
 from __future__ import annotations
@@ -39,7 +40,8 @@ from ecu.bus_inputs import OUTPUT_MESSAGES, SENSOR_MESSAGES, CycleInputs, previo
 from ecu.calibration import CORNERS, CalibrationError, load_calibration
 from ecu.fdi_calibration import load_isolation_settings
 from dbc.node_runtime import (LOCKSTEP, RECEIVE_BATCH, REALTIME, RUN_FINISHED, STATE_DEGRADED, STATE_RUNNING,
-                              STATE_WAITING, NodeError, NodeShell, OneLineParser, run_node)
+                              STATE_WAITING, NodeError, NodeShell, OneLineParser, add_timeout_scale_argument,
+                              run_node)
 
 PRESENCE_S = 0.5  # a partner counts as present if a control frame of it arrived this recently
 WAIT_S = 0.02  # lockstep: longest wait for another corner's setpoint of k-1 (causally there already)
@@ -62,6 +64,7 @@ def parse_args(argv):
     parser.add_argument("--summary", default=None, metavar="FILE.json", help="write the node's counters here at exit")
     parser.add_argument("--inject", action="append", default=[], metavar="SPEC",
                         help="a fault injected into this node's own frames, KIND:MSG[:ARG]@T+DUR (dbc.injection; repeatable)")
+    add_timeout_scale_argument(parser)
     return parser.parse_args(argv)
 
 
@@ -97,10 +100,14 @@ class CornerNode:
         else:  # compile the integer law now, not in the first cycle (lockstep stall guard)
             corner_ecu.corner_step(self.config, self.state, [0] * 16, [0] * 4, None)
         # join the bus last: frames queued while starting would be answered late
-        self.shell = NodeShell(f"ECU_{corner}", args.bus, codec=codec, listen=listen, inject=args.inject)
+        self.shell = NodeShell(f"ECU_{corner}", args.bus, codec=codec, listen=listen, inject=args.inject,
+                               timeout_scale=args.timeout_scale)
+        scale = args.timeout_scale  # the module's windows, stretched on a slow host (--timeout-scale)
+        self.presence_s, self.wait_s = PRESENCE_S * scale, WAIT_S * scale
+        self.command_wait_s, self.sensor_wait_s = COMMAND_WAIT_S * scale, SENSOR_WAIT_S * scale
         self.shell.extra_summary["impl"] = args.impl
         self.joined_s = time.monotonic()
-        self.supervisor_heartbeat_s = codec.info("HB_SUPERVISOR").cycle_time_s
+        self.supervisor_heartbeat_s = codec.info("HB_SUPERVISOR").cycle_time_s * scale
         self.inputs = CycleInputs()
         self.ready: int | None = None  # counter of a cycle whose sensors are complete
         self.ready_cycle = 0  # its CycleInputs.sensor_cycles (the counter wraps every 16 cycles)
@@ -121,13 +128,13 @@ class CornerNode:
         realtime = (self.inputs.sync or {}).get("TimingMode", LOCKSTEP) == REALTIME
         if realtime:
             return self.shell.partner_timed_out("PLANT")
-        return not self.shell.heard_recently("PLANT", PRESENCE_S)
+        return not self.shell.heard_recently("PLANT", self.presence_s)
 
     def _run_finished(self) -> bool:
         return (self.inputs.sync or {}).get("RunState") == RUN_FINISHED
 
     def _recent_message(self, message: str) -> bool:
-        return self.shell.message_recent(message, PRESENCE_S)
+        return self.shell.message_recent(message, self.presence_s)
 
     def _corner_setpoints_missing(self, counter: int) -> bool:
         """Another present corner's setpoint of k-1 has not come (none before the first cycle computed)."""
@@ -141,7 +148,7 @@ class CornerNode:
         its heartbeat periods ago: unknown yet, so waited for (the plant starts once it has heard all
         five ECUs, and a corner that joined after the supervisor's last heartbeat had not: it ran cycle
         1 without the command of cycle 0, a chassis-law run differing from the in-process one there)."""
-        if self._recent_message("SUP_CMD") or self.shell.heard_recently("SUPERVISOR", PRESENCE_S):
+        if self._recent_message("SUP_CMD") or self.shell.heard_recently("SUPERVISOR", self.presence_s):
             return True
         never_heard = "SUPERVISOR" not in self.shell.last_heard_s
         return never_heard and time.monotonic() - self.joined_s < 2 * self.supervisor_heartbeat_s
@@ -233,13 +240,13 @@ class CornerNode:
                 if len(batch) >= RECEIVE_BATCH:
                     continue  # more is queued (frozen, or fallen behind): answer once caught up, not stale cycles
                 if (self.ready is None and self.partial is not None and self.has_run
-                        and time.monotonic() - self.partial[1] > SENSOR_WAIT_S
+                        and time.monotonic() - self.partial[1] > self.sensor_wait_s
                         and self._sensor_rejections() > self.rejected_at_answer):
                     self._answer_passive(self.partial[0], self.partial[2])
                 if self.ready is not None:
                     realtime = (self.inputs.sync or {}).get("TimingMode", LOCKSTEP) == REALTIME
                     waited = time.monotonic() - self.ready_since
-                    if realtime or self._inputs_complete(self.ready, waited > WAIT_S) or waited > COMMAND_WAIT_S:
+                    if realtime or self._inputs_complete(self.ready, waited > self.wait_s) or waited > self.command_wait_s:
                         if not realtime:
                             self._count_missing_inputs(self.ready)
                             if self.has_run and waited > self.longest_wait_s:

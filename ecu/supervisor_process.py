@@ -1,11 +1,12 @@
 """``ecu-supervisor``: the supervisor ECU on the bus (a thin shell around
 ``ecu.supervisor_ecu.supervisor_step``, or with ``--impl c`` its generated C: ``ecu.generated_c``,
-the paper's allocation only so far).
+the paper's and the constrained allocation).
 
 Each plant cycle k: gather the four sensor frames (alive counter k mod 16) and the corners'
 CurrentSetpoints of cycle k-1, step, send SUP_CMD with the cycle's counter; the corners apply it
 at cycle k+1. In lockstep it waits (at most ``WAIT_S``) for the setpoints of k-1 of corners that
-are present (an output frame within ``PRESENCE_S``); in real time it uses the latest it has.
+are present (an output frame within ``PRESENCE_S``); in real time it uses the latest it has. Both
+windows are wall-clock time, x ``--timeout-scale`` on a slow host.
 Started alone it sends nothing but its heartbeat (no command = no compensation at the corners).
 """
 
@@ -21,7 +22,7 @@ from ecu.calibration import CORNERS, CalibrationError, load_calibration
 from ecu.fdi_calibration import FdiCalibrationError, load_isolation_settings
 from ecu.corner_ecu import CONTROLLERS
 from dbc.node_runtime import (LOCKSTEP, REALTIME, RUN_IDLE, STATE_DEGRADED, STATE_RUNNING, STATE_WAITING, NodeError,
-                              NodeShell, OneLineParser, run_node)
+                              NodeShell, OneLineParser, add_timeout_scale_argument, run_node)
 
 PRESENCE_S = 0.5
 WAIT_S = 0.02  # the corners' setpoints of k-1 precede the sensors of k (the plant waited for them)
@@ -40,6 +41,7 @@ def parse_args(argv):
     parser.add_argument("--summary", default=None, metavar="FILE.json", help="write the node's counters here at exit")
     parser.add_argument("--inject", action="append", default=[], metavar="SPEC",
                         help="a fault injected into this node's own frames, KIND:MSG[:ARG]@T+DUR (dbc.injection; repeatable)")
+    add_timeout_scale_argument(parser)
     return parser.parse_args(argv)
 
 
@@ -73,7 +75,9 @@ class SupervisorNode:
         else:  # compile the integer FDI now, not in the first cycle (the corners would run without commands)
             supervisor_ecu.supervisor_step(self.config, self.state, [0] * 16, [0] * 4, 0.0)
         # join the bus last: frames queued while starting would be answered late
-        self.shell = NodeShell("SUPERVISOR", args.bus, codec=codec, listen=listen, inject=args.inject)
+        self.shell = NodeShell("SUPERVISOR", args.bus, codec=codec, listen=listen, inject=args.inject,
+                               timeout_scale=args.timeout_scale)
+        self.presence_s, self.wait_s = PRESENCE_S * args.timeout_scale, WAIT_S * args.timeout_scale
         self.shell.extra_summary["impl"] = args.impl
         self.inputs = CycleInputs()
         self.period_s = self.shell.codec.info("PLANT_SYNC").cycle_time_s
@@ -84,7 +88,7 @@ class SupervisorNode:
 
     def _inputs_complete(self, counter: int) -> bool:
         got = self.inputs.setpoints.get(previous(counter), {})
-        return all(i in got or not self.shell.message_recent(OUTPUT_MESSAGES[i], PRESENCE_S) for i in range(4))
+        return all(i in got or not self.shell.message_recent(OUTPUT_MESSAGES[i], self.presence_s) for i in range(4))
 
     def _step(self, counter: int) -> None:
         _, valid = self.inputs.setpoints_of(previous(counter))
@@ -121,7 +125,7 @@ class SupervisorNode:
                         self.cycles = 0  # a new run (IDLE before the first cycle)
                 if self.ready is not None:
                     realtime = (self.inputs.sync or {}).get("TimingMode", LOCKSTEP) == REALTIME
-                    if realtime or self._inputs_complete(self.ready) or time.monotonic() - self.ready_since > WAIT_S:
+                    if realtime or self._inputs_complete(self.ready) or time.monotonic() - self.ready_since > self.wait_s:
                         if not realtime and self.cycles > 0 and not self._inputs_complete(self.ready):
                             shell.input_missing("ECU_OUT")  # (none before its first cycle)
                         counter, self.ready = self.ready, None

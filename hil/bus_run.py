@@ -273,7 +273,8 @@ def run_bench(args, out: Path, settings: dict, reference: PassiveReference | Non
         print(f"hil run: starting the logger, ECU_FL..ECU_RR, SUPERVISOR and PLANT on {bus} (bench network "
               f"{bench_bus})", file=sys.stderr, flush=True)
         _wait_file(ready, logger, 30.0, "the logger")
-        common = ["--bus", bus, "--controller", args.controller]
+        scale = ["--timeout-scale", repr(args.timeout_scale)]  # (a slow host: every node's windows)
+        common = ["--bus", bus, "--controller", args.controller, *scale]
         for corner in CORNERS:
             bench.start(f"ECU_{corner}", _python("ecu.corner_process", "--corner", corner, *common,
                                                  *(["--float"] if args.float_law else []),
@@ -292,7 +293,7 @@ def run_bench(args, out: Path, settings: dict, reference: PassiveReference | Non
             injector.start()
         plant = bench.start("PLANT", _python("plant_sim.cli", "run", *plant_flags(args), "--bus", bus,
                                              "--bench-bus", bench_bus,
-                                             "--mode", args.mode, "--start-timeout", "300", "--progress",
+                                             "--mode", args.mode, "--start-timeout", "300", "--progress", *scale,
                                              *own_faults["PLANT"]))
         started = time.monotonic()
         last_line = ""

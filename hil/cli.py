@@ -32,7 +32,7 @@ import numpy as np
 from dbc.bus import BusError, open_bus, parse_bus_spec
 from dbc.codec import CanCodec, CodecError
 from dbc.injection import InjectionError, parse_injections
-from dbc.node_runtime import NODES
+from dbc.node_runtime import NODES, add_timeout_scale_argument
 from dbc.embedded_bus import (EmbeddedBusDown, EmbeddedBusProcess, default_state_file, health_check,
                               read_state, remove_state, serve)
 from ecu.calibration import CalibrationError, load_calibration
@@ -303,6 +303,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="over the bus: the ECUs' steps in Python (default) or the generated C "
                           "(ecu-corner --impl c, and with --allocation paper or constrained ecu-supervisor --impl c)")
     run.add_argument("--timeout", type=float, default=900.0, metavar="S", help="give up after S of wall clock")
+    add_timeout_scale_argument(run)  # over the bus: passed to every node
     run.add_argument("--inject", action="append", default=[], metavar="SPEC",
                      help="over the bus: a fault injected at simulation time T, KIND:ARGUMENTS@T[+DUR] "
                           "(crc, repeat, skip, dlc, range, drop, delay, masquerade, flood, kill, restart, stop; "

@@ -6,7 +6,7 @@ four PLANT_SENSORS frames (alive counter = k mod 16; sensors at DBC resolution, 
 their range) and, every TRUTH_BODY period, on the bench network (the
 DBC's second bus), TRUTH_SYNC with the cycle index and the truth frames; then
 * lockstep: wait for the four ECU_xx_OUT of cycle k (their counter) from the corners present,
-  at most ``--stall-timeout`` of wall clock; a corner that misses it is reported (a stall) and
+  at most ``--stall-timeout`` (x ``--timeout-scale``) of wall clock; a corner that misses it is reported (a stall) and
   not waited for again until a setpoint frame of it is heard (a restarted corner's heartbeat comes
   first, but it has not seen the current cycle's sensors: waiting for it then was a second stall);
   a corner whose frame of cycle k came intact while its message's E2E state machine holds it
@@ -60,11 +60,12 @@ def truth_frames(truth: np.ndarray) -> dict[str, dict[str, float]]:
 class PlantNode:
     def __init__(self, sim: PlantSimulation, bus_spec: str | None, mode: str, stall_timeout_s: float,
                  start_timeout_s: float, progress: bool = False, bench_bus_spec: str | None = None,
-                 inject: list[str] | None = None):
+                 inject: list[str] | None = None, timeout_scale: float = 1.0):
         listen = (*(f"ECU_{c}_OUT" for c in CORNERS), *(f"HB_{n}" for n in ECU_NODES))
         codec = CanCodec()
         self.shell = NodeShell("PLANT", bus_spec, codec, listen=listen,
-                               other_networks={codec.info("TRUTH_SYNC").network: bench_bus_spec}, inject=inject)
+                               other_networks={codec.info("TRUTH_SYNC").network: bench_bus_spec}, inject=inject,
+                               timeout_scale=timeout_scale)
         self.sim, self.mode = sim, MODES[mode]
         self.period_s = codec.info("PLANT_SYNC").cycle_time_s
         if not math.isclose(self.period_s, sim.ecu_period_s):
@@ -75,7 +76,8 @@ class PlantNode:
         self.current_lsb_a = codec.signal_scale("ECU_FL_OUT", "CurrentSetpoint")[0]
         self.speed_raw = vehicle_speed_raw(codec, sim)
         self.speed_every = max(1, int(round(codec.info("VEHICLE_SPEED").cycle_time_s / self.period_s)))
-        self.stall_timeout_s, self.start_timeout_s = stall_timeout_s, start_timeout_s
+        self.stall_timeout_s, self.start_timeout_s = stall_timeout_s * timeout_scale, start_timeout_s
+        self.presence_s = PRESENCE_S * timeout_scale
         self.progress = progress
         self.stalls = 0
         self.cycle = 0  # cycles done (read by whoever watches the run, e.g. the node-loop tests)
@@ -95,7 +97,7 @@ class PlantNode:
         while not shell.stop_requested:
             shell.heartbeat_if_due()
             shell.receive(0.01)
-            missing = [n for n in ECU_NODES if not shell.heard_recently(n, PRESENCE_S)]
+            missing = [n for n in ECU_NODES if not shell.heard_recently(n, self.presence_s)]
             if not missing:
                 return True
             if missing != reported:

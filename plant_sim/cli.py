@@ -15,7 +15,7 @@ import time
 import can
 import numpy as np
 
-from dbc.node_runtime import NodeError
+from dbc.node_runtime import NodeError, add_timeout_scale_argument
 from plant_sim import dynamics
 from plant_sim.bench_process import MODES, PlantNode, write_summary
 from plant_sim.leak_fault import FaultError, LeakFault
@@ -125,7 +125,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise UsageError(f"--summary: directory of {args.summary} does not exist")
     try:
         node = PlantNode(sim, args.bus, args.mode, args.stall_timeout or 1.0, args.start_timeout, args.progress,
-                         args.bench_bus, inject=args.inject)
+                         args.bench_bus, inject=args.inject, timeout_scale=args.timeout_scale)
     except NodeError as exc:
         raise UsageError(str(exc)) from None
     try:
@@ -167,13 +167,14 @@ def build_parser() -> argparse.ArgumentParser:
                           "(vcan0 -> vcan1, embedded -> the same hub's /bench)")
     run.add_argument("--mode", default="lockstep", help="lockstep (default) or realtime")
     run.add_argument("--stall-timeout", type=float, default=1.0, metavar="S",
-                     help="lockstep: longest wall-clock wait for a corner's setpoint (default 1 s)")
+                     help="lockstep: longest wall-clock wait for a corner's setpoint (default 1 s; x --timeout-scale)")
     run.add_argument("--start-timeout", type=float, default=0.0, metavar="S",
                      help="give up if the ECUs are not all heard within S (default 0: wait)")
     run.add_argument("--summary", default=None, metavar="FILE.json", help="write the run's counters here")
     run.add_argument("--inject", action="append", default=[], metavar="SPEC",
                      help="a fault injected into this node's own frames, KIND:MSG[:ARG]@T+DUR (dbc.injection; repeatable)")
     run.add_argument("--progress", action="store_true", help="print the simulated time every second")
+    add_timeout_scale_argument(run)
     run.set_defaults(handler=_cmd_run)
     return parser
 

@@ -478,6 +478,25 @@ def test_a_frame_that_names_the_plant_cycle_is_used_only_for_the_current_cycle_o
     assert out(13) is E2EStatus.OK
 
 
+@pytest.mark.parametrize("timeout_scale", [1.0, 10.0])
+def test_the_timeout_scale_stretches_the_windows_in_which_a_future_cycles_frame_is_rejected(timeout_scale):
+    """On a host far slower than the target (User-Mode Linux) a partner's answer can come more
+    than ``timeout_periods`` periods of wall clock after the sync: with the windows as they are,
+    the plant cycle and the message have both expired by then and a forged frame of a future
+    cycle is taken as a fresh start; with ``timeout_scale`` 10 the same 0.3 s is inside every
+    window and the frame is still a wrong sequence."""
+    plant, corner = CanCodec(), CanCodec()
+    monitor = RxMonitor(CanCodec(), timeout_scale=timeout_scale)
+    output = {"CurrentSetpoint": 1.0, "FaultEstimate": 0.0, "ResidualNorm": 0.0, "CornerMode": 1}
+    monitor.receive(plant.encode("PLANT_SYNC", {"RunState": 1, "TimingMode": 0}, cycle=5), 0.0)
+    assert monitor.receive(corner.encode("ECU_FL_OUT", output, cycle=5), 0.001).status is E2EStatus.OK
+    late = monitor.receive(corner.encode("ECU_FL_OUT", output, cycle=17), 0.3).status  # 60 periods on
+    if timeout_scale == 1.0:
+        assert late is E2EStatus.OK_SOME_LOST  # taken back as a sender that fell behind
+    else:
+        assert late is E2EStatus.WRONG_SEQUENCE
+
+
 def test_the_codecs_crc_is_cantools_profile2_crc_for_every_message_and_random_payloads():
     """The codec's table-driven CRC (fast path for every frame sent and received) is the profile 2
     CRC cantools computes, for every protected message's length and data ID and for every data ID."""

@@ -27,12 +27,14 @@ _names = itertools.count()
 class Nodes:
     """ECU nodes looping in threads on one virtual bus until ``stop()``."""
 
-    def __init__(self, corners=CORNERS, supervisor=True, allocation="paper"):
+    def __init__(self, corners=CORNERS, supervisor=True, allocation="paper", timeout_scale=1.0):
         self.bus = f"virtual:node-loops-{next(_names)}"
-        self.corners = {c: corner_process.CornerNode(corner_process.parse_args(["--corner", c, "--bus", self.bus]))
+        scale = ["--timeout-scale", str(timeout_scale)]
+        self.corners = {c: corner_process.CornerNode(corner_process.parse_args(["--corner", c, "--bus", self.bus,
+                                                                                *scale]))
                         for c in corners}
         self.supervisor = (supervisor_process.SupervisorNode(supervisor_process.parse_args(
-            ["--bus", self.bus, "--allocation", allocation])) if supervisor else None)
+            ["--bus", self.bus, "--allocation", allocation, *scale])) if supervisor else None)
         self.threads = []
         for node in [*self.corners.values(), *([self.supervisor] if self.supervisor else [])]:
             self.start(node)
@@ -54,8 +56,9 @@ def simulation(duration_s=2.0, fault=LeakFault("FL", 0.2, 1.0)):
     return PlantSimulation(road_from_spec("T2", 30.0, 3.67, None, 0), duration_s, fault=fault)
 
 
-def make_plant(nodes, sim, stall_timeout_s=1.0):
-    return PlantNode(sim, nodes.bus, "lockstep", stall_timeout_s=stall_timeout_s, start_timeout_s=30.0)
+def make_plant(nodes, sim, stall_timeout_s=1.0, timeout_scale=1.0):
+    return PlantNode(sim, nodes.bus, "lockstep", stall_timeout_s=stall_timeout_s, start_timeout_s=30.0,
+                     timeout_scale=timeout_scale)
 
 
 def run_plant(nodes, sim, plant=None):
@@ -117,13 +120,14 @@ def supervisor_meddled_at(nodes, cycle, how, seconds=0.3):
     supervisor._step, supervisor.shell.send = meddled_step, meddled_send
 
 
-def chassis_run_meddled(how):
-    """A 2 s chassis-law run with the supervisor's step of cycle 150 ``how`` (``supervisor_meddled_at``):
-    (plant summary, each corner's lockstep_inputs_missing, whether it is the in-process run frame for frame)."""
-    nodes = Nodes(allocation="chassis")  # (its commands move the dampers with no fault too)
-    supervisor_meddled_at(nodes, 150, how)
+def chassis_run_meddled(how, seconds=0.3, timeout_scale=1.0):
+    """A 2 s chassis-law run with the supervisor's step of cycle 150 ``how`` (``supervisor_meddled_at``),
+    every node's windows x ``timeout_scale``: (plant summary, each corner's lockstep_inputs_missing,
+    whether it is the in-process run frame for frame)."""
+    nodes = Nodes(allocation="chassis", timeout_scale=timeout_scale)  # (its commands move the dampers with no fault too)
+    supervisor_meddled_at(nodes, 150, how, seconds)
     try:
-        plant, summary = run_plant(nodes, simulation())
+        plant, summary = run_plant(nodes, simulation(), make_plant(nodes, simulation(), timeout_scale=timeout_scale))
     finally:
         nodes.stop()
     reference = InProcessBench(load_calibration(), CanCodec(), load_isolation_settings(), "ftc",
@@ -138,6 +142,30 @@ def test_a_slow_supervisor_step_is_waited_for_and_changes_nothing():
     summary, missing, identical = chassis_run_meddled("slow")
     assert summary["completed"] and summary["stalls"] == 0
     assert identical and missing == [{}] * 4
+
+
+@pytest.mark.parametrize("timeout_scale", [1.0, 4.0])
+def test_a_supervisor_step_longer_than_the_command_wait_is_waited_for_only_with_the_windows_stretched(timeout_scale):
+    """A 0.8 s supervisor step, beyond the corners' 0.5 s windows: at scale 1 they take the silent
+    supervisor as gone and step without its commands (counted, the run differs: 23 cycles each when
+    written); with --timeout-scale 4 (a slow host's setting: presence and command wait 2 s, the
+    plant's stall guard 4 s) they wait for it and the run is the in-process one."""
+    summary, missing, identical = chassis_run_meddled("slow", seconds=0.8, timeout_scale=timeout_scale)
+    assert summary["completed"] and summary["stalls"] == 0
+    if timeout_scale == 1.0:
+        assert all(m.get("SUP_CMD", 0) >= 1 for m in missing) and not identical
+    else:
+        assert identical and missing == [{}] * 4
+
+
+def test_the_timeout_scale_defaults_to_the_environment_and_a_bad_one_is_one_line(monkeypatch):
+    monkeypatch.setenv("HIL_TIMEOUT_SCALE", "2.5")
+    assert corner_process.parse_args(["--corner", "FL"]).timeout_scale == 2.5
+    assert supervisor_process.parse_args(["--timeout-scale", "3"]).timeout_scale == 3.0
+    for bad in ("fast", "0.5", "inf"):
+        monkeypatch.setenv("HIL_TIMEOUT_SCALE", bad)
+        with pytest.raises(corner_process.NodeError, match=r"--timeout-scale.*\$HIL_TIMEOUT_SCALE"):
+            corner_process.parse_args(["--corner", "FL"])
 
 
 def test_a_lost_command_is_counted_and_not_waited_out():
