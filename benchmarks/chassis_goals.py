@@ -18,7 +18,6 @@ Prints a table; asserts nothing.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import sys
@@ -34,6 +33,7 @@ from plant_sim.leak_fault import LeakFault  # noqa: E402
 from plant_sim.roads import road_from_spec  # noqa: E402
 from plant_sim.simulation import PlantSimulation, SensorNoise  # noqa: E402
 from plant_sim.vehicle_parameters import VehicleParameters  # noqa: E402
+from benchmark_args import parser_for  # noqa: E402
 
 # plant overrides, the ECU calibration's [damper] overrides, the sensors' noise
 ISO_SEED = 7
@@ -75,7 +75,7 @@ def run(bench, passive, spec, kmh, duration, fault, plant, noise):
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = parser_for(__doc__)
     parser.add_argument("--allocation", default="chassis")
     parser.add_argument("--json", default=None, metavar="FILE")
     args = parser.parse_args(argv)

@@ -29,7 +29,6 @@ used by the search. Prints figures; asserts nothing; writes nothing unless --out
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import sys
@@ -48,6 +47,7 @@ from hil.scenario import InProcessBench, metrics  # noqa: E402
 from plant_sim.leak_fault import LeakFault  # noqa: E402
 from plant_sim.roads import BumpsRoad, ChirpRoad, Iso8608Road, road_from_spec  # noqa: E402
 from plant_sim.simulation import PlantSimulation, SensorNoise  # noqa: E402
+from benchmark_args import parser_for  # noqa: E402
 
 KMH = 1 / 3.6
 WHEELBASE_M = 3.67
@@ -254,7 +254,7 @@ def tradeoff(ev: Evaluator, gains: dict, out: Path) -> None:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = parser_for(__doc__)
     parser.add_argument("--rounds", type=int, default=1)
     parser.add_argument("--evaluate", action="store_true", help="only print the figures of the current gains")
     parser.add_argument("--tradeoff", action="store_true", help="write the trade-off figure to --out")

@@ -27,6 +27,7 @@ import numpy as np  # noqa: E402
 
 from ecu import codegen, constrained_allocation, corner_ecu, lpv_fixed_point, supervisor_ecu  # noqa: E402
 from ecu.fault_isolation import IsolationState  # noqa: E402
+from benchmark_args import parser_for  # noqa: E402
 
 def _harness(header: str, declarations: str, setup: str, body: str, state: str) -> str:
     """A C timing loop of 10^6 steps: prints ns per step, a checksum bit and sizeof ``state``."""
@@ -150,6 +151,7 @@ def python_ns_per_step(fx, plain: bool) -> float:
 
 
 def main() -> int:
+    parser_for(__doc__).parse_args()  # --help; a bad flag is one line, exit 2
     gcc = shutil.which("gcc")
     if gcc is None:
         print("ecu_footprint: gcc not found (apt-get install gcc)", file=sys.stderr)

@@ -13,6 +13,7 @@ hil/uml-run): runs 1 and 3 on that bus, no raw-rate measurement (it is the embed
 
 from __future__ import annotations
 
+import contextlib
 import json
 import subprocess
 import sys
@@ -23,13 +24,16 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import can  # noqa: E402
+
+from benchmark_args import parser_for  # noqa: E402
+from dbc.bus import open_bus  # noqa: E402
+from dbc.embedded_bus import EmbeddedBusProcess  # noqa: E402
+
 N_NODES, N_FRAMES = 6, 4000
 
 
 def node(url: str, index: int, start_at: float, out: str) -> None:
-    import can
-
-    from dbc.bus import open_bus
     bus = open_bus(f"embedded:{url}")
     expected = (N_NODES - 1) * N_FRAMES
     got = sent = 0
@@ -72,13 +76,13 @@ def hil_run(bus: str, out: Path, *flags: str) -> dict:
     return json.loads((out / "metrics.json").read_text())
 
 
-def main() -> int:
-    import contextlib
-
-    from dbc.embedded_bus import EmbeddedBusProcess
-
-    quick = "--quick" in sys.argv
-    bus = sys.argv[sys.argv.index("--bus") + 1] if "--bus" in sys.argv else None
+def main(argv=None) -> int:
+    parser = parser_for(__doc__)
+    parser.add_argument("--quick", action="store_true", help="shorter runs (T1 6 s, real time 10 s)")
+    parser.add_argument("--bus", default=None, metavar="SPEC",
+                        help="runs 1 and 3 on this bus (e.g. socketcan:vcan0), no raw-rate measurement")
+    args = parser.parse_args(argv)
+    quick, bus = args.quick, args.bus
     t1_s, rt_s = ("6", "10") if quick else ("20", "60")
     with tempfile.TemporaryDirectory() as tmp_dir, \
             (contextlib.nullcontext() if bus else EmbeddedBusProcess(0)) as server:

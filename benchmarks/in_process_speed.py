@@ -13,9 +13,11 @@ from hil.scenario import InProcessBench
 from plant_sim.leak_fault import LeakFault
 from plant_sim.roads import road_from_spec
 from plant_sim.simulation import PlantSimulation
+from benchmark_args import parser_for
 
 
 def main():
+    parser_for(__doc__).parse_args()  # --help; a bad flag is one line, exit 2
     calibration, codec, settings = load_calibration(), CanCodec(), load_isolation_settings()
     for controller, allocation in (("passive", "paper"), ("lpv", "paper"), ("ftc", "paper"), ("ftc", "chassis")):
         bench = InProcessBench(calibration, codec, settings, controller, allocation=allocation)

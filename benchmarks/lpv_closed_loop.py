@@ -19,6 +19,7 @@ from plant_sim import dynamics as d
 from plant_sim.leak_fault import LeakFault
 from plant_sim.roads import road_from_spec
 from plant_sim.simulation import PlantSimulation
+from benchmark_args import parser_for
 
 ROADS = [("T2", 6.0), ("iso8608:B", 10.0), ("iso8608:C", 10.0), ("T1", 20.0)]
 
@@ -29,6 +30,7 @@ def metrics(table):
 
 
 def main():
+    parser_for(__doc__).parse_args()  # --help; a bad flag is one line, exit 2
     calibration = load_calibration()
     controllers = load_controllers(calibration)
     codec = CanCodec()

@@ -20,6 +20,7 @@ from dbc.codec import sensor_quantiser  # noqa: E402
 from hil.in_process import lpv_corners
 from plant_sim.roads import road_from_spec
 from plant_sim.simulation import PlantSimulation
+from benchmark_args import parser_for
 
 SETS = {"accelerometers": ("acc_s", "acc_us"), "acc + z_def": ("acc_s", "acc_us", "zdef"),
         "acc + z_def + zdot_def": ("acc_s", "acc_us", "zdef", "zdefdot")}
@@ -83,5 +84,6 @@ def chosen_design_sensitivities():
 
 
 if __name__ == "__main__":
+    parser_for(__doc__).parse_args()  # --help; a bad flag is one line, exit 2
     chosen_design_sensitivities()
     main()

@@ -6,7 +6,6 @@ RMS on T1/T2 with and without the front-left fault, and plant-only speed (x real
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from pathlib import Path
@@ -20,6 +19,7 @@ from plant_sim.leak_fault import LeakFault  # noqa: E402
 from plant_sim.roads import road_from_spec  # noqa: E402
 from plant_sim.simulation import PlantSimulation, run_open_loop  # noqa: E402
 from plant_sim.vehicle_parameters import VehicleParameters  # noqa: E402
+from benchmark_args import parser_for  # noqa: E402
 
 PARAMS = VehicleParameters()
 
@@ -55,7 +55,7 @@ def rms(table, name):
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser()
+    parser = parser_for(__doc__)
     parser.add_argument("--skip-accuracy", action="store_true")
     args = parser.parse_args()
     dynamics.warm_up()

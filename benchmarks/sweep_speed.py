@@ -11,7 +11,6 @@ goes to a scheduler and two workers started as separate processes on 127.0.0.1 (
 ``dask worker``), and the rows are compared with the local cluster's (every column but wall_s).
 """
 
-import argparse
 import csv
 import io
 import json
@@ -22,6 +21,7 @@ import time
 from pathlib import Path
 
 from hil.sweep import run_sweep
+from benchmark_args import parser_for
 
 SPEC = """[random]
 n = {n}
@@ -37,7 +37,7 @@ run_seed = {{min = 1, max = 1000}}
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = parser_for(__doc__)
     parser.add_argument("--scenarios", type=int, default=24)
     parser.add_argument("--duration", type=float, default=4.0)
     parser.add_argument("--cluster", action="store_true", help="also on a separately started scheduler + 2 workers")
