@@ -83,7 +83,8 @@ def main(argv=None) -> int:
     passive = InProcessBench(calibration, codec, settings, "passive")
     table = {}
     print(f"allocation {args.allocation}: RMS / passive with the same fault and plant")
-    print(f"{'plant':<18}{'scenario':<28}{'roll':>7}{'heave':>7}{'tyre':>7}   isolation (delay)   F_hat err")
+    width = max(len(name) for name in PLANTS) + 2  # the plant column
+    print(f"{'plant':<{width}}{'scenario':<28}{'roll':>7}{'heave':>7}{'tyre':>7}   isolation (delay)   F_hat err")
     for plant_name, (plant, ecu_damper, noise) in PLANTS.items():
         ecu = dataclasses.replace(calibration, damper=dict(calibration.damper, **ecu_damper))
         bench = InProcessBench(ecu, codec, settings, "ftc", allocation=args.allocation)
@@ -97,7 +98,7 @@ def main(argv=None) -> int:
             if r["false_alarms"]:
                 iso += " FALSE ALARM"
             err = f"{r['estimate_error']:.1%}" if r["estimate_error"] is not None else "-"
-            print(f"{plant_name:<18}{name:<28}{r['roll']:>7.3f}{r['heave']:>7.3f}{r['tyre']:>7.3f}   {iso:<19} {err}",
+            print(f"{plant_name:<{width}}{name:<28}{r['roll']:>7.3f}{r['heave']:>7.3f}{r['tyre']:>7.3f}   {iso:<19} {err}",
                   flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(table, indent=1))
