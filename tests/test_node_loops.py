@@ -127,7 +127,8 @@ def chassis_run_meddled(how, seconds=0.3, timeout_scale=1.0):
     nodes = Nodes(allocation="chassis", timeout_scale=timeout_scale)  # (its commands move the dampers with no fault too)
     supervisor_meddled_at(nodes, 150, how, seconds)
     try:
-        plant, summary = run_plant(nodes, simulation(), make_plant(nodes, simulation(), timeout_scale=timeout_scale))
+        sim = simulation()
+        plant, summary = run_plant(nodes, sim, make_plant(nodes, sim, timeout_scale=timeout_scale))
     finally:
         nodes.stop()
     reference = InProcessBench(load_calibration(), CanCodec(), load_isolation_settings(), "ftc",
