@@ -157,8 +157,7 @@ class NodeShell:
         self.plant_cycle = -1  # the plant cycle last seen on the bus (PLANT_SYNC): the bench's clock
         self._plant_counter: int | None = None
         self.cycle_s = self.codec.info(SYNC_MESSAGE).cycle_time_s
-        self.timeout_scale = timeout_scale  # (add_timeout_scale_argument): the node's own windows use it too
-        self.monitor = RxMonitor(self.codec, timeout_scale=timeout_scale)
+        self.monitor = RxMonitor(self.codec, timeout_scale=timeout_scale)  # (add_timeout_scale_argument)
         self.partners = tuple(n for n in NODES if n != node)
         filters = None
         if listen is not None:

@@ -107,7 +107,8 @@ class CornerNode:
         self.command_wait_s, self.sensor_wait_s = COMMAND_WAIT_S * scale, SENSOR_WAIT_S * scale
         self.shell.extra_summary["impl"] = args.impl
         self.joined_s = time.monotonic()
-        self.supervisor_heartbeat_s = codec.info("HB_SUPERVISOR").cycle_time_s * scale
+        # a supervisor not heard since joining counts as present for two of its heartbeat periods
+        self.supervisor_unknown_s = 2 * codec.info("HB_SUPERVISOR").cycle_time_s * scale
         self.inputs = CycleInputs()
         self.ready: int | None = None  # counter of a cycle whose sensors are complete
         self.ready_cycle = 0  # its CycleInputs.sensor_cycles (the counter wraps every 16 cycles)
@@ -151,7 +152,7 @@ class CornerNode:
         if self._recent_message("SUP_CMD") or self.shell.heard_recently("SUPERVISOR", self.presence_s):
             return True
         never_heard = "SUPERVISOR" not in self.shell.last_heard_s
-        return never_heard and time.monotonic() - self.joined_s < 2 * self.supervisor_heartbeat_s
+        return never_heard and time.monotonic() - self.joined_s < self.supervisor_unknown_s
 
     def _inputs_complete(self, counter: int, corners_waited_out: bool = False) -> bool:
         if not corners_waited_out and self._corner_setpoints_missing(counter):

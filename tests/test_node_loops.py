@@ -222,7 +222,7 @@ def test_a_corner_takes_the_supervisor_as_present_until_it_has_had_time_to_hear_
     node = corner_process.CornerNode(corner_process.parse_args(["--corner", "FL", "--bus", "virtual:presence"]))
     try:
         assert node._supervisor_present()  # just joined, nothing heard: unknown, so waited for
-        node.joined_s -= 2 * node.supervisor_heartbeat_s
+        node.joined_s -= node.supervisor_unknown_s
         assert not node._supervisor_present()  # two heartbeat periods without one: absent
         node.shell.last_heard_s["SUPERVISOR"] = time.monotonic()
         assert node._supervisor_present()
