@@ -2,6 +2,7 @@
 
     python benchmarks/chassis_tuning.py [--rounds N] [--out DIR]    search from ecu/calibration.toml's [chassis]
     python benchmarks/chassis_tuning.py --accommodation               search [chassis.accommodation] alone
+    python benchmarks/chassis_tuning.py --level-road                  search [chassis.level_road] alone
     python benchmarks/chassis_tuning.py --evaluate                    only print the current gains' figures
     python benchmarks/chassis_tuning.py --tradeoff --out DIR          the trade-off figure (training and test sets)
 
@@ -23,7 +24,10 @@ Search: coordinate search on the logarithm of each cost weight and filter time c
 x2, then x0.7 / x1.4), keeping a change only when J falls. ``--accommodation``: the same search
 over the cost weights used while a leak is isolated ([chassis.accommodation], started from its
 table or the fault-free weights), J on the training set's leak runs (the fault-free runs, and
-with them the isolation threshold, do not depend on it). The test set (T1, T2, fault-free T2) is printed beside, never
+with them the isolation threshold, do not depend on it). ``--level-road``: the same over
+[chassis.level_road] (the weights with a leak isolated on a road without roll, started from its
+table or the accommodation's), on the leak runs (in the training set the two chirps, the same
+road left and right, are where it acts). The test set (T1, T2, fault-free T2) is printed beside, never
 used by the search. Prints figures; asserts nothing; writes nothing unless --out.
 """
 
@@ -57,8 +61,11 @@ WEIGHTS = ("roll_weight", "roll_rate_weight", "pitch_rate_weight", "heave_rate_w
 # ISO C at 30 km/h reached 1.33 / 1.17; with the road preview and 1.15 it reached 1.29 / 1.10,
 # with 1.10 1.21 / 1.05)
 HEAVE_LIMIT, TYRE_LIMIT = 1.10, 1.05
+# the weight tables of the modes with a leak isolated ([chassis.accommodation], [chassis.level_road])
+MODE_TABLES = ("accommodation", "level_road")
 ESTIMATOR = ("road_time_constant_s", "body_rate_highpass_s", "body_attitude_blend_s", "body_rate_anchor_s",
-             "road_preview_s")
+             "road_preview_s", "road_roll_rate_scale_radps", "road_roll_lowpass_s", "road_roll_window_s",
+             "level_road_attitude_blend_s", "level_road_rate_anchor_s")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -143,7 +150,7 @@ class Evaluator:
         does (SAFETY x the largest fault-free score, the LPV's and this law's): a law whose currents
         raise the FDI's noise pays for it in later isolation."""
         calibration = dataclasses.replace(self.calibration, chassis=dict(self.calibration.chassis, **gains))
-        fault_free = tuple(sorted((k, v) for k, v in gains.items() if k != "accommodation"))
+        fault_free = tuple(sorted((k, v) for k, v in gains.items() if k not in MODE_TABLES))
         if fault_free not in self._threshold_cache:
             worst = max(max(fdi_thresholds.fault_free_scores(calibration, self.codec, "chassis").values()),
                         self._lpv_worst)
@@ -193,22 +200,21 @@ def leak_runs(scenarios):
     return [s for s in scenarios if s[3].corner]
 
 
-def search(ev: Evaluator, gains: dict, rounds: int, noise_seeds: int = 1, accommodation: bool = False) -> dict:
-    """Coordinate search (module docstring); ``accommodation``: over gains["accommodation"], on the leak runs."""
-    train = leak_runs(training_set(noise_seeds)) if accommodation else training_set(noise_seeds)
+def search(ev: Evaluator, gains: dict, rounds: int, noise_seeds: int = 1, mode: str | None = None) -> dict:
+    """Coordinate search (module docstring); ``mode`` (a MODE_TABLES name): over gains[mode], on the leak runs."""
+    train = leak_runs(training_set(noise_seeds)) if mode else training_set(noise_seeds)
     best, _ = evaluate(ev, gains, train)
-    print(f"start J = {best:.4f}" + (" (leak runs)" if accommodation else ""))
+    print(f"start J = {best:.4f}" + (" (leak runs)" if mode else ""))
     for factors in [(0.5, 2.0)] * rounds + [(0.7, 1.4)] * rounds:
-        for key in WEIGHTS if accommodation else WEIGHTS + ESTIMATOR:
-            table = gains["accommodation"] if accommodation else gains
+        for key in WEIGHTS if mode else WEIGHTS + ESTIMATOR:
+            table = gains[mode] if mode else gains
             for factor in factors:
                 value = table[key] * factor if table[key] > 0 else (0.1 if factor > 1 else 0.0)
-                trial = (dict(gains, accommodation=dict(table, **{key: value})) if accommodation
-                         else dict(gains, **{key: value}))
+                trial = dict(gains, **{mode: dict(table, **{key: value})}) if mode else dict(gains, **{key: value})
                 j, _ = evaluate(ev, trial, train)
                 if j < best - 1e-4:
                     best, gains = j, trial
-                    print(f"  {'accommodation.' if accommodation else ''}{key} -> {value:.4g}: J = {j:.4f}", flush=True)
+                    print(f"  {mode + '.' if mode else ''}{key} -> {value:.4g}: J = {j:.4f}", flush=True)
                     break
     return gains
 
@@ -260,24 +266,33 @@ def main(argv=None) -> int:
     parser.add_argument("--tradeoff", action="store_true", help="write the trade-off figure to --out")
     parser.add_argument("--out", default=None, metavar="DIR")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="start from this [chassis] value (accommodation.KEY: [chassis.accommodation]) "
+                        help="start from this [chassis] value (accommodation.KEY, level_road.KEY: "
+                             "[chassis.accommodation], [chassis.level_road]) "
                              "instead of the calibration's")
     parser.add_argument("--accommodation", action="store_true",
                         help="search only the weights used while a leak is isolated ([chassis.accommodation])")
+    parser.add_argument("--level-road", action="store_true",
+                        help="search only the weights used while a leak is isolated on a level road "
+                             "([chassis.level_road])")
     parser.add_argument("--training-only", action="store_true", help="do not print the test set")
     parser.add_argument("--noise-seeds", type=int, default=1, metavar="N",
                         help="accelerometer-noise realisations per training run (default 1)")
     args = parser.parse_args(argv)
     if args.noise_seeds < 1:
         parser.error("--noise-seeds must be >= 1")
+    if args.accommodation and args.level_road:
+        parser.error("--accommodation and --level-road search different tables: give one")
     ev = Evaluator()
     gains = {k: ev.calibration.chassis[k] for k in WEIGHTS + ESTIMATOR}
     gains["accommodation"] = {k: ev.calibration.chassis.get("accommodation", {}).get(k, gains[k]) for k in WEIGHTS}
+    gains["level_road"] = {k: ev.calibration.chassis.get("level_road", {}).get(k, gains["accommodation"][k])
+                           for k in WEIGHTS}
     for item in args.set:
         key, _, value = item.partition("=")
-        table, name = (gains["accommodation"], key.partition(".")[2]) if key.startswith("accommodation.") else (gains, key)
+        mode, _, name = key.partition(".")
+        table, name = (gains[mode], name) if mode in MODE_TABLES else (gains, key)
         known = table if table is not gains else ev.calibration.chassis
-        if name not in known or name == "accommodation":
+        if name not in known or name in MODE_TABLES:
             parser.error(f"unknown [chassis] key {key!r}")
         try:
             table[name] = float(value)
@@ -287,7 +302,8 @@ def main(argv=None) -> int:
         tradeoff(ev, gains, Path(args.out or "chassis_out"))
         return 0
     if not args.evaluate:
-        gains = search(ev, gains, args.rounds, args.noise_seeds, args.accommodation)
+        mode = "accommodation" if args.accommodation else "level_road" if args.level_road else None
+        gains = search(ev, gains, args.rounds, args.noise_seeds, mode)
         print("chosen weights:", json.dumps(gains))
     sets = [("training set", training_set(args.noise_seeds))]
     if not args.training_only:

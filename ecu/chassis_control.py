@@ -32,6 +32,25 @@ included, within what each semi-active damper can deliver. Three pure pieces:
     leak the earlier estimator, leaking the attitude towards level, was 1.8 mrad off on average
     against a roll of 2.6 mrad RMS);
   - unsprung positions and rates from the body corners and the measured z_def, zdot_def.
+  - the **level-road schedule** of the roll channel: the road's roll rate is the body's inertial
+    roll rate (the momentum integral: over a period it does not drift) less its roll rate over the
+    road plane, low-passed (``road_roll_lowpass_s``: the difference's noise rises with frequency,
+    the road's roll rate does not); its mean square over ``road_roll_window_s`` against
+    ``road_roll_rate_scale_radps``
+    sets a share s (1 up to scale^2, 0 from twice that, linear between; it starts at 0, a road with
+    roll). With s the roll channel's blend and anchor move to ``level_road_attitude_blend_s`` /
+    ``level_road_rate_anchor_s``: on a road without roll (the same profile left and right, as a
+    chirp on both tracks) the roll over the road plane is the absolute roll, measured by the
+    deflections without drift, where the inertial filter random-walks on accelerometer noise
+    (open loop on T1 with 0/6 A currents and one LSB of noise: roll error 0.09 mrad RMS against 1.40). Measured in
+    closed loop, low-passed at 0.02 s: road roll rate RMS 0.0007 on T1, 0.0018-0.0033 rad/s on the
+    noisy chirps, 0.012-0.022 on ISO A (20-90 km/h), 0.031 on ISO B at 30 km/h (without the
+    low-pass 0.003-0.008 against 0.017-0.055: ISO A at 20 km/h overlapped a scale that took the
+    chirps), so the calibration's scale leaves every road with roll at s = 0, the inertial
+    filter value for value. With a leak isolated the law's QP moves the same way, from the
+    accommodation's towards the ``[chassis.level_road]`` weights (H and g interpolated: the
+    cost (1 - s) J_accommodation + s J_level_road): strong roll feedback, affordable only where
+    the roll estimate does not drift.
   A model-based Kalman filter was tried first and dropped: at 0..6 A bang-bang currents the MR
   force inside a period is far from its sample-time value, and its roll-rate estimate correlated
   0.84-0.91 with the truth in closed loop (this estimator: 0.998, open loop on ISO C with 0/6 A).
@@ -109,12 +128,19 @@ WEIGHT_KEYS = ("roll_weight", "roll_rate_weight", "pitch_rate_weight", "heave_ra
                "roll_acc_weight", "pitch_acc_weight", "tyre_force_weight", "force_weight")
 GAIN_KEYS = WEIGHT_KEYS + ("road_time_constant_s", "body_rate_highpass_s", "body_attitude_blend_s",
                            "body_rate_anchor_s", "rho1_floor",
-                           "horizon_steps", "qp_passes", "qp_sweeps", "road_preview_s")
+                           "horizon_steps", "qp_passes", "qp_sweeps", "road_preview_s",
+                           "road_roll_rate_scale_radps", "road_roll_lowpass_s", "road_roll_window_s",
+                           "level_road_attitude_blend_s",
+                           "level_road_rate_anchor_s")
 # the front road estimates kept for the rear axle's preview: the rear wheels see them one
 # wheelbase / speed later, so this history bounds the lowest speed with a preview
 # (3.67 m wheelbase: 1.5 s holds down to 8.8 km/h)
 PREVIEW_HISTORY_S = 1.5
 INTEGER_KEYS = ("horizon_steps", "qp_passes", "qp_sweeps")
+# the level-road schedule starts on a road with roll: the road roll rate's mean square at
+# ROAD_ROLL_START x its scale^2 (share 0), which a level road takes ln(10 / 2) windows to decay
+# to the first share above 0
+ROAD_ROLL_START = 10.0
 # the weight of each cost output (``_output_map``'s names)
 OUTPUT_WEIGHT = {"roll": "roll_weight", "roll_rate": "roll_rate_weight", "pitch_rate": "pitch_rate_weight",
                  "heave_rate": "heave_rate_weight", "heave_acc": "heave_acc_weight", "roll_acc": "roll_acc_weight",
@@ -143,14 +169,30 @@ class ChassisGains:
     qp_passes: int  # box QPs per cycle, each with the intervals re-predicted along the previous pass's plan
     qp_sweeps: int  # coordinate-descent sweeps per QP
     road_preview_s: float  # how far past the horizon the rear road preview enters the cost-to-go (0: no preview)
+    # the level-road schedule (estimate_state): the road's roll rate, measured as the inertial roll
+    # rate less the rate over the road plane (mean square over road_roll_window_s), against this
+    # scale sets the share s (1 up to scale^2, 0 from 2 scale^2, linear between) of the level-road roll filter and,
+    # with a leak isolated, of the [chassis.level_road] weights (0: off, s = 0)
+    road_roll_rate_scale_radps: float
+    road_roll_lowpass_s: float  # first-order low-pass of the road roll rate before its mean square
+    road_roll_window_s: float
+    level_road_attitude_blend_s: float  # the roll channel's attitude blend on a level road (s = 1)
+    level_road_rate_anchor_s: float  # and its rate anchor (0: none)
     # [chassis.accommodation]: cost weights that replace the above while a leak is isolated (the
     # fault-accommodation schedule: the paper's LPV accommodation, here on the chassis law's cost)
     accommodation: tuple[tuple[str, float], ...] = ()
+    # [chassis.level_road]: cost weights that replace the accommodation's while a leak is isolated
+    # on a road without roll (share s of the level-road schedule)
+    level_road: tuple[tuple[str, float], ...] = ()
 
-    def weights(self, accommodating: bool) -> dict[str, float]:
-        """The cost weights by name: the fault-free ones, or with a leak isolated the accommodation's."""
+    def weights(self, accommodating: bool, level_road: bool = False) -> dict[str, float]:
+        """The cost weights by name: the fault-free ones, or with a leak isolated the accommodation's,
+        on a level road (``level_road``) with [chassis.level_road]'s in their place."""
         weights = {key: getattr(self, key) for key in WEIGHT_KEYS}
-        return dict(weights, **dict(self.accommodation)) if accommodating else weights
+        if not accommodating:
+            return weights
+        weights.update(self.accommodation)
+        return dict(weights, **dict(self.level_road)) if level_road else weights
 
     @classmethod
     def from_table(cls, table: dict | None) -> "ChassisGains":
@@ -167,7 +209,8 @@ class ChassisGains:
             if key in INTEGER_KEYS and value != int(value):
                 raise CalibrationError(f"calibration [chassis] {key} must be a whole number, got {value!r}")
             values[key] = int(value) if key in INTEGER_KEYS else float(value)
-        for key in ("road_time_constant_s", "body_rate_highpass_s", "body_attitude_blend_s"):
+        for key in ("road_time_constant_s", "body_rate_highpass_s", "body_attitude_blend_s", "road_roll_lowpass_s",
+                    "road_roll_window_s", "level_road_attitude_blend_s"):
             if values[key] <= 0:
                 raise CalibrationError(f"calibration [chassis] {key} must be > 0")
         if values["rho1_floor"] >= 1.0:
@@ -175,18 +218,23 @@ class ChassisGains:
         for key in INTEGER_KEYS:
             if values[key] < 1:
                 raise CalibrationError(f"calibration [chassis] {key} must be >= 1")
-        overrides = table.get("accommodation", {})
-        if not isinstance(overrides, dict):
-            raise CalibrationError("calibration [chassis] accommodation must be a table ([chassis.accommodation])")
-        unknown = sorted(set(overrides) - set(WEIGHT_KEYS))
-        if unknown:
-            raise CalibrationError(f"calibration [chassis.accommodation] {', '.join(unknown)}: only cost weights "
-                                   f"({', '.join(WEIGHT_KEYS)}) can change while a leak is isolated")
-        for key, value in overrides.items():
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0:
-                raise CalibrationError(f"calibration [chassis.accommodation] {key} must be a number >= 0, got {value!r}")
-        accommodation = tuple((key, float(overrides[key])) for key in WEIGHT_KEYS if key in overrides)
-        return cls(**values, accommodation=accommodation)
+        tables = {name: _weight_overrides(table, name) for name in ("accommodation", "level_road")}
+        return cls(**values, **tables)
+
+
+def _weight_overrides(table: dict, name: str) -> tuple[tuple[str, float], ...]:
+    """[chassis.NAME]: cost weights that replace others in a mode (checked: names and values)."""
+    overrides = table.get(name, {})
+    if not isinstance(overrides, dict):
+        raise CalibrationError(f"calibration [chassis] {name} must be a table ([chassis.{name}])")
+    unknown = sorted(set(overrides) - set(WEIGHT_KEYS))
+    if unknown:
+        raise CalibrationError(f"calibration [chassis.{name}] {', '.join(unknown)}: only cost weights "
+                               f"({', '.join(WEIGHT_KEYS)}) can change while a leak is isolated")
+    for key, value in overrides.items():
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0:
+            raise CalibrationError(f"calibration [chassis.{name}] {key} must be a number >= 0, got {value!r}")
+    return tuple((key, float(overrides[key])) for key in WEIGHT_KEYS if key in overrides)
 
 
 @dataclass(frozen=True)
@@ -224,6 +272,10 @@ class ChassisDesign:
     rate_leak: float  # per-period factor of the body-rate integrator
     attitude_blend: float
     rate_anchor: float  # per-period gain from the attitude filter's innovation to the rates, Ts / tau^2
+    level_road_blend: float  # the roll channel's attitude_blend on a level road
+    level_road_anchor: float  # and its rate_anchor
+    road_roll_lowpass: float  # per-period factor of the road roll rate's low-pass
+    road_roll_decay: float  # per-period factor of the road roll rate's mean square
     F: np.ndarray  # 18x18 augmented transition (road: leaky random walk)
     G: np.ndarray  # 18x4 per A of rho1*I (MR force / fc)
     Gf: np.ndarray  # 18x4 per N of lost force
@@ -231,6 +283,7 @@ class ChassisDesign:
     zdefdot_rows: np.ndarray  # 4x18
     cost: HorizonCost  # the fault-free weights'
     accommodation_cost: HorizonCost  # while a leak is isolated ([chassis.accommodation]; else ``cost``)
+    level_road_cost: HorizonCost  # the same on a level road ([chassis.level_road]; else ``accommodation_cost``)
     # predicted z_def and zdot_def at t_k+1+i, i = 0..N-1: M_state [x; w] + M_input V + M_lost D
     zdef_plan: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
     zdefdot_plan: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
@@ -254,12 +307,16 @@ class ChassisState:
     plan: np.ndarray  # last cycle's V (4N), the warm start of this cycle's QP once shifted by a period
     front_road_m: np.ndarray  # history_steps x 2: the estimated road under FL, FR, newest last
     front_road_count: int  # how many of those are estimates (the rest: before the first cycle)
+    over_road: np.ndarray  # heave (m), roll, pitch (rad) over the road plane at t_k-1
+    road_roll_rate_radps: float  # the road's roll rate, low-passed (the level-road schedule)
+    road_roll_ms: float  # its mean square ((rad/s)^2)
 
 
 @dataclass(frozen=True, slots=True)
 class ChassisOutput:
     command_n: np.ndarray  # per corner: MR force at full authority for cycle k+1 (SUP_CMD)
     x_estimate: np.ndarray  # augmented state at t_k
+    level_road_share: float  # s of the level-road schedule at t_k (0: a road with roll, 1: level)
 
 
 def _output_map(cal: Calibration, model) -> tuple[np.ndarray, np.ndarray, list[str]]:
@@ -346,6 +403,8 @@ def make_design(calibration: Calibration) -> ChassisDesign:
 
     cost, zdef_plan, zdefdot_plan = horizon_cost(gains.weights(accommodating=False))
     accommodation_cost = horizon_cost(gains.weights(accommodating=True))[0] if gains.accommodation else cost
+    level_road_cost = (horizon_cost(gains.weights(accommodating=True, level_road=True))[0] if gains.level_road
+                       else accommodation_cost)
     corner_map = np.column_stack([np.ones(4), [-v["tf_m"], v["tf_m"], -v["tr_m"], v["tr_m"]],
                                   [v["lf_m"], v["lf_m"], -v["lr_m"], -v["lr_m"]]])
     corner_pinv = np.linalg.pinv(corner_map)
@@ -358,8 +417,11 @@ def make_design(calibration: Calibration) -> ChassisDesign:
         inertia @ corner_pinv, corner_pinv, -least_norm, np.eye(4) - least_norm @ corner_map.T, np.linalg.inv(inertia + corner_map.T @ np.diag(mus) @ corner_map),
         float(np.exp(-ts / gains.body_rate_highpass_s)),
         float(np.exp(-ts / gains.body_attitude_blend_s)),
-        ts / gains.body_rate_anchor_s ** 2 if gains.body_rate_anchor_s > 0 else 0.0, F, G, Gf,
-        zdef_rows, zdefdot_rows, cost, accommodation_cost, zdef_plan, zdefdot_plan,
+        ts / gains.body_rate_anchor_s ** 2 if gains.body_rate_anchor_s > 0 else 0.0,
+        float(np.exp(-ts / gains.level_road_attitude_blend_s)),
+        ts / gains.level_road_rate_anchor_s ** 2 if gains.level_road_rate_anchor_s > 0 else 0.0,
+        float(np.exp(-ts / gains.road_roll_lowpass_s)), float(np.exp(-ts / gains.road_roll_window_s)), F, G, Gf,
+        zdef_rows, zdefdot_rows, cost, accommodation_cost, level_road_cost, zdef_plan, zdefdot_plan,
         v["lf_m"] + v["lr_m"], preview_steps, int(round(PREVIEW_HISTORY_S / ts)), lam, road_input)
 
 
@@ -423,7 +485,8 @@ def _condense(F, G, D, E, Q, N, R, P, horizon, preview, zdef_rows, zdefdot_rows)
 
 def initial_state(design: ChassisDesign) -> ChassisState:
     return ChassisState(np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(4), np.zeros(4),
-                        np.zeros(4 * design.gains.horizon_steps), np.zeros((design.history_steps, 2)), 0)
+                        np.zeros(4 * design.gains.horizon_steps), np.zeros((design.history_steps, 2)), 0,
+                        np.zeros(3), 0.0, ROAD_ROLL_START * design.gains.road_roll_rate_scale_radps ** 2)
 
 
 def rear_road_preview(design: ChassisDesign, front_road_m: np.ndarray, front_road_count: int, rear_road_m: np.ndarray,
@@ -461,8 +524,11 @@ def rho1(design: ChassisDesign, zdef_m, zdefdot_mps) -> np.ndarray:
 
 
 def estimate_state(design: ChassisDesign, state: ChassisState, sensors: np.ndarray, held_currents_a: np.ndarray,
-                   lost_force_n: np.ndarray, r1: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Augmented state at t_k; the new body rates, attitude and tyre loads (module docstring).
+                   lost_force_n: np.ndarray, r1: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                                                        np.ndarray, float, float]:
+    """Augmented state at t_k; the new body rates, attitude, tyre loads, attitude over the road
+    plane, the road's roll rate (low-passed) and its mean square, and the level-road share s
+    (module docstring).
 
     Body rates by momentum: over [t_k-1, t_k] the suspension's impulse on the body is the tyres'
     impulse plus the wheels' momentum change (eq. 1a-1d), J dv = B (int F_t dt + m_us d zdot_us),
@@ -493,19 +559,36 @@ def estimate_state(design: ChassisDesign, state: ChassisState, sensors: np.ndarr
     # road plane, z_s - z_r = z_def + F_t / k_t at each corner (the mean level an MR damper's
     # rectified force sets, which no inertial sensor sees)
     over_road = design.attitude_from_corners @ (zdef + tyre_force / design.kt_npm)
-    predicted = state.body_attitude + 0.5 * design.ts_s * (state.body_rate + rate)
-    attitude = design.attitude_blend * predicted + (1.0 - design.attitude_blend) * over_road
+    step = 0.5 * design.ts_s * (state.body_rate + rate)
+    predicted = state.body_attitude + step
+    # the level-road schedule: the road's roll rate is the body's (momentum, no drift over a
+    # period) less its rate over the road plane; its mean square against the scale sets how far
+    # the roll channel trusts the attitude over the road plane, which on a road without roll is
+    # the absolute roll (no drift; with roll it is not, and the inertial filter stays)
+    first = state.front_road_count == 0
+    measured = 0.0 if first else (step[1] - (over_road[1] - state.over_road[1])) / design.ts_s
+    # low-passed first: the noise of the difference (quantised deflections, accelerometer noise in
+    # the momentum) rises with frequency, the road's roll rate does not
+    road_roll_rate = design.road_roll_lowpass * state.road_roll_rate_radps + (1.0 - design.road_roll_lowpass) * measured
+    road_roll_ms = design.road_roll_decay * state.road_roll_ms + (1.0 - design.road_roll_decay) * road_roll_rate ** 2
+    scale2 = design.gains.road_roll_rate_scale_radps ** 2
+    share = min(max(2.0 - road_roll_ms / scale2, 0.0), 1.0) if scale2 > 0 else 0.0
+    blend = np.full(3, design.attitude_blend)
+    anchor = np.full(3, design.rate_anchor)
+    blend[1] = (1.0 - share) * design.attitude_blend + share * design.level_road_blend
+    anchor[1] = (1.0 - share) * design.rate_anchor + share * design.level_road_anchor
+    attitude = blend * predicted + (1.0 - blend) * over_road
     # the same innovation anchors the rates (second-order complementary filter): a drift of the
     # momentum integral, which random-walks on accelerometer noise, would otherwise enter the
     # attitude as drift x blend time constant
-    rate = rate + design.rate_anchor * (over_road - predicted)
+    rate = rate + anchor * (over_road - predicted)
     corner_pos, corner_vel = design.corner_map @ attitude, design.corner_map @ rate
     x = np.empty(N_AUG)
     x[BODY], x[BODY_RATE] = attitude, rate
     x[Z_US] = corner_pos - zdef
     x[Z_US_RATE] = corner_vel - zdefdot
     x[ROAD] = x[Z_US] - tyre_force / design.kt_npm
-    return x, rate, attitude, tyre_loads
+    return x, rate, attitude, tyre_loads, over_road, (road_roll_rate, road_roll_ms), share
 
 
 @numba.njit(cache=True)
@@ -542,7 +625,8 @@ def chassis_step(design: ChassisDesign, state: ChassisState, sensors: np.ndarray
     d = design.damper
     zdef, zdefdot = sensors[ZDEF], sensors[ZDEFDOT]
     r1 = rho1(design, zdef, zdefdot)
-    x_now, rate, attitude, tyre_loads = estimate_state(design, state, sensors, held_currents_a, lost_force_n, r1)
+    x_now, rate, attitude, tyre_loads, over_road, road_roll, share = estimate_state(
+        design, state, sensors, held_currents_a, lost_force_n, r1)
     # forces over [t_k, t_k+1): the corners turn last cycle's command into setpoints with rho1(t_k);
     # with a current lag the mean current over the period follows from the current at t_k
     floor = design.gains.rho1_floor
@@ -567,7 +651,14 @@ def chassis_step(design: ChassisDesign, state: ChassisState, sensors: np.ndarray
     state_lag = np.concatenate([x_next, w_next])
     horizon = design.gains.horizon_steps
     alpha_plan, share_lost = np.tile(alpha, horizon), np.tile(1.0 - alpha, horizon)
-    cost = design.accommodation_cost if np.any(alpha < 1.0) else design.cost  # a leak isolated
+    cost = design.cost
+    if np.any(alpha < 1.0):  # a leak isolated: the accommodation's cost, on a level road towards level_road_cost's
+        cost = design.accommodation_cost
+        if share > 0 and design.level_road_cost is not cost:
+            level = design.level_road_cost
+            cost = HorizonCost(*((1.0 - share) * a + share * b for a, b in
+                                 zip((cost.H, cost.g_state, cost.g_lost, cost.g_road),
+                                     (level.H, level.g_state, level.g_lost, level.g_road))))
     plan = np.concatenate([state.plan[4:], state.plan[-4:]])
     lost = np.zeros(4 * horizon)
     zdef_state = design.zdef_plan[0] @ state_lag + design.zdef_plan[3] @ road_plan
@@ -583,5 +674,6 @@ def chassis_step(design: ChassisDesign, state: ChassisState, sensors: np.ndarray
     v = plan[:4]
     delivered = d.fc_npa * v  # the MR force of each damper's setpoint at the predicted motion
     command = np.where(alpha > 0, delivered / np.where(alpha > 0, alpha, 1.0), 0.0)  # at full authority
-    return (ChassisState(rate, attitude, tyre_loads, zdefdot.copy(), command, plan, front_road, front_count),
-            ChassisOutput(command, x_now))
+    return (ChassisState(rate, attitude, tyre_loads, zdefdot.copy(), command, plan, front_road, front_count,
+                         over_road, *road_roll),
+            ChassisOutput(command, x_now, share))

@@ -85,12 +85,12 @@ def test_the_condensed_horizon_qp_is_the_simulated_cost():
     assert np.ptp(offsets) < 1e-9 * max(1.0, abs(offsets[0]))
 
 
-def _bang_bang_run(design, road, speed_mps, cycles=None, alpha=None):
+def _bang_bang_run(design, road, speed_mps, cycles=None, alpha=None, noise=None, duration_s=6.0):
     """Open loop on ``road``, currents switching between 0 and 6 A; per cycle the law's state,
     output, and the true augmented state (the plant's, and its road); ``alpha``: the dampers'
-    remaining shares the law is told (1: no leak isolated)."""
+    remaining shares the law is told (1: no leak isolated); ``noise``: the sensors' (SensorNoise)."""
     alpha = np.ones(4) if alpha is None else alpha
-    sim = PlantSimulation(road, 6.0)
+    sim = PlantSimulation(road, duration_s, **({"noise": noise, "seed": 3} if noise is not None else {}))
     lsb = supervisor_ecu.WireScales.from_codec(CODEC).sensor_lsb
     rng = np.random.default_rng(0)
     state, chassis = sim.initial_state(), chassis_control.initial_state(design)
@@ -163,8 +163,8 @@ def test_the_attitude_over_the_road_needs_no_damper_model():
                               rng.normal(0, 0.2, 4)])
     state = dataclasses.replace(chassis_control.initial_state(DESIGN), body_attitude=np.array([0.01, 0.002, -0.001]))
     r1 = chassis_control.rho1(DESIGN, sensors[chassis_control.ZDEF], sensors[chassis_control.ZDEFDOT])
-    x_a, _, attitude_a, _ = chassis_control.estimate_state(DESIGN, state, sensors, np.zeros(4), np.zeros(4), r1)
-    x_b, _, attitude_b, _ = chassis_control.estimate_state(DESIGN, state, sensors, np.array([6.0, 0.0, 3.0, 1.0]),
+    x_a, _, attitude_a, *_ = chassis_control.estimate_state(DESIGN, state, sensors, np.zeros(4), np.zeros(4), r1)
+    x_b, _, attitude_b, *_ = chassis_control.estimate_state(DESIGN, state, sensors, np.array([6.0, 0.0, 3.0, 1.0]),
                                                            np.array([800.0, 0.0, 0.0, 0.0]), r1)
     assert attitude_b == pytest.approx(attitude_a, abs=1e-15)
     road_change = x_b[chassis_control.ROAD] - x_a[chassis_control.ROAD]
@@ -184,12 +184,12 @@ def test_the_rate_anchor_keeps_a_rate_drift_out_of_the_attitude():
     sensors[chassis_control.ACC_S] = 0.01 * np.array([1.0, -1.0, 1.0, -1.0])  # left up, right down
     steady = {}
     for anchor in (gains.body_rate_anchor_s, 0.0):
-        design = _design_with(body_rate_anchor_s=anchor)
+        design = _design_with(body_rate_anchor_s=anchor, road_roll_rate_scale_radps=0.0)  # the inertial filter
         state = chassis_control.initial_state(design)
         r1 = chassis_control.rho1(design, sensors[chassis_control.ZDEF], sensors[chassis_control.ZDEFDOT])
         for _ in range(int(120 / design.ts_s)):
-            _, rate, attitude, loads = chassis_control.estimate_state(design, state, sensors, np.zeros(4),
-                                                                       np.zeros(4), r1)
+            _, rate, attitude, loads, *_ = chassis_control.estimate_state(design, state, sensors, np.zeros(4),
+                                                                           np.zeros(4), r1)
             state = dataclasses.replace(state, body_rate=rate, body_attitude=attitude, tyre_loads=loads)
         steady[anchor] = (rate[1], attitude[1])
     hp, blend, tau = gains.body_rate_highpass_s, gains.body_attitude_blend_s, gains.body_rate_anchor_s
@@ -198,6 +198,38 @@ def test_the_rate_anchor_keeps_a_rate_drift_out_of_the_attitude():
     assert abs(without[0]) > 1e-3  # the bias drives the unanchored rate
     assert with_anchor[0] / without[0] == pytest.approx(expected, rel=0.1)
     assert with_anchor[1] / without[1] == pytest.approx(expected, rel=0.1)
+
+
+def _estimates(design, road, noise=None):
+    """Open loop (``_bang_bang_run``, 8 s): estimated and true augmented states, the level-road share."""
+    rows = [(out.x_estimate, true_x, out.level_road_share)
+            for _, out, true_x in _bang_bang_run(design, road, 0.0, noise=noise, duration_s=8.0)]
+    return tuple(np.array(column) for column in zip(*rows))
+
+
+def test_on_a_road_without_roll_the_level_road_filter_takes_the_roll_over_the_road_plane():
+    """The level-road schedule (road_roll_rate_scale_radps): on T1 (the same chirp left and right)
+    with one LSB of accelerometer noise the share goes to 1 and the roll estimate, now the roll
+    over the road plane, is within a quarter of the inertial filter's error (measured 0.09 against
+    1.40 mrad RMS: the momentum integral random-walks on the noise); on ISO C, whose tracks differ,
+    the share stays 0 and the estimates are the inertial filter's, value for value."""
+    noise = SensorNoise(acc_s=0.016, acc_us=0.08)
+    scale = CALIBRATION.chassis["road_roll_rate_scale_radps"]
+    assert scale > 0
+    level, inertial = _design_with(), _design_with(road_roll_rate_scale_radps=0.0)
+    t1 = road_from_spec("T1", 30.0, 3.67, 8.0, 0)
+    est, true_x, share = _estimates(level, t1, noise)
+    est_inertial, _, share_inertial = _estimates(inertial, t1, noise)
+    assert np.all(share_inertial == 0.0)
+    assert share[400:].mean() > 0.95  # after 2 s
+    error = lambda e: np.sqrt(np.mean((e[400:, chassis_control.ROLL] - true_x[400:, chassis_control.ROLL]) ** 2))
+    assert np.sqrt(np.mean(true_x[400:, chassis_control.ROLL] ** 2)) > 5e-3  # the currents do roll the car
+    assert error(est) < 0.25 * error(est_inertial)
+    iso = road_from_spec("iso8608:C", 30.0, 3.67, 8.0, 5)
+    est, _, share = _estimates(level, iso, noise)
+    est_inertial, _, _ = _estimates(inertial, iso, noise)
+    assert np.all(share == 0.0)
+    assert np.array_equal(est, est_inertial)
 
 
 def _preview_design(seconds: float):
@@ -239,8 +271,9 @@ def test_without_a_speed_the_preview_law_is_the_law_without_one():
 
 
 def _design_with(**chassis):
-    """The design of the calibration's [chassis] without its accommodation table, with these changes."""
-    table = {k: v for k, v in CALIBRATION.chassis.items() if k != "accommodation"}
+    """The design of the calibration's [chassis] without its accommodation and level-road tables,
+    with these changes."""
+    table = {k: v for k, v in CALIBRATION.chassis.items() if k not in ("accommodation", "level_road")}
     return chassis_control.make_design(dataclasses.replace(CALIBRATION, chassis=dict(table, **chassis)))
 
 
@@ -269,6 +302,25 @@ def test_the_accommodation_weights_act_only_while_a_leak_is_isolated():
 def test_a_bad_accommodation_table_is_one_clear_error(table, message):
     with pytest.raises(CalibrationError, match=message):
         _design_with(accommodation=table)
+    with pytest.raises(CalibrationError, match=message.replace("accommodation", "level_road")):
+        _design_with(level_road=table)
+
+
+def test_the_level_road_weights_act_only_with_a_leak_isolated_on_a_road_without_roll():
+    """[chassis.level_road]: on ISO C (share 0) with a leak isolated the accommodation's law,
+    command for command; on T1 (share 1 after the start) it is another law; with every damper
+    healthy the table changes nothing."""
+    changed = {"roll_weight": 16.0 * CALIBRATION.chassis["roll_weight"]}
+    leak = np.array([0.5, 1.0, 1.0, 1.0])
+    designs = {"without": _design_with(), "with": _design_with(level_road=changed)}
+    for name, seconds in (("iso8608:C", 4.0), ("T1", 4.0)):
+        road = road_from_spec(name, 30.0, 3.67, 6.0, 5)
+        runs = {(key, tuple(alpha)): np.array([out.command_n for _, out, _ in _bang_bang_run(
+            design, road, 0.0, int(seconds / design.ts_s), alpha)])
+            for key, design in designs.items() for alpha in (np.ones(4), leak)}
+        assert np.array_equal(runs["with", (1.0,) * 4], runs["without", (1.0,) * 4])
+        same = np.array_equal(runs["with", tuple(leak)], runs["without", tuple(leak)])
+        assert same == (name == "iso8608:C")
 
 
 def test_a_chassis_force_the_damper_cannot_make_gives_zero_current():
