@@ -11,7 +11,7 @@ the plant changes: the passive reference runs with the same --plant-param set):
   with the MR current lag (plant damper_tau_s = 0.015, the ECU calibration's
   current_time_constant_s = 0.015), the test set also with ECUs unaware of the lag, and with the
   calibration off the truth (plant ms_kg = 2235, kt_npm = 210000; the ECUs keep Table I);
-* T2 with the leak at each corner;
+* T1 and T2 with the leak at each corner;
 and the isolation (corner, delay after onset, false alarms) and the F_hat error.
 Prints a table; asserts nothing.
 """
@@ -56,7 +56,8 @@ def scenarios():
 
 
 def corner_scenarios():
-    return [(f"T2 {c}0.2@1.5", "T2", 30.0, 6.0, LeakFault(c, 0.2, 1.5)) for c in ("FR", "RL", "RR")]
+    return ([(f"T1 {c}0.5", "T1", 30.0, 20.0, LeakFault(c, 0.5, 0.0)) for c in ("FR", "RL", "RR")]
+            + [(f"T2 {c}0.2@1.5", "T2", 30.0, 6.0, LeakFault(c, 0.2, 1.5)) for c in ("FR", "RL", "RR")])
 
 
 def run(bench, passive, spec, kmh, duration, fault, plant, noise):

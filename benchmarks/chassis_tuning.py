@@ -233,8 +233,8 @@ def tradeoff(ev: Evaluator, gains: dict, out: Path) -> None:
         points = []
         for s in scales:
             scaled = {key: gains[key] * s for key in ("heave_acc_weight", "tyre_force_weight")}
-            trial = dict(gains, **scaled, accommodation=dict(
-                gains["accommodation"], **{key: gains["accommodation"][key] * s for key in scaled}))
+            trial = dict(gains, **scaled, **{mode: dict(gains[mode], **{key: gains[mode][key] * s for key in scaled})
+                                             for mode in MODE_TABLES})
             _, rows = evaluate(ev, trial, scenarios)
             points.append([np.mean([r[k] for r in rows]) for k in ("roll", "heave", "tyre")])
         points = np.array(points)
