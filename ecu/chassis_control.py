@@ -654,8 +654,10 @@ def chassis_step(design: ChassisDesign, state: ChassisState, sensors: np.ndarray
     cost = design.cost
     if np.any(alpha < 1.0):  # a leak isolated: the accommodation's cost, on a level road towards level_road_cost's
         cost = design.accommodation_cost
-        if share > 0 and design.level_road_cost is not cost:
-            level = design.level_road_cost
+        level = design.level_road_cost
+        if share >= 1.0:  # (the interpolation's value at s = 1, without its arithmetic)
+            cost = level
+        elif share > 0 and level is not cost:
             cost = HorizonCost(*((1.0 - share) * a + share * b for a, b in
                                  zip((cost.H, cost.g_state, cost.g_lost, cost.g_road),
                                      (level.H, level.g_state, level.g_lost, level.g_road))))
