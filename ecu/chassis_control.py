@@ -36,13 +36,13 @@ included, within what each semi-active damper can deliver. Three pure pieces:
     roll rate (the momentum integral: over a period it does not drift) less its roll rate over the
     road plane, low-passed (``road_roll_lowpass_s``: the difference's noise rises with frequency,
     the road's roll rate does not); its mean square over ``road_roll_window_s`` against
-    ``road_roll_rate_scale_radps``
-    sets a share s (1 up to scale^2, 0 from twice that, linear between; it starts at 0, a road with
-    roll). With s the roll channel's blend and anchor move to ``level_road_attitude_blend_s`` /
-    ``level_road_rate_anchor_s``: on a road without roll (the same profile left and right, as a
-    chirp on both tracks) the roll over the road plane is the absolute roll, measured by the
-    deflections without drift, where the inertial filter random-walks on accelerometer noise
-    (open loop on T1 with 0/6 A currents and one LSB of noise: roll error 0.09 mrad RMS against 1.40). Measured in
+    ``road_roll_rate_scale_radps`` sets a share s (mean square up to scale^2: 1, from twice that:
+    0, linear between; it starts at 0, a road with roll). With s the roll channel's blend and
+    anchor move to ``level_road_attitude_blend_s`` / ``level_road_rate_anchor_s``: on a road
+    without roll (the same profile left and right, as a chirp on both tracks) the roll over the
+    road plane is the absolute roll, measured by the deflections without drift, where the inertial
+    filter random-walks on accelerometer noise (open loop on T1 with 0/6 A currents and one LSB
+    of noise: roll error 0.09 mrad RMS against 1.40). Measured in
     closed loop, low-passed at 0.02 s: road roll rate RMS 0.0007 on T1, 0.0018-0.0033 rad/s on the
     noisy chirps, 0.012-0.022 on ISO A (20-90 km/h), 0.031 on ISO B at 30 km/h (without the
     low-pass 0.003-0.008 against 0.017-0.055: ISO A at 20 km/h overlapped a scale that took the
@@ -130,8 +130,7 @@ GAIN_KEYS = WEIGHT_KEYS + ("road_time_constant_s", "body_rate_highpass_s", "body
                            "body_rate_anchor_s", "rho1_floor",
                            "horizon_steps", "qp_passes", "qp_sweeps", "road_preview_s",
                            "road_roll_rate_scale_radps", "road_roll_lowpass_s", "road_roll_window_s",
-                           "level_road_attitude_blend_s",
-                           "level_road_rate_anchor_s")
+                           "level_road_attitude_blend_s", "level_road_rate_anchor_s")
 # the front road estimates kept for the rear axle's preview: the rear wheels see them one
 # wheelbase / speed later, so this history bounds the lowest speed with a preview
 # (3.67 m wheelbase: 1.5 s holds down to 8.8 km/h)
@@ -171,8 +170,8 @@ class ChassisGains:
     road_preview_s: float  # how far past the horizon the rear road preview enters the cost-to-go (0: no preview)
     # the level-road schedule (estimate_state): the road's roll rate, measured as the inertial roll
     # rate less the rate over the road plane (mean square over road_roll_window_s), against this
-    # scale sets the share s (1 up to scale^2, 0 from 2 scale^2, linear between) of the level-road roll filter and,
-    # with a leak isolated, of the [chassis.level_road] weights (0: off, s = 0)
+    # scale sets the share s (1 up to scale^2, 0 from 2 scale^2, linear between) of the level-road
+    # roll filter and, with a leak isolated, of the [chassis.level_road] weights (0: off, s = 0)
     road_roll_rate_scale_radps: float
     road_roll_lowpass_s: float  # first-order low-pass of the road roll rate before its mean square
     road_roll_window_s: float
@@ -525,7 +524,7 @@ def rho1(design: ChassisDesign, zdef_m, zdefdot_mps) -> np.ndarray:
 
 def estimate_state(design: ChassisDesign, state: ChassisState, sensors: np.ndarray, held_currents_a: np.ndarray,
                    lost_force_n: np.ndarray, r1: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
-                                                                        np.ndarray, float, float]:
+                                                                        np.ndarray, tuple[float, float], float]:
     """Augmented state at t_k; the new body rates, attitude, tyre loads, attitude over the road
     plane, the road's roll rate (low-passed) and its mean square, and the level-road share s
     (module docstring).
