@@ -107,13 +107,16 @@ def test_the_in_process_run_is_the_bus_run_frame_for_frame(t2_run):
         assert [d["CurrentSetpoint"] for d in decoded] == result.setpoints_raw[:sim.n_periods, i].tolist()
 
 
-def test_the_chassis_law_over_the_bus_is_the_in_process_run_frame_for_frame(hil_bench):
-    """--allocation chassis: every corner's setpoint and every SUP_CMD equal the in-process bench's."""
-    run = hil_bench.run("--road", "T2", "--fault-corner", "FL", "--alpha", "0.2", "--fault-time", "1.5",
-                        "--allocation", "chassis")
+@pytest.mark.parametrize("road, alpha, onset_s", [("T2", 0.2, 1.5), ("T1", 0.5, 0.0)])
+def test_the_chassis_law_over_the_bus_is_the_in_process_run_frame_for_frame(hil_bench, road, alpha, onset_s):
+    """--allocation chassis: every corner's setpoint and every SUP_CMD equal the in-process bench's.
+    On T2 (a road with roll) the level-road schedule stays off; on T1's first 6 s it takes over
+    the roll filter and, with the leak isolated, the level-road weights (from about 1.6 s on)."""
+    run = hil_bench.run("--road", road, "--duration", "6", "--fault-corner", "FL", "--alpha", str(alpha),
+                        "--fault-time", str(onset_s), "--allocation", "chassis")
     assert run.returncode == 0, run.stderr
     assert run.metrics["lockstep_inputs_missing"] == {}, run.stderr
-    sim = PlantSimulation(road_from_spec("T2", 30.0, 3.67, None, 0), 6.0, fault=LeakFault("FL", 0.2, 1.5))
+    sim = PlantSimulation(road_from_spec(road, 30.0, 3.67, None, 0), 6.0, fault=LeakFault("FL", alpha, onset_s))
     result = InProcessBench(load_calibration(), CODEC, load_isolation_settings(), "ftc", allocation="chassis").run(sim)
     sequences = payloads_by_sender(run.log_lines)
     for i, corner in enumerate(("FL", "FR", "RL", "RR")):
