@@ -564,7 +564,7 @@ def estimate_state(design: ChassisDesign, state: ChassisState, sensors: np.ndarr
     # period) less its rate over the road plane; its mean square against the scale sets how far
     # the roll channel trusts the attitude over the road plane, which on a road without roll is
     # the absolute roll (no drift; with roll it is not, and the inertial filter stays)
-    first = state.front_road_count == 0
+    first = state.front_road_count == 0  # the first cycle: no attitude over the road plane before it
     measured = 0.0 if first else (step[1] - (over_road[1] - state.over_road[1])) / design.ts_s
     # low-passed first: the noise of the difference (quantised deflections, accelerometer noise in
     # the momentum) rises with frequency, the road's roll rate does not

@@ -313,10 +313,10 @@ def test_the_level_road_weights_act_only_with_a_leak_isolated_on_a_road_without_
     changed = {"roll_weight": 16.0 * CALIBRATION.chassis["roll_weight"]}
     leak = np.array([0.5, 1.0, 1.0, 1.0])
     designs = {"without": _design_with(), "with": _design_with(level_road=changed)}
-    for name, seconds in (("iso8608:C", 4.0), ("T1", 4.0)):
+    for name in ("iso8608:C", "T1"):
         road = road_from_spec(name, 30.0, 3.67, 6.0, 5)
         runs = {(key, tuple(alpha)): np.array([out.command_n for _, out, _ in _bang_bang_run(
-            design, road, 0.0, int(seconds / design.ts_s), alpha)])
+            design, road, 0.0, int(4.0 / design.ts_s), alpha)])  # 4 s: the share is 1 from about 1.6 s
             for key, design in designs.items() for alpha in (np.ones(4), leak)}
         assert np.array_equal(runs["with", (1.0,) * 4], runs["without", (1.0,) * 4])
         same = np.array_equal(runs["with", tuple(leak)], runs["without", tuple(leak)])
