@@ -3,11 +3,14 @@
     python benchmarks/chassis_tuning.py [--rounds N] [--out DIR]    search from ecu/calibration.toml's [chassis]
     python benchmarks/chassis_tuning.py --accommodation               search [chassis.accommodation] alone
     python benchmarks/chassis_tuning.py --level-road                  search [chassis.level_road] alone
+    python benchmarks/chassis_tuning.py --rough-road                  search [chassis.rough_road] alone
     python benchmarks/chassis_tuning.py --evaluate                    only print the current gains' figures
     python benchmarks/chassis_tuning.py --tradeoff --out DIR          the trade-off figure (training and test sets)
 
 Training set (in process, the ECU step functions as on the bus; every figure / passive with the
-same fault): ISO 8608 B and C roads (seeds 11..15, 30, 40 and 60 km/h), bump sets other than T2
+same fault): ISO 8608 B and C roads (seeds 11..15, 30, 40 and 60 km/h), rough roads (ISO D at 30
+and 50 km/h, ISO C at 90 km/h, seeds 8, 9, 16, 17: where the rough-road schedule acts besides the
+bump sets), bump sets other than T2
 (other heights, lengths, spacings, speeds and left/right dephasing), two chirps other than T1
 (3 cm, 0.5-6 Hz, 45 km/h; 4 cm, 0.7-7 Hz, 35 km/h), fault-free and with leaks at every corner but
 FL (alpha 0.2-0.5, onsets 0-1 s); two runs of 18-20 s, as long as the estimator's drift; every
@@ -27,7 +30,10 @@ table or the fault-free weights), J on the training set's leak runs (the fault-f
 with them the isolation threshold, do not depend on it). ``--level-road``: the same over
 [chassis.level_road] (the weights with a leak isolated on a road without roll, started from its
 table or the accommodation's), on the leak runs (in the training set the two chirps, the same
-road left and right, are where it acts). The test set (T1, T2, fault-free T2) is printed beside, never
+road left and right, are where it acts). ``--rough-road``: the same over [chassis.rough_road]
+(the weights on a road that rolls the car hard, with or without a leak, started from its table or
+the fault-free weights), on the runs it acts on (ROUGH_RUNS: in the training set the bump sets and
+the two rough random roads; every other run's road roll rate stays below the schedule's low end). The test set (T1, T2, fault-free T2) is printed beside, never
 used by the search. Prints figures; asserts nothing; writes nothing unless --out.
 """
 
@@ -61,11 +67,18 @@ WEIGHTS = ("roll_weight", "roll_rate_weight", "pitch_rate_weight", "heave_rate_w
 # ISO C at 30 km/h reached 1.33 / 1.17; with the road preview and 1.15 it reached 1.29 / 1.10,
 # with 1.10 1.21 / 1.05)
 HEAVE_LIMIT, TYRE_LIMIT = 1.10, 1.05
-# the weight tables of the modes with a leak isolated ([chassis.accommodation], [chassis.level_road])
-MODE_TABLES = ("accommodation", "level_road")
+# the weight tables of the modes: with a leak isolated ([chassis.accommodation], [chassis.level_road]),
+# and on a rough road, with or without a leak ([chassis.rough_road])
+MODE_TABLES = ("accommodation", "level_road", "rough_road")
+# the training runs whose road roll rate reaches the rough-road schedule (measured with the
+# calibration's law, sqrt of the mean square the schedule reads, 10th percentile to maximum: the
+# bump sets 0.10-0.18 rad/s, ISO D at 30 km/h and ISO C at 90 km/h 0.08-0.14; every other run
+# <= 0.092, ISO C at 60 km/h; the chirps <= 0.012)
+ROUGH_RUNS = ("bumps", "isoD", "isoC 90")
 ESTIMATOR = ("road_time_constant_s", "body_rate_highpass_s", "body_attitude_blend_s", "body_rate_anchor_s",
              "road_preview_s", "road_roll_rate_scale_radps", "road_roll_lowpass_s", "road_roll_window_s",
-             "level_road_attitude_blend_s", "level_road_rate_anchor_s")
+             "level_road_attitude_blend_s", "level_road_rate_anchor_s", "rough_road_roll_rate_low_radps",
+             "rough_road_roll_rate_high_radps")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,6 +122,12 @@ def training_set(noise_seeds: int = 1):
         ("chirp 4cm 0.7-7Hz 35kmh FR0.5@0 18s",
          ChirpRoad(35 * KMH, WHEELBASE_M, 0.04, 0.7, 7.0, 18.0, "chirpB", 18.0), 18.0, LeakFault("FR", 0.5, 0.0)),
         ("isoC 40 seed15 RR0.4@0 20s", iso("C", 40, 15, 20.0), 20.0, LeakFault("RR", 0.4, 0.0)),
+        # rough random roads, whose road roll rate reaches the rough-road schedule as the bump sets'
+        # does (0.10-0.12 rad/s): their comfort price is what holds its weights down
+        ("isoD 30 seed16 ff", iso("D", 30, 16, 6.0), 6.0, LeakFault()),
+        ("isoD 30 seed9 ff", iso("D", 30, 9, 6.0), 6.0, LeakFault()),
+        ("isoD 50 seed8 FR0.3@1", iso("D", 50, 8, 6.0), 6.0, LeakFault("FR", 0.3, 1.0)),
+        ("isoC 90 seed17 RL0.3@1", iso("C", 90, 17, 6.0), 6.0, LeakFault("RL", 0.3, 1.0)),
     ], seeds=noise_seeds)
 
 
@@ -143,7 +162,9 @@ class Evaluator:
         self.passive = InProcessBench(self.calibration, self.codec, settings, "passive")
         self._lpv_worst = max(fdi_thresholds.fault_free_scores(self.calibration, self.codec, "paper").values())
         self._passive_cache = {}
-        self._threshold_cache = {}  # per fault-free gains (the accommodation's do not change them)
+        # per fault-free gains: the leak tables do not change the threshold runs, nor does the rough
+        # road's (ISO A-C at 30 km/h: road roll rate <= 0.07 rad/s, ISO C on four seeds, under its low end)
+        self._threshold_cache = {}
 
     def set_gains(self, gains: dict) -> None:
         """The candidate's law, and its isolation threshold derived as ``python -m hil.fdi_thresholds``
@@ -200,11 +221,18 @@ def leak_runs(scenarios):
     return [s for s in scenarios if s[3].corner]
 
 
+def rough_runs(scenarios):
+    """The runs on which [chassis.rough_road] acts (ROUGH_RUNS)."""
+    return [s for s in scenarios if s[0].startswith(ROUGH_RUNS)]
+
+
 def search(ev: Evaluator, gains: dict, rounds: int, noise_seeds: int = 1, mode: str | None = None) -> dict:
-    """Coordinate search (module docstring); ``mode`` (a MODE_TABLES name): over gains[mode], on the leak runs."""
-    train = leak_runs(training_set(noise_seeds)) if mode else training_set(noise_seeds)
+    """Coordinate search (module docstring); ``mode`` (a MODE_TABLES name): over gains[mode], on the
+    runs it acts on (the leak runs; [chassis.rough_road]: ROUGH_RUNS)."""
+    scenarios = training_set(noise_seeds)
+    train = rough_runs(scenarios) if mode == "rough_road" else leak_runs(scenarios) if mode else scenarios
     best, _ = evaluate(ev, gains, train)
-    print(f"start J = {best:.4f}" + (" (leak runs)" if mode else ""))
+    print(f"start J = {best:.4f}" + (f" ({len(train)} runs it acts on)" if mode else ""))
     for factors in [(0.5, 2.0)] * rounds + [(0.7, 1.4)] * rounds:
         for key in WEIGHTS if mode else WEIGHTS + ESTIMATOR:
             table = gains[mode] if mode else gains
@@ -266,27 +294,30 @@ def main(argv=None) -> int:
     parser.add_argument("--tradeoff", action="store_true", help="write the trade-off figure to --out")
     parser.add_argument("--out", default=None, metavar="DIR")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="start from this [chassis] value (accommodation.KEY, level_road.KEY: "
-                             "[chassis.accommodation], [chassis.level_road]) "
+                        help="start from this [chassis] value (accommodation.KEY, level_road.KEY, "
+                             "rough_road.KEY: [chassis.accommodation], [chassis.level_road], [chassis.rough_road]) "
                              "instead of the calibration's")
     parser.add_argument("--accommodation", action="store_true",
                         help="search only the weights used while a leak is isolated ([chassis.accommodation])")
     parser.add_argument("--level-road", action="store_true",
                         help="search only the weights used while a leak is isolated on a level road "
                              "([chassis.level_road])")
+    parser.add_argument("--rough-road", action="store_true",
+                        help="search only the weights used on a road that rolls the car hard ([chassis.rough_road])")
     parser.add_argument("--training-only", action="store_true", help="do not print the test set")
     parser.add_argument("--noise-seeds", type=int, default=1, metavar="N",
                         help="accelerometer-noise realisations per training run (default 1)")
     args = parser.parse_args(argv)
     if args.noise_seeds < 1:
         parser.error("--noise-seeds must be >= 1")
-    if args.accommodation and args.level_road:
-        parser.error("--accommodation and --level-road search different tables: give one")
+    if args.accommodation + args.level_road + args.rough_road > 1:
+        parser.error("--accommodation, --level-road and --rough-road search different tables: give one")
     ev = Evaluator()
     gains = {k: ev.calibration.chassis[k] for k in WEIGHTS + ESTIMATOR}
     gains["accommodation"] = {k: ev.calibration.chassis.get("accommodation", {}).get(k, gains[k]) for k in WEIGHTS}
     gains["level_road"] = {k: ev.calibration.chassis.get("level_road", {}).get(k, gains["accommodation"][k])
                            for k in WEIGHTS}
+    gains["rough_road"] = {k: ev.calibration.chassis.get("rough_road", {}).get(k, gains[k]) for k in WEIGHTS}
     for item in args.set:
         key, _, value = item.partition("=")
         mode, _, name = key.partition(".")
@@ -302,7 +333,8 @@ def main(argv=None) -> int:
         tradeoff(ev, gains, Path(args.out or "chassis_out"))
         return 0
     if not args.evaluate:
-        mode = "accommodation" if args.accommodation else "level_road" if args.level_road else None
+        mode = ("accommodation" if args.accommodation else "level_road" if args.level_road
+                else "rough_road" if args.rough_road else None)
         gains = search(ev, gains, args.rounds, args.noise_seeds, mode)
         print("chosen weights:", json.dumps(gains))
     sets = [("training set", training_set(args.noise_seeds))]

@@ -51,6 +51,13 @@ included, within what each semi-active damper can deliver. Three pure pieces:
     accommodation's towards the ``[chassis.level_road]`` weights (H and g interpolated: the
     cost (1 - s) J_accommodation + s J_level_road): strong roll feedback, affordable only where
     the roll estimate does not drift.
+  - the **rough-road schedule** of the cost (``rough_road_share``): the same mean square, from
+    ``rough_road_roll_rate_low_radps``^2 (share q = 0) to ``rough_road_roll_rate_high_radps``^2
+    (q = 1), linear between, moves the QP, with or without a leak isolated, towards the
+    ``[chassis.rough_road]`` weights (the cost (1 - q) J + q J_rough_road, J the cost the leak and
+    level-road schedules chose): more roll feedback on a road whose left and right tracks differ
+    enough to roll the car hard (bump sets dephased left/right: 0.10-0.18 rad/s), where the ISO
+    C roads at 30-60 km/h (at most 0.10) keep the fault-free compromise between roll and comfort.
   A model-based Kalman filter was tried first and dropped: at 0..6 A bang-bang currents the MR
   force inside a period is far from its sample-time value, and its roll-rate estimate correlated
   0.84-0.91 with the truth in closed loop (this estimator: 0.998, open loop on ISO C with 0/6 A).
@@ -130,7 +137,8 @@ GAIN_KEYS = WEIGHT_KEYS + ("road_time_constant_s", "body_rate_highpass_s", "body
                            "body_rate_anchor_s", "rho1_floor",
                            "horizon_steps", "qp_passes", "qp_sweeps", "road_preview_s",
                            "road_roll_rate_scale_radps", "road_roll_lowpass_s", "road_roll_window_s",
-                           "level_road_attitude_blend_s", "level_road_rate_anchor_s")
+                           "level_road_attitude_blend_s", "level_road_rate_anchor_s",
+                           "rough_road_roll_rate_low_radps", "rough_road_roll_rate_high_radps")
 # the front road estimates kept for the rear axle's preview: the rear wheels see them one
 # wheelbase / speed later, so this history bounds the lowest speed with a preview
 # (3.67 m wheelbase: 1.5 s holds down to 8.8 km/h)
@@ -177,17 +185,27 @@ class ChassisGains:
     road_roll_window_s: float
     level_road_attitude_blend_s: float  # the roll channel's attitude blend on a level road (s = 1)
     level_road_rate_anchor_s: float  # and its rate anchor (0: none)
+    # the rough-road schedule (rough_road_share): the same mean square between low^2 (share 0) and
+    # high^2 (share 1) moves the cost, with or without a leak, towards [chassis.rough_road] (high 0: off)
+    rough_road_roll_rate_low_radps: float
+    rough_road_roll_rate_high_radps: float
     # [chassis.accommodation]: cost weights that replace the above while a leak is isolated (the
     # fault-accommodation schedule: the paper's LPV accommodation, here on the chassis law's cost)
     accommodation: tuple[tuple[str, float], ...] = ()
     # [chassis.level_road]: cost weights that replace the accommodation's while a leak is isolated
     # on a road without roll (share s of the level-road schedule)
     level_road: tuple[tuple[str, float], ...] = ()
+    # [chassis.rough_road]: cost weights that replace the fault-free ones on a road that rolls the
+    # car hard (share q of the rough-road schedule), with or without a leak isolated
+    rough_road: tuple[tuple[str, float], ...] = ()
 
-    def weights(self, accommodating: bool, level_road: bool = False) -> dict[str, float]:
+    def weights(self, accommodating: bool, level_road: bool = False, rough_road: bool = False) -> dict[str, float]:
         """The cost weights by name: the fault-free ones, or with a leak isolated the accommodation's,
-        on a level road (``level_road``) with [chassis.level_road]'s in their place."""
+        on a level road (``level_road``) with [chassis.level_road]'s in their place; on a rough
+        road (``rough_road``) the fault-free ones with [chassis.rough_road]'s in their place."""
         weights = {key: getattr(self, key) for key in WEIGHT_KEYS}
+        if rough_road:
+            return dict(weights, **dict(self.rough_road))
         if not accommodating:
             return weights
         weights.update(self.accommodation)
@@ -217,7 +235,10 @@ class ChassisGains:
         for key in INTEGER_KEYS:
             if values[key] < 1:
                 raise CalibrationError(f"calibration [chassis] {key} must be >= 1")
-        tables = {name: _weight_overrides(table, name) for name in ("accommodation", "level_road")}
+        if 0 < values["rough_road_roll_rate_high_radps"] <= values["rough_road_roll_rate_low_radps"]:
+            raise CalibrationError("calibration [chassis] rough_road_roll_rate_high_radps must be above "
+                                   "rough_road_roll_rate_low_radps (or 0: no rough-road schedule)")
+        tables = {name: _weight_overrides(table, name) for name in ("accommodation", "level_road", "rough_road")}
         return cls(**values, **tables)
 
 
@@ -229,7 +250,7 @@ def _weight_overrides(table: dict, name: str) -> tuple[tuple[str, float], ...]:
     unknown = sorted(set(overrides) - set(WEIGHT_KEYS))
     if unknown:
         raise CalibrationError(f"calibration [chassis.{name}] {', '.join(unknown)}: only cost weights "
-                               f"({', '.join(WEIGHT_KEYS)}) can change while a leak is isolated")
+                               f"({', '.join(WEIGHT_KEYS)}) can change with the mode")
     for key, value in overrides.items():
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0:
             raise CalibrationError(f"calibration [chassis.{name}] {key} must be a number >= 0, got {value!r}")
@@ -283,6 +304,7 @@ class ChassisDesign:
     cost: HorizonCost  # the fault-free weights'
     accommodation_cost: HorizonCost  # while a leak is isolated ([chassis.accommodation]; else ``cost``)
     level_road_cost: HorizonCost  # the same on a level road ([chassis.level_road]; else ``accommodation_cost``)
+    rough_road_cost: HorizonCost | None  # on a rough road, with or without a leak ([chassis.rough_road]; else none)
     # predicted z_def and zdot_def at t_k+1+i, i = 0..N-1: M_state [x; w] + M_input V + M_lost D
     zdef_plan: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
     zdefdot_plan: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
@@ -316,6 +338,7 @@ class ChassisOutput:
     command_n: np.ndarray  # per corner: MR force at full authority for cycle k+1 (SUP_CMD)
     x_estimate: np.ndarray  # augmented state at t_k
     level_road_share: float  # s of the level-road schedule at t_k (0: a road with roll, 1: level)
+    rough_road_share: float  # q of the rough-road schedule at t_k (0: the other costs, 1: [chassis.rough_road]'s)
 
 
 def _output_map(cal: Calibration, model) -> tuple[np.ndarray, np.ndarray, list[str]]:
@@ -404,6 +427,7 @@ def make_design(calibration: Calibration) -> ChassisDesign:
     accommodation_cost = horizon_cost(gains.weights(accommodating=True))[0] if gains.accommodation else cost
     level_road_cost = (horizon_cost(gains.weights(accommodating=True, level_road=True))[0] if gains.level_road
                        else accommodation_cost)
+    rough_road_cost = horizon_cost(gains.weights(False, rough_road=True))[0] if gains.rough_road else None
     corner_map = np.column_stack([np.ones(4), [-v["tf_m"], v["tf_m"], -v["tr_m"], v["tr_m"]],
                                   [v["lf_m"], v["lf_m"], -v["lr_m"], -v["lr_m"]]])
     corner_pinv = np.linalg.pinv(corner_map)
@@ -420,7 +444,7 @@ def make_design(calibration: Calibration) -> ChassisDesign:
         float(np.exp(-ts / gains.level_road_attitude_blend_s)),
         ts / gains.level_road_rate_anchor_s ** 2 if gains.level_road_rate_anchor_s > 0 else 0.0,
         float(np.exp(-ts / gains.road_roll_lowpass_s)), float(np.exp(-ts / gains.road_roll_window_s)), F, G, Gf,
-        zdef_rows, zdefdot_rows, cost, accommodation_cost, level_road_cost, zdef_plan, zdefdot_plan,
+        zdef_rows, zdefdot_rows, cost, accommodation_cost, level_road_cost, rough_road_cost, zdef_plan, zdefdot_plan,
         v["lf_m"] + v["lr_m"], preview_steps, int(round(PREVIEW_HISTORY_S / ts)), lam, road_input)
 
 
@@ -590,6 +614,27 @@ def estimate_state(design: ChassisDesign, state: ChassisState, sensors: np.ndarr
     return x, rate, attitude, tyre_loads, over_road, (road_roll_rate, road_roll_ms), share
 
 
+def rough_road_share(gains: ChassisGains, road_roll_ms: float) -> float:
+    """q of the rough-road schedule: the road roll rate's mean square (``estimate_state``) from
+    low^2 (0) to high^2 (1), linear between; 0 without the schedule (high = 0)."""
+    high, low = gains.rough_road_roll_rate_high_radps, gains.rough_road_roll_rate_low_radps
+    if high <= 0:
+        return 0.0
+    return min(max((road_roll_ms - low * low) / (high * high - low * low), 0.0), 1.0)
+
+
+def blended_cost(base: HorizonCost, other: HorizonCost, share: float) -> HorizonCost:
+    """The QP of the cost (1 - share) J_base + share J_other (H and g interpolated); at share 0 and 1
+    the two costs as they are, without the interpolation's arithmetic."""
+    if share >= 1.0:
+        return other
+    if share <= 0.0 or other is base:
+        return base
+    return HorizonCost(*((1.0 - share) * a + share * b for a, b in
+                         zip((base.H, base.g_state, base.g_lost, base.g_road),
+                             (other.H, other.g_state, other.g_lost, other.g_road))))
+
+
 @numba.njit(cache=True)
 def box_qp(H: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, start: np.ndarray, sweeps: int) -> np.ndarray:
     """min 1/2 u'Hu + g'u, lo <= u <= hi: cyclic coordinate descent, exact clipped 1-D steps, fixed sweeps.
@@ -652,14 +697,10 @@ def chassis_step(design: ChassisDesign, state: ChassisState, sensors: np.ndarray
     alpha_plan, share_lost = np.tile(alpha, horizon), np.tile(1.0 - alpha, horizon)
     cost = design.cost
     if np.any(alpha < 1.0):  # a leak isolated: the accommodation's cost, on a level road towards level_road_cost's
-        cost = design.accommodation_cost
-        level = design.level_road_cost
-        if share >= 1.0:  # (the interpolation's value at s = 1, without its arithmetic)
-            cost = level
-        elif share > 0 and level is not cost:
-            cost = HorizonCost(*((1.0 - share) * a + share * b for a, b in
-                                 zip((cost.H, cost.g_state, cost.g_lost, cost.g_road),
-                                     (level.H, level.g_state, level.g_lost, level.g_road))))
+        cost = blended_cost(design.accommodation_cost, design.level_road_cost, share)
+    rough = rough_road_share(design.gains, road_roll[1])
+    if design.rough_road_cost is not None:  # on a rough road towards rough_road_cost's
+        cost = blended_cost(cost, design.rough_road_cost, rough)
     plan = np.concatenate([state.plan[4:], state.plan[-4:]])
     lost = np.zeros(4 * horizon)
     zdef_state = design.zdef_plan[0] @ state_lag + design.zdef_plan[3] @ road_plan
@@ -677,4 +718,4 @@ def chassis_step(design: ChassisDesign, state: ChassisState, sensors: np.ndarray
     command = np.where(alpha > 0, delivered / np.where(alpha > 0, alpha, 1.0), 0.0)  # at full authority
     return (ChassisState(rate, attitude, tyre_loads, zdefdot.copy(), command, plan, front_road, front_count,
                          over_road, *road_roll),
-            ChassisOutput(command, x_now, share))
+            ChassisOutput(command, x_now, share, rough))

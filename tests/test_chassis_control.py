@@ -271,9 +271,9 @@ def test_without_a_speed_the_preview_law_is_the_law_without_one():
 
 
 def _design_with(**chassis):
-    """The design of the calibration's [chassis] without its accommodation and level-road tables,
-    with these changes."""
-    table = {k: v for k, v in CALIBRATION.chassis.items() if k not in ("accommodation", "level_road")}
+    """The design of the calibration's [chassis] without its accommodation, level-road and
+    rough-road tables, with these changes."""
+    table = {k: v for k, v in CALIBRATION.chassis.items() if k not in ("accommodation", "level_road", "rough_road")}
     return chassis_control.make_design(dataclasses.replace(CALIBRATION, chassis=dict(table, **chassis)))
 
 
@@ -302,8 +302,9 @@ def test_the_accommodation_weights_act_only_while_a_leak_is_isolated():
 def test_a_bad_accommodation_table_is_one_clear_error(table, message):
     with pytest.raises(CalibrationError, match=message):
         _design_with(accommodation=table)
-    with pytest.raises(CalibrationError, match=message.replace("accommodation", "level_road")):
-        _design_with(level_road=table)
+    for mode in ("level_road", "rough_road"):
+        with pytest.raises(CalibrationError, match=message.replace("accommodation", mode)):
+            _design_with(**{mode: table})
 
 
 def test_the_level_road_weights_act_only_with_a_leak_isolated_on_a_road_without_roll():
@@ -321,6 +322,44 @@ def test_the_level_road_weights_act_only_with_a_leak_isolated_on_a_road_without_
         assert np.array_equal(runs["with", (1.0,) * 4], runs["without", (1.0,) * 4])
         same = np.array_equal(runs["with", tuple(leak)], runs["without", tuple(leak)])
         assert same == (name == "iso8608:C")
+
+
+def test_the_rough_road_share_is_linear_in_the_mean_square_between_its_ends():
+    gains = dataclasses.replace(DESIGN.gains, rough_road_roll_rate_low_radps=0.1, rough_road_roll_rate_high_radps=0.2)
+    share = lambda rms_radps: chassis_control.rough_road_share(gains, rms_radps ** 2)
+    assert share(0.0) == share(0.1) == 0.0
+    assert share(0.2) == share(0.5) == 1.0
+    assert share(np.sqrt(0.025)) == pytest.approx(0.5)  # mean square half way from 0.01 to 0.04
+    off = dataclasses.replace(gains, rough_road_roll_rate_high_radps=0.0)
+    assert chassis_control.rough_road_share(off, 1.0) == 0.0
+
+
+def test_the_rough_road_weights_act_only_on_a_road_that_rolls_the_car_hard():
+    """[chassis.rough_road]: on ISO C at 30 km/h (road roll rate about 0.05 rad/s, under the
+    calibration's low end) the law without the table, command for command, with and without a
+    leak isolated; on T2 (about 0.15 rad/s) the share reaches 1 and the law is another one, with
+    and without a leak."""
+    low, high = (CALIBRATION.chassis[f"rough_road_roll_rate_{end}_radps"] for end in ("low", "high"))
+    assert 0 < low < high
+    changed = {"roll_weight": 8.0 * CALIBRATION.chassis["roll_weight"]}
+    leak = np.array([0.5, 1.0, 1.0, 1.0])
+    designs = {"without": _design_with(), "with": _design_with(rough_road=changed)}
+    for name in ("iso8608:C", "T2"):
+        road = road_from_spec(name, 30.0, 3.67, 4.0, 5)
+        runs = {(key, tuple(alpha)): [(out.command_n, out.rough_road_share) for _, out, _ in _bang_bang_run(
+            design, road, 0.0, None, alpha, duration_s=4.0)]
+            for key, design in designs.items() for alpha in (np.ones(4), leak)}
+        for alpha in (np.ones(4), leak):
+            commands = {key: np.array([c for c, _ in runs[key, tuple(alpha)]]) for key in designs}
+            shares = np.array([q for _, q in runs["with", tuple(alpha)]])
+            assert np.array_equal(commands["with"], commands["without"]) == (name == "iso8608:C")
+            assert (shares.max() == 1.0) == (name == "T2")
+
+
+@pytest.mark.parametrize("low, high", [(0.1, 0.1), (0.2, 0.1)])
+def test_a_rough_road_schedule_without_width_is_one_clear_error(low, high):
+    with pytest.raises(CalibrationError, match="rough_road_roll_rate_high_radps must be above"):
+        _design_with(rough_road_roll_rate_low_radps=low, rough_road_roll_rate_high_radps=high)
 
 
 def test_a_chassis_force_the_damper_cannot_make_gives_zero_current():
