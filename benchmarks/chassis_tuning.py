@@ -33,7 +33,7 @@ table or the accommodation's), on the leak runs (in the training set the two chi
 road left and right, are where it acts). ``--rough-road``: the same over [chassis.rough_road]
 (the weights on a road that rolls the car hard, with or without a leak, started from its table or
 the fault-free weights), on the runs it acts on (ROUGH_RUNS: in the training set the bump sets and
-the two rough random roads; every other run's road roll rate stays below the schedule's low end). The test set (T1, T2, fault-free T2) is printed beside, never
+the four rough random roads; every other run's road roll rate stays below the schedule's low end). The test set (T1, T2, fault-free T2) is printed beside, never
 used by the search. Prints figures; asserts nothing; writes nothing unless --out.
 """
 
@@ -72,7 +72,7 @@ HEAVE_LIMIT, TYRE_LIMIT = 1.10, 1.05
 MODE_TABLES = ("accommodation", "level_road", "rough_road")
 # the training runs whose road roll rate reaches the rough-road schedule (measured with the
 # calibration's law, sqrt of the mean square the schedule reads, 10th percentile to maximum: the
-# bump sets 0.10-0.18 rad/s, ISO D at 30 km/h and ISO C at 90 km/h 0.08-0.14; every other run
+# bump sets 0.10-0.18 rad/s, ISO D at 30 and 50 km/h and ISO C at 90 km/h 0.08-0.15; every other run
 # <= 0.092, ISO C at 60 km/h; the chirps <= 0.012)
 ROUGH_RUNS = ("bumps", "isoD", "isoC 90")
 ESTIMATOR = ("road_time_constant_s", "body_rate_highpass_s", "body_attitude_blend_s", "body_rate_anchor_s",
@@ -163,7 +163,7 @@ class Evaluator:
         self._lpv_worst = max(fdi_thresholds.fault_free_scores(self.calibration, self.codec, "paper").values())
         self._passive_cache = {}
         # per fault-free gains: the leak tables do not change the threshold runs, nor does the rough
-        # road's (ISO A-C at 30 km/h: road roll rate <= 0.07 rad/s, ISO C on four seeds, under its low end)
+        # road's (ISO A-C at 30 km/h, seeds 3 and 4: road roll rate <= 0.062 rad/s, share 0 throughout)
         self._threshold_cache = {}
 
     def set_gains(self, gains: dict) -> None:

@@ -57,7 +57,8 @@ included, within what each semi-active damper can deliver. Three pure pieces:
     ``[chassis.rough_road]`` weights (the cost (1 - q) J + q J_rough_road, J the cost the leak and
     level-road schedules chose): more roll feedback on a road whose left and right tracks differ
     enough to roll the car hard (bump sets dephased left/right: 0.10-0.18 rad/s), where the ISO
-    C roads at 30-60 km/h (at most 0.10) keep the fault-free compromise between roll and comfort.
+    C roads at 30-60 km/h (at most 0.103: q > 0 only for moments at 60 km/h) keep the fault-free
+    compromise between roll and comfort.
   A model-based Kalman filter was tried first and dropped: at 0..6 A bang-bang currents the MR
   force inside a period is far from its sample-time value, and its roll-rate estimate correlated
   0.84-0.91 with the truth in closed loop (this estimator: 0.998, open loop on ISO C with 0/6 A).
