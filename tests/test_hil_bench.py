@@ -110,8 +110,9 @@ def test_the_in_process_run_is_the_bus_run_frame_for_frame(t2_run):
 @pytest.mark.parametrize("road, alpha, onset_s", [("T2", 0.2, 1.5), ("T1", 0.5, 0.0)])
 def test_the_chassis_law_over_the_bus_is_the_in_process_run_frame_for_frame(hil_bench, road, alpha, onset_s):
     """--allocation chassis: every corner's setpoint and every SUP_CMD equal the in-process bench's.
-    On T2 (a road with roll) the level-road schedule stays off; on T1's first 6 s it takes over
-    the roll filter and, with the leak isolated, the level-road weights (from about 1.6 s on)."""
+    On T2 (a road with roll) the level-road schedule stays off and the rough-road schedule moves
+    the cost during the bumps; on T1's first 6 s the level-road schedule takes over the roll filter
+    and, with the leak isolated, the level-road weights (from about 1.6 s on)."""
     run = hil_bench.run("--road", road, "--duration", "6", "--fault-corner", "FL", "--alpha", str(alpha),
                         "--fault-time", str(onset_s), "--allocation", "chassis")
     assert run.returncode == 0, run.stderr
