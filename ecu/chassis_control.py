@@ -105,16 +105,21 @@ dampers' currents are modelled from the setpoints on the bus (``current_fixed_po
 for the estimator and the FDI alike. Weights and filter
 constants are calibration data (``[chassis]`` in ``ecu/calibration.toml``), chosen on a training
 set that excludes T1 and T2 (``benchmarks/chassis_tuning.py``).
+
+The design computes in double once; every cycle computes in float32 with a fixed operation order
+(``ecu.chassis_float32``: the run time the generated C reproduces bit for bit, issue 16); the
+functions here are its entry points on the design and state objects.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
-import numba
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
+from ecu import chassis_float32 as f32
 from ecu.calibration import Calibration, CalibrationError
 from ecu.current_allocation import DamperModel, chassis_current_a
 from ecu.vehicle_model import continuous_vehicle, discretise
@@ -317,21 +322,93 @@ class ChassisDesign:
     history_steps: int  # front road estimates kept (PREVIEW_HISTORY_S)
     road_decay: float  # lam, the road model's per-period factor
     road_input: np.ndarray  # 18x2: the state's response to a rear road innovation
+    # the per-cycle arithmetic in double: the float reference of the float32 run time (ecu.chassis_float32)
+    float64_reference: bool = False
+
+    @cached_property
+    def kernel_table(self) -> tuple[np.ndarray, np.ndarray]:
+        """(t, o): every constant of a cycle rounded once to float32 in ``ecu.chassis_float32``'s layout
+        (with ``float64_reference``: in double)."""
+        g, d = self.gains, self.damper
+        low, high = g.rough_road_roll_rate_low_radps, g.rough_road_roll_rate_high_radps
+        scalars = {"a1": d.a1_spm, "a2": d.a2_pm, "fc": d.fc_npa, "imax": d.imax_a, "b1": self.b1_nspm,
+                   "b2": self.b2_npm, "kt": self.kt_npm, "ts": self.ts_s, "half_ts": 0.5 * self.ts_s,
+                   "rate_leak": self.rate_leak, "attitude_blend": self.attitude_blend, "rate_anchor": self.rate_anchor,
+                   "level_road_blend": self.level_road_blend, "level_road_anchor": self.level_road_anchor,
+                   "road_roll_lowpass": self.road_roll_lowpass, "road_roll_decay": self.road_roll_decay,
+                   "road_roll_scale2": g.road_roll_rate_scale_radps ** 2, "rough_low2": low * low,
+                   "rough_width2": high * high - low * low if high > 0 else 0.0, "lag_decay": d.lag.decay,
+                   "lag_start_share": d.lag.start_share, "wheelbase": self.wheelbase_m, "road_decay": self.road_decay}
+        arrays = {name: getattr(self, name) for name in f32.ARRAYS[2:15]}
+        arrays.update(ks=self.ks_npm, mus=self.mus_kg)
+        rough = self.rough_road_cost if self.rough_road_cost is not None else self.cost
+        for name, cost in zip(f32.COSTS, (self.cost, self.accommodation_cost, self.level_road_cost, rough)):
+            arrays.update({f"H_{name}": cost.H, f"g_state_{name}": cost.g_state, f"g_lost_{name}": cost.g_lost,
+                           f"g_road_{name}": cost.g_road})
+        for rows, plan in (("zdef_plan", self.zdef_plan), ("zdefdot_plan", self.zdefdot_plan)):
+            arrays.update({f"{rows}_{part}": m for part, m in zip(("state", "input", "lost", "road"), plan)})
+        dimensions = {"horizon": g.horizon_steps, "preview": self.preview_steps, "history": self.history_steps,
+                      "passes": g.qp_passes, "sweeps": g.qp_sweeps, "preview_on": int(g.road_preview_s > 0),
+                      "rough_cost": int(self.rough_road_cost is not None)}
+        return f32.pack_table(scalars, arrays, dimensions, np.float64 if self.float64_reference else np.float32)
 
 
 @dataclass(frozen=True, slots=True)
 class ChassisState:
-    body_rate: np.ndarray  # heave (m/s), roll, pitch (rad/s) at t_k-1
-    body_attitude: np.ndarray  # heave (m), roll, pitch (rad) at t_k-1
-    tyre_loads: np.ndarray  # the tyre forces' heave force, roll and pitch moments at t_k-1
-    zdefdot_mps: np.ndarray  # per corner at t_k-1
-    command_n: np.ndarray  # full-authority MR force commanded last cycle (applied over [t_k, t_k+1))
-    plan: np.ndarray  # last cycle's V (4N), the warm start of this cycle's QP once shifted by a period
-    front_road_m: np.ndarray  # history_steps x 2: the estimated road under FL, FR, newest last
-    front_road_count: int  # how many of those are estimates (the rest: before the first cycle)
-    over_road: np.ndarray  # heave (m), roll, pitch (rad) over the road plane at t_k-1
-    road_roll_rate_radps: float  # the road's roll rate, low-passed (the level-road schedule)
-    road_roll_ms: float  # its mean square ((rad/s)^2)
+    """The law's state between cycles: one float32 vector in ``ecu.chassis_float32``'s layout (the
+    generated C's struct), read by field."""
+
+    vector: np.ndarray  # float32 (float64 by a float64_reference design), chassis_float32.state_size(horizon, history)
+    horizon_steps: int
+    history_steps: int
+
+    def _slices(self) -> dict[str, slice]:
+        fields = {name: slice(at, at + size) for (name, size), at in
+                  zip(f32.STATE_FIELDS, np.cumsum([0] + [size for _, size in f32.STATE_FIELDS]).tolist())}
+        plan_end = f32.S_PLAN + 4 * self.horizon_steps
+        return dict(fields, plan=slice(f32.S_PLAN, plan_end), front_road_m=slice(plan_end, None))
+
+    @property
+    def body_rate(self) -> np.ndarray:  # heave (m/s), roll, pitch (rad/s) at t_k-1
+        return self.vector[f32.S_RATE:f32.S_RATE + 3]
+
+    @property
+    def body_attitude(self) -> np.ndarray:  # heave (m), roll, pitch (rad) at t_k-1
+        return self.vector[f32.S_ATTITUDE:f32.S_ATTITUDE + 3]
+
+    @property
+    def tyre_loads(self) -> np.ndarray:  # the tyre forces' heave force, roll and pitch moments at t_k-1
+        return self.vector[f32.S_LOADS:f32.S_LOADS + 3]
+
+    @property
+    def command_n(self) -> np.ndarray:  # full-authority MR force commanded last cycle (applied over [t_k, t_k+1))
+        return self.vector[f32.S_COMMAND:f32.S_COMMAND + 4]
+
+    @property
+    def plan(self) -> np.ndarray:  # last cycle's V (4N), the warm start of this cycle's QP once shifted by a period
+        return self.vector[self._slices()["plan"]]
+
+    @property
+    def front_road_m(self) -> np.ndarray:  # history_steps x 2: the estimated road under FL, FR, newest last
+        return self.vector[self._slices()["front_road_m"]].reshape(self.history_steps, 2)
+
+    @property
+    def front_road_count(self) -> int:  # how many of those are estimates (the rest: before the first cycle)
+        return int(self.vector[f32.S_FRONT_COUNT])
+
+    @property
+    def level_road_inputs(self) -> tuple[float, float]:
+        """The road's roll rate, low-passed (rad/s), and its mean square ((rad/s)^2)."""
+        return float(self.vector[f32.S_ROAD_ROLL_RATE]), float(self.vector[f32.S_ROAD_ROLL_MS])
+
+    def replace(self, **fields) -> "ChassisState":
+        """A copy with these fields (STATE_FIELDS' names, plan, front_road_m) set, rounded to the vector's type."""
+        vector, slices = self.vector.copy(), self._slices()
+        for name, value in fields.items():
+            if name not in slices:
+                raise KeyError(f"ChassisState has no field {name!r}")
+            vector[slices[name]] = np.asarray(value, dtype=vector.dtype).ravel()
+        return ChassisState(vector, self.horizon_steps, self.history_steps)
 
 
 @dataclass(frozen=True, slots=True)
@@ -340,6 +417,7 @@ class ChassisOutput:
     x_estimate: np.ndarray  # augmented state at t_k
     level_road_share: float  # s of the level-road schedule at t_k (0: a road with roll, 1: level)
     rough_road_share: float  # q of the rough-road schedule at t_k (0: the other costs, 1: [chassis.rough_road]'s)
+    command_raw: tuple[int, int, int, int] | None = None  # the SUP_CMD counts, if chassis_step had the force LSB
 
 
 def _output_map(cal: Calibration, model) -> tuple[np.ndarray, np.ndarray, list[str]]:
@@ -508,9 +586,10 @@ def _condense(F, G, D, E, Q, N, R, P, horizon, preview, zdef_rows, zdefdot_rows)
 
 
 def initial_state(design: ChassisDesign) -> ChassisState:
-    return ChassisState(np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(4), np.zeros(4),
-                        np.zeros(4 * design.gains.horizon_steps), np.zeros((design.history_steps, 2)), 0,
-                        np.zeros(3), 0.0, ROAD_ROLL_START * design.gains.road_roll_rate_scale_radps ** 2)
+    horizon, history = design.gains.horizon_steps, design.history_steps
+    vector = np.zeros(f32.state_size(horizon, history), dtype=design.kernel_table[0].dtype)
+    vector[f32.S_ROAD_ROLL_MS] = ROAD_ROLL_START * design.gains.road_roll_rate_scale_radps ** 2
+    return ChassisState(vector, horizon, history)
 
 
 def rear_road_preview(design: ChassisDesign, front_road_m: np.ndarray, front_road_count: int, rear_road_m: np.ndarray,
@@ -523,36 +602,28 @@ def rear_road_preview(design: ChassisDesign, front_road_m: np.ndarray, front_roa
     between periods. Increments, not levels, are taken from the front: each wheel's road estimate
     is over the estimator's attitude, whose low frequencies follow the road plane. Past the
     delay, and without a speed or the history it needs, e = 0: the law's own road model.
+    (In float32: ``ecu.chassis_float32.road_innovations``.)
     """
+    t, o = design.kernel_table
     total = design.gains.horizon_steps + design.preview_steps
-    innovations = np.zeros((total + 1, 2))  # over [t_k+m-1, t_k+m), m = 1..total+1
-    if design.gains.road_preview_s > 0 and speed_mps > 0:
-        delay = design.wheelbase_m / speed_mps / design.ts_s  # periods
-        newest = design.history_steps - 1
-        if delay <= front_road_count - 1:
-            known = min(int(np.floor(delay)), total + 1)
-            lags = delay - np.arange(known + 1)  # m = 0..known: the front road at k+m-delay
-            index = np.arange(design.history_steps)
-            road = np.empty((known + 1, 2))
-            for j in range(2):
-                front = np.interp(newest - lags, index, front_road_m[:, j])
-                road[:, j] = rear_road_m[j] + front - front[0]
-            innovations[:known] = road[1:] - design.road_decay * road[:-1]
-    return innovations[0], innovations[1:].ravel()
+    innovations = np.empty(2 * (total + 1), dtype=t.dtype)
+    f32.road_innovations(t, o, np.ascontiguousarray(front_road_m, dtype=t.dtype).ravel(), int(front_road_count),
+                         np.asarray(rear_road_m, dtype=t.dtype), t.dtype.type(speed_mps), innovations)
+    return innovations[:2], innovations[2:]
 
 
 def rho1(design: ChassisDesign, zdef_m, zdefdot_mps) -> np.ndarray:
-    """tanh(a1*zdot_def + a2*z_def) per corner (eq. 4b)."""
-    d = design.damper
-    return np.tanh(d.a1_spm * np.asarray(zdefdot_mps) + d.a2_pm * np.asarray(zdef_m))
+    """tanh(a1*zdot_def + a2*z_def) per corner (eq. 4b), in float32 as the law computes it."""
+    t = design.kernel_table[0]
+    v = t[f32.T_A1] * np.asarray(zdefdot_mps, dtype=np.float32) + t[f32.T_A2] * np.asarray(zdef_m, dtype=np.float32)
+    return np.array([f32.tanh_f32(x) for x in v], dtype=np.float32)
 
 
 def estimate_state(design: ChassisDesign, state: ChassisState, sensors: np.ndarray, held_currents_a: np.ndarray,
-                   lost_force_n: np.ndarray, r1: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
-                                                                        np.ndarray, tuple[float, float], float]:
-    """Augmented state at t_k; the new body rates, attitude, tyre loads, attitude over the road
-    plane, the road's roll rate (low-passed) and its mean square, and the level-road share s
-    (module docstring).
+                   lost_force_n: np.ndarray, r1: np.ndarray) -> tuple[np.ndarray, ChassisState, float]:
+    """Augmented state at t_k, the state with the new body rates, attitude, tyre loads, attitude
+    over the road plane, the road's roll rate (low-passed) and its mean square, and the level-road
+    share s (module docstring; in float32: ``ecu.chassis_float32.estimate``).
 
     Body rates by momentum: over [t_k-1, t_k] the suspension's impulse on the body is the tyres'
     impulse plus the wheels' momentum change (eq. 1a-1d), J dv = B (int F_t dt + m_us d zdot_us),
@@ -563,100 +634,46 @@ def estimate_state(design: ChassisDesign, state: ChassisState, sensors: np.ndarr
     accelerations is not (measured on ISO C with 0/6 A currents: per-period roll-rate increment
     error 4.7e-5 rad/s against 1.5e-3 by the accelerometers' trapezoid; the MR force swings inside
     the period, and the wheels' momentum term carries that swing exactly).
+
+    Each tyre's force: its body loads (heave force, roll and pitch moments) are measured by the
+    inertial sensors above (no damper model); only the warp mode, which loads no body axis, needs
+    the damper model (eq. 1d-4: F_t = k_s z_def + F_sa - m_us zdd_us), whose mean error over a
+    bang-bang period (MR model, F_hat of a leak) otherwise enters the body's level over the road
+    (measured on T1 with the FL leak: mean roll estimated -2.4 mrad against +3.6 mrad true).
+    The complementary filter: the rates' integral above 1/tau, below it the body's attitude over
+    the road plane, z_s - z_r = z_def + F_t / k_t at each corner (the mean level an MR damper's
+    rectified force sets, which no inertial sensor sees); its innovation anchors the rates
+    (second-order complementary filter: a drift of the momentum integral, which random-walks on
+    accelerometer noise, would otherwise enter the attitude as drift x blend time constant).
+    The level-road schedule: the road's roll rate is the body's (momentum, no drift over a
+    period) less its rate over the road plane, low-passed first (the noise of the difference
+    rises with frequency, the road's roll rate does not); its mean square against the scale sets
+    how far the roll channel trusts the attitude over the road plane, which on a road without
+    roll is the absolute roll (no drift; with roll it is not, and the inertial filter stays).
     """
-    zdef, zdefdot = sensors[ZDEF], sensors[ZDEFDOT]
-    wheel_inertia = design.mus_kg * sensors[ACC_US]
-    tyre_loads = design.inertia_from_corners @ sensors[ACC_S] - design.body_loads @ wheel_inertia
-    impulse = 0.5 * design.ts_s * (state.tyre_loads + tyre_loads) - design.body_loads @ (
-        design.mus_kg * (zdefdot - state.zdefdot_mps))
-    rate = design.rate_leak * state.body_rate + design.momentum_inverse @ impulse
-    # each tyre's force: its body loads (heave force, roll and pitch moments) are measured by the
-    # inertial sensors above (no damper model); only the warp mode, which loads no body axis, needs
-    # the damper model (eq. 1d-4: F_t = k_s z_def + F_sa - m_us zdd_us), whose mean error over a
-    # bang-bang period (MR model, F_hat of a leak) otherwise enters the body's level over the road
-    # (measured on T1 with the FL leak: mean roll estimated -2.4 mrad against +3.6 mrad true)
-    damper_force = (design.b1_nspm * zdefdot + design.b2_npm * zdef + design.damper.fc_npa * r1 * held_currents_a
-                    - lost_force_n)
-    tyre_force = (design.tyre_from_body_loads @ tyre_loads
-                  + design.tyre_warp @ (design.ks_npm * zdef + damper_force - wheel_inertia))
-    # complementary filter: the rates' integral above 1/tau, below it the body's attitude over the
-    # road plane, z_s - z_r = z_def + F_t / k_t at each corner (the mean level an MR damper's
-    # rectified force sets, which no inertial sensor sees)
-    over_road = design.attitude_from_corners @ (zdef + tyre_force / design.kt_npm)
-    step = 0.5 * design.ts_s * (state.body_rate + rate)
-    predicted = state.body_attitude + step
-    # the level-road schedule: the road's roll rate is the body's (momentum, no drift over a
-    # period) less its rate over the road plane; its mean square against the scale sets how far
-    # the roll channel trusts the attitude over the road plane, which on a road without roll is
-    # the absolute roll (no drift; with roll it is not, and the inertial filter stays)
-    first = state.front_road_count == 0  # the first cycle: no attitude over the road plane before it
-    measured = 0.0 if first else (step[1] - (over_road[1] - state.over_road[1])) / design.ts_s
-    # low-passed first: the noise of the difference (quantised deflections, accelerometer noise in
-    # the momentum) rises with frequency, the road's roll rate does not
-    road_roll_rate = design.road_roll_lowpass * state.road_roll_rate_radps + (1.0 - design.road_roll_lowpass) * measured
-    road_roll_ms = design.road_roll_decay * state.road_roll_ms + (1.0 - design.road_roll_decay) * road_roll_rate ** 2
-    scale2 = design.gains.road_roll_rate_scale_radps ** 2
-    share = min(max(2.0 - road_roll_ms / scale2, 0.0), 1.0) if scale2 > 0 else 0.0
-    blend = np.full(3, design.attitude_blend)
-    anchor = np.full(3, design.rate_anchor)
-    blend[1] = (1.0 - share) * design.attitude_blend + share * design.level_road_blend
-    anchor[1] = (1.0 - share) * design.rate_anchor + share * design.level_road_anchor
-    attitude = blend * predicted + (1.0 - blend) * over_road
-    # the same innovation anchors the rates (second-order complementary filter): a drift of the
-    # momentum integral, which random-walks on accelerometer noise, would otherwise enter the
-    # attitude as drift x blend time constant
-    rate = rate + anchor * (over_road - predicted)
-    corner_pos, corner_vel = design.corner_map @ attitude, design.corner_map @ rate
-    x = np.empty(N_AUG)
-    x[BODY], x[BODY_RATE] = attitude, rate
-    x[Z_US] = corner_pos - zdef
-    x[Z_US_RATE] = corner_vel - zdefdot
-    x[ROAD] = x[Z_US] - tyre_force / design.kt_npm
-    return x, rate, attitude, tyre_loads, over_road, (road_roll_rate, road_roll_ms), share
+    t, o = design.kernel_table
+    vector = state.vector.astype(t.dtype)
+    new = vector.copy()
+    x = np.empty(N_AUG, dtype=t.dtype)
+    share = f32.estimate(t, o, vector, new, np.asarray(sensors, dtype=t.dtype), np.asarray(held_currents_a, dtype=t.dtype),
+                         np.asarray(lost_force_n, dtype=t.dtype), np.asarray(r1, dtype=t.dtype), x)
+    return x, ChassisState(new, state.horizon_steps, state.history_steps), float(share)
 
 
 def rough_road_share(gains: ChassisGains, road_roll_ms: float) -> float:
     """q of the rough-road schedule: the road roll rate's mean square (``estimate_state``) from
-    low^2 (0) to high^2 (1), linear between; 0 without the schedule (high = 0)."""
+    low^2 (0) to high^2 (1), linear between; 0 without the schedule (high = 0); in float32
+    (``ecu.chassis_float32.rough_road_share_f32``)."""
     high, low = gains.rough_road_roll_rate_high_radps, gains.rough_road_roll_rate_low_radps
-    if high <= 0:
-        return 0.0
-    return min(max((road_roll_ms - low * low) / (high * high - low * low), 0.0), 1.0)
-
-
-def blended_cost(base: HorizonCost, other: HorizonCost, share: float) -> HorizonCost:
-    """The QP of the cost (1 - share) J_base + share J_other (H and g interpolated); at share 0 and 1
-    the two costs as they are, without the interpolation's arithmetic."""
-    if share >= 1.0:
-        return other
-    if share <= 0.0 or other is base:
-        return base
-    return HorizonCost(*((1.0 - share) * a + share * b for a, b in
-                         zip((base.H, base.g_state, base.g_lost, base.g_road),
-                             (other.H, other.g_state, other.g_lost, other.g_road))))
-
-
-@numba.njit(cache=True)
-def box_qp(H: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, start: np.ndarray, sweeps: int) -> np.ndarray:
-    """min 1/2 u'Hu + g'u, lo <= u <= hi: cyclic coordinate descent, exact clipped 1-D steps, fixed sweeps.
-
-    Compiled with numba (``box_qp.py_func`` is the same code in Python): a bounded-time ECU task of
-    sweeps * n^2 multiply-adds."""
-    n = g.shape[0]
-    u = np.minimum(np.maximum(start, lo), hi)
-    for _ in range(sweeps):
-        for j in range(n):
-            gradient = g[j]
-            for i in range(n):
-                gradient += H[j, i] * u[i]
-            u[j] = min(max(u[j] - gradient / H[j, j], lo[j]), hi[j])
-    return u
+    width2 = high * high - low * low if high > 0 else 0.0
+    return float(f32.rough_road_share_f32(np.float32(road_roll_ms), np.float32(low * low), np.float32(width2)))
 
 
 def chassis_step(design: ChassisDesign, state: ChassisState, sensors: np.ndarray, held_currents_a: np.ndarray,
                  alpha: np.ndarray, lost_force_n: np.ndarray, speed_mps: float = 0.0,
-                 applied_setpoints_a: np.ndarray | None = None) -> tuple[ChassisState, ChassisOutput]:
-    """One supervisor cycle k (module docstring).
+                 applied_setpoints_a: np.ndarray | None = None,
+                 force_wire: tuple[float, int, int] | None = None) -> tuple[ChassisState, ChassisOutput]:
+    """One supervisor cycle k (module docstring; in float32: ``ecu.chassis_float32.chassis_cycle``).
 
     ``sensors``: the 16 sensors of cycle k (physical units); ``held_currents_a``: the dampers'
     currents at t_k (the setpoints of k-1, or with a current lag ``current_fixed_point.held_currents_q16``);
@@ -664,59 +681,47 @@ def chassis_step(design: ChassisDesign, state: ChassisState, sensors: np.ndarray
     isolated leak at t_k (0 elsewhere); ``speed_mps``: the vehicle speed (the rear road preview;
     0: none); ``applied_setpoints_a``: the setpoints the corners make of the previous command at
     these sensors, if known (the supervisor computes them as the corners do, in integers:
-    ``ecu.supervisor_ecu.corner_chassis_setpoints_a``; else the float reference
-    ``current_allocation.chassis_current_a``).
+    ``ecu.supervisor_ecu.corner_chassis_setpoints_raw``; else the float reference
+    ``current_allocation.chassis_current_a``); ``force_wire``: SUP_CMD's force LSB (N) and count
+    range, with which the command is quantised (``ChassisOutput.command_raw``) and the state keeps
+    the force the corners receive (else the command itself).
+
+    The decision for [t_k+1, t_k+1+N): each damper's setpoint inside its semi-active interval (0..Imax
+    times alpha*fc*tanh(v) at the predicted motion); with a lag the mean force also carries the
+    current reached at t_k+1. The intervals and the leak's lost passive force along the horizon
+    follow from the motion predicted with the previous pass's plan (the first pass: last cycle's
+    plan shifted by a period), a fixed number of passes. With a leak isolated the cost is the
+    accommodation's, on a level road towards level_road_cost's (share s); on a rough road towards
+    rough_road_cost's (share q): (1 - s) J + s J_other, H and g interpolated.
     """
+    t, o = design.kernel_table
     d = design.damper
-    zdef, zdefdot = sensors[ZDEF], sensors[ZDEFDOT]
-    r1 = rho1(design, zdef, zdefdot)
-    x_now, rate, attitude, tyre_loads, over_road, road_roll, share = estimate_state(
-        design, state, sensors, held_currents_a, lost_force_n, r1)
-    # forces over [t_k, t_k+1): the corners turn last cycle's command into setpoints with rho1(t_k);
-    # with a current lag the mean current over the period follows from the current at t_k
-    floor = design.gains.rho1_floor
+    inp = np.zeros(f32.N_INPUTS, dtype=t.dtype)
+    inp[f32.I_SENSORS:f32.I_SENSORS + 16] = sensors
+    inp[f32.I_HELD:f32.I_HELD + 4] = held_currents_a
+    inp[f32.I_ALPHA:f32.I_ALPHA + 4] = alpha
+    inp[f32.I_LOST:f32.I_LOST + 4] = lost_force_n
     if applied_setpoints_a is None:
-        applied_setpoints_a = [chassis_current_a(d, state.command_n[j], zdef[j], zdefdot[j], floor) for j in range(4)]
-    setpoints_now = np.asarray(applied_setpoints_a, dtype=float)
-    u_now = r1 * d.lag.mean_current(held_currents_a, setpoints_now)
-    passive_now = design.b1_nspm * zdefdot + design.b2_npm * zdef
-    lost_now = (1.0 - alpha) * (passive_now + d.fc_npa * u_now)
-    front_road = np.vstack([state.front_road_m[1:], x_now[ROAD][:2]])
-    front_count = min(state.front_road_count + 1, design.history_steps)
-    road_now, road_plan = rear_road_preview(design, front_road, front_count, x_now[ROAD][2:], speed_mps)
-    x_next = design.F @ x_now + design.G @ u_now + design.Gf @ lost_now + design.road_input @ road_now
-    # decision for [t_k+1, t_k+1+N): each damper's setpoint inside its semi-active interval (0..Imax
-    # times alpha*fc*tanh(v) at the predicted motion); with a lag the mean force also carries the
-    # current reached at t_k+1. The intervals and the leak's lost passive force along the horizon
-    # follow from the motion predicted with the previous pass's plan (the first pass: last cycle's
-    # plan shifted by a period), a fixed number of passes.
-    zdef_next, zdefdot_next = design.zdef_rows @ x_next, design.zdefdot_rows @ x_next
-    r1_next = rho1(design, zdef_next, zdefdot_next)
-    w_next = alpha * r1_next * d.lag.next_current(held_currents_a, setpoints_now)  # force-equivalent current
-    state_lag = np.concatenate([x_next, w_next])
-    horizon = design.gains.horizon_steps
-    alpha_plan, share_lost = np.tile(alpha, horizon), np.tile(1.0 - alpha, horizon)
-    cost = design.cost
-    if np.any(alpha < 1.0):  # a leak isolated: the accommodation's cost, on a level road towards level_road_cost's
-        cost = blended_cost(design.accommodation_cost, design.level_road_cost, share)
-    rough = rough_road_share(design.gains, road_roll[1])
-    if design.rough_road_cost is not None:  # on a rough road towards rough_road_cost's
-        cost = blended_cost(cost, design.rough_road_cost, rough)
-    plan = np.concatenate([state.plan[4:], state.plan[-4:]])
-    lost = np.zeros(4 * horizon)
-    zdef_state = design.zdef_plan[0] @ state_lag + design.zdef_plan[3] @ road_plan
-    zdefdot_state = design.zdefdot_plan[0] @ state_lag + design.zdefdot_plan[3] @ road_plan
-    g_state = cost.g_state @ state_lag + cost.g_road @ road_plan
-    for _ in range(design.gains.qp_passes):
-        zdef_plan = zdef_state + design.zdef_plan[1] @ plan + design.zdef_plan[2] @ lost
-        zdefdot_plan = zdefdot_state + design.zdefdot_plan[1] @ plan + design.zdefdot_plan[2] @ lost
-        b = alpha_plan * rho1(design, zdef_plan, zdefdot_plan) * d.imax_a  # the setpoint's, 0..Imax
-        lo, hi = np.minimum(0.0, b), np.maximum(0.0, b)
-        lost = share_lost * (design.b1_nspm * zdefdot_plan + design.b2_npm * zdef_plan)
-        plan = box_qp(cost.H, g_state + cost.g_lost @ lost, lo, hi, plan, design.gains.qp_sweeps)
-    v = plan[:4]
-    delivered = d.fc_npa * v  # the MR force of each damper's setpoint at the predicted motion
-    command = np.where(alpha > 0, delivered / np.where(alpha > 0, alpha, 1.0), 0.0)  # at full authority
-    return (ChassisState(rate, attitude, tyre_loads, zdefdot.copy(), command, plan, front_road, front_count,
-                         over_road, *road_roll),
-            ChassisOutput(command, x_now, share, rough))
+        zdef, zdefdot = sensors[ZDEF], sensors[ZDEFDOT]
+        floor = design.gains.rho1_floor
+        applied_setpoints_a = [chassis_current_a(d, float(state.command_n[j]), zdef[j], zdefdot[j], floor)
+                               for j in range(4)]
+    inp[f32.I_APPLIED:f32.I_APPLIED + 4] = applied_setpoints_a
+    inp[f32.I_SPEED] = speed_mps
+    if force_wire is not None:
+        inp[f32.I_FORCE_LSB], inp[f32.I_FORCE_MIN], inp[f32.I_FORCE_MAX] = force_wire
+    return cycle(design, state, inp)
+
+
+def cycle(design: ChassisDesign, state: ChassisState, inputs: np.ndarray) -> tuple[ChassisState, ChassisOutput]:
+    """``chassis_step`` on the kernel's input vector (``ecu.chassis_float32.INPUTS``, float32)."""
+    t, o = design.kernel_table
+    vector = state.vector.astype(t.dtype, copy=False)
+    new = np.empty_like(vector)
+    out = np.empty(f32.N_OUTPUTS, dtype=t.dtype)
+    raw = np.zeros(4, dtype=np.int64)
+    f32.chassis_cycle(t, o, vector, new, inputs.astype(t.dtype, copy=False), out, raw)
+    command_raw = tuple(int(r) for r in raw) if inputs[f32.I_FORCE_LSB] > 0 else None
+    return (ChassisState(new, state.horizon_steps, state.history_steps),
+            ChassisOutput(out[f32.R_COMMAND:f32.R_COMMAND + 4], out[f32.R_X:f32.R_X + N_AUG],
+                          float(out[f32.R_LEVEL_SHARE]), float(out[f32.R_ROUGH_SHARE]), command_raw))

@@ -24,19 +24,19 @@ it (``ecu.constrained_allocation.shadow_compensation_raw``, in integers like the
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from dbc.codec import KMH_TO_MPS
 from ecu import chassis_control, constrained_allocation
+from ecu import chassis_float32 as f32
 from ecu import current_fixed_point as cfp
 from ecu import fdi, fdi_fixed_point, lpv_fixed_point
 from ecu.calibration import CORNERS, Calibration
 from ecu.constrained_allocation import ConstrainedIntegers, make_constrained_integers
 from ecu.corner_ecu import (CONTROLLERS, FTC_CHASSIS, FTC_COMPENSATING_CONSTRAINED, FTC_COMPENSATING_EQ25,
-                            FTC_MONITORING, ZDEF, ZDEFDOT, SupervisorCommand, WireScales, current_integers, to_raw)
+                            FTC_MONITORING, ZDEF, ZDEFDOT, SupervisorCommand, WireScales, current_integers)
 from ecu.current_allocation import DamperModel
 from ecu.fault_isolation import (IsolationIntegers, IsolationSettings, IsolationState, LossRatioIntegers,
                                  admissible_int, isolation_step_int, loss_ratio_step, make_loss_ratio_integers,
@@ -72,6 +72,12 @@ class SupervisorConfig:
         # the integer decision, from the settings (also when dataclasses.replace swaps them)
         object.__setattr__(self, "isolation", IsolationIntegers.from_settings(self.settings, 2 * fdi_fixed_point.QE))
         # eq. (25) in CompForce counts per newton of F_hat, Q20
+        # the chassis law's float32 LSBs of its integer inputs (supervisor_ecu.chassis_inputs)
+        object.__setattr__(self, "_chassis_lsb", {
+            "sensors": np.asarray(self.wire.sensor_lsb, dtype=np.float32),
+            "held": np.float32(self.currents.current_lsb_a / float(1 << cfp.Q_HELD)), "alpha": np.float32(1.0 / ONE_Q15),
+            "current": np.float32(self.wire.current_lsb_a), "speed": np.float32(self.wire.speed_lsb_kmh * KMH_TO_MPS),
+            "force": np.float32(self.wire.force_lsb_n)})
         object.__setattr__(self, "realloc_q20", np.rint(self.realloc * (1 << 20) / self.wire.force_lsb_n
                                                          ).astype(np.int64))
 
@@ -164,7 +170,7 @@ def supervisor_step(config: SupervisorConfig, state: SupervisorState, sensors_ra
         isolation = isolation_step_int(config.isolation, state.isolation, out.scores_q, t_s, admissible)
     if config.chassis is not None:
         return _chassis_cycle(config, state, isolation, float_state, sensors_raw, held_q16, scores, estimates,
-                              vehicle_speed_raw * wire.speed_lsb_kmh * KMH_TO_MPS)
+                              vehicle_speed_raw)
     # tanh(v) of every corner: the constrained allocation's, this cycle and (kept) the next
     tanh_q15 = state.tanh_before_q15
     if config.allocation == "constrained":
@@ -246,35 +252,46 @@ def _loss_ratio_update(config: SupervisorConfig, state: SupervisorState, c: int,
     return loss_num, loss_den, share
 
 
-def corner_chassis_setpoints_a(config: SupervisorConfig, command_raw, sensors_raw: np.ndarray) -> np.ndarray:
-    """The currents the corners set for a chassis-law command at these sensors
-    (``ecu.current_fixed_point.chassis_setpoint_raw``, as each corner computes it), in amperes."""
+def chassis_inputs(config: SupervisorConfig, sensors_raw, held_q16, alpha_q15, lost_n, applied_raw,
+                   speed_raw: int) -> np.ndarray:
+    """The chassis law's input vector (``ecu.chassis_float32.INPUTS``) from the integers of a cycle,
+    each a float32 product count x LSB (as the generated C computes it)."""
+    wire, lsb = config.wire, config._chassis_lsb
+    inp = np.zeros(f32.N_INPUTS, dtype=np.float32)
+    inp[f32.I_SENSORS:f32.I_SENSORS + 16] = np.asarray(sensors_raw).astype(np.float32) * lsb["sensors"]
+    inp[f32.I_HELD:f32.I_HELD + 4] = np.asarray(held_q16).astype(np.float32) * lsb["held"]
+    inp[f32.I_ALPHA:f32.I_ALPHA + 4] = np.asarray(alpha_q15).astype(np.float32) * lsb["alpha"]
+    inp[f32.I_LOST:f32.I_LOST + 4] = np.asarray(lost_n).astype(np.float32)
+    inp[f32.I_APPLIED:f32.I_APPLIED + 4] = np.asarray(applied_raw).astype(np.float32) * lsb["current"]
+    inp[f32.I_SPEED] = np.float32(speed_raw) * lsb["speed"]
+    inp[f32.I_FORCE_LSB] = lsb["force"]
+    inp[f32.I_FORCE_MIN], inp[f32.I_FORCE_MAX] = wire.force_raw_range
+    return inp
+
+
+def corner_chassis_setpoints_raw(config: SupervisorConfig, command_raw, sensors_raw: np.ndarray) -> list[int]:
+    """The CurrentSetpoint counts the corners set for a chassis-law command at these sensors
+    (``ecu.current_fixed_point.chassis_setpoint_raw``, as each corner computes it)."""
     p = config._current_params
-    counts = [cfp.chassis_setpoint_raw(p, int(command_raw[j]), lpv_fixed_point.signed_tanh_q15(
-        cfp.v_q20(p, int(sensors_raw[ZDEF.start + j]), int(sensors_raw[ZDEFDOT.start + j])))) for j in range(4)]
-    return np.array(counts, dtype=float) * config.wire.current_lsb_a
+    return [int(cfp.chassis_setpoint_raw(p, int(command_raw[j]), lpv_fixed_point.signed_tanh_q15(
+        cfp.v_q20(p, int(sensors_raw[ZDEF.start + j]), int(sensors_raw[ZDEFDOT.start + j]))))) for j in range(4)]
 
 
 def _chassis_cycle(config: SupervisorConfig, state: SupervisorState, isolation, float_state, sensors_raw, held_q16,
-                   scores, estimates, speed_mps) -> tuple[SupervisorState, SupervisorOutput]:
+                   scores, estimates, speed_raw) -> tuple[SupervisorState, SupervisorOutput]:
     """The chassis law (``ecu.chassis_control``) every cycle; an isolated leak enters as its F_hat and alpha."""
-    wire = config.wire
-    sensors = sensors_raw * wire.sensor_lsb
-    held_a = cfp.held_currents_a(config.currents, held_q16)  # the dampers' modelled currents at t_k
-    alpha, lost = np.ones(4), np.zeros(4)
+    alpha_q15, lost = [ONE_Q15] * 4, [0] * 4
     loss_num, loss_den, remaining = state.loss_num, state.loss_den, state.remaining
     isolated_code = 0
     if isolation.isolated is not None:
         c = CORNERS.index(isolation.isolated)
         loss_num, loss_den, remaining = _loss_ratio_update(config, state, c, estimates[c], sensors_raw, held_q16)
-        alpha[c], lost[c] = remaining, estimates[c]
+        alpha_q15[c], lost[c] = int(remaining * ONE_Q15), int(estimates[c])
         isolated_code = c + 1
-    applied = corner_chassis_setpoints_a(config, state.command_raw, sensors_raw)
-    chassis_state, out = chassis_control.chassis_step(config.chassis, state.chassis, sensors, held_a, alpha,
-                                                      lost, speed_mps, applied)
-    forces_raw = tuple(to_raw(f, wire.force_lsb_n, wire.force_raw_range) for f in out.command_n)
-    sent_n = np.array(forces_raw, dtype=float) * wire.force_lsb_n
-    chassis_state = dataclasses.replace(chassis_state, command_n=sent_n)
+    applied = corner_chassis_setpoints_raw(config, state.command_raw, sensors_raw)
+    inputs = chassis_inputs(config, sensors_raw, held_q16, alpha_q15, lost, applied, speed_raw)
+    chassis_state, out = chassis_control.cycle(config.chassis, state.chassis, inputs)
+    forces_raw = out.command_raw
     new_state = SupervisorState(isolation, float_state, loss_num, loss_den, state.command_raw,
                                 state.tanh_before_q15, remaining, chassis_state, held_q16, forces_raw)
     return new_state, SupervisorOutput(SupervisorCommand(FTC_CHASSIS, isolated_code, forces_raw), scores, estimates,

@@ -8,7 +8,7 @@ import pytest
 from scipy.optimize import minimize
 
 from dbc.codec import CanCodec
-from ecu import chassis_control, corner_ecu, supervisor_ecu
+from ecu import chassis_control, chassis_float32, corner_ecu, supervisor_ecu
 from ecu.calibration import CalibrationError, load_calibration
 from ecu.current_allocation import DamperModel, chassis_current_a
 from ecu.fdi_calibration import load_isolation_settings
@@ -33,7 +33,7 @@ def test_box_qp_reaches_the_bounded_optimum():
         lo = np.minimum(0.0, rng.normal(0.0, 2.0, n))
         hi = lo + rng.uniform(0.0, 4.0, n)
         g = -DESIGN.cost.H @ u_free
-        u = chassis_control.box_qp(DESIGN.cost.H, g, lo, hi, u_free, DESIGN.gains.qp_sweeps)
+        u = chassis_float32.box_qp(DESIGN.cost.H, g, lo, hi, u_free, DESIGN.gains.qp_sweeps)
         assert np.all(u >= lo - 1e-12) and np.all(u <= hi + 1e-12)
         cost = lambda x: 0.5 * x @ DESIGN.cost.H @ x + g @ x
         best = minimize(cost, np.clip(u_free, lo, hi), jac=lambda x: DESIGN.cost.H @ x + g, method="L-BFGS-B",
@@ -100,7 +100,7 @@ def _bang_bang_run(design, road, speed_mps, cycles=None, alpha=None, noise=None,
         if k % 4 == 0:
             current = rng.choice([0.0, 6.0], size=4)
         r1 = chassis_control.rho1(design, sensors[8:12], sensors[12:16])
-        chassis = dataclasses.replace(chassis, command_n=DAMPER.fc_npa * r1 * current)
+        chassis = chassis.replace(command_n=DAMPER.fc_npa * r1 * current)
         chassis, out = chassis_control.chassis_step(design, chassis, sensors, held, alpha, np.zeros(4), speed_mps)
         yield chassis, out, np.concatenate([state.x, sim.road_at_period(k)])
         state, sample = sim.step(state, current)
@@ -141,7 +141,7 @@ def test_the_estimator_sees_the_roll_a_rectified_damper_force_jacks_up():
             sensors = np.rint(sample.sensors / lsb) * lsb
             current = np.where(left & (sensors[12:16] < 0), 6.0, 0.0)
             r1 = chassis_control.rho1(design, sensors[8:12], sensors[12:16])
-            chassis = dataclasses.replace(chassis, command_n=DAMPER.fc_npa * r1 * current)
+            chassis = chassis.replace(command_n=DAMPER.fc_npa * r1 * current)
             chassis, out = chassis_control.chassis_step(design, chassis, sensors, held, np.ones(4), np.zeros(4))
             estimated.append(out.x_estimate[chassis_control.ROLL])
             true.append(state.x[chassis_control.ROLL])
@@ -161,15 +161,19 @@ def test_the_attitude_over_the_road_needs_no_damper_model():
     rng = np.random.default_rng(5)
     sensors = np.concatenate([rng.normal(0, 2.0, 4), rng.normal(0, 20.0, 4), rng.normal(0, 0.02, 4),
                               rng.normal(0, 0.2, 4)])
-    state = dataclasses.replace(chassis_control.initial_state(DESIGN), body_attitude=np.array([0.01, 0.002, -0.001]))
+    state = chassis_control.initial_state(DESIGN).replace(body_attitude=np.array([0.01, 0.002, -0.001]))
     r1 = chassis_control.rho1(DESIGN, sensors[chassis_control.ZDEF], sensors[chassis_control.ZDEFDOT])
-    x_a, _, attitude_a, *_ = chassis_control.estimate_state(DESIGN, state, sensors, np.zeros(4), np.zeros(4), r1)
-    x_b, _, attitude_b, *_ = chassis_control.estimate_state(DESIGN, state, sensors, np.array([6.0, 0.0, 3.0, 1.0]),
-                                                           np.array([800.0, 0.0, 0.0, 0.0]), r1)
-    assert attitude_b == pytest.approx(attitude_a, abs=1e-15)
-    road_change = x_b[chassis_control.ROAD] - x_a[chassis_control.ROAD]
+    x_a, after_a, _ = chassis_control.estimate_state(DESIGN, state, sensors, np.zeros(4), np.zeros(4), r1)
+    x_b, after_b, _ = chassis_control.estimate_state(DESIGN, state, sensors, np.array([6.0, 0.0, 3.0, 1.0]),
+                                                     np.array([800.0, 0.0, 0.0, 0.0]), r1)
+    attitude_a, attitude_b = after_a.body_attitude.astype(float), after_b.body_attitude.astype(float)
+    # in float32: what is left of the body loads after the warp projection is rounding, 1e-4 of
+    # the change of the road under the wheels or less
+    road_change = (x_b[chassis_control.ROAD] - x_a[chassis_control.ROAD]).astype(float)
     assert np.abs(road_change).max() > 1e-4  # the model still sets the warp of the road under the wheels
-    assert DESIGN.corner_map.T @ road_change == pytest.approx(np.zeros(3), abs=1e-12)
+    tolerance = 1e-4 * np.abs(road_change).max()
+    assert attitude_b == pytest.approx(attitude_a, abs=tolerance)
+    assert DESIGN.corner_map.T @ road_change == pytest.approx(np.zeros(3), abs=tolerance)
 
 
 def test_the_rate_anchor_keeps_a_rate_drift_out_of_the_attitude():
@@ -188,10 +192,8 @@ def test_the_rate_anchor_keeps_a_rate_drift_out_of_the_attitude():
         state = chassis_control.initial_state(design)
         r1 = chassis_control.rho1(design, sensors[chassis_control.ZDEF], sensors[chassis_control.ZDEFDOT])
         for _ in range(int(120 / design.ts_s)):
-            _, rate, attitude, loads, *_ = chassis_control.estimate_state(design, state, sensors, np.zeros(4),
-                                                                           np.zeros(4), r1)
-            state = dataclasses.replace(state, body_rate=rate, body_attitude=attitude, tyre_loads=loads)
-        steady[anchor] = (rate[1], attitude[1])
+            _, state, _ = chassis_control.estimate_state(design, state, sensors, np.zeros(4), np.zeros(4), r1)
+        steady[anchor] = (float(state.body_rate[1]), float(state.body_attitude[1]))
     hp, blend, tau = gains.body_rate_highpass_s, gains.body_attitude_blend_s, gains.body_rate_anchor_s
     expected = (1 / hp) / (1 / hp + blend / tau ** 2)
     with_anchor, without = steady[gains.body_rate_anchor_s], steady[0.0]
@@ -474,3 +476,62 @@ def test_held_currents_follow_the_lag_and_are_the_setpoints_without_one():
         np.testing.assert_allclose(cfp.held_currents_a(ints, held), expected * 0.003, atol=1e-9)
         if tau_s == 0.0:
             np.testing.assert_array_equal(raw, setpoints)
+
+
+KERNEL_SCRIPT = """
+import sys
+import numpy as np
+from ecu import chassis_control
+from ecu.calibration import load_calibration
+from plant_sim.roads import road_from_spec
+from plant_sim.simulation import PlantSimulation
+design = chassis_control.make_design(load_calibration())
+sim = PlantSimulation(road_from_spec("T2", 30.0, 3.67, 6.0, 0), 6.0)
+rng = np.random.default_rng(0)
+state, chassis = sim.initial_state(), chassis_control.initial_state(design)
+alpha, lost = np.array([1.0, 0.75, 1.0, 1.0]), np.array([0.0, 350.0, 0.0, 0.0])
+rows = []
+for k in range(330):
+    sample = sim.sample(state)
+    current = rng.choice([0.0, 6.0], size=4)
+    if k >= 300:  # on the bumps
+        chassis, out = chassis_control.chassis_step(design, chassis, sample.sensors, current, alpha, lost,
+                                                    8.3, current, (10.0, -3000, 3000))
+        rows.append(np.concatenate([chassis.vector, out.command_n, out.x_estimate, np.float32(out.command_raw)]))
+    state = sim.step(state, current)[0]
+np.save(sys.argv[1], np.array(rows, dtype=np.float32))
+"""
+
+
+def test_the_float32_law_is_the_same_bits_compiled_and_interpreted(tmp_path):
+    """The chassis law's float32 kernel (ecu.chassis_float32) run by numba and by the Python
+    interpreter (NUMBA_DISABLE_JIT=1, numpy float32 scalars): every state, output and SUP_CMD
+    count bit for bit, on T2's bumps with a leak isolated, the preview and the quantised command."""
+    import os
+    import subprocess
+    import sys
+    results = {}
+    for mode in ("0", "1"):
+        out = tmp_path / f"rows_{mode}.npy"
+        subprocess.run([sys.executable, "-c", KERNEL_SCRIPT, str(out)], env=dict(os.environ, NUMBA_DISABLE_JIT=mode),
+                       check=True)
+        results[mode] = np.load(out)
+    assert np.abs(results["0"]).max() > 100.0  # commands in newtons
+    assert np.array_equal(results["0"].view(np.int32), results["1"].view(np.int32))
+
+
+@pytest.mark.parametrize("spec, duration, fault", [("T1", 20.0, LeakFault("FL", 0.5, 0.0)),
+                                                   ("T2", 6.0, LeakFault("FL", 0.2, 1.5))])
+def test_the_float32_law_keeps_the_roll_of_its_float64_reference(spec, duration, fault):
+    """The same kernel in double (ChassisDesign.float64_reference): closed-loop roll within 2 %
+    (measured: T1 0.0895 against 0.0894 of passive, T2 the same to 4 digits, 0.5823)."""
+    road = road_from_spec(spec, 30.0, 3.67, duration, 0)
+    roll = {}
+    for reference in (False, True):
+        bench = InProcessBench(CALIBRATION, CODEC, load_isolation_settings(), "ftc", allocation="chassis")
+        design = dataclasses.replace(bench.supervisor.chassis, float64_reference=reference)
+        bench.supervisor = dataclasses.replace(bench.supervisor, chassis=design)
+        sim = PlantSimulation(road, duration, fault=fault)
+        roll[reference] = metrics(sim, bench.run(sim))["roll_rms_rad"]
+        assert bench.supervisor.chassis.kernel_table[0].dtype == (np.float64 if reference else np.float32)
+    assert roll[False] == pytest.approx(roll[True], rel=0.02)
