@@ -202,7 +202,9 @@ def box_qp(H, g, lo, hi, start, sweeps):
 
     A bounded-time ECU task of sweeps * n^2 multiply-adds (``.py_func``: the same code in Python)."""
     n = g.shape[0]
-    u = np.minimum(np.maximum(start, lo), hi)
+    u = np.empty_like(g)
+    for i in range(n):
+        u[i] = min(max(start[i], lo[i]), hi[i])
     for _ in range(sweeps):
         for j in range(n):
             gradient = g[j]

@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from dbc.codec import CanCodec
-from ecu import constrained_allocation, corner_ecu, fdi_fixed_point, supervisor_ecu
+from ecu import chassis_codegen, chassis_control, constrained_allocation, corner_ecu, fdi_fixed_point, supervisor_ecu
 from ecu import current_fixed_point as cfp
 from ecu.calibration import CORNERS, CalibrationError, load_calibration
 from ecu.fault_isolation import LOSS_SUM_BITS, SCORE_SATURATION
@@ -900,9 +900,10 @@ void supervisor_ecu_step(const supervisor_ecu_config *c, supervisor_ecu_state *s
 
 
 def generate(out: Path, corners: dict[str, FixedPointCorner], corner_configs: dict | None = None,
-             supervisor_config=None) -> list[Path]:
+             supervisor_config=None, chassis_design=None) -> list[Path]:
     """Write the C files for ``corners`` (and, with ``corner_configs``, the whole corner step; with
-    ``supervisor_config``, the supervisor's step) into ``out``; returns their paths."""
+    ``supervisor_config``, the supervisor's step; with ``chassis_design``, the chassis law's float32
+    cycle, ``ecu.chassis_codegen``) into ``out``; returns their paths."""
     first = corners[CORNERS[0]]
     texts = {HEADER_NAME: header(first.A.shape[1], first.stacked.shape[1]), SOURCE_NAME: source(corners),
              ARITH_NAME: arith_header()}
@@ -915,6 +916,10 @@ def generate(out: Path, corners: dict[str, FixedPointCorner], corner_configs: di
     if supervisor_config is not None:
         texts[SUPERVISOR_HEADER_NAME] = supervisor_header(supervisor_config.fdi.ky.shape[0])
         texts[SUPERVISOR_SOURCE_NAME] = supervisor_source(supervisor_config)
+    if chassis_design is not None:
+        texts[chassis_codegen.CHASSIS_HEADER_NAME] = chassis_codegen.chassis_header(chassis_design)
+        texts[chassis_codegen.CHASSIS_SOURCE_NAME] = chassis_codegen.chassis_source(
+            chassis_design, chassis_control.initial_state(chassis_design))
     out.mkdir(parents=True, exist_ok=True)
     paths = []
     for name, text in texts.items():
@@ -961,7 +966,8 @@ def main(argv=None) -> int:
         return 2
     try:
         paths = generate(out, stored_corners(args.calibration), stored_corner_configs(args.calibration),
-                         stored_supervisor_config(args.calibration, args.allocation))
+                         stored_supervisor_config(args.calibration, args.allocation),
+                         chassis_control.make_design(load_calibration(args.calibration)))
     except (CalibrationError, CodegenError, ValueError, OSError) as exc:
         print(f"ecu.codegen: error: {exc}", file=sys.stderr)
         return 2

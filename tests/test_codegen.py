@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from dbc.codec import CanCodec
-from ecu import codegen, generated_c, corner_ecu, lpv_fixed_point, supervisor_ecu
+from ecu import chassis_codegen, chassis_control, chassis_float32, codegen, generated_c, corner_ecu, lpv_fixed_point, supervisor_ecu
 from ecu.calibration import CORNERS, load_calibration
 from ecu.q_format import ONE_Q15
 from ecu.fdi_calibration import load_isolation_settings
@@ -28,6 +28,9 @@ WARNINGS = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-O2"]
 
 CORNER_SOURCES = (codegen.SOURCE_NAME, codegen.CORNER_SOURCE_NAME)
 SOURCES = (*CORNER_SOURCES, codegen.SUPERVISOR_SOURCE_NAME)
+CHASSIS_FILES = (chassis_codegen.CHASSIS_HEADER_NAME, chassis_codegen.CHASSIS_SOURCE_NAME)
+# float32 at float precision on a 32-bit x86 (FLT_EVAL_METHOD 0; the chassis law's C checks it)
+FLOAT32_FLAGS = ["-msse2", "-mfpmath=sse"]
 
 
 @pytest.fixture(scope="module")
@@ -40,12 +43,17 @@ def generated(tmp_path_factory):
     return out, ctypes.CDLL(str(library))
 
 
-@pytest.mark.parametrize("source", SOURCES)
+@pytest.mark.parametrize("source", [*SOURCES, chassis_codegen.CHASSIS_SOURCE_NAME])
 def test_the_generated_c_compiles_warning_free_also_for_a_32_bit_target(generated, source):
+    """Integers only, but for the chassis law's float32 (no double anywhere, no libm, no malloc)."""
     out, _ = generated
-    text = "".join(path.read_text() for path in out.iterdir() if path.suffix in (".c", ".h"))
-    assert "double" not in text and "float" not in text and "malloc" not in text and "math.h" not in text
-    done = subprocess.run([GCC, *WARNINGS, "-m32", "-ffreestanding", "-c", str(out / source),
+    files = [path for path in out.iterdir() if path.suffix in (".c", ".h")]
+    text = "".join(path.read_text() for path in files)
+    integer_text = "".join(path.read_text() for path in files if path.name not in CHASSIS_FILES)
+    assert "double" not in text and "malloc" not in text and "math.h" not in text
+    assert "float" not in integer_text
+    flags = FLOAT32_FLAGS if source in CHASSIS_FILES else []
+    done = subprocess.run([GCC, *WARNINGS, "-m32", *flags, "-ffreestanding", "-c", str(out / source),
                            "-o", str(out / "object32.o")], capture_output=True, text=True)
     if done.returncode != 0 and "unrecognized" in done.stderr:
         pytest.skip("this gcc has no -m32")
@@ -368,3 +376,84 @@ def test_the_c_supervisor_ecu_on_random_and_noisy_inputs_with_a_low_threshold(ge
             vetoed += state.isolation.isolated is None and py.scores.max() > 50.0 and state.isolation.candidate is None
         isolations += state.isolation.isolated is not None
     assert vetoed > 0 and isolations > 0  # both branches of the decision taken
+
+
+def test_without_float_precision_the_chassis_law_does_not_compile(generated):
+    """x87 arithmetic (FLT_EVAL_METHOD 2, gcc's default with -m32) would round differently from
+    float32: the generated C refuses to build there rather than compute other bits."""
+    out, _ = generated
+    done = subprocess.run([GCC, *WARNINGS, "-m32", "-mfpmath=387", "-ffreestanding", "-c",
+                           str(out / chassis_codegen.CHASSIS_SOURCE_NAME), "-o", str(out / "x87.o")],
+                          capture_output=True, text=True)
+    if done.returncode != 0 and "unrecognized" in done.stderr:
+        pytest.skip("this gcc has no -m32")
+    assert done.returncode != 0 and "FLT_EVAL_METHOD" in done.stderr
+
+
+R_LEVEL, R_ROUGH = chassis_float32.R_LEVEL_SHARE, chassis_float32.R_ROUGH_SHARE  # the shares in the outputs
+
+
+def _recorded_chassis_cycles(monkeypatch, road: str, fault: LeakFault, duration_s: float) -> list:
+    """Every cycle of the chassis law in an in-process FTC run: (state vector, inputs, next vector,
+    outputs, SUP_CMD counts), as the Python run time computed them."""
+    bench = InProcessBench(load_calibration(), CanCodec(), load_isolation_settings(), "ftc", allocation="chassis")
+    cycles, python_cycle = [], chassis_control.cycle
+
+    def recording_cycle(design, state, inputs):
+        new_state, out = python_cycle(design, state, inputs)
+        cycles.append((state.vector.copy(), inputs.copy(), new_state.vector.copy(),
+                       np.concatenate([out.command_n, out.x_estimate, [out.level_road_share, out.rough_road_share]]
+                                      ).astype(np.float32), out.command_raw))
+        return new_state, out
+
+    monkeypatch.setattr(chassis_control, "cycle", recording_cycle)
+    bench.run(PlantSimulation(road_from_spec(road, 30.0, 3.67, None, 3), duration_s, fault=fault))
+    monkeypatch.undo()
+    return cycles
+
+
+@pytest.fixture(scope="module")
+def chassis_library(generated):
+    out, _ = generated
+    library = out / "libchassis_law.so"
+    subprocess.run([GCC, *WARNINGS, "-shared", "-fPIC", str(out / chassis_codegen.CHASSIS_SOURCE_NAME),
+                    "-o", str(library)], check=True, capture_output=True, text=True)
+    lib = ctypes.CDLL(str(library))
+    lib.chassis_law_cycle.restype = None
+    lib.chassis_law_cycle.argtypes = [ctypes.c_void_p] * 5
+    lib.chassis_law_init.restype = None
+    lib.chassis_law_init.argtypes = [ctypes.c_void_p]
+    return lib
+
+
+@pytest.mark.parametrize("road, fault, blended", [("T1", LeakFault("FL", 0.5, 0.0), R_LEVEL),
+                                                  ("T2", LeakFault("FL", 0.2, 1.5), R_ROUGH),
+                                                  ("T2", LeakFault(None, 1.0, 0.0), R_ROUGH),
+                                                  ("iso8608:C", LeakFault("RR", 0.3, 1.0), None)],
+                         ids=["T1", "T2", "T2-fault-free", "isoC-RR"])
+def test_the_c_chassis_law_is_the_python_float32_law_on_every_recorded_cycle(chassis_library, monkeypatch, road,
+                                                                             fault, blended):
+    """Software in the loop: from the C's own initial state, chained through its own states, every
+    bit of the state, the outputs (command, x estimate, the two shares) and the SUP_CMD counts
+    equal on every cycle of in-process chassis runs (T1 with the level-road schedule, T2 with the
+    rough-road one and the preview, a leak isolated or none)."""
+    cycles = _recorded_chassis_cycles(monkeypatch, road, fault, 3.0)
+    assert len(cycles) == 600
+    size = cycles[0][0].size
+    state = np.empty(size, dtype=np.float32)
+    chassis_library.chassis_law_init(state.ctypes.data)
+    assert np.array_equal(state.view(np.int32), cycles[0][0].view(np.int32))
+    next_state, out, raw = np.empty(size, dtype=np.float32), np.empty(24, dtype=np.float32), np.zeros(4, np.int32)
+    largest, blending = 0.0, 0
+    for k, (_, inputs, expected_next, expected_out, expected_raw) in enumerate(cycles):
+        inputs = np.ascontiguousarray(inputs, dtype=np.float32)
+        chassis_library.chassis_law_cycle(state.ctypes.data, next_state.ctypes.data, inputs.ctypes.data,
+                                          out.ctypes.data, raw.ctypes.data)
+        assert np.array_equal(next_state.view(np.int32), expected_next.view(np.int32)), k
+        assert np.array_equal(out.view(np.int32), expected_out.view(np.int32)), k
+        assert tuple(int(r) for r in raw) == expected_raw, k
+        state, next_state = next_state, state
+        largest = max(largest, float(np.abs(out[:4]).max()))
+        blending += blended is not None and 0.0 < out[blended] < 1.0
+    assert largest > 500.0  # the law does command forces (N)
+    assert blended is None or blending > 10  # cycles between two costs (the schedule's interpolation)
