@@ -2,7 +2,8 @@
 
     python benchmarks/ecu_footprint.py
 
-The corner's integer LPV law and the whole corner ECU step (``python -m ecu.codegen``): ROM and RAM bytes (``size`` of the
+The corner's integer LPV law, the whole corner ECU step, the supervisor step and the chassis law's float32 cycle
+(``python -m ecu.codegen``): ROM and RAM bytes (``size`` of the
 object for this machine at -O2 and for a 32-bit target, -m32 -ffreestanding -Os; the step's stack
 frame from gcc's -fstack-usage; the state struct), nanoseconds per step in C (a loop of 10^6 steps
 over recorded-like inputs, compiled -O2) and in Python (the run time's numba kernel, and its plain
@@ -25,7 +26,7 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from ecu import codegen, constrained_allocation, corner_ecu, lpv_fixed_point, supervisor_ecu  # noqa: E402
+from ecu import chassis_codegen, chassis_float32, codegen, constrained_allocation, corner_ecu, lpv_fixed_point, supervisor_ecu  # noqa: E402
 from ecu.fault_isolation import IsolationState  # noqa: E402
 from benchmark_args import parser_for  # noqa: E402
 
@@ -84,15 +85,22 @@ SUPERVISOR_ISOLATED_HARNESS = _harness("supervisor_ecu.h", SUPERVISOR_STATE, """
     memset(&in, 0, sizeof in);""", SUPERVISOR_CYCLE, "s")
 
 
+CHASSIS_SPEED_KMH = 30.0  # the chassis law's rear road preview on (VehicleSpeed)
+
+
 def supervisor_step_python_ns(config, isolated: str | None = None) -> float:
     """``supervisor_ecu.supervisor_step`` per call (integer FDI; monitoring, or with ``isolated`` that
-    corner's leak isolated: the loss ratio and the configuration's allocation every cycle)."""
+    corner's leak isolated: the loss ratio and the configuration's allocation every cycle; the
+    chassis law at CHASSIS_SPEED_KMH)."""
     state = dataclasses.replace(supervisor_ecu.initial_state(config), isolation=IsolationState(isolated=isolated))
+    speed_raw = round(CHASSIS_SPEED_KMH / config.wire.speed_lsb_kmh)
     n = 5000
+    supervisor_ecu.supervisor_step(config, state, np.zeros(16, dtype=np.int64), np.zeros(4), 0.0)  # (compiled kernels)
     started = time.perf_counter()
     for i in range(n):
         sensors = np.array([(i * (37 + j)) % 401 - 200 for j in range(16)])
-        state, _ = supervisor_ecu.supervisor_step(config, state, sensors, np.full(4, i % 2001), i * 0.005)
+        state, _ = supervisor_ecu.supervisor_step(config, state, sensors, np.full(4, i % 2001), i * 0.005,
+                                                  vehicle_speed_raw=speed_raw)
     return (time.perf_counter() - started) / n * 1e9
 
 
@@ -109,18 +117,22 @@ def corner_step_python_ns(configs) -> float:
     return (time.perf_counter() - started) / n * 1e9
 
 
-def step_figures(gcc: str, flags: list, tmp: Path, source: str, function: str, harness: str, law_source: Path):
+# a 32-bit x86 computes float at float precision only with SSE (the chassis law's C checks FLT_EVAL_METHOD)
+FLOAT32_M32 = ["-msse2", "-mfpmath=sse"]
+
+
+def step_figures(gcc: str, flags: list, tmp: Path, source: str, function: str, harness: str, *other_sources: Path):
     """(stack frame bytes of ``function`` at -O2, (text, data, bss) for the 32-bit target or None,
     ns per step of the harness, the state's sizeof) of one generated step."""
     src, stem = tmp / source, Path(source).stem
     subprocess.run([gcc, *flags, "-O2", "-fstack-usage", "-c", str(src), "-o", str(tmp / f"{stem}.o")],
                    check=True, cwd=tmp)
     stack = [line for line in (tmp / f"{stem}.su").read_text().splitlines() if function in line]
-    m32 = subprocess.run([gcc, *flags, "-m32", "-ffreestanding", "-Os", "-c", str(src), "-o", str(tmp / f"{stem}32.o")],
-                         capture_output=True, text=True)
+    m32 = subprocess.run([gcc, *flags, "-m32", *FLOAT32_M32, "-ffreestanding", "-Os", "-c", str(src), "-o",
+                          str(tmp / f"{stem}32.o")], capture_output=True, text=True)
     (tmp / f"{stem}_harness.c").write_text(harness)
-    subprocess.run([gcc, *flags, "-O2", "-I", str(tmp), str(tmp / f"{stem}_harness.c"), str(src), str(law_source),
-                    "-o", str(tmp / f"{stem}_bench")], check=True)
+    subprocess.run([gcc, *flags, "-O2", "-I", str(tmp), str(tmp / f"{stem}_harness.c"), str(src),
+                    *(str(p) for p in other_sources), "-o", str(tmp / f"{stem}_bench")], check=True)
     run = subprocess.run([str(tmp / f"{stem}_bench")], check=True, capture_output=True, text=True).stdout.split()
     return (int(stack[0].split()[-2]) if stack else None, size_of(tmp / f"{stem}32.o") if m32.returncode == 0 else None,
             float(run[0]), int(run[2]))
@@ -178,16 +190,33 @@ def main() -> int:
         c_ns = float(subprocess.run([str(tmp / "bench")], check=True, capture_output=True, text=True).stdout.split()[0])
         configs = codegen.stored_corner_configs()
         supervisor_config = codegen.stored_supervisor_config(allocation="constrained")
-        codegen.generate(tmp, corners, configs, supervisor_config)
+        chassis_design = codegen.stored_chassis_design()
+        codegen.generate(tmp, corners, configs, supervisor_config, chassis_design)
+        chassis_src = tmp / chassis_codegen.CHASSIS_SOURCE_NAME
         corner_stack_bytes, corner_target, corner_c_ns, corner_state_bytes = step_figures(
             gcc, flags, tmp, codegen.CORNER_SOURCE_NAME, "corner_ecu_step", CORNER_HARNESS, src)
         sup_stack_bytes, sup_target, sup_c_ns, sup_state_bytes = step_figures(
-            gcc, flags, tmp, codegen.SUPERVISOR_SOURCE_NAME, "supervisor_ecu_step", SUPERVISOR_HARNESS, src)
+            gcc, flags, tmp, codegen.SUPERVISOR_SOURCE_NAME, "supervisor_ecu_step", SUPERVISOR_HARNESS, src,
+            chassis_src)
         sup_isolated_c_ns = step_figures(gcc, flags, tmp, codegen.SUPERVISOR_SOURCE_NAME, "supervisor_ecu_step",
-                                         SUPERVISOR_ISOLATED_HARNESS, src)[2]
+                                         SUPERVISOR_ISOLATED_HARNESS, src, chassis_src)[2]
+        chassis_stack_bytes, chassis_target = step_figures(
+            gcc, flags, tmp, chassis_codegen.CHASSIS_SOURCE_NAME, "chassis_law_cycle", SUPERVISOR_HARNESS, src,
+            tmp / codegen.SUPERVISOR_SOURCE_NAME)[:2]
+        chassis_config = codegen.stored_supervisor_config(allocation="chassis")
+        chassis_dir = tmp / "chassis"
+        codegen.generate(chassis_dir, corners, configs, chassis_config, chassis_design)
+        speed_raw = round(CHASSIS_SPEED_KMH / chassis_config.wire.speed_lsb_kmh)
+        harness = _harness("supervisor_ecu.h", SUPERVISOR_STATE, f"""supervisor_ecu_init(&s);
+    memset(&in, 0, sizeof in);
+    in.vehicle_speed = {speed_raw};""", SUPERVISOR_CYCLE, "s")
+        chassis_c_ns = step_figures(gcc, flags, chassis_dir, codegen.SUPERVISOR_SOURCE_NAME, "supervisor_ecu_step",
+                                    harness, chassis_dir / codegen.SOURCE_NAME,
+                                    chassis_dir / chassis_codegen.CHASSIS_SOURCE_NAME)[2]
     corner_python_ns = corner_step_python_ns(configs)
     sup_python_ns = supervisor_step_python_ns(supervisor_config)
     sup_isolated_python_ns = supervisor_step_python_ns(supervisor_config, "FL")
+    chassis_python_ns = supervisor_step_python_ns(chassis_config)
     python_step_ns = python_ns_per_step(fx, plain=False)
     plain_ns = python_ns_per_step(fx, plain=True)
     coefficients = (n + 1) * (n + 2)
@@ -245,6 +274,36 @@ def main() -> int:
     print(f"  operations of the constrained allocation: about {sweeps * 4 * 7 + 40} multiplies and {sweeps * 4 + 4} "
           f"divisions (64-bit: a library call on a Cortex-M4, ~100 cycles each), about "
           f"{(4 * (sweeps * 4 * 7 + 40) + 100 * (sweeps * 4 + 4)) / 150:.0f} us at 150 MHz")
+    g = chassis_design.gains
+    n, nr, lag = 4 * g.horizon_steps, 2 * (g.horizon_steps + chassis_design.preview_steps), chassis_float32.N_LAG
+    table_bytes = 4 * chassis_design.kernel_table[0].size
+    # counted from chassis_law.c (multiply-adds; the estimator's ~150 and each tanh's 11 besides):
+    # the state's prediction and motion rows, the cost's gradient and predicted motion, the cost
+    # blend (two mixes of H, g_state, g_lost, g_road: 2 multiplies each), per pass the motion along
+    # the plan, g_lost and the QP's sweeps
+    x_aug = chassis_float32.N_AUG
+    prediction = x_aug * (x_aug + 4 + 4 + 2) + 2 * 4 * x_aug
+    gradient = 3 * n * (lag + nr)
+    blend = 2 * 2 * (2 * n * n + n * lag + n * nr)
+    per_pass = 4 * n * n + n * n + g.qp_sweeps * n * n
+    macs = 150 + prediction + gradient + blend + g.qp_passes * per_pass
+    divisions = g.qp_passes * (g.qp_sweeps * n + n) + 20
+    tanh_calls = 8 + g.qp_passes * n
+    cycles = 4 * (macs + 11 * tanh_calls) + 14 * divisions  # Cortex-M4F: ~4 cycles per float multiply-add with loads, VDIV 14
+    print(f"chassis law (chassis_law.c, float32; called by supervisor_ecu.c with --allocation chassis; horizon "
+          f"{g.horizon_steps}, {g.qp_passes} QPs of {g.qp_sweeps} sweeps over {n} forces, preview {nr // 2 - g.horizon_steps} "
+          f"periods):")
+    if chassis_target is not None:
+        print(f"  ROM, 32-bit target -m32 -msse2 -mfpmath=sse -ffreestanding -Os: text {chassis_target[0]} B (of it the "
+              f"table {table_bytes} B: four costs' QP matrices, the motion rows, the model), data {chassis_target[1]} B")
+    state_floats = chassis_float32.state_size(g.horizon_steps, chassis_design.history_steps)
+    print(f"  RAM: state {4 * state_floats} B ({state_floats} floats, of them {8 * chassis_design.history_steps} B "
+          f"the front road history of the preview); stack frame of chassis_law_cycle {chassis_stack_bytes} B")
+    print(f"  time per supervisor step with the chassis law: C {chassis_c_ns:.0f} ns; Python run time "
+          f"(supervisor_step, numba kernel) {chassis_python_ns:.0f} ns ({chassis_python_ns / chassis_c_ns:.1f}x)")
+    print(f"  operations per cycle: about {macs} float multiply-adds (the cost blend's {blend} only while a "
+          f"schedule is between two costs), {divisions} divisions, {tanh_calls} tanh; on a 150 MHz Cortex-M4F "
+          f"(single-precision FPU) about {cycles / 150:.0f} us of the 5 000 us period")
     return 0
 
 

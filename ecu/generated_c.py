@@ -1,6 +1,6 @@
 """The ECUs' generated C steps in an ECU process: ``ecu-corner --impl c``, ``ecu-supervisor --impl c`` (issue 16).
 
-``build_library`` generates ``lpv_corner.c``, ``corner_ecu.c`` and ``supervisor_ecu.c``
+``build_library`` generates ``lpv_corner.c``, ``corner_ecu.c``, ``supervisor_ecu.c`` and ``chassis_law.c``
 (``ecu.codegen``, from the same calibration, controllers, FDI design and thresholds the process
 runs) and builds them with gcc into a shared library in a temporary directory (removed once
 loaded). ``CCornerStep(config, calibration_path)`` steps the C ``corner_ecu_step`` through ctypes:
@@ -8,8 +8,9 @@ same inputs as ``ecu.corner_ecu.corner_step`` (raw CAN counts), the four wire fi
 back as a ``CornerOutput``. The C configuration is filled from the process's own ``CornerConfig``
 (controller, current and loss-ratio constants, threshold, signal ranges), only the law's
 coefficient tables come from the library. ``CSupervisorStep`` likewise for ``supervisor_ecu_step``
-(the integer FDI with the paper's allocation, eq. 25: the supervisor's C covers no other
-allocation yet), SUP_CMD back as a ``SupervisorCommand``. At start each steps C and Python side by
+(the integer FDI with the paper's allocation, eq. 25, the constrained allocation or the chassis
+law, whose float32 table is the library's ROM: checked against the process's design), SUP_CMD
+back as a ``SupervisorCommand``. At start each steps C and Python side by
 side over a few hundred
 synthetic cycles and refuses to run if any output differs (a stale or foreign build).
 """
@@ -24,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ecu import codegen, constrained_allocation, corner_ecu, supervisor_ecu
+from ecu import chassis_codegen, codegen, constrained_allocation, corner_ecu, supervisor_ecu
 from ecu import current_fixed_point as cfp
 
 CFLAGS = ("-std=c99", "-O2", "-shared", "-fPIC")
@@ -74,11 +75,13 @@ def build_library(calibration_path: str | None, gcc: str | None = None) -> ctype
         try:
             codegen.generate(out, codegen.stored_corners(calibration_path),
                              codegen.stored_corner_configs(calibration_path),
-                             codegen.stored_supervisor_config(calibration_path))
+                             codegen.stored_supervisor_config(calibration_path),
+                             codegen.stored_chassis_design(calibration_path))
         except codegen.CodegenError as exc:
             raise GeneratedCError(f"cannot generate the C: {exc}") from None
         library = out / "libecu.so"
-        sources = (codegen.SOURCE_NAME, codegen.CORNER_SOURCE_NAME, codegen.SUPERVISOR_SOURCE_NAME)
+        sources = (codegen.SOURCE_NAME, codegen.CORNER_SOURCE_NAME, codegen.SUPERVISOR_SOURCE_NAME,
+                   chassis_codegen.CHASSIS_SOURCE_NAME)
         done = subprocess.run([gcc, *CFLAGS, *(str(out / name) for name in sources), "-o", str(library)],
                               capture_output=True, text=True)
         if done.returncode != 0:
@@ -147,13 +150,15 @@ class CCornerStep:
 
 
 
-def supervisor_structs():
-    """ctypes mirrors of supervisor_ecu.h's state, configuration, inputs and outputs structs."""
+def supervisor_structs(chassis_state_size: int = 0):
+    """ctypes mirrors of supervisor_ecu.h's state, configuration, inputs and outputs structs (the
+    state's chassis-law vector of ``chassis_state_size`` floats: a library's CHASSIS_STATE_LENGTH)."""
     class State(ctypes.Structure):
         _fields_ = [("held_q16", ctypes.c_int64 * 4), ("loss_num", ctypes.c_int64), ("loss_den", ctypes.c_int64),
                     ("candidate", ctypes.c_int32), ("run_length", ctypes.c_int32), ("isolated", ctypes.c_int32),
                     ("command", ctypes.c_int32 * 4), ("command_before", ctypes.c_int32 * 4),
-                    ("tanh_before", ctypes.c_int64 * 4), ("remaining_q15", ctypes.c_int64)]
+                    ("tanh_before", ctypes.c_int64 * 4), ("remaining_q15", ctypes.c_int64),
+                    ("chassis", ctypes.c_float * chassis_state_size)]
 
     class Config(ctypes.Structure):
         _fields_ = [("controller", ctypes.c_int32), ("currents", ctypes.c_int64 * len(cfp.PARAM_NAMES)),
@@ -166,7 +171,8 @@ def supervisor_structs():
                     ("constrained", ctypes.c_int64 * len(constrained_allocation.PARAM_NAMES))]
 
     class Inputs(ctypes.Structure):
-        _fields_ = [("sensors", ctypes.c_int32 * 16), ("previous_setpoints", ctypes.c_int32 * 4)]
+        _fields_ = [("sensors", ctypes.c_int32 * 16), ("previous_setpoints", ctypes.c_int32 * 4),
+                    ("vehicle_speed", ctypes.c_int32)]
 
     class Outputs(ctypes.Structure):
         _fields_ = [("ftc_state", ctypes.c_int32), ("isolated_corner", ctypes.c_int32),
@@ -175,8 +181,22 @@ def supervisor_structs():
     return State, Config, Inputs, Outputs
 
 
-# the supervisor allocations its generated C computes (the chassis law stays Python so far)
+# the supervisor allocations its generated C computes
 C_SUPERVISOR_ALLOCATIONS = tuple(codegen.SUPERVISOR_ALLOCATION_CODES)
+
+
+def chassis_state_size(library: ctypes.CDLL) -> int:
+    """The chassis law's state size a library was generated with."""
+    return ctypes.c_int32.in_dll(library, "CHASSIS_STATE_LENGTH").value
+
+
+def check_chassis_table(library: ctypes.CDLL, design) -> None:
+    """The library's chassis-law table (ROM) is the design's, bit for bit, or one clear error."""
+    table = design.kernel_table[0]
+    rom = np.ctypeslib.as_array((ctypes.c_float * table.size).in_dll(library, "CHASSIS_TABLE"))
+    if rom.view(np.int32).tobytes() != table.view(np.int32).tobytes():
+        raise GeneratedCError("the generated C's chassis law was made from another [chassis] calibration than "
+                              "the process's")
 
 
 def supervisor_c_config(config: supervisor_ecu.SupervisorConfig):
@@ -194,17 +214,18 @@ def supervisor_c_config(config: supervisor_ecu.SupervisorConfig):
 
 
 class CSupervisorStep:
-    """``supervisor_step`` of the supervisor ECU (integer FDI, allocation paper or constrained), computed by the
-    generated C."""
+    """``supervisor_step`` of the supervisor ECU (integer FDI, allocation paper, constrained or chassis),
+    computed by the generated C."""
 
     def __init__(self, config: supervisor_ecu.SupervisorConfig, calibration_path: str | None = None,
                  library: ctypes.CDLL | None = None):
         if config.allocation not in C_SUPERVISOR_ALLOCATIONS or config.float_fdi:
-            raise GeneratedCError("--impl c: the supervisor's generated C covers the integer FDI with --allocation paper "
-                                  "or constrained so far")
+            raise GeneratedCError("--impl c: the supervisor's generated C covers the integer FDI (not --float-fdi)")
         self.config = config
         self.library = library if library is not None else build_library(calibration_path)
-        self.State, _, self.Inputs, self.Outputs = supervisor_structs()
+        if config.chassis is not None:
+            check_chassis_table(self.library, config.chassis)
+        self.State, _, self.Inputs, self.Outputs = supervisor_structs(chassis_state_size(self.library))
         self.c_config = supervisor_c_config(config)
         self._step = self.library.supervisor_ecu_step
         self._step.restype = None
@@ -220,9 +241,9 @@ class CSupervisorStep:
         self._init(ctypes.byref(state))
         return state
 
-    def step(self, sensors_raw, previous_setpoints_raw) -> corner_ecu.SupervisorCommand:
+    def step(self, sensors_raw, previous_setpoints_raw, vehicle_speed_raw: int = 0) -> corner_ecu.SupervisorCommand:
         inputs = self.Inputs((ctypes.c_int32 * 16)(*(int(v) for v in sensors_raw)),
-                             (ctypes.c_int32 * 4)(*(int(v) for v in previous_setpoints_raw)))
+                             (ctypes.c_int32 * 4)(*(int(v) for v in previous_setpoints_raw)), int(vehicle_speed_raw))
         out = self.Outputs()
         self._step(ctypes.byref(self.c_config), ctypes.byref(self.state), ctypes.byref(inputs), ctypes.byref(out))
         return corner_ecu.SupervisorCommand(out.ftc_state, out.isolated_corner, tuple(out.comp_force))
@@ -233,7 +254,9 @@ class CSupervisorStep:
         rng = np.random.default_rng(0)
         for k in range(SELF_CHECK_CYCLES):
             sensors, setpoints = rng.integers(-200, 201, 16), rng.integers(0, 2001, 4)
-            state, expected = supervisor_ecu.supervisor_step(self.config, state, sensors, setpoints, k * 0.005)
-            if self.step(sensors, setpoints) != expected.command:
+            speed = int(rng.integers(0, 2001))
+            state, expected = supervisor_ecu.supervisor_step(self.config, state, sensors, setpoints, k * 0.005,
+                                                             vehicle_speed_raw=speed)
+            if self.step(sensors, setpoints, speed) != expected.command:
                 raise GeneratedCError(f"the generated C supervisor step differs from the Python run time at self-check "
                                    f"cycle {k}")

@@ -36,7 +36,7 @@ def parse_args(argv):
     parser.add_argument("--float-fdi", action="store_true", help="float parity FDI (reference) instead of integers")
     parser.add_argument("--impl", default="python", choices=("python", "c"),
                         help="python: the step in Python (default); c: the generated C step (ecu.codegen, built with "
-                             "gcc at start; --allocation paper or constrained so far)")
+                             "gcc at start; the integer FDI, every allocation)")
     parser.add_argument("--calibration", default=None, help="ECU calibration TOML (default ecu/calibration.toml)")
     parser.add_argument("--summary", default=None, metavar="FILE.json", help="write the node's counters here at exit")
     parser.add_argument("--inject", action="append", default=[], metavar="SPEC",
@@ -96,7 +96,7 @@ class SupervisorNode:
         cycle = self.inputs.sync_cycle if self.inputs.sync_cycle is not None else self.cycles
         t_s = cycle * self.period_s  # labels the isolation time
         if self.c_step is not None:
-            c = self.c_step.step(self.inputs.sensor_vector(counter), prev)
+            c = self.c_step.step(self.inputs.sensor_vector(counter), prev, self.inputs.vehicle_speed_raw)
         else:
             self.state, out = supervisor_ecu.supervisor_step(self.config, self.state,
                                                              self.inputs.sensor_vector(counter), prev, t_s,

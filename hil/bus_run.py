@@ -280,8 +280,6 @@ def run_bench(args, out: Path, settings: dict, reference: PassiveReference | Non
                                                  *(["--float"] if args.float_law else []),
                                                  *(["--impl", "c"] if args.ecu_impl == "c" else []),
                                                  *own_faults[f"ECU_{corner}"]))
-        # the supervisor's generated C covers the paper's and the constrained allocation so far: with
-        # the chassis law it stays Python
         supervisor_c = (["--impl", "c"] if args.ecu_impl == "c" and args.allocation in generated_c.C_SUPERVISOR_ALLOCATIONS
                         else [])
         bench.start("SUPERVISOR", _python("ecu.supervisor_process", *common, "--allocation", args.allocation,

@@ -301,7 +301,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--float", dest="float_law", action="store_true", help="corners run the float LPV law")
     run.add_argument("--ecu-impl", choices=("python", "c"), default="python",
                      help="over the bus: the ECUs' steps in Python (default) or the generated C "
-                          "(ecu-corner --impl c, and with --allocation paper or constrained ecu-supervisor --impl c)")
+                          "(ecu-corner --impl c, ecu-supervisor --impl c)")
     run.add_argument("--timeout", type=float, default=900.0, metavar="S", help="give up after S of wall clock")
     add_timeout_scale_argument(run)  # over the bus: passed to every node
     run.add_argument("--inject", action="append", default=[], metavar="SPEC",

@@ -27,8 +27,9 @@ WARNINGS = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-O2"]
 
 
 CORNER_SOURCES = (codegen.SOURCE_NAME, codegen.CORNER_SOURCE_NAME)
-SOURCES = (*CORNER_SOURCES, codegen.SUPERVISOR_SOURCE_NAME)
-CHASSIS_FILES = (chassis_codegen.CHASSIS_HEADER_NAME, chassis_codegen.CHASSIS_SOURCE_NAME)
+SOURCES = (*CORNER_SOURCES, codegen.SUPERVISOR_SOURCE_NAME, chassis_codegen.CHASSIS_SOURCE_NAME)
+FLOAT32_FILES = (chassis_codegen.CHASSIS_HEADER_NAME, chassis_codegen.CHASSIS_SOURCE_NAME,
+                 codegen.SUPERVISOR_HEADER_NAME, codegen.SUPERVISOR_SOURCE_NAME)
 # float32 at float precision on a 32-bit x86 (FLT_EVAL_METHOD 0; the chassis law's C checks it)
 FLOAT32_FLAGS = ["-msse2", "-mfpmath=sse"]
 
@@ -43,16 +44,17 @@ def generated(tmp_path_factory):
     return out, ctypes.CDLL(str(library))
 
 
-@pytest.mark.parametrize("source", [*SOURCES, chassis_codegen.CHASSIS_SOURCE_NAME])
+@pytest.mark.parametrize("source", SOURCES)
 def test_the_generated_c_compiles_warning_free_also_for_a_32_bit_target(generated, source):
-    """Integers only, but for the chassis law's float32 (no double anywhere, no libm, no malloc)."""
+    """Integers only in the corner ECU; float32 only in the chassis law and the supervisor that
+    feeds it (no double anywhere, no libm, no malloc)."""
     out, _ = generated
     files = [path for path in out.iterdir() if path.suffix in (".c", ".h")]
     text = "".join(path.read_text() for path in files)
-    integer_text = "".join(path.read_text() for path in files if path.name not in CHASSIS_FILES)
+    integer_text = "".join(path.read_text() for path in files if path.name not in FLOAT32_FILES)
     assert "double" not in text and "malloc" not in text and "math.h" not in text
     assert "float" not in integer_text
-    flags = FLOAT32_FLAGS if source in CHASSIS_FILES else []
+    flags = FLOAT32_FLAGS if source in FLOAT32_FILES else []
     done = subprocess.run([GCC, *WARNINGS, "-m32", *flags, "-ffreestanding", "-c", str(out / source),
                            "-o", str(out / "object32.o")], capture_output=True, text=True)
     if done.returncode != 0 and "unrecognized" in done.stderr:
@@ -276,7 +278,7 @@ class _SupervisorC:
 
     def __init__(self, lib, config=None):
         self.lib = lib
-        self.State, _, self.Inputs, self.Outputs = generated_c.supervisor_structs()
+        self.State, _, self.Inputs, self.Outputs = generated_c.supervisor_structs(generated_c.chassis_state_size(lib))
         self._config = generated_c.supervisor_c_config(config) if config is not None else None
         self.config = (ctypes.byref(self._config) if config is not None
                        else ctypes.byref(ctypes.c_char.in_dll(lib, "SUPERVISOR_ECU")))
@@ -286,25 +288,27 @@ class _SupervisorC:
         self.lib.supervisor_ecu_init(ctypes.byref(state))
         return state
 
-    def run(self, state, sensors, setpoints):
-        inputs = self.Inputs((ctypes.c_int32 * 16)(*map(int, sensors)), (ctypes.c_int32 * 4)(*map(int, setpoints)))
+    def run(self, state, sensors, setpoints, speed=0):
+        inputs = self.Inputs((ctypes.c_int32 * 16)(*map(int, sensors)), (ctypes.c_int32 * 4)(*map(int, setpoints)),
+                             int(speed))
         out = self.Outputs()
         self.lib.supervisor_ecu_step(self.config, ctypes.byref(state), ctypes.byref(inputs), ctypes.byref(out))
         return out.ftc_state, out.isolated_corner, tuple(out.comp_force)
 
 
 def _recorded_supervisor_cycles(monkeypatch, road, fault, duration_s, allocation="paper"):
-    """Every supervisor step of an in-process FTC run: (sensors, previous setpoints, SUP_CMD, loss sums)."""
+    """Every supervisor step of an in-process FTC run: (sensors, previous setpoints, SUP_CMD, loss
+    sums, VehicleSpeed)."""
     bench = InProcessBench(load_calibration(), CanCodec(), load_isolation_settings(), "ftc", allocation=allocation)
     cycles = []
     real_step = supervisor_ecu.supervisor_step
 
-    def recording_step(config, state, sensors, setpoints, *args, **kwargs):
-        new_state, out = real_step(config, state, sensors, setpoints, *args, **kwargs)
+    def recording_step(config, state, sensors, setpoints, t_s, fdi_out=None, vehicle_speed_raw=0):
+        new_state, out = real_step(config, state, sensors, setpoints, t_s, fdi_out, vehicle_speed_raw)
         command = out.command
         cycles.append((np.array(sensors), np.array(setpoints),
                        (command.ftc_state, command.isolated_corner, tuple(command.compensation_force_raw)),
-                       (new_state.loss_num, new_state.loss_den)))
+                       (new_state.loss_num, new_state.loss_den), vehicle_speed_raw))
         return new_state, out
 
     monkeypatch.setattr(supervisor_ecu, "supervisor_step", recording_step)
@@ -317,13 +321,17 @@ def _recorded_supervisor_cycles(monkeypatch, road, fault, duration_s, allocation
     ("T1", LeakFault("FL", 0.5, 0.0), "paper"), ("T2", LeakFault("FL", 0.2, 1.5), "paper"),
     ("iso8608:C", LeakFault("RR", 0.3, 1.0), "paper"), ("iso8608:C", LeakFault(None, 1.0, 0.0), "paper"),
     ("T1", LeakFault("FL", 0.5, 0.0), "constrained"), ("T2", LeakFault("FL", 0.2, 1.5), "constrained"),
-    ("iso8608:C", LeakFault("RR", 0.3, 1.0), "constrained")],
-    ids=["T1", "T2", "isoC-RR", "isoC-fault-free", "T1-constrained", "T2-constrained", "isoC-RR-constrained"])
+    ("iso8608:C", LeakFault("RR", 0.3, 1.0), "constrained"),
+    ("T1", LeakFault("FL", 0.5, 0.0), "chassis"), ("T2", LeakFault("FL", 0.2, 1.5), "chassis"),
+    ("iso8608:C", LeakFault("RR", 0.3, 1.0), "chassis"), ("iso8608:C", LeakFault(None, 1.0, 0.0), "chassis")],
+    ids=["T1", "T2", "isoC-RR", "isoC-fault-free", "T1-constrained", "T2-constrained", "isoC-RR-constrained",
+         "T1-chassis", "T2-chassis", "isoC-RR-chassis", "isoC-fault-free-chassis"])
 def test_the_c_supervisor_ecu_is_the_python_supervisor_step_on_every_recorded_cycle(generated, monkeypatch, road,
                                                                                      fault, allocation):
     """Software in the loop: SUP_CMD (FtcState, IsolatedCorner, CompForce x4) and the loss-ratio sums
     equal on every cycle, from the C's initial state; eq. (25) with the generated ROM configuration,
-    the constrained allocation with the Python configuration's values in the C struct."""
+    the constrained allocation and the chassis law with the Python configuration's values in the C
+    struct (the chassis law's float32 table: the ROM's, generated from the same calibration)."""
     _, lib = generated
     config = (None if allocation == "paper" else supervisor_ecu.make_supervisor_config(
         load_calibration(), CanCodec(), load_isolation_settings(), "ftc", allocation))
@@ -331,14 +339,14 @@ def test_the_c_supervisor_ecu_is_the_python_supervisor_step_on_every_recorded_cy
     cycles = _recorded_supervisor_cycles(monkeypatch, road, fault, 3.0, allocation)
     assert len(cycles) == 600
     state = c.initial_state()
-    for k, (sensors, setpoints, command, sums) in enumerate(cycles):
-        assert c.run(state, sensors, setpoints) == command, k
+    for k, (sensors, setpoints, command, sums, speed) in enumerate(cycles):
+        assert c.run(state, sensors, setpoints, speed) == command, k
         assert (state.loss_num, state.loss_den) == sums, k
-    isolated = {command[1] for *_, command, _ in cycles}
+    isolated = {command[1] for _, _, command, *_ in cycles}
     assert isolated == ({0, CORNERS.index(fault.corner) + 1} if fault.corner else {0})
 
 
-@pytest.mark.parametrize("allocation", ["paper", "constrained"])
+@pytest.mark.parametrize("allocation", ["paper", "constrained", "chassis"])
 def test_the_c_supervisor_ecu_on_random_and_noisy_inputs_with_a_low_threshold(generated, monkeypatch, allocation):
     """A threshold far below the stored one (so scores cross it often): full-range random sensors and
     setpoints (the eq. 7 gate and the separation veto them), and a recorded T2 leak run with random
@@ -347,11 +355,11 @@ def test_the_c_supervisor_ecu_on_random_and_noisy_inputs_with_a_low_threshold(ge
     settings = dataclasses.replace(load_isolation_settings(), detect_threshold=50.0)
     config = supervisor_ecu.make_supervisor_config(load_calibration(), CanCodec(), settings, "ftc", allocation)
     low_dir = out / f"low-threshold-{allocation}"
-    codegen.generate(low_dir, codegen.stored_corners(), None, config)
+    codegen.generate(low_dir, codegen.stored_corners(), None, config, codegen.stored_chassis_design())
     library = low_dir / "libsupervisor.so"
     subprocess.run([GCC, *WARNINGS, "-shared", "-fPIC", str(low_dir / codegen.SOURCE_NAME),
-                    str(low_dir / codegen.SUPERVISOR_SOURCE_NAME), "-o", str(library)], check=True,
-                   capture_output=True, text=True)
+                    str(low_dir / codegen.SUPERVISOR_SOURCE_NAME), str(low_dir / chassis_codegen.CHASSIS_SOURCE_NAME),
+                    "-o", str(library)], check=True, capture_output=True, text=True)
     c = _SupervisorC(ctypes.CDLL(str(library)))  # the configuration generated into ROM
     codec = CanCodec()
     sensor_ranges = [codec.signal_raw_range("PLANT_SENSORS_FL", name) for name in corner_ecu.SENSOR_SIGNALS]
@@ -457,3 +465,17 @@ def test_the_c_chassis_law_is_the_python_float32_law_on_every_recorded_cycle(cha
         blending += blended is not None and 0.0 < out[blended] < 1.0
     assert largest > 500.0  # the law does command forces (N)
     assert blended is None or blending > 10  # cycles between two costs (the schedule's interpolation)
+
+
+def test_a_c_chassis_law_of_another_calibration_is_refused_in_one_line(generated):
+    """ecu-supervisor --impl c: the library's chassis table (ROM, the stored [chassis]) against the
+    process's design; another roll weight is another table."""
+    _, lib = generated
+    calibration = load_calibration()
+    other = dataclasses.replace(calibration, chassis=dict(calibration.chassis,
+                                                          roll_weight=2.0 * calibration.chassis["roll_weight"]))
+    config = supervisor_ecu.make_supervisor_config(other, CanCodec(), load_isolation_settings(), "ftc", "chassis")
+    with pytest.raises(generated_c.GeneratedCError, match="another \\[chassis\\] calibration"):
+        generated_c.CSupervisorStep(config, library=lib)
+    stored = supervisor_ecu.make_supervisor_config(calibration, CanCodec(), load_isolation_settings(), "ftc", "chassis")
+    generated_c.CSupervisorStep(stored, library=lib)  # the stored one runs (its self-check passes)

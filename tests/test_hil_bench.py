@@ -135,18 +135,17 @@ def test_the_chassis_law_over_the_bus_is_the_in_process_run_frame_for_frame(hil_
 @pytest.mark.skipif(shutil.which("gcc") is None, reason="gcc not installed")
 @pytest.mark.parametrize("allocation", ["paper", "constrained", "chassis"])
 def test_the_generated_c_ecus_over_the_bus_are_the_python_run_frame_for_frame(hil_bench, allocation):
-    """--ecu-impl c (issue 16): the four corner ECUs step the generated C (ecu-corner --impl c), with
-    the paper's or the constrained allocation the supervisor too (ecu-supervisor --impl c); every
-    ECU_xx_OUT field and every SUP_CMD of every cycle equal the in-process bench's Python steps, T2
-    with the FL leak (the corner's eq. 29 or chassis current, FDI, loss ratio; the supervisor's
-    isolation and its allocation)."""
+    """--ecu-impl c (issue 16): the four corner ECUs and the supervisor step the generated C
+    (ecu-corner --impl c, ecu-supervisor --impl c; the chassis law in float32); every ECU_xx_OUT
+    field and every SUP_CMD of every cycle equal the in-process bench's Python steps, T2 with the FL
+    leak (the corner's eq. 29 or chassis current, FDI, loss ratio; the supervisor's isolation and
+    its allocation)."""
     run = hil_bench.run("--road", "T2", "--fault-corner", "FL", "--alpha", "0.2", "--fault-time", "1.5",
                         "--allocation", allocation, "--ecu-impl", "c")
     assert run.returncode == 0, run.stderr
     assert run.metrics["lockstep_inputs_missing"] == {}, run.stderr
     for node in ("ECU_FL", "ECU_FR", "ECU_RL", "ECU_RR", "SUPERVISOR"):  # which processes ran the C step
-        expected_impl = "python" if node == "SUPERVISOR" and allocation == "chassis" else "c"
-        assert json.loads((run.out / "nodes" / f"{node}.json").read_text())["impl"] == expected_impl, node
+        assert json.loads((run.out / "nodes" / f"{node}.json").read_text())["impl"] == "c", node
     sim = PlantSimulation(road_from_spec("T2", 30.0, 3.67, None, 0), 6.0, fault=LeakFault("FL", 0.2, 1.5))
     bench = InProcessBench(load_calibration(), CODEC, load_isolation_settings(), "ftc", allocation=allocation)
     expected = {corner: [] for corner in ("FL", "FR", "RL", "RR")}

@@ -387,11 +387,11 @@ def test_a_bad_corner_flag_is_one_line(argv, message):
         corner_process.CornerNode(corner_process.parse_args(argv))
 
 
-def test_the_supervisor_c_step_with_the_chassis_law_is_one_line():
-    """Its generated C covers eq. (25) and the constrained allocation, not yet the chassis law."""
-    with pytest.raises(supervisor_process.NodeError, match="paper or constrained so far"):
+def test_the_supervisor_c_step_with_the_float_fdi_is_one_line():
+    """Its generated C is the integer FDI (every allocation); --float-fdi is the Python reference."""
+    with pytest.raises(supervisor_process.NodeError, match="not --float-fdi"):
         supervisor_process.SupervisorNode(supervisor_process.parse_args(
-            ["--impl", "c", "--allocation", "chassis", "--bus", "virtual:x"]))
+            ["--impl", "c", "--float-fdi", "--allocation", "chassis", "--bus", "virtual:x"]))
 
 
 def _scripted_corner(batches):
