@@ -396,11 +396,6 @@ class ChassisState:
     def front_road_count(self) -> int:  # how many of those are estimates (the rest: before the first cycle)
         return int(self.vector[f32.S_FRONT_COUNT])
 
-    @property
-    def level_road_inputs(self) -> tuple[float, float]:
-        """The road's roll rate, low-passed (rad/s), and its mean square ((rad/s)^2)."""
-        return float(self.vector[f32.S_ROAD_ROLL_RATE]), float(self.vector[f32.S_ROAD_ROLL_MS])
-
     def replace(self, **fields) -> "ChassisState":
         """A copy with these fields (STATE_FIELDS' names, plan, front_road_m) set, rounded to the vector's type."""
         vector, slices = self.vector.copy(), self._slices()

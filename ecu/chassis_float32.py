@@ -13,15 +13,15 @@ binary32, round to nearest even), in the order the code below writes it:
   are min, max, comparisons and truncation to an integer;
 * every constant a cycle needs is in the table (0.5 Ts too; 1 - e for a filter factor e is
   computed at run time), so a C compiler with FLT_EVAL_METHOD 0 and no contraction of a*b+c into an
-  FMA (``-std=c99``; ``-ffp-contract=off``) reproduces every bit (``ecu.codegen`` writes that C
-  from this code; ``tests/test_codegen.py`` compares them cycle by cycle).
+  FMA (``-std=c99``; ``-ffp-contract=off``) reproduces every bit (``ecu.chassis_codegen`` writes
+  that C from this code; ``tests/test_codegen.py`` compares them cycle by cycle).
 
-Layouts (the C struct and table of ``ecu.codegen`` follow them):
+Layouts (the generated C's table, state and vectors follow them):
 
-* the table ``t`` (float32): the scalars of SCALARS at their index, then the arrays of
-  ``table_arrays`` (row-major) at the offsets of the int64 vector ``o`` (index ``O_<NAME>``),
-  which also holds the dimensions (horizon N, preview M, history, QP passes and sweeps) and the
-  modes (preview, leak costs, rough-road cost);
+* the table ``t`` (float32): the scalars of SCALARS at their index, then the arrays of ARRAYS
+  (row-major, shapes ``table_shapes``) at the offsets of the int64 vector ``o`` (index
+  ``O_<NAME>``), which also holds the dimensions (horizon N, preview M, history, QP passes and
+  sweeps) and the modes (preview on, a rough-road cost);
 * the state ``s`` (float32, ``STATE_FIELDS`` then the plan and the front road history);
 * the inputs ``inp`` (INPUTS) and outputs ``out`` (OUTPUTS) of one cycle.
 

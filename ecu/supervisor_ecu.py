@@ -71,13 +71,13 @@ class SupervisorConfig:
         object.__setattr__(self, "_constrained_params", self.constrained.params())
         # the integer decision, from the settings (also when dataclasses.replace swaps them)
         object.__setattr__(self, "isolation", IsolationIntegers.from_settings(self.settings, 2 * fdi_fixed_point.QE))
-        # eq. (25) in CompForce counts per newton of F_hat, Q20
         # the chassis law's float32 LSBs of its integer inputs (supervisor_ecu.chassis_inputs)
         object.__setattr__(self, "_chassis_lsb", {
             "sensors": np.asarray(self.wire.sensor_lsb, dtype=np.float32),
             "held": np.float32(self.currents.current_lsb_a / float(1 << cfp.Q_HELD)), "alpha": np.float32(1.0 / ONE_Q15),
             "current": np.float32(self.wire.current_lsb_a), "speed": np.float32(self.wire.speed_lsb_kmh * KMH_TO_MPS),
             "force": np.float32(self.wire.force_lsb_n)})
+        # eq. (25) in CompForce counts per newton of F_hat, Q20
         object.__setattr__(self, "realloc_q20", np.rint(self.realloc * (1 << 20) / self.wire.force_lsb_n
                                                          ).astype(np.int64))
 
