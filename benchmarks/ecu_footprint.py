@@ -121,21 +121,27 @@ def corner_step_python_ns(configs) -> float:
 FLOAT32_M32 = ["-msse2", "-mfpmath=sse"]
 
 
-def step_figures(gcc: str, flags: list, tmp: Path, source: str, function: str, harness: str, *other_sources: Path):
-    """(stack frame bytes of ``function`` at -O2, (text, data, bss) for the 32-bit target or None,
-    ns per step of the harness, the state's sizeof) of one generated step."""
+def object_figures(gcc: str, flags: list, tmp: Path, source: str, function: str):
+    """(stack frame bytes of ``function`` at -O2, (text, data, bss) for the 32-bit target or None) of one
+    generated source."""
     src, stem = tmp / source, Path(source).stem
     subprocess.run([gcc, *flags, "-O2", "-fstack-usage", "-c", str(src), "-o", str(tmp / f"{stem}.o")],
                    check=True, cwd=tmp)
     stack = [line for line in (tmp / f"{stem}.su").read_text().splitlines() if function in line]
     m32 = subprocess.run([gcc, *flags, "-m32", *FLOAT32_M32, "-ffreestanding", "-Os", "-c", str(src), "-o",
                           str(tmp / f"{stem}32.o")], capture_output=True, text=True)
+    return int(stack[0].split()[-2]) if stack else None, size_of(tmp / f"{stem}32.o") if m32.returncode == 0 else None
+
+
+def step_figures(gcc: str, flags: list, tmp: Path, source: str, function: str, harness: str, *other_sources: Path):
+    """``object_figures`` of one generated step, then the ns per step of the harness and the state's sizeof."""
+    stack_bytes, target = object_figures(gcc, flags, tmp, source, function)
+    src, stem = tmp / source, Path(source).stem
     (tmp / f"{stem}_harness.c").write_text(harness)
     subprocess.run([gcc, *flags, "-O2", "-I", str(tmp), str(tmp / f"{stem}_harness.c"), str(src),
                     *(str(p) for p in other_sources), "-o", str(tmp / f"{stem}_bench")], check=True)
     run = subprocess.run([str(tmp / f"{stem}_bench")], check=True, capture_output=True, text=True).stdout.split()
-    return (int(stack[0].split()[-2]) if stack else None, size_of(tmp / f"{stem}32.o") if m32.returncode == 0 else None,
-            float(run[0]), int(run[2]))
+    return stack_bytes, target, float(run[0]), int(run[2])
 
 
 def size_of(obj: Path) -> tuple[int, int, int]:
@@ -200,9 +206,8 @@ def main() -> int:
             chassis_src)
         sup_isolated_c_ns = step_figures(gcc, flags, tmp, codegen.SUPERVISOR_SOURCE_NAME, "supervisor_ecu_step",
                                          SUPERVISOR_ISOLATED_HARNESS, src, chassis_src)[2]
-        chassis_stack_bytes, chassis_target = step_figures(
-            gcc, flags, tmp, chassis_codegen.CHASSIS_SOURCE_NAME, "chassis_law_cycle", SUPERVISOR_HARNESS, src,
-            tmp / codegen.SUPERVISOR_SOURCE_NAME)[:2]
+        chassis_stack_bytes, chassis_target = object_figures(gcc, flags, tmp, chassis_codegen.CHASSIS_SOURCE_NAME,
+                                                             "chassis_law_cycle")
         chassis_config = codegen.stored_supervisor_config(allocation="chassis")
         chassis_dir = tmp / "chassis"
         codegen.generate(chassis_dir, corners, configs, chassis_config, chassis_design)

@@ -330,14 +330,14 @@ class ChassisDesign:
         """(t, o): every constant of a cycle rounded once to float32 in ``ecu.chassis_float32``'s layout
         (with ``float64_reference``: in double)."""
         g, d = self.gains, self.damper
-        low, high = g.rough_road_roll_rate_low_radps, g.rough_road_roll_rate_high_radps
+        low2, width2 = _rough_road_squares(g)
         scalars = {"a1": d.a1_spm, "a2": d.a2_pm, "fc": d.fc_npa, "imax": d.imax_a, "b1": self.b1_nspm,
                    "b2": self.b2_npm, "kt": self.kt_npm, "ts": self.ts_s, "half_ts": 0.5 * self.ts_s,
                    "rate_leak": self.rate_leak, "attitude_blend": self.attitude_blend, "rate_anchor": self.rate_anchor,
                    "level_road_blend": self.level_road_blend, "level_road_anchor": self.level_road_anchor,
                    "road_roll_lowpass": self.road_roll_lowpass, "road_roll_decay": self.road_roll_decay,
-                   "road_roll_scale2": g.road_roll_rate_scale_radps ** 2, "rough_low2": low * low,
-                   "rough_width2": high * high - low * low if high > 0 else 0.0, "lag_decay": d.lag.decay,
+                   "road_roll_scale2": g.road_roll_rate_scale_radps ** 2, "rough_low2": low2,
+                   "rough_width2": width2, "lag_decay": d.lag.decay,
                    "lag_start_share": d.lag.start_share, "wheelbase": self.wheelbase_m, "road_decay": self.road_decay}
         arrays = {name: getattr(self, name) for name in f32.ARRAYS[2:15]}
         arrays.update(ks=self.ks_npm, mus=self.mus_kg)
@@ -386,11 +386,11 @@ class ChassisState:
 
     @property
     def plan(self) -> np.ndarray:  # last cycle's V (4N), the warm start of this cycle's QP once shifted by a period
-        return self.vector[self._slices()["plan"]]
+        return self.vector[f32.S_PLAN:f32.S_PLAN + 4 * self.horizon_steps]
 
     @property
     def front_road_m(self) -> np.ndarray:  # history_steps x 2: the estimated road under FL, FR, newest last
-        return self.vector[self._slices()["front_road_m"]].reshape(self.history_steps, 2)
+        return self.vector[f32.S_PLAN + 4 * self.horizon_steps:].reshape(self.history_steps, 2)
 
     @property
     def front_road_count(self) -> int:  # how many of those are estimates (the rest: before the first cycle)
@@ -659,9 +659,14 @@ def rough_road_share(gains: ChassisGains, road_roll_ms: float) -> float:
     """q of the rough-road schedule: the road roll rate's mean square (``estimate_state``) from
     low^2 (0) to high^2 (1), linear between; 0 without the schedule (high = 0); in float32
     (``ecu.chassis_float32.rough_road_share_f32``)."""
+    low2, width2 = _rough_road_squares(gains)
+    return float(f32.rough_road_share_f32(np.float32(road_roll_ms), np.float32(low2), np.float32(width2)))
+
+
+def _rough_road_squares(gains: ChassisGains) -> tuple[float, float]:
+    """(low^2, high^2 - low^2) of the rough-road schedule; the width 0 without it (high = 0)."""
     high, low = gains.rough_road_roll_rate_high_radps, gains.rough_road_roll_rate_low_radps
-    width2 = high * high - low * low if high > 0 else 0.0
-    return float(f32.rough_road_share_f32(np.float32(road_roll_ms), np.float32(low * low), np.float32(width2)))
+    return low * low, (high * high - low * low if high > 0 else 0.0)
 
 
 def chassis_step(design: ChassisDesign, state: ChassisState, sensors: np.ndarray, held_currents_a: np.ndarray,
