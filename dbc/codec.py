@@ -562,7 +562,7 @@ def sensor_quantiser(codec) -> Callable[[np.ndarray], np.ndarray]:
     def quantise(sensors: np.ndarray) -> np.ndarray:
         return np.rint(np.clip(sensors, low, high) / lsb) * lsb
 
-    quantise.lsb = lsb
+    quantise.lsb, quantise.low, quantise.high = lsb, low, high
     return quantise
 
 

@@ -681,7 +681,7 @@ def chassis_step(design: ChassisDesign, state: ChassisState, sensors: np.ndarray
     isolated leak at t_k (0 elsewhere); ``speed_mps``: the vehicle speed (the rear road preview;
     0: none); ``applied_setpoints_a``: the setpoints the corners make of the previous command at
     these sensors, if known (the supervisor computes them as the corners do, in integers:
-    ``ecu.supervisor_ecu.corner_chassis_setpoints_raw``; else the float reference
+    ``ecu.supervisor_ecu.supervisor_kernel``; else the float reference
     ``current_allocation.chassis_current_a``); ``force_wire``: SUP_CMD's force LSB (N) and count
     range, with which the command is quantised (``ChassisOutput.command_raw``) and the state keeps
     the force the corners receive (else the command itself).

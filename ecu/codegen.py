@@ -772,12 +772,12 @@ def supervisor_source(config) -> str:
    parity FDI (ecu/fdi_fixed_point.py), the eq. 7 gate, the isolation decision and the loss ratio
    (ecu/fault_isolation.py), eq. 25 (ecu/reallocation.py), the constrained allocation
    (ecu/constrained_allocation.py) or the chassis law (chassis_law.c, its inputs in float32 as
-   ecu/supervisor_ecu.py chassis_inputs makes them) and SUP_CMD. tanh(v) from lpv_corner.c's table. */
+   ecu/supervisor_ecu.py supervisor_kernel makes them) and SUP_CMD. tanh(v) from lpv_corner.c's table. */
 #include "supervisor_ecu.h"
 #include "lpv_corner.h"
 #include "ecu_arith.h"
 
-/* the chassis law's inputs: count x LSB in float32 (supervisor_ecu.chassis_inputs) */
+/* the chassis law's inputs: count x LSB in float32 (supervisor_ecu.supervisor_kernel) */
 static const float CHASSIS_SENSOR_LSB[16] = {{ {chassis_codegen.float_list(lsb["sensors"], 16)} }};
 static const float CHASSIS_HELD_LSB = {chassis_codegen.float_list([lsb["held"]])};
 static const float CHASSIS_ALPHA_LSB = {chassis_codegen.float_list([lsb["alpha"]])};
@@ -815,7 +815,7 @@ void supervisor_ecu_init(supervisor_ecu_state *s)
     chassis_law_init(s->chassis);
 }}
 
-/* supervisor_ecu._chassis_cycle: the chassis law every cycle, an isolated leak as its F_hat and alpha */
+/* supervisor_ecu.supervisor_kernel: the chassis law every cycle, an isolated leak as its F_hat and alpha */
 static void chassis_cycle(const supervisor_ecu_config *c, supervisor_ecu_state *s, const supervisor_ecu_inputs *in,
                           const int64_t *tanh_v, const int64_t *estimate, supervisor_ecu_outputs *out)
 {{
@@ -883,7 +883,7 @@ void supervisor_ecu_step(const supervisor_ecu_config *c, supervisor_ecu_state *s
             max_score = score[j];
         }}
     }}
-    if (!was_isolated) {{ /* fault_isolation.isolation_step_int */
+    if (!was_isolated) {{ /* supervisor_ecu.supervisor_kernel: the isolation decision */
         best = 0;
         for (j = 1; j < 4; j++) {{
             if (score[j] >= score[best]) {{
@@ -899,7 +899,7 @@ void supervisor_ecu_step(const supervisor_ecu_config *c, supervisor_ecu_state *s
         top = score[best] < SCORE_SATURATION ? score[best] : SCORE_SATURATION;
         second = second < SCORE_SATURATION ? second : SCORE_SATURATION;
         strong = top > c->threshold_q && top * ((int64_t)1 << 16) > c->separation_q16 * (second > 0 ? second : 0);
-        if (strong && max_score > c->threshold_q) {{ /* the eq. 7 gate (admissible_int) vetoes the best */
+        if (strong && max_score > c->threshold_q) {{ /* the eq. 7 gate vetoes the best */
             const int64_t zdef = in->sensors[8 + best], rate = in->sensors[12 + best];
             const int64_t nom = nominal_force(lp, zdef, rate, s->held_q16[best], tanh_v[best]);
             const int64_t est = estimate[best];
@@ -936,11 +936,11 @@ void supervisor_ecu_step(const supervisor_ecu_config *c, supervisor_ecu_state *s
             /* below, isolated or not */
         }} else if (c->allocation == SUPERVISOR_ECU_ALLOCATION_PAPER) {{
             out->ftc_state = SUPERVISOR_ECU_FTC_COMPENSATING_EQ25;
-            for (j = 0; j < 4; j++) {{ /* eq. 25 (supervisor_ecu.eq25_forces_raw) */
+            for (j = 0; j < 4; j++) {{ /* eq. 25 */
                 out->comp_force[j] = (int32_t)clamp(floor_shift(c->realloc_q20[j][i] * estimate[i]
                                                                 + ((int64_t)1 << 19), 20), c->force_min, c->force_max);
             }}
-        }} else {{ /* supervisor_ecu.constrained_forces_raw: cycle k-1 as the corners computed it, then the allocation */
+        }} else {{ /* cycle k-1 as the corners computed it, then the constrained allocation */
             int64_t shadow[4], nominal[4];
             for (j = 0; j < 4; j++) {{
                 shadow[j] = shadow_compensation(p, c->constrained[3], in->previous_setpoints[j], s->command_before[j],

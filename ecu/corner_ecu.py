@@ -31,6 +31,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from dbc.codec import load_database, value_table, wire_layout
@@ -41,7 +42,7 @@ from ecu.chassis_control import ChassisGains
 from ecu.current_allocation import CompensationStatus, DamperModel
 from ecu.fault_isolation import (IsolationSettings, LossRatioIntegers, loss_ratio_step, make_loss_ratio_integers,
                                  nominal_force_int_n, remaining_share_q15)
-from ecu.q_format import ONE_Q15
+from ecu.q_format import ONE_Q15, TANH_Q15, TANH_RATIO_Q15
 
 CONTROLLERS = ("passive", "lpv", "ftc")
 ZDEF, ZDEFDOT = fdi.ZDEF, fdi.ZDEFDOT
@@ -54,6 +55,25 @@ MODE_INIT, MODE_NOMINAL, MODE_COMPENSATING, MODE_PASSIVE_FALLBACK, MODE_CHASSIS 
     _CORNER_MODE[n] for n in ("INIT", "NOMINAL", "COMPENSATING", "PASSIVE_FALLBACK", "CHASSIS_CONTROL"))
 FTC_MONITORING, FTC_ISOLATED, FTC_COMPENSATING_EQ25, FTC_COMPENSATING_CONSTRAINED, FTC_CHASSIS = (
     _FTC_STATE[n] for n in ("MONITORING", "ISOLATED", "COMPENSATING", "COMPENSATING_CONSTRAINED", "CHASSIS_CONTROL"))
+
+
+# corner_kernel's vectors. Constants (CornerConfig.kernel_consts): the corner's index, controller
+# (CONTROLLERS index), the ResidualNorm and FaultEstimate arithmetic, the DBC's mode and state codes
+(K_INDEX, K_CONTROLLER, K_THRESHOLD_Q, K_RESIDUAL_SCALE, K_RESIDUAL_MAX, K_ESTIMATE_MIN, K_ESTIMATE_MAX,
+ K_ESTIMATE_Q20, K_CODES) = range(9)
+KERNEL_CODES = (MODE_NOMINAL, MODE_COMPENSATING, MODE_CHASSIS, FTC_CHASSIS, FTC_COMPENSATING_CONSTRAINED)
+N_CORNER_CONSTS = K_CODES + len(KERNEL_CODES)
+# state: the LPV law's filter state w (Q20), eq. 29's compensation (counts Q8), the loss-ratio sums,
+# the four held currents (counts Q16), the LPV law's states x
+C_W, C_COMP_Q8, C_LOSS_NUM, C_LOSS_DEN, C_HELD = range(5)
+C_X = C_HELD + 4
+# SUP_CMD as the corner sees it: valid (0: missing or stale), FtcState, IsolatedCorner, CompForceFL..RR
+M_VALID, M_FTC_STATE, M_ISOLATED, M_FORCES = range(4)
+N_COMMAND = M_FORCES + 4
+# outputs: ECU_xx_OUT's four signals, then diagnostics (status code, nominal counts, eq. 29's
+# compensation counts Q8, F_hat in newtons, the eq. 15 residual Q(QE))
+R_MODE, R_SETPOINT, R_ESTIMATE, R_RESIDUAL, R_STATUS, R_NOMINAL, R_COMP_Q8, R_ESTIMATE_N, R_RESIDUAL_Q, \
+    N_CORNER_OUTPUTS = range(10)
 
 
 @dataclass(frozen=True, slots=True)
@@ -127,6 +147,16 @@ class CornerConfig:
     def __post_init__(self):
         object.__setattr__(self, "_current_params", self.currents.params())
         object.__setattr__(self, "_loss_params", self.loss.params())
+        low, high = self.wire.estimate_raw_range
+        consts = np.zeros(N_CORNER_CONSTS, dtype=np.int64)
+        consts[[K_INDEX, K_CONTROLLER, K_THRESHOLD_Q, K_RESIDUAL_SCALE, K_RESIDUAL_MAX, K_ESTIMATE_MIN, K_ESTIMATE_MAX,
+                K_ESTIMATE_Q20]] = (self.index, CONTROLLERS.index(self.controller), self.detect_threshold_q,
+                                    self.residual_scale, self.wire.residual_raw_range[1], low, high, self.k_estimate_q20)
+        consts[K_CODES:K_CODES + len(KERNEL_CODES)] = KERNEL_CODES
+        object.__setattr__(self, "kernel_consts", consts)
+        law = self.fixed_law
+        object.__setattr__(self, "kernel_law", (law.stacked, law.A.shape[1], law.kernel_params()) if law is not None
+                           else (np.zeros((4, 1), dtype=np.int64), 0, np.zeros(16, dtype=np.int64)))
 
     @property
     def residual_scale(self) -> int:
@@ -212,79 +242,159 @@ def passive_output() -> CornerOutput:
 
 def residual_norm_raw(config: CornerConfig, score_q: int) -> int:
     """sqrt(score / threshold) in ResidualNorm counts, by integer square root."""
-    if config.detect_threshold_q <= 0:
-        return 0
-    scale = config.residual_scale
-    value = math.isqrt((int(score_q) * scale * scale) // config.detect_threshold_q)
-    return int(min(value, config.wire.residual_raw_range[1]))
+    k = config.kernel_consts
+    return int(_residual_norm_raw(k, np.int64(score_q)))
+
+
+@numba.njit(cache=True)
+def isqrt_int64(n):
+    """floor(sqrt(n)) for 0 <= n < 2^63 (math.isqrt), bit by bit as the C's isqrt64."""
+    x, r, bit = np.int64(n), np.int64(0), np.int64(1) << 62
+    while bit > x:
+        bit >>= 2
+    while bit != 0:
+        if x >= r + bit:
+            x -= r + bit
+            r = (r >> 1) + bit
+        else:
+            r >>= 1
+        bit >>= 2
+    return r
+
+
+@numba.njit(cache=True)
+def _residual_norm_raw(k, score_q):
+    if k[K_THRESHOLD_Q] <= 0:
+        return np.int64(0)
+    scale = k[K_RESIDUAL_SCALE]
+    return min(isqrt_int64((score_q * scale * scale) // k[K_THRESHOLD_Q]), k[K_RESIDUAL_MAX])
+
+
+@numba.njit(cache=True)
+def corner_kernel(law, k, cp, lp, s, new, sensors_raw, previous_setpoints_raw, command, fdi_scores_q,
+                  fdi_residuals_q, fdi_estimates_n, nominal_given_raw, out):
+    """One cycle of a corner (the module docstring; ``corner_step``) on int64 vectors: ``s`` the
+    state (C_*), into ``new``; ``command`` SUP_CMD (M_*); the FDI's scores, residuals and estimates
+    of these inputs (``fdi_fixed_point.fdi_kernel``; unused but with the ftc controller); ``out``
+    (R_*). ``law``: ``CornerConfig.kernel_law`` (the integer LPV law, ``lpv_fixed_point``), or with
+    ``nominal_given_raw`` >= 0 the nominal current of the float law, computed by the caller."""
+    new[:] = s
+    out[:] = 0
+    if k[K_CONTROLLER] == 0:  # passive
+        out[R_MODE] = k[K_CODES]
+        return
+    i = k[K_INDEX]
+    zdef_raw, rate_raw = np.int64(sensors_raw[8 + i]), np.int64(sensors_raw[12 + i])
+    stacked, n, params = law
+    nominal_raw = nominal_given_raw
+    if nominal_raw < 0:
+        x_new, w_new, nominal_raw = lpv_fixed_point._step_kernel(
+            stacked, n, params, TANH_Q15, TANH_RATIO_Q15, s[C_X:C_X + n], s[C_W], zdef_raw, rate_raw,
+            cfp.comp_in_mean_current_q15(cp, s[C_COMP_Q8]))
+        new[C_X:C_X + n] = x_new
+        new[C_W] = w_new
+    force_raw = np.int64(0)
+    isolated_here = False
+    if command[M_VALID] != 0:
+        force_raw = command[M_FORCES + i]
+        isolated_here = command[M_ISOLATED] == i + 1
+    held_q16, _ = cfp.held_currents_q16(cp, s[C_HELD:C_HELD + 4], previous_setpoints_raw)
+    new[C_HELD:C_HELD + 4] = held_q16
+    tanh_q15 = lpv_fixed_point.signed_tanh_q15(cfp.v_q20(cp, zdef_raw, rate_raw))
+    estimate_n = np.int64(0)
+    if k[K_CONTROLLER] == 2:  # ftc: this corner's FDI (stateless for s = 0)
+        estimate_n = fdi_estimates_n[i]
+        out[R_RESIDUAL_Q] = fdi_residuals_q[i]
+        out[R_RESIDUAL] = _residual_norm_raw(k, fdi_scores_q[i])
+        if isolated_here:
+            nominal_force = nominal_force_int_n(lp, zdef_raw, rate_raw, held_q16[i], tanh_q15)
+            new[C_LOSS_NUM], new[C_LOSS_DEN] = loss_ratio_step(s[C_LOSS_NUM], s[C_LOSS_DEN], estimate_n, nominal_force)
+    out[R_ESTIMATE_N] = estimate_n
+    out[R_ESTIMATE] = min(max((estimate_n * k[K_ESTIMATE_Q20] + (1 << 19)) >> 20, k[K_ESTIMATE_MIN]),
+                          k[K_ESTIMATE_MAX])
+    out[R_NOMINAL] = nominal_raw
+    if command[M_VALID] != 0 and command[M_FTC_STATE] == k[K_CODES + 3]:
+        # the chassis law asks for the whole MR force (full authority); the LPV keeps its state
+        # running as the fallback should the command go stale
+        out[R_MODE] = k[K_CODES + 2]
+        out[R_SETPOINT] = cfp.chassis_setpoint_raw(cp, force_raw, tanh_q15)
+        new[C_COMP_Q8] = 0
+        return
+    authority_q15 = np.int64(ONE_Q15)
+    if isolated_here and command[M_FTC_STATE] == k[K_CODES + 4]:
+        authority_q15 = remaining_share_q15(lp, new[C_LOSS_NUM], new[C_LOSS_DEN])
+    comp_q8, status = cfp.compensation_q8(cp, nominal_raw, force_raw, tanh_q15, authority_q15)
+    out[R_SETPOINT] = cfp.total_setpoint_raw(cp, nominal_raw, comp_q8)
+    out[R_MODE] = k[K_CODES + 1] if status != cfp.STATUS_NONE else k[K_CODES]
+    out[R_STATUS] = status
+    out[R_COMP_Q8] = comp_q8
+    new[C_COMP_Q8] = comp_q8
+
+
+def command_vector(command: SupervisorCommand | None) -> np.ndarray:
+    """SUP_CMD as ``corner_kernel``'s command vector (M_*)."""
+    vector = np.zeros(N_COMMAND, dtype=np.int64)
+    if command is not None:
+        vector[M_VALID], vector[M_FTC_STATE], vector[M_ISOLATED] = 1, command.ftc_state, command.isolated_corner
+        vector[M_FORCES:M_FORCES + 4] = command.compensation_force_raw
+    return vector
+
+
+def state_vector(config: CornerConfig, state: CornerState) -> np.ndarray:
+    """A ``CornerState`` as ``corner_kernel``'s state vector (C_*)."""
+    n = config.kernel_law[1]
+    vector = np.zeros(C_X + n, dtype=np.int64)
+    vector[C_COMP_Q8], vector[C_LOSS_NUM], vector[C_LOSS_DEN] = state.compensation_q8, state.loss_num, state.loss_den
+    vector[C_HELD:C_HELD + 4] = state.held_q16
+    if config.fixed_law is not None:
+        vector[C_W] = state.law.w_q20
+        vector[C_X:] = state.law.x
+    return vector
+
+
+_NO_FDI = np.zeros(4, dtype=np.int64)
 
 
 def corner_step(config: CornerConfig, state: CornerState, sensors_raw: np.ndarray,
                 previous_setpoints_raw: np.ndarray, command: SupervisorCommand | None,
                 fdi_out: fdi_fixed_point.FdiIntegers | None = None) -> tuple[CornerState, CornerOutput]:
     """One cycle of corner ``config.corner`` (see the module docstring), in integers on the raw
-    counts (``ecu.current_fixed_point``, the loss ratio of ``ecu.fault_isolation``) but for the LPV
-    law with ``float_law`` (the float reference).
+    counts (``corner_kernel``: ``ecu.current_fixed_point``, the loss ratio of ``ecu.fault_isolation``)
+    but for the LPV law with ``float_law`` (the float reference).
 
     ``fdi_out``: ``fdi_fixed_point.fdi_step`` of these same inputs, if already computed (the
     in-process bench computes it once for the five nodes; an ECU computes its own)."""
     if config.controller == "passive":
         return state, CornerOutput(MODE_NOMINAL, 0, 0, 0)
     wire, i = config.wire, config.index
-    p = config._current_params
-    zdef_raw, rate_raw = int(sensors_raw[ZDEF.start + i]), int(sensors_raw[ZDEFDOT.start + i])
-    comp_q8 = state.compensation_q8
+    sensors_raw = np.asarray(sensors_raw, dtype=np.int64)
+    previous_setpoints_raw = np.asarray(previous_setpoints_raw, dtype=np.int64)
+    nominal_given, law = -1, None
+    if config.fixed_law is None:  # the float reference law, its state kept here
+        comp_a = state.compensation_q8 * wire.current_lsb_a / 256.0
+        law, nominal_a = lpv_controller.step(config.float_law_ctrl, state.law, sensors_raw[ZDEF.start + i] *
+                                             wire.zdef_lsb_m, sensors_raw[ZDEFDOT.start + i] * wire.zdefdot_lsb_mps,
+                                             comp_a)
+        nominal_given = to_raw(nominal_a, wire.current_lsb_a, (0, wire.current_raw_max))
+    if config.fdi is not None and fdi_out is None:
+        _, held_raw = cfp.held_currents_q16(config._current_params, state.held_q16, previous_setpoints_raw)
+        fdi_out = fdi_fixed_point.fdi_step(config.fdi, sensors_raw, held_raw)
+    s = state_vector(config, state)
+    new = np.empty_like(s)
+    out = np.empty(N_CORNER_OUTPUTS, dtype=np.int64)
+    scores, residuals, estimates = ((fdi_out.scores_q, fdi_out.residuals_q, fdi_out.estimates_n)
+                                    if fdi_out is not None else (_NO_FDI, _NO_FDI, _NO_FDI))
+    corner_kernel(config.kernel_law, config.kernel_consts, config._current_params, config._loss_params, s, new,
+                  sensors_raw, previous_setpoints_raw, command_vector(command), scores, residuals, estimates,
+                  np.int64(nominal_given), out)
     if config.fixed_law is not None:
-        law, nominal_raw = lpv_fixed_point.step(config.fixed_law, state.law, zdef_raw, rate_raw,
-                                                cfp.comp_in_mean_current_q15(p, comp_q8))
-    else:
-        law, nominal_a = lpv_controller.step(config.float_law_ctrl, state.law, zdef_raw * wire.zdef_lsb_m,
-                                             rate_raw * wire.zdefdot_lsb_mps, comp_q8 * wire.current_lsb_a / 256.0)
-        nominal_raw = to_raw(nominal_a, wire.current_lsb_a, (0, wire.current_raw_max))
-    force_raw = 0
-    isolated_here = False
-    if command is not None:
-        force_raw = int(command.compensation_force_raw[i])
-        isolated_here = command.isolated_corner == i + 1
-    held_q16, held_raw = cfp.held_currents_q16(p, state.held_q16, np.asarray(previous_setpoints_raw, dtype=np.int64))
-    tanh_q15 = int(lpv_fixed_point.signed_tanh_q15(cfp.v_q20(p, zdef_raw, rate_raw)))
-    # FDI of this corner (stateless for s = 0)
-    estimate_n = 0
-    residual = 0.0
-    residual_raw = 0
-    loss_num, loss_den = state.loss_num, state.loss_den
-    if config.fdi is not None:
-        out = fdi_out if fdi_out is not None else fdi_fixed_point.fdi_step(config.fdi, sensors_raw, held_raw)
-        estimate_n = int(out.estimates_n[i])
-        residual = float(out.residuals_q[i]) / 2.0 ** fdi_fixed_point.QE
-        residual_raw = residual_norm_raw(config, out.scores_q[i])
-        if isolated_here:
-            nominal_force = nominal_force_int_n(config._loss_params, zdef_raw, rate_raw, held_q16[i], tanh_q15)
-            loss_num, loss_den = (int(x) for x in loss_ratio_step(loss_num, loss_den, estimate_n, nominal_force))
-    estimate_raw = fault_estimate_raw(config, estimate_n)
+        law = lpv_fixed_point.FixedPointState(x=new[C_X:], w_q20=int(new[C_W]))
+    mode, setpoint_raw, nominal_raw = int(out[R_MODE]), int(out[R_SETPOINT]), int(out[R_NOMINAL])
     nominal = nominal_raw * wire.current_lsb_a
-    if command is not None and command.ftc_state == FTC_CHASSIS:
-        # the chassis law asks for the whole MR force (full authority); the LPV keeps its state
-        # running as the fallback should the command go stale
-        setpoint_raw = int(cfp.chassis_setpoint_raw(p, force_raw, tanh_q15))
-        output = CornerOutput(MODE_CHASSIS, setpoint_raw, estimate_raw, residual_raw, nominal,
-                              setpoint_raw * wire.current_lsb_a - nominal, CompensationStatus.NONE.value,
-                              float(estimate_n), residual)
-        return CornerState(law, 0, loss_num, loss_den, held_q16), output
-    authority_q15 = ONE_Q15
-    if isolated_here and command.ftc_state == FTC_COMPENSATING_CONSTRAINED:
-        authority_q15 = int(remaining_share_q15(config._loss_params, loss_num, loss_den))
-    comp_q8, status = cfp.compensation_q8(p, nominal_raw, force_raw, tanh_q15, authority_q15)
-    comp_q8 = int(comp_q8)
-    setpoint_raw = int(cfp.total_setpoint_raw(p, nominal_raw, comp_q8))
-    mode = MODE_COMPENSATING if status != cfp.STATUS_NONE else MODE_NOMINAL
-    output = CornerOutput(mode, setpoint_raw, estimate_raw, residual_raw, nominal, comp_q8 * wire.current_lsb_a / 256.0,
-                          cfp.status_of(status).value, float(estimate_n), residual)
-    return CornerState(law, comp_q8, loss_num, loss_den, held_q16), output
-
-
-def fault_estimate_raw(config: CornerConfig, estimate_n: int) -> int:
-    """F_hat (whole newtons) in FaultEstimate counts: times the Q20 reciprocal of its LSB, rounded
-    half up, saturated to the signal's range."""
-    low, high = config.wire.estimate_raw_range
-    return min(max((estimate_n * config.k_estimate_q20 + (1 << 19)) >> 20, low), high)
+    compensation_a = (setpoint_raw * wire.current_lsb_a - nominal if mode == MODE_CHASSIS
+                      else int(out[R_COMP_Q8]) * wire.current_lsb_a / 256.0)
+    output = CornerOutput(mode, setpoint_raw, int(out[R_ESTIMATE]), int(out[R_RESIDUAL]), nominal, compensation_a,
+                          cfp.status_of(int(out[R_STATUS])).value, float(out[R_ESTIMATE_N]),
+                          float(out[R_RESIDUAL_Q]) / 2.0 ** fdi_fixed_point.QE)
+    return (CornerState(law, int(new[C_COMP_Q8]), int(new[C_LOSS_NUM]), int(new[C_LOSS_DEN]), new[C_HELD:C_HELD + 4]),
+            output)

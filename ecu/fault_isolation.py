@@ -160,7 +160,7 @@ SEPARATION_Q16_LIMIT = 1 << 23
 @dataclass(frozen=True)
 class IsolationIntegers:
     """The isolation decision on the integer FDI's scores (Q(2*QE), ``ecu.fdi_fixed_point``), the
-    supervisor's run time (its C in ``ecu.codegen``): score > threshold exactly as the float
+    supervisor's run time (``ecu.supervisor_ecu.supervisor_kernel``; its C in ``ecu.codegen``): score > threshold exactly as the float
     comparison with the scores in noise variances (floor(threshold * 2^(2 QE))), separation by a
     Q16 ratio, the eq. 7 gate by exact fractions of MIN_LOSS_RATIO and MAX_LOSS_RATIO."""
 
@@ -182,41 +182,3 @@ class IsolationIntegers:
         fractions = [Fraction(r).limit_denominator(1000) for r in (MIN_LOSS_RATIO, MAX_LOSS_RATIO)]
         return cls(min(threshold_q, 1 << 62), separation_q16, min(int(settings.persistence), 1 << 30),
                    *((f.numerator, f.denominator) for f in fractions))
-
-
-def admissible_int(ints: IsolationIntegers, estimates_n: np.ndarray, nominal_n: np.ndarray) -> np.ndarray:
-    """``admissible_hypotheses`` in integers: est / nominal within [MIN_LOSS_RATIO, MAX_LOSS_RATIO]
-    by cross-multiplication (never at a zero nominal force)."""
-    (a_num, a_den), (b_num, b_den) = ints.min_ratio, ints.max_ratio
-    out = np.zeros(4, dtype=bool)
-    for j in range(4):
-        est, nom = int(estimates_n[j]), int(nominal_n[j])
-        if nom > 0:
-            out[j] = est * a_den >= a_num * nom and est * b_den <= b_num * nom
-        elif nom < 0:
-            out[j] = est * a_den <= a_num * nom and est * b_den >= b_num * nom
-    return out
-
-
-def best_and_second(scores: np.ndarray) -> tuple[int, int]:
-    """(index of the largest score, ties to the last index; the largest of the others' scores)."""
-    best = 0
-    for j in range(1, 4):
-        if scores[j] >= scores[best]:
-            best = j
-    second = max(int(scores[j]) for j in range(4) if j != best)
-    return best, second
-
-
-def isolation_step_int(ints: IsolationIntegers, state: IsolationState, scores_q: np.ndarray, t_s: float,
-                       admissible: np.ndarray | None = None) -> IsolationState:
-    """``isolation_step`` on the integer scores (``IsolationIntegers``): threshold, separation,
-    gate veto, persistence and latch alike; ``t_s`` labels the decision only."""
-    if state.isolated is not None:
-        return state
-    best, second = best_and_second(scores_q)
-    top, second = min(int(scores_q[best]), SCORE_SATURATION), min(second, SCORE_SATURATION)
-    strong = top > ints.threshold_q and (top << 16) > ints.separation_q16 * max(second, 0)
-    if admissible is not None:
-        strong = strong and bool(admissible[best])
-    return _persist(state, strong, best, t_s, ints.persistence)

@@ -14,11 +14,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from ecu.parity_space import ParityDesign
-from ecu.lpv_fixed_point import signed_tanh_q15_array
-from ecu.q_format import Q15, QV, exponent_for as _exponent, quantise as _q, shift_round
+from ecu.lpv_fixed_point import _sr, signed_tanh_q15
+from ecu.q_format import Q15, QV, exponent_for as _exponent, quantise as _q
 
 QE = 8  # whitened residual in Q8 (1/256 noise std)
 
@@ -37,6 +38,15 @@ class FixedPointFdi:
     qf: int
     kv_zdot: int  # v (Q20) = kv_zdot * zdot_raw + kv_z * z_raw
     kv_z: int
+
+    def kernel_args(self) -> tuple:
+        """The design as ``fdi_kernel``'s first argument (one tuple, built once)."""
+        args = self.__dict__.get("_kernel_args")
+        if args is None:
+            args = (self.ky, self.ku, self.bases, self.residual_rows, self.estimate_rows,
+                    np.array([self.qy, self.qu, self.qb, self.qr, self.qf, self.kv_zdot, self.kv_z], dtype=np.int64))
+            object.__setattr__(self, "_kernel_args", args)
+        return args
 
 
 def design_fixed_point(design: ParityDesign, sensor_lsb: np.ndarray, current_lsb_a: float,
@@ -66,18 +76,42 @@ class FdiIntegers:
     estimates_n: np.ndarray  # F_hat per corner, whole newtons (rounded)
 
 
+@numba.njit(cache=True)
+def fdi_kernel(fx, sensors_raw, held_raw, e, scores, residuals, estimates):
+    """One cycle into ``e`` (m), ``scores``, ``residuals``, ``estimates`` (4 each, int64);
+    ``fx``: ``FixedPointFdi.kernel_args()``; the module docstring's formulas, every sum in int64."""
+    ky, ku, bases, residual_rows, estimate_rows, q = fx
+    qy, qu, qb, qr, qf, kv_zdot, kv_z = q[0], q[1], q[2], q[3], q[4], q[5], q[6]
+    felt = np.empty(4, dtype=np.int64)
+    for j in range(4):  # tanh(v) * the held current, Q15 * raw
+        felt[j] = signed_tanh_q15(kv_zdot * sensors_raw[12 + j] + kv_z * sensors_raw[8 + j]) * held_raw[j]
+    for r in range(ky.shape[0]):
+        ey = np.int64(0)
+        for j in range(16):
+            ey += ky[r, j] * sensors_raw[j]
+        eu = np.int64(0)
+        for j in range(4):
+            eu += ku[r, j] * felt[j]
+        e[r] = _sr(ey, qy - QE) - _sr(eu, qu - QE)
+    for i in range(4):
+        projection, residual, estimate = np.int64(0), np.int64(0), np.int64(0)
+        for r in range(ky.shape[0]):
+            projection += bases[i, r] * e[r]
+            residual += residual_rows[i, r] * e[r]
+            estimate += estimate_rows[i, r] * e[r]
+        projection = _sr(projection, qb)
+        scores[i] = projection * projection
+        residuals[i] = _sr(residual, qr)
+        estimates[i] = _sr(estimate, qf + QE)
+
+
 def fdi_step(fx: FixedPointFdi, sensors_raw: np.ndarray, previous_current_raw: np.ndarray) -> FdiIntegers:
     """One cycle: raw sensors (16 counts, DBC order) and the raw currents held over the last period."""
-    y = np.asarray(sensors_raw, dtype=np.int64)
-    v = fx.kv_zdot * y[12:16] + fx.kv_z * y[8:12]  # Q20
-    tanh_v = signed_tanh_q15_array(v)
-    felt = tanh_v * np.asarray(previous_current_raw, dtype=np.int64)  # Q15 * raw
-    e = shift_round(fx.ky @ y, fx.qy - QE) - shift_round(fx.ku @ felt, fx.qu - QE)
-    projections = shift_round(fx.bases @ e, fx.qb)  # Q(QE)
-    scores = projections * projections  # Q(2 QE)
-    residuals = shift_round(fx.residual_rows @ e, fx.qr)
-    estimates = shift_round(fx.estimate_rows @ e, fx.qf + QE)  # Q(qf + QE) -> whole newtons
-    return FdiIntegers(e, scores, residuals, estimates)
+    out = FdiIntegers(np.empty(fx.ky.shape[0], dtype=np.int64), *(np.empty(4, dtype=np.int64) for _ in range(3)))
+    fdi_kernel(fx.kernel_args(), np.asarray(sensors_raw, dtype=np.int64),
+               np.asarray(previous_current_raw, dtype=np.int64), out.e_q, out.scores_q, out.residuals_q,
+               out.estimates_n)
+    return out
 
 
 def score_threshold_q(detect_threshold: float) -> int:

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from dbc.codec import KMH_TO_MPS
@@ -36,16 +37,39 @@ from ecu import fdi, fdi_fixed_point, lpv_fixed_point
 from ecu.calibration import CORNERS, Calibration
 from ecu.constrained_allocation import ConstrainedIntegers, make_constrained_integers
 from ecu.corner_ecu import (CONTROLLERS, FTC_CHASSIS, FTC_COMPENSATING_CONSTRAINED, FTC_COMPENSATING_EQ25,
-                            FTC_MONITORING, ZDEF, ZDEFDOT, SupervisorCommand, WireScales, current_integers)
+                            FTC_MONITORING, SupervisorCommand, WireScales, current_integers)
 from ecu.current_allocation import DamperModel
-from ecu.fault_isolation import (IsolationIntegers, IsolationSettings, IsolationState, LossRatioIntegers,
-                                 admissible_int, isolation_step_int, loss_ratio_step, make_loss_ratio_integers,
-                                 nominal_force_int_n, remaining_share_q15)
+from ecu.fault_isolation import (SCORE_SATURATION, IsolationIntegers, IsolationSettings, IsolationState,
+                                 LossRatioIntegers, loss_ratio_step, make_loss_ratio_integers, nominal_force_int_n,
+                                 remaining_share_q15)
 from ecu.q_format import ONE_Q15
 from ecu.reallocation import compensation_matrix_from
 
 # eq. (25) on the healthy dampers / ecu.constrained_allocation / ecu.chassis_control (body control + leak)
 ALLOCATIONS = ("paper", "constrained", "chassis")
+A_PAPER, A_CONSTRAINED, A_CHASSIS = range(3)
+
+# supervisor_kernel's vectors. Constants (SupervisorConfig.kernel_consts): controller (CONTROLLERS
+# index), allocation (ALLOCATIONS index), the integer isolation decision (IsolationIntegers), the
+# CompForce range, In0 in counts (the constrained allocation's unobservable nominal), the DBC's
+# FtcState codes
+(G_CONTROLLER, G_ALLOCATION, G_THRESHOLD_Q, G_SEPARATION_Q16, G_PERSISTENCE, G_MIN_NUM, G_MIN_DEN, G_MAX_NUM,
+ G_MAX_DEN, G_FORCE_MIN, G_FORCE_MAX, G_NOMINAL_DEFAULT, G_FTC) = range(13)
+FTC_CODES = (FTC_MONITORING, FTC_COMPENSATING_EQ25, FTC_COMPENSATING_CONSTRAINED, FTC_CHASSIS)
+N_SUPERVISOR_CONSTS = G_FTC + len(FTC_CODES)
+# state (int64): held currents (counts Q16), loss-ratio sums, the isolation candidate and its run
+# length (-1: none), the isolated corner (-1: none, latched), CompForce counts sent at k-1 and
+# k-2, tanh(v) at k-1 (Q15), the isolated damper's remaining share (Q15); the C's struct
+S_HELD, S_LOSS_NUM, S_LOSS_DEN, S_CANDIDATE, S_RUN, S_ISOLATED, S_COMMAND = 0, 4, 5, 6, 7, 8, 9
+S_COMMAND_BEFORE, S_TANH_BEFORE, S_REMAINING = 13, 17, 21
+N_SUPERVISOR_STATE = 22
+# times (float64): the candidate's first cycle, the isolation's cycle (s)
+T_RUN_START, T_ISOLATED_AT = range(2)
+# outputs: SUP_CMD's FtcState, IsolatedCorner (0: none, 1..4), CompForceFL..RR (counts)
+O_FTC_STATE, O_ISOLATED, O_FORCES = range(3)
+N_SUPERVISOR_OUTPUTS = O_FORCES + 4
+# no external isolation decision: the kernel makes the integer one
+DECIDE_IN_KERNEL = -2
 
 
 @dataclass(frozen=True)
@@ -71,7 +95,7 @@ class SupervisorConfig:
         object.__setattr__(self, "_constrained_params", self.constrained.params())
         # the integer decision, from the settings (also when dataclasses.replace swaps them)
         object.__setattr__(self, "isolation", IsolationIntegers.from_settings(self.settings, 2 * fdi_fixed_point.QE))
-        # the chassis law's float32 LSBs of its integer inputs (supervisor_ecu.chassis_inputs)
+        # the chassis law's float32 LSBs of its integer inputs (supervisor_kernel)
         object.__setattr__(self, "_chassis_lsb", {
             "sensors": np.asarray(self.wire.sensor_lsb, dtype=np.float32),
             "held": np.float32(self.currents.current_lsb_a / float(1 << cfp.Q_HELD)), "alpha": np.float32(1.0 / ONE_Q15),
@@ -80,6 +104,21 @@ class SupervisorConfig:
         # eq. (25) in CompForce counts per newton of F_hat, Q20
         object.__setattr__(self, "realloc_q20", np.rint(self.realloc * (1 << 20) / self.wire.force_lsb_n
                                                          ).astype(np.int64))
+        iso, (low, high) = self.isolation, self.wire.force_raw_range
+        consts = np.zeros(N_SUPERVISOR_CONSTS, dtype=np.int64)
+        consts[:G_FTC] = (CONTROLLERS.index(self.controller), ALLOCATIONS.index(self.allocation), iso.threshold_q,
+                          iso.separation_q16, iso.persistence, *iso.min_ratio, *iso.max_ratio, low, high,
+                          self.constrained.nominal_default_raw)
+        consts[G_FTC:] = FTC_CODES
+        object.__setattr__(self, "kernel_consts", consts)
+        lsb = self._chassis_lsb
+        table, offsets = (self.chassis.kernel_table if self.chassis is not None
+                          else (np.zeros(1, dtype=np.float32), np.zeros(1, dtype=np.int64)))
+        object.__setattr__(self, "kernel_tables", (
+            self._current_params, self._loss_params, self.realloc_q20, self.constrained.a_q16,
+            self.constrained.col_norm2_q32, self._constrained_params, table, offsets,
+            np.concatenate([lsb["sensors"], np.array([lsb[k] for k in ("held", "alpha", "current", "speed", "force")],
+                                                     dtype=np.float32)])))
 
 
 @dataclass(frozen=True, slots=True)
@@ -140,159 +179,198 @@ def idle_command() -> SupervisorCommand:
     return SupervisorCommand(FTC_MONITORING, 0, (0, 0, 0, 0))
 
 
+@numba.njit(cache=True)
+def supervisor_kernel(g, tables, s, new, times, chassis, chassis_new, sensors_raw, previous_setpoints_raw,
+                      vehicle_speed_raw, t_s, scores_q, estimates_n, external_isolation, out):
+    """One cycle of the supervisor (the module docstring; ``supervisor_step``) on vectors: ``g``
+    ``SupervisorConfig.kernel_consts``, ``tables`` its ``kernel_tables``; the state ``s`` (S_*) into
+    ``new``, ``times`` (T_*) in place, the chassis law's state ``chassis`` into ``chassis_new``; the
+    FDI's scores and estimates of these inputs; ``external_isolation``: DECIDE_IN_KERNEL (the
+    integer decision here), else the corner isolated by the caller's (float) decision (-1: none);
+    SUP_CMD into ``out`` (O_*). The C's supervisor_ecu_step, operation for operation."""
+    cp, lp, realloc_q20, a_q16, col_norm2_q32, constrained_params, table, offsets, lsb = tables
+    new[:] = s
+    out[:] = 0
+    out[O_FTC_STATE] = g[G_FTC]
+    if g[G_CONTROLLER] != 2:  # ftc only
+        return
+    held_q16, _ = cfp.held_currents_q16(cp, s[S_HELD:S_HELD + 4], previous_setpoints_raw)
+    new[S_HELD:S_HELD + 4] = held_q16
+    tanh_q15 = np.empty(4, dtype=np.int64)
+    for j in range(4):
+        tanh_q15[j] = lpv_fixed_point.signed_tanh_q15(cfp.v_q20(cp, sensors_raw[8 + j], sensors_raw[12 + j]))
+    was_isolated = s[S_ISOLATED] >= 0
+    if external_isolation != DECIDE_IN_KERNEL:
+        new[S_ISOLATED] = external_isolation
+    elif not was_isolated:  # fault_isolation.isolation_step on the integer scores, the eq. 7 gate on the best
+        best = 0
+        for j in range(1, 4):
+            if scores_q[j] >= scores_q[best]:
+                best = j
+        second = np.int64(-1)
+        for j in range(4):
+            if j != best and (second < 0 or scores_q[j] > second):
+                second = scores_q[j]
+        top, second = min(scores_q[best], SCORE_SATURATION), min(second, SCORE_SATURATION)
+        strong = top > g[G_THRESHOLD_Q] and (top << 16) > g[G_SEPARATION_Q16] * max(second, 0)
+        if strong:
+            nominal = nominal_force_int_n(lp, sensors_raw[8 + best], sensors_raw[12 + best], held_q16[best],
+                                          tanh_q15[best])
+            estimate = estimates_n[best]
+            if nominal > 0:
+                strong = (estimate * g[G_MIN_DEN] >= g[G_MIN_NUM] * nominal
+                          and estimate * g[G_MAX_DEN] <= g[G_MAX_NUM] * nominal)
+            elif nominal < 0:
+                strong = (estimate * g[G_MIN_DEN] <= g[G_MIN_NUM] * nominal
+                          and estimate * g[G_MAX_DEN] >= g[G_MAX_NUM] * nominal)
+            else:
+                strong = False
+        if not strong:
+            new[S_CANDIDATE], new[S_RUN] = -1, 0
+        else:
+            if s[S_CANDIDATE] == best:
+                new[S_RUN] = s[S_RUN] + 1
+            else:
+                new[S_RUN] = 1
+                times[T_RUN_START] = t_s
+            new[S_CANDIDATE] = best
+            if new[S_RUN] >= g[G_PERSISTENCE]:
+                new[S_ISOLATED] = best
+                times[T_ISOLATED_AT] = t_s
+    c = new[S_ISOLATED]
+    if c >= 0:  # an isolated leak: its loss ratio (as its corner runs it, from the cycle after), the allocation
+        if was_isolated:
+            nominal = nominal_force_int_n(lp, sensors_raw[8 + c], sensors_raw[12 + c], held_q16[c], tanh_q15[c])
+            new[S_LOSS_NUM], new[S_LOSS_DEN] = loss_ratio_step(s[S_LOSS_NUM], s[S_LOSS_DEN], estimates_n[c], nominal)
+        new[S_REMAINING] = remaining_share_q15(lp, new[S_LOSS_NUM], new[S_LOSS_DEN])
+        out[O_ISOLATED] = c + 1
+        if g[G_ALLOCATION] == A_PAPER:  # eq. 25: R[:, c] * F_hat_c (Q20, rounded half up), saturated
+            out[O_FTC_STATE] = g[G_FTC + 1]
+            for j in range(4):
+                out[O_FORCES + j] = min(max((realloc_q20[j, c] * estimates_n[c] + (1 << 19)) >> 20, g[G_FORCE_MIN]),
+                                        g[G_FORCE_MAX])
+        elif g[G_ALLOCATION] == A_CONSTRAINED:
+            # cycle k-1 as the corners computed it (setpoint = nominal + compensation for the command of
+            # k-2, the leaking corner at its remaining share of k-1), then this cycle's forces
+            shadow = np.empty(4, dtype=np.int64)
+            nominal_raw = np.empty(4, dtype=np.int64)
+            for j in range(4):
+                shadow[j] = constrained_allocation.shadow_compensation_raw(
+                    cp, g[G_NOMINAL_DEFAULT], previous_setpoints_raw[j], s[S_COMMAND_BEFORE + j],
+                    s[S_TANH_BEFORE + j], s[S_REMAINING] if j == c else ONE_Q15)
+                nominal_raw[j] = min(max(previous_setpoints_raw[j] - shadow[j], 0), cp[4])
+            out[O_FTC_STATE] = g[G_FTC + 2]
+            out[O_FORCES:O_FORCES + 4] = constrained_allocation.constrained_forces_raw(
+                a_q16, col_norm2_q32, constrained_params, cp[4], g[G_FORCE_MIN], g[G_FORCE_MAX], c, estimates_n[c],
+                new[S_REMAINING], tanh_q15, nominal_raw, shadow[c])
+    if g[G_ALLOCATION] == A_CHASSIS:  # the chassis law every cycle, an isolated leak as its F_hat and alpha
+        inputs = chassis_law_inputs(g, lsb, cp, s, new, sensors_raw, estimates_n, vehicle_speed_raw)
+        law_out = np.empty(f32.N_OUTPUTS, dtype=table.dtype)
+        raw = np.zeros(4, dtype=np.int64)
+        f32.chassis_cycle(table, offsets, chassis, chassis_new, inputs.astype(table.dtype), law_out, raw)
+        out[O_FTC_STATE] = g[G_FTC + 3]
+        out[O_FORCES:O_FORCES + 4] = raw
+    else:  # tanh(v) of k-1: the constrained allocation's
+        new[S_TANH_BEFORE:S_TANH_BEFORE + 4] = tanh_q15
+    new[S_COMMAND_BEFORE:S_COMMAND_BEFORE + 4] = s[S_COMMAND:S_COMMAND + 4]
+    new[S_COMMAND:S_COMMAND + 4] = out[O_FORCES:O_FORCES + 4]
+
+
+@numba.njit(cache=True)
+def chassis_law_inputs(g, lsb, cp, s, new, sensors_raw, estimates_n, vehicle_speed_raw):
+    """The chassis law's input vector (``ecu.chassis_float32.INPUTS``, float32) of the cycle from
+    ``s`` to ``new`` (``supervisor_kernel``'s state vectors): each a float32 product count x LSB
+    (``lsb``: the last of ``SupervisorConfig.kernel_tables``), as the generated C computes it."""
+    inputs = np.zeros(f32.N_INPUTS, dtype=np.float32)
+    for i in range(16):
+        inputs[f32.I_SENSORS + i] = np.float32(sensors_raw[i]) * lsb[i]
+    c = new[S_ISOLATED]
+    for j in range(4):
+        isolated = c == j
+        inputs[f32.I_HELD + j] = np.float32(new[S_HELD + j]) * lsb[16]
+        inputs[f32.I_ALPHA + j] = np.float32(new[S_REMAINING] if isolated else ONE_Q15) * lsb[17]
+        inputs[f32.I_LOST + j] = np.float32(estimates_n[j] if isolated else 0)
+        # the setpoint each corner makes of the command of k-1 at these sensors
+        tanh_q15 = lpv_fixed_point.signed_tanh_q15(cfp.v_q20(cp, sensors_raw[8 + j], sensors_raw[12 + j]))
+        inputs[f32.I_APPLIED + j] = np.float32(cfp.chassis_setpoint_raw(cp, s[S_COMMAND + j], tanh_q15)) * lsb[18]
+    inputs[f32.I_SPEED] = np.float32(vehicle_speed_raw) * lsb[19]
+    inputs[f32.I_FORCE_LSB] = lsb[20]
+    inputs[f32.I_FORCE_MIN], inputs[f32.I_FORCE_MAX] = g[G_FORCE_MIN], g[G_FORCE_MAX]
+    return inputs
+
+
+def state_vector(state: SupervisorState) -> tuple[np.ndarray, np.ndarray]:
+    """A ``SupervisorState`` as ``supervisor_kernel``'s (state, times) vectors."""
+    iso = state.isolation
+    s = np.zeros(N_SUPERVISOR_STATE, dtype=np.int64)
+    s[S_HELD:S_HELD + 4] = state.held_q16
+    s[S_LOSS_NUM], s[S_LOSS_DEN] = state.loss_num, state.loss_den
+    s[S_CANDIDATE] = -1 if iso.candidate is None else iso.candidate
+    s[S_RUN] = iso.run_length
+    s[S_ISOLATED] = -1 if iso.isolated is None else CORNERS.index(iso.isolated)
+    s[S_COMMAND:S_COMMAND + 4] = state.command_raw
+    s[S_COMMAND_BEFORE:S_COMMAND_BEFORE + 4] = state.command_before_raw
+    s[S_TANH_BEFORE:S_TANH_BEFORE + 4] = state.tanh_before_q15
+    s[S_REMAINING] = round(state.remaining * ONE_Q15)
+    times = np.array([np.nan if iso.run_start_s is None else iso.run_start_s,
+                      np.nan if iso.isolated_at_s is None else iso.isolated_at_s])
+    return s, times
+
+
+def isolation_of(new: np.ndarray, times: np.ndarray) -> IsolationState:
+    """The isolation decision's state from ``supervisor_kernel``'s vectors."""
+    if new[S_ISOLATED] >= 0:
+        return IsolationState(int(new[S_CANDIDATE]), int(new[S_RUN]), float(times[T_RUN_START]),
+                              CORNERS[int(new[S_ISOLATED])], float(times[T_ISOLATED_AT]))
+    if new[S_CANDIDATE] < 0:
+        return IsolationState()
+    return IsolationState(int(new[S_CANDIDATE]), int(new[S_RUN]), float(times[T_RUN_START]))
+
+
 def supervisor_step(config: SupervisorConfig, state: SupervisorState, sensors_raw: np.ndarray,
                     previous_setpoints_raw: np.ndarray, t_s: float,
                     fdi_out: fdi_fixed_point.FdiIntegers | None = None,
                     vehicle_speed_raw: int = 0) -> tuple[SupervisorState, SupervisorOutput]:
-    """One cycle (see the module docstring); ``t_s`` only labels the isolation time; ``fdi_out``
-    as in ``ecu.corner_ecu.corner_step``; ``vehicle_speed_raw``: the last VEHICLE_SPEED.VehicleSpeed
-    (the chassis law's rear road preview; 0: unknown)."""
+    """One cycle (see the module docstring; ``supervisor_kernel``); ``t_s`` only labels the
+    isolation time; ``fdi_out`` as in ``ecu.corner_ecu.corner_step``; ``vehicle_speed_raw``: the
+    last VEHICLE_SPEED.VehicleSpeed (the chassis law's rear road preview; 0: unknown)."""
     if config.controller != "ftc":
         return state, SupervisorOutput(idle_command(), np.zeros(4), np.zeros(4), None, None)
     wire = config.wire
     sensors_raw = np.asarray(sensors_raw, dtype=np.int64)
     previous_setpoints_raw = np.asarray(previous_setpoints_raw, dtype=np.int64)
-    held_q16, held_raw = cfp.held_currents_q16(config._current_params, state.held_q16, previous_setpoints_raw)
-    held_a = cfp.held_currents_a(config.currents, held_q16)
     float_state = state.float_fdi
+    external = DECIDE_IN_KERNEL
     if config.float_fdi:  # s = 0: the current of cycle k does not enter the residual
+        held_a = cfp.held_currents_a(config.currents, cfp.held_currents_q16(config._current_params, state.held_q16,
+                                                                            previous_setpoints_raw)[0])
         float_state, out = fdi.fdi_step(config.design, config.settings, config.damper_table, float_state,
                                         sensors_raw * wire.sensor_lsb, held_a, held_a, t_s)
-        scores, estimates, isolation = out.scores, out.estimates_n, float_state.isolation
+        scores, estimates = out.scores, out.estimates_n
+        isolated = float_state.isolation.isolated
+        external = -1 if isolated is None else CORNERS.index(isolated)
+        scores_q, estimates_n = np.zeros(4, dtype=np.int64), np.trunc(estimates).astype(np.int64)
     else:
-        out = fdi_out if fdi_out is not None else fdi_fixed_point.fdi_step(config.fdi, sensors_raw, held_raw)
-        scores = out.scores_q / 2.0 ** (2 * fdi_fixed_point.QE)
-        estimates = out.estimates_n.astype(float)
-        admissible = None  # the gate only matters for a score above the threshold
-        if state.isolation.isolated is None and int(out.scores_q.max()) > config.isolation.threshold_q:
-            admissible = admissible_int(config.isolation, out.estimates_n, nominal_forces_int_n(config, sensors_raw,
-                                                                                                held_q16))
-        isolation = isolation_step_int(config.isolation, state.isolation, out.scores_q, t_s, admissible)
-    if config.chassis is not None:
-        return _chassis_cycle(config, state, isolation, float_state, sensors_raw, held_q16, scores, estimates,
-                              vehicle_speed_raw)
-    # tanh(v) of every corner: the constrained allocation's, this cycle and (kept) the next
-    tanh_q15 = state.tanh_before_q15
-    if config.allocation == "constrained":
-        p = config._current_params
-        tanh_q15 = np.array([lpv_fixed_point.signed_tanh_q15(cfp.v_q20(p, int(sensors_raw[ZDEF.start + j]),
-                                                                        int(sensors_raw[ZDEFDOT.start + j])))
-                             for j in range(4)], dtype=np.int64)
-    if isolation.isolated is None:  # monitoring: no command to compute
-        return (SupervisorState(isolation, float_state, state.loss_num, state.loss_den, state.command_raw, tanh_q15,
-                                state.remaining, held_q16=held_q16),
-                SupervisorOutput(idle_command(), scores, estimates, None, None))
-    c = CORNERS.index(isolation.isolated)
-    # an isolated leak: its loss ratio, then the compensation of the allocation
-    loss_num, loss_den, remaining = _loss_ratio_update(config, state, c, estimates[c], sensors_raw, held_q16)
-    if config.allocation == "paper":
-        ftc_state = FTC_COMPENSATING_EQ25
-        forces_raw = eq25_forces_raw(config, c, int(estimates[c]))
-    else:
-        ftc_state = FTC_COMPENSATING_CONSTRAINED
-        forces_raw = constrained_forces_raw(config, state, c, int(estimates[c]), remaining, tanh_q15,
-                                            previous_setpoints_raw)
-    command = SupervisorCommand(ftc_state, c + 1, forces_raw)
-    new_state = SupervisorState(isolation, float_state, loss_num, loss_den, state.command_raw, tanh_q15, remaining,
-                                held_q16=held_q16, command_raw=forces_raw)
+        if fdi_out is None:
+            _, held_raw = cfp.held_currents_q16(config._current_params, state.held_q16, previous_setpoints_raw)
+            fdi_out = fdi_fixed_point.fdi_step(config.fdi, sensors_raw, held_raw)
+        scores_q, estimates_n = fdi_out.scores_q, fdi_out.estimates_n
+        scores, estimates = scores_q / 2.0 ** (2 * fdi_fixed_point.QE), estimates_n.astype(float)
+    s, times = state_vector(state)
+    new = np.empty_like(s)
+    chassis = state.chassis.vector if state.chassis is not None else np.zeros(1, dtype=np.float32)
+    chassis_new = np.empty_like(chassis)
+    out = np.empty(N_SUPERVISOR_OUTPUTS, dtype=np.int64)
+    supervisor_kernel(config.kernel_consts, config.kernel_tables, s, new, times, chassis, chassis_new, sensors_raw,
+                      previous_setpoints_raw, np.int64(vehicle_speed_raw), float(t_s), scores_q, estimates_n,
+                      np.int64(external), out)
+    isolation = float_state.isolation if config.float_fdi else isolation_of(new, times)
+    chassis_state = (chassis_control.ChassisState(chassis_new, state.chassis.horizon_steps, state.chassis.history_steps)
+                     if state.chassis is not None else None)
+    forces_raw = tuple(int(f) for f in out[O_FORCES:O_FORCES + 4])
+    new_state = SupervisorState(isolation, float_state, int(new[S_LOSS_NUM]), int(new[S_LOSS_DEN]),
+                                tuple(int(f) for f in new[S_COMMAND_BEFORE:S_COMMAND_BEFORE + 4]),
+                                new[S_TANH_BEFORE:S_TANH_BEFORE + 4], int(new[S_REMAINING]) / ONE_Q15, chassis_state,
+                                new[S_HELD:S_HELD + 4], forces_raw)
+    command = SupervisorCommand(int(out[O_FTC_STATE]), int(out[O_ISOLATED]), forces_raw)
     return new_state, SupervisorOutput(command, scores, estimates, isolation.isolated, isolation.isolated_at_s)
-
-
-def constrained_forces_raw(config: SupervisorConfig, state: SupervisorState, c: int, estimate_n: int,
-                           remaining: float, tanh_q15: np.ndarray, previous_setpoints_raw: np.ndarray
-                           ) -> tuple[int, int, int, int]:
-    """The constrained allocation (``ecu.constrained_allocation``, in integers) for the leak at corner
-    ``c``: cycle k-1 as the corners computed it (setpoint = nominal + compensation for the command
-    of k-2, the leaking corner at its remaining share of k-1), then this cycle's forces."""
-    p, k = config._current_params, config.constrained
-    authority = [ONE_Q15] * 4
-    authority[c] = int(state.remaining * ONE_Q15)
-    shadow = np.array([constrained_allocation.shadow_compensation_raw(
-        p, k.nominal_default_raw, int(previous_setpoints_raw[j]), int(state.command_before_raw[j]),
-        int(state.tanh_before_q15[j]), authority[j]) for j in range(4)], dtype=np.int64)
-    imax_raw = config.currents.current_raw_max
-    nominal = np.clip(previous_setpoints_raw - shadow, 0, imax_raw)
-    low, high = config.wire.force_raw_range
-    forces = constrained_allocation.constrained_forces_raw(
-        k.a_q16, k.col_norm2_q32, config._constrained_params, imax_raw, low, high, c, estimate_n,
-        int(remaining * ONE_Q15), tanh_q15, nominal, int(shadow[c]))
-    return tuple(int(f) for f in forces)
-
-
-def nominal_forces_int_n(config: SupervisorConfig, sensors_raw: np.ndarray, held_q16: np.ndarray) -> np.ndarray:
-    """Eq. (4) with the calibration at every corner, in whole newtons (the gate's, in integers)."""
-    p = config._current_params
-    out = np.zeros(4, dtype=np.int64)
-    for j in range(4):
-        zdef_raw, rate_raw = int(sensors_raw[ZDEF.start + j]), int(sensors_raw[ZDEFDOT.start + j])
-        tanh_q15 = lpv_fixed_point.signed_tanh_q15(cfp.v_q20(p, zdef_raw, rate_raw))
-        out[j] = nominal_force_int_n(config._loss_params, zdef_raw, rate_raw, held_q16[j], tanh_q15)
-    return out
-
-
-def eq25_forces_raw(config: SupervisorConfig, corner_index: int, estimate_n: int) -> tuple[int, int, int, int]:
-    """Eq. (25) in CompForce counts: R[:, i] * F_hat_i (Q20 coefficients, rounded half up), saturated."""
-    low, high = config.wire.force_raw_range
-    return tuple(min(max((int(r) * estimate_n + (1 << 19)) >> 20, low), high)
-                 for r in config.realloc_q20[:, corner_index])
-
-
-def _loss_ratio_update(config: SupervisorConfig, state: SupervisorState, c: int, estimate_n: float,
-                       sensors_raw: np.ndarray, held_q16: np.ndarray) -> tuple[int, int, float]:
-    """The isolated damper's loss ratio as its corner runs it (``fault_isolation.loss_ratio_step``,
-    in integers, from the cycle after the isolation, when SUP_CMD names it): (num, den, remaining
-    share alpha)."""
-    loss_num, loss_den = state.loss_num, state.loss_den
-    if state.isolation.isolated is not None:  # isolated before this cycle: the corner knows it now
-        zdef_raw, rate_raw = int(sensors_raw[ZDEF.start + c]), int(sensors_raw[ZDEFDOT.start + c])
-        tanh_q15 = lpv_fixed_point.signed_tanh_q15(cfp.v_q20(config._current_params, zdef_raw, rate_raw))
-        nominal_force = nominal_force_int_n(config._loss_params, zdef_raw, rate_raw, held_q16[c], tanh_q15)
-        loss_num, loss_den = (int(x) for x in loss_ratio_step(loss_num, loss_den, int(estimate_n), nominal_force))
-    share = remaining_share_q15(config._loss_params, loss_num, loss_den) / float(1 << 15)
-    return loss_num, loss_den, share
-
-
-def chassis_inputs(config: SupervisorConfig, sensors_raw, held_q16, alpha_q15, lost_n, applied_raw,
-                   speed_raw: int) -> np.ndarray:
-    """The chassis law's input vector (``ecu.chassis_float32.INPUTS``) from the integers of a cycle,
-    each a float32 product count x LSB (as the generated C computes it)."""
-    wire, lsb = config.wire, config._chassis_lsb
-    inp = np.zeros(f32.N_INPUTS, dtype=np.float32)
-    inp[f32.I_SENSORS:f32.I_SENSORS + 16] = np.asarray(sensors_raw).astype(np.float32) * lsb["sensors"]
-    inp[f32.I_HELD:f32.I_HELD + 4] = np.asarray(held_q16).astype(np.float32) * lsb["held"]
-    inp[f32.I_ALPHA:f32.I_ALPHA + 4] = np.asarray(alpha_q15).astype(np.float32) * lsb["alpha"]
-    inp[f32.I_LOST:f32.I_LOST + 4] = np.asarray(lost_n).astype(np.float32)
-    inp[f32.I_APPLIED:f32.I_APPLIED + 4] = np.asarray(applied_raw).astype(np.float32) * lsb["current"]
-    inp[f32.I_SPEED] = np.float32(speed_raw) * lsb["speed"]
-    inp[f32.I_FORCE_LSB] = lsb["force"]
-    inp[f32.I_FORCE_MIN], inp[f32.I_FORCE_MAX] = wire.force_raw_range
-    return inp
-
-
-def corner_chassis_setpoints_raw(config: SupervisorConfig, command_raw, sensors_raw: np.ndarray) -> list[int]:
-    """The CurrentSetpoint counts the corners set for a chassis-law command at these sensors
-    (``ecu.current_fixed_point.chassis_setpoint_raw``, as each corner computes it)."""
-    p = config._current_params
-    return [int(cfp.chassis_setpoint_raw(p, int(command_raw[j]), lpv_fixed_point.signed_tanh_q15(
-        cfp.v_q20(p, int(sensors_raw[ZDEF.start + j]), int(sensors_raw[ZDEFDOT.start + j]))))) for j in range(4)]
-
-
-def _chassis_cycle(config: SupervisorConfig, state: SupervisorState, isolation, float_state, sensors_raw, held_q16,
-                   scores, estimates, speed_raw) -> tuple[SupervisorState, SupervisorOutput]:
-    """The chassis law (``ecu.chassis_control``) every cycle; an isolated leak enters as its F_hat and alpha."""
-    alpha_q15, lost = [ONE_Q15] * 4, [0] * 4
-    loss_num, loss_den, remaining = state.loss_num, state.loss_den, state.remaining
-    isolated_code = 0
-    if isolation.isolated is not None:
-        c = CORNERS.index(isolation.isolated)
-        loss_num, loss_den, remaining = _loss_ratio_update(config, state, c, estimates[c], sensors_raw, held_q16)
-        alpha_q15[c], lost[c] = int(remaining * ONE_Q15), int(estimates[c])
-        isolated_code = c + 1
-    applied = corner_chassis_setpoints_raw(config, state.command_raw, sensors_raw)
-    inputs = chassis_inputs(config, sensors_raw, held_q16, alpha_q15, lost, applied, speed_raw)
-    chassis_state, out = chassis_control.cycle(config.chassis, state.chassis, inputs)
-    forces_raw = out.command_raw
-    new_state = SupervisorState(isolation, float_state, loss_num, loss_den, state.command_raw,
-                                state.tanh_before_q15, remaining, chassis_state, held_q16, forces_raw)
-    return new_state, SupervisorOutput(SupervisorCommand(FTC_CHASSIS, isolated_code, forces_raw), scores, estimates,
-                                       isolation.isolated, isolation.isolated_at_s)

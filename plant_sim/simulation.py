@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from plant_sim import dynamics
@@ -109,15 +110,16 @@ class PlantSimulation:
         sigma = self.noise.per_sensor()
         self._noise = (rng.standard_normal((self.n_periods + 1, dynamics.N_SENSORS)) * sigma
                        if self.noise.enabled else None)
+        # the run's truth for sample_into and advance_into (also compiled loops): packed parameters,
+        # the road at every half internal step, alpha after the onset, the onset's internal step,
+        # substeps, the internal step (s), the sensor noise per sample (none: 0 rows)
+        self.kernel_args = (self._packed, self._road_half_m, self._alpha_after, self._onset_step, substeps,
+                            self.internal_step_s, self._noise if self._noise is not None
+                            else np.zeros((0, dynamics.N_SENSORS)))
 
     @property
     def duration_s(self) -> float:
         return self.n_periods * self.ecu_period_s
-
-    def alpha_at_period(self, period: int) -> np.ndarray:
-        """alpha per corner in force at t_k (and over the internal step that starts there)."""
-        step = period * self.substeps
-        return self._alpha_after if step >= self._onset_step else np.ones(4)
 
     def road_at_period(self, period: int) -> np.ndarray:
         return self._road_half_m[2 * period * self.substeps]
@@ -132,15 +134,10 @@ class PlantSimulation:
 
     def sample(self, state: PlantState) -> PlantSample:
         """Sensors and truth at the state's time (see module docstring for timing)."""
-        k = state.period
         truth = np.empty(dynamics.N_OUTPUTS)
-        dynamics.evaluate_outputs(state.x, state.currents_a, self.alpha_at_period(k),
-                                  self.road_at_period(k),
-                                  self._packed, truth)
-        sensors = truth[dynamics.OUT_SENSORS:dynamics.OUT_SENSORS + dynamics.N_SENSORS].copy()
-        if self._noise is not None:
-            sensors += self._noise[k]
-        return PlantSample(t_s=k * self.ecu_period_s, sensors=sensors, truth=truth)
+        sensors = np.empty(dynamics.N_SENSORS)
+        sample_into(state.x, state.currents_a, state.period, self.kernel_args, truth, sensors)
+        return PlantSample(t_s=state.period * self.ecu_period_s, sensors=sensors, truth=truth)
 
     def step(self, state: PlantState, currents_a) -> tuple[PlantState, PlantSample]:
         """Hold ``currents_a`` (A, FL..RR, clipped to 0..Imax) for one ECU period; sample at its end."""
@@ -149,11 +146,30 @@ class PlantSimulation:
         currents = self.clip_currents(currents_a)
         x = state.x.copy()
         damper_currents = np.array(state.currents_a, dtype=float)
-        dynamics.rk4_advance(x, currents, self._alpha_after, self._onset_step, self._road_half_m,
-                             state.period * self.substeps, self.substeps, self.internal_step_s,
-                             self._packed, damper_currents)
+        advance_into(x, damper_currents, currents, state.period, self.kernel_args)
         new_state = PlantState(x=x, period=state.period + 1, currents_a=damper_currents)
         return new_state, self.sample(new_state)
+
+
+@numba.njit(cache=True)
+def sample_into(x, damper_currents_a, period, plant, truth, sensors):
+    """The sample at t_k = ``period`` * Ts into ``truth`` and ``sensors`` (``PlantSimulation.sample``);
+    ``plant``: ``PlantSimulation.kernel_args``."""
+    packed, road_half_m, alpha_after, onset_step, substeps, _, noise = plant
+    alpha = alpha_after if period * substeps >= onset_step else np.ones(4)
+    dynamics.evaluate_outputs(x, damper_currents_a, alpha, road_half_m[2 * period * substeps], packed, truth)
+    sensors[:] = truth[dynamics.OUT_SENSORS:dynamics.OUT_SENSORS + dynamics.N_SENSORS]
+    if noise.shape[0] > 0:
+        sensors += noise[period]
+
+
+@numba.njit(cache=True)
+def advance_into(x, damper_currents_a, currents_a, period, plant):
+    """Hold ``currents_a`` (already within 0..Imax) over period ``period``: x and the dampers'
+    currents in place (``PlantSimulation.step``)."""
+    packed, road_half_m, alpha_after, onset_step, substeps, internal_step_s, _ = plant
+    dynamics.rk4_advance(x, currents_a, alpha_after, onset_step, road_half_m, period * substeps, substeps,
+                         internal_step_s, packed, damper_currents_a)
 
 
 def run_open_loop(sim: PlantSimulation, current_a: float) -> tuple[np.ndarray, np.ndarray]:

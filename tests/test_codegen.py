@@ -13,6 +13,7 @@ import pytest
 
 from dbc.codec import CanCodec
 from ecu import chassis_codegen, chassis_control, chassis_float32, codegen, generated_c, corner_ecu, lpv_fixed_point, supervisor_ecu
+from ecu import current_fixed_point as cfp
 from ecu.calibration import CORNERS, load_calibration
 from ecu.q_format import ONE_Q15
 from ecu.fdi_calibration import load_isolation_settings
@@ -73,17 +74,26 @@ def _c_step(lib, n: int):
 
 
 def _recorded_law_calls(monkeypatch, road: str, fault: LeakFault, duration_s: float) -> list:
-    """Every call of the corners' integer law in an in-process FTC run: (fx, state before, inputs, result)."""
-    bench = InProcessBench(load_calibration(), CanCodec(), load_isolation_settings(), "ftc")
+    """Every cycle of the corners' integer law in an in-process FTC run (the stepwise loop, inside
+    ``corner_ecu.corner_kernel``): (fx, state before, inputs, result), the result as the corner step
+    returned it and, checked here, as ``lpv_fixed_point.step`` computes it from those inputs."""
+    bench = InProcessBench(load_calibration(), CanCodec(), load_isolation_settings(), "ftc", compiled=False)
     calls = []
-    real_step = lpv_fixed_point.step
+    real_step = corner_ecu.corner_step
 
-    def recording_step(fx, state, zdef_raw, zdefdot_raw, comp_q15=0):
-        result = real_step(fx, state, zdef_raw, zdefdot_raw, comp_q15)
-        calls.append((fx, state, (zdef_raw, zdefdot_raw, comp_q15), result))
-        return result
+    def recording_step(config, state, sensors, setpoints, command, fdi_out=None):
+        new_state, out = real_step(config, state, sensors, setpoints, command, fdi_out)
+        i = config.index
+        inputs = (int(sensors[8 + i]), int(sensors[12 + i]),
+                  int(cfp.comp_in_mean_current_q15(config._current_params, state.compensation_q8)))
+        current = round(out.nominal_current_a / config.wire.current_lsb_a)
+        law_state, law_current = lpv_fixed_point.step(config.fixed_law, state.law, *inputs)
+        assert (law_current, law_state.x.tolist(), law_state.w_q20) == (current, new_state.law.x.tolist(),
+                                                                        new_state.law.w_q20)
+        calls.append((config.fixed_law, state.law, inputs, (new_state.law, current)))
+        return new_state, out
 
-    monkeypatch.setattr(lpv_fixed_point, "step", recording_step)
+    monkeypatch.setattr(corner_ecu, "corner_step", recording_step)
     bench.run(PlantSimulation(road_from_spec(road, 30.0, 3.67, None, 3), duration_s, fault=fault))
     monkeypatch.undo()
     return bench, calls
@@ -172,7 +182,8 @@ class _CornerC:
 def _recorded_corner_cycles(monkeypatch, road, fault, allocation, duration_s, calibration=None):
     """Every corner step of an in-process FTC run: (corner, sensors, previous setpoints, command, outputs)."""
     calibration = calibration or load_calibration()
-    bench = InProcessBench(calibration, CanCodec(), load_isolation_settings(), "ftc", allocation=allocation)
+    bench = InProcessBench(calibration, CanCodec(), load_isolation_settings(), "ftc", allocation=allocation,
+                           compiled=False)
     cycles = []
     real_step = corner_ecu.corner_step
 
@@ -299,7 +310,8 @@ class _SupervisorC:
 def _recorded_supervisor_cycles(monkeypatch, road, fault, duration_s, allocation="paper"):
     """Every supervisor step of an in-process FTC run: (sensors, previous setpoints, SUP_CMD, loss
     sums, VehicleSpeed)."""
-    bench = InProcessBench(load_calibration(), CanCodec(), load_isolation_settings(), "ftc", allocation=allocation)
+    bench = InProcessBench(load_calibration(), CanCodec(), load_isolation_settings(), "ftc", allocation=allocation,
+                           compiled=False)
     cycles = []
     real_step = supervisor_ecu.supervisor_step
 
@@ -402,19 +414,29 @@ R_LEVEL, R_ROUGH = chassis_float32.R_LEVEL_SHARE, chassis_float32.R_ROUGH_SHARE 
 
 
 def _recorded_chassis_cycles(monkeypatch, road: str, fault: LeakFault, duration_s: float) -> list:
-    """Every cycle of the chassis law in an in-process FTC run: (state vector, inputs, next vector,
-    outputs, SUP_CMD counts), as the Python run time computed them."""
-    bench = InProcessBench(load_calibration(), CanCodec(), load_isolation_settings(), "ftc", allocation="chassis")
-    cycles, python_cycle = [], chassis_control.cycle
+    """Every cycle of the chassis law in an in-process FTC run (the stepwise loop): (state vector,
+    inputs, next vector, outputs, SUP_CMD counts), as the Python run time computed them: the inputs
+    as ``supervisor_ecu.supervisor_kernel`` makes them, ``chassis_control.cycle`` of them checked to
+    be what the supervisor step did."""
+    bench = InProcessBench(load_calibration(), CanCodec(), load_isolation_settings(), "ftc", allocation="chassis",
+                           compiled=False)
+    cycles, real_step = [], supervisor_ecu.supervisor_step
 
-    def recording_cycle(design, state, inputs):
-        new_state, out = python_cycle(design, state, inputs)
-        cycles.append((state.vector.copy(), inputs.copy(), new_state.vector.copy(),
+    def recording_step(config, state, sensors, setpoints, t_s, fdi_out=None, vehicle_speed_raw=0):
+        new_state, sup_out = real_step(config, state, sensors, setpoints, t_s, fdi_out, vehicle_speed_raw)
+        inputs = supervisor_ecu.chassis_law_inputs(
+            config.kernel_consts, config.kernel_tables[-1], config._current_params,
+            supervisor_ecu.state_vector(state)[0], supervisor_ecu.state_vector(new_state)[0],
+            np.asarray(sensors, dtype=np.int64), sup_out.estimates_n.astype(np.int64), np.int64(vehicle_speed_raw))
+        law_state, out = chassis_control.cycle(config.chassis, state.chassis, inputs)
+        assert np.array_equal(law_state.vector, new_state.chassis.vector)
+        assert out.command_raw == sup_out.command.compensation_force_raw
+        cycles.append((state.chassis.vector.copy(), inputs.copy(), law_state.vector.copy(),
                        np.concatenate([out.command_n, out.x_estimate, [out.level_road_share, out.rough_road_share]]
                                       ).astype(np.float32), out.command_raw))
-        return new_state, out
+        return new_state, sup_out
 
-    monkeypatch.setattr(chassis_control, "cycle", recording_cycle)
+    monkeypatch.setattr(supervisor_ecu, "supervisor_step", recording_step)
     bench.run(PlantSimulation(road_from_spec(road, 30.0, 3.67, None, 3), duration_s, fault=fault))
     monkeypatch.undo()
     return cycles
