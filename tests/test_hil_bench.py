@@ -147,7 +147,8 @@ def test_the_generated_c_ecus_over_the_bus_are_the_python_run_frame_for_frame(hi
     for node in ("ECU_FL", "ECU_FR", "ECU_RL", "ECU_RR", "SUPERVISOR"):  # which processes ran the C step
         assert json.loads((run.out / "nodes" / f"{node}.json").read_text())["impl"] == "c", node
     sim = PlantSimulation(road_from_spec("T2", 30.0, 3.67, None, 0), 6.0, fault=LeakFault("FL", 0.2, 1.5))
-    bench = InProcessBench(load_calibration(), CODEC, load_isolation_settings(), "ftc", allocation=allocation)
+    bench = InProcessBench(load_calibration(), CODEC, load_isolation_settings(), "ftc", allocation=allocation,
+                           compiled=False)  # the stepwise loop: its step functions are recorded
     expected = {corner: [] for corner in ("FL", "FR", "RL", "RR")}
     real_step = corner_ecu.corner_step
 
