@@ -248,6 +248,10 @@ class CanCodec:
         self._range_limits: dict[str, list[tuple[str, float, float, float, float, float]]] = {}
         # per message, the signals a caller gives: (name, raw limits, physical limits, unit)
         self._tx_plan: dict[str, tuple[tuple[str, tuple, tuple, str | None], ...]] = {}
+        # per message whose signals are all little-endian integers (no multiplexing): each signal's
+        # (name, start bit, mask, sign bit or 0), to pack and unpack raw values without cantools
+        # (tests/test_dbc_codec.py: the same bytes and values as cantools')
+        self._bit_plan: dict[str, tuple[tuple[str, int, int, int], ...] | None] = {}
         self.network_names = _networks(self.database)
         for message in self.database.messages:
             data_id = None
@@ -281,6 +285,11 @@ class CanCodec:
             self._tx_plan[message.name] = tuple(
                 (sig.name, self._limits(sig, True), self._limits(sig, False), sig.unit)
                 for sig in message.signals if sig.name not in skip)
+            plain = (not message.is_multiplexed() and all(sig.byte_order == "little_endian" and not sig.is_float
+                                                           for sig in message.signals))
+            self._bit_plan[message.name] = tuple(
+                (sig.name, sig.start, (1 << sig.length) - 1, 1 << (sig.length - 1) if sig.is_signed else 0)
+                for sig in message.signals) if plain else None
             self._by_name[message.name] = (message, info)
             self._by_id[(message.frame_id, message.is_extended_frame)] = (message, info)
         self._tx_counters: dict[str, int] = {}
@@ -407,10 +416,18 @@ class CanCodec:
             self._tx_counters[name] = counter
             values["Counter"] = counter
             values["CRC"] = 0
-        try:
-            data = bytearray(message.encode(values, scaling=not raw, strict=False))
-        except Exception as exc:
-            raise CodecError(f"{name}: cannot encode: {exc}") from None
+        bits = self._bit_plan[name] if raw else None
+        if bits is not None and all(type(value) is int for value in values.values()):
+            # the raw values lie within their DBC ranges, inside their bit fields: packed directly
+            word = 0
+            for sig_name, start, mask, _ in bits:
+                word |= (values[sig_name] & mask) << start
+            data = bytearray(word.to_bytes(info.length, "little"))
+        else:
+            try:
+                data = bytearray(message.encode(values, scaling=not raw, strict=False))
+            except Exception as exc:
+                raise CodecError(f"{name}: cannot encode: {exc}") from None
         if info.e2e_data_id is not None:
             data[0] = profile2_crc(data, info.e2e_data_id)
         return can.Message(arbitration_id=info.frame_id, is_extended_id=info.is_extended,
@@ -457,6 +474,14 @@ class CanCodec:
         message, info = entry
         if len(data) < info.length:
             raise CodecError(f"{info.name}: {len(data)} data bytes, the DBC defines {info.length}")
+        bits = self._bit_plan[info.name] if raw else None
+        if bits is not None:
+            word = int.from_bytes(data[:info.length], "little")
+            values = {}
+            for sig_name, start, mask, sign in bits:
+                value = (word >> start) & mask
+                values[sig_name] = value - (sign << 1) if value & sign else value
+            return info, values
         try:
             values = message.decode(bytes(data[:info.length]), scaling=not raw,
                                     decode_choices=False)

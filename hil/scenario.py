@@ -88,6 +88,8 @@ class InProcessBench:
         self.codec = codec
         self.quantise = sensor_quantiser(codec)
         self.wire = self.supervisor.wire
+        # (the compiled loop stacks the four laws: one state size for all, as the generated C has)
+        self.compiled = self.compiled and len({c.kernel_law[0].shape for c in self.corners}) == 1
 
     def sensors_raw(self, sensors: np.ndarray) -> np.ndarray:
         """The plant's sensors as raw CAN counts (the codec's rounding and saturation)."""

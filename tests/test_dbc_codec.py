@@ -509,3 +509,29 @@ def test_the_codecs_crc_is_cantools_profile2_crc_for_every_message_and_random_pa
         for _ in range(20):
             payload = bytes(rng.integers(0, 256, length, dtype=np.uint8))
             assert profile2_crc(payload, data_id) == compute_profile2_crc(payload, data_id), (length, data_id)
+
+
+def test_the_codecs_raw_bit_packing_is_cantools_for_every_message_and_random_values():
+    """Raw frames are packed and unpacked by the codec's own bit plan (fast path: the nodes send and
+    receive raw counts): the same bytes as cantools' encode and the same values as its decode, for
+    every message, random payloads and random in-range values (signed signals' negative ones too)."""
+    rng = np.random.default_rng(8)
+    for info in CODEC.messages():
+        message = CODEC.database.get_message_by_name(info.name)
+        for _ in range(200):
+            payload = bytes(rng.integers(0, 256, info.length, dtype=np.uint8))
+            _, ours = CODEC.decode(info.frame_id, payload, raw=True)
+            theirs = message.decode(payload, scaling=False, decode_choices=False)
+            assert ours == theirs and list(ours) == list(theirs), info.name
+            assert all(type(v) is int for v in ours.values())
+            names = [n for n in CODEC.signal_names(info.name)]
+            values = {n: int(rng.integers(CODEC.signal_raw_range(info.name, n)[0],
+                                          CODEC.signal_raw_range(info.name, n)[1] + 1)) for n in names}
+            frame = CODEC.encode(info.name, values, raw=True)
+            reference = dict(values)
+            if info.e2e_data_id is not None:
+                reference.update(Counter=CODEC.decode(info.frame_id, frame.data, raw=True)[1]["Counter"], CRC=0)
+            expected = bytearray(message.encode(reference, scaling=False, strict=False))
+            if info.e2e_data_id is not None:
+                expected[0] = compute_profile2_crc(bytes(expected), info.e2e_data_id)
+            assert bytes(frame.data) == bytes(expected), info.name
