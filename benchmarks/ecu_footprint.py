@@ -155,9 +155,9 @@ def python_ns_per_step(fx, plain: bool) -> float:
     """``lpv_fixed_point.step`` per call: its numba kernel, or (``plain``) the kernel's Python form."""
     state = lpv_fixed_point.initial_state(fx)
     n = 2000 if plain else 20000
-    compiled = lpv_fixed_point._step_kernel
+    compiled = lpv_fixed_point.step_kernel
     if plain:
-        lpv_fixed_point._step_kernel = compiled.py_func
+        lpv_fixed_point.step_kernel = compiled.py_func
     try:
         lpv_fixed_point.step(fx, state, 0, 0, 0)  # (numba's first call loads the compiled kernel)
         started = time.perf_counter()
@@ -165,7 +165,7 @@ def python_ns_per_step(fx, plain: bool) -> float:
             state, _ = lpv_fixed_point.step(fx, state, (i * 37) % 2001 - 1000, (i * 91) % 1601 - 800, (i % 64) * 128)
         return (time.perf_counter() - started) / n * 1e9
     finally:
-        lpv_fixed_point._step_kernel = compiled
+        lpv_fixed_point.step_kernel = compiled
 
 
 def main() -> int:

@@ -1,0 +1,5 @@
+"""The ECUs: corner and supervisor step functions, their kernels, calibration and code generation."""
+
+from dbc.compiled_cache import use_source_keyed_cache
+
+use_source_keyed_cache()  # before any kernel is compiled or loaded (dbc.compiled_cache)

@@ -60,9 +60,9 @@ FTC_MONITORING, FTC_ISOLATED, FTC_COMPENSATING_EQ25, FTC_COMPENSATING_CONSTRAINE
 # corner_kernel's vectors. Constants (CornerConfig.kernel_consts): the corner's index, controller
 # (CONTROLLERS index), the ResidualNorm and FaultEstimate arithmetic, the DBC's mode and state codes
 (K_INDEX, K_CONTROLLER, K_THRESHOLD_Q, K_RESIDUAL_SCALE, K_RESIDUAL_MAX, K_ESTIMATE_MIN, K_ESTIMATE_MAX,
- K_ESTIMATE_Q20, K_CODES) = range(9)
-KERNEL_CODES = (MODE_NOMINAL, MODE_COMPENSATING, MODE_CHASSIS, FTC_CHASSIS, FTC_COMPENSATING_CONSTRAINED)
-N_CORNER_CONSTS = K_CODES + len(KERNEL_CODES)
+ K_ESTIMATE_Q20, K_MODE_NOMINAL, K_MODE_COMPENSATING, K_MODE_CHASSIS, K_FTC_CHASSIS, K_FTC_CONSTRAINED,
+ N_CORNER_CONSTS) = range(14)
+KERNEL_CODES = (MODE_NOMINAL, MODE_COMPENSATING, MODE_CHASSIS, FTC_CHASSIS, FTC_COMPENSATING_CONSTRAINED)  # K_MODE_..
 # state: the LPV law's filter state w (Q20), eq. 29's compensation (counts Q8), the loss-ratio sums,
 # the four held currents (counts Q16), the LPV law's states x
 C_W, C_COMP_Q8, C_LOSS_NUM, C_LOSS_DEN, C_HELD = range(5)
@@ -149,10 +149,8 @@ class CornerConfig:
         object.__setattr__(self, "_loss_params", self.loss.params())
         low, high = self.wire.estimate_raw_range
         consts = np.zeros(N_CORNER_CONSTS, dtype=np.int64)
-        consts[[K_INDEX, K_CONTROLLER, K_THRESHOLD_Q, K_RESIDUAL_SCALE, K_RESIDUAL_MAX, K_ESTIMATE_MIN, K_ESTIMATE_MAX,
-                K_ESTIMATE_Q20]] = (self.index, CONTROLLERS.index(self.controller), self.detect_threshold_q,
-                                    self.residual_scale, self.wire.residual_raw_range[1], low, high, self.k_estimate_q20)
-        consts[K_CODES:K_CODES + len(KERNEL_CODES)] = KERNEL_CODES
+        consts[:] = (self.index, CONTROLLERS.index(self.controller), self.detect_threshold_q, self.residual_scale,
+                     self.wire.residual_raw_range[1], low, high, self.k_estimate_q20, *KERNEL_CODES)
         object.__setattr__(self, "kernel_consts", consts)
         law = self.fixed_law
         object.__setattr__(self, "kernel_law", (law.stacked, law.A.shape[1], law.kernel_params()) if law is not None
@@ -281,14 +279,14 @@ def corner_kernel(law, k, cp, lp, s, new, sensors_raw, previous_setpoints_raw, c
     new[:] = s
     out[:] = 0
     if k[K_CONTROLLER] == 0:  # passive
-        out[R_MODE] = k[K_CODES]
+        out[R_MODE] = k[K_MODE_NOMINAL]
         return
     i = k[K_INDEX]
     zdef_raw, rate_raw = np.int64(sensors_raw[8 + i]), np.int64(sensors_raw[12 + i])
     stacked, n, params = law
     nominal_raw = nominal_given_raw
     if nominal_raw < 0:
-        x_new, w_new, nominal_raw = lpv_fixed_point._step_kernel(
+        x_new, w_new, nominal_raw = lpv_fixed_point.step_kernel(
             stacked, n, params, TANH_Q15, TANH_RATIO_Q15, s[C_X:C_X + n], s[C_W], zdef_raw, rate_raw,
             cfp.comp_in_mean_current_q15(cp, s[C_COMP_Q8]))
         new[C_X:C_X + n] = x_new
@@ -313,19 +311,19 @@ def corner_kernel(law, k, cp, lp, s, new, sensors_raw, previous_setpoints_raw, c
     out[R_ESTIMATE] = min(max((estimate_n * k[K_ESTIMATE_Q20] + (1 << 19)) >> 20, k[K_ESTIMATE_MIN]),
                           k[K_ESTIMATE_MAX])
     out[R_NOMINAL] = nominal_raw
-    if command[M_VALID] != 0 and command[M_FTC_STATE] == k[K_CODES + 3]:
+    if command[M_VALID] != 0 and command[M_FTC_STATE] == k[K_FTC_CHASSIS]:
         # the chassis law asks for the whole MR force (full authority); the LPV keeps its state
         # running as the fallback should the command go stale
-        out[R_MODE] = k[K_CODES + 2]
+        out[R_MODE] = k[K_MODE_CHASSIS]
         out[R_SETPOINT] = cfp.chassis_setpoint_raw(cp, force_raw, tanh_q15)
         new[C_COMP_Q8] = 0
         return
     authority_q15 = np.int64(ONE_Q15)
-    if isolated_here and command[M_FTC_STATE] == k[K_CODES + 4]:
+    if isolated_here and command[M_FTC_STATE] == k[K_FTC_CONSTRAINED]:
         authority_q15 = remaining_share_q15(lp, new[C_LOSS_NUM], new[C_LOSS_DEN])
     comp_q8, status = cfp.compensation_q8(cp, nominal_raw, force_raw, tanh_q15, authority_q15)
     out[R_SETPOINT] = cfp.total_setpoint_raw(cp, nominal_raw, comp_q8)
-    out[R_MODE] = k[K_CODES + 1] if status != cfp.STATUS_NONE else k[K_CODES]
+    out[R_MODE] = k[K_MODE_COMPENSATING] if status != cfp.STATUS_NONE else k[K_MODE_NOMINAL]
     out[R_STATUS] = status
     out[R_COMP_Q8] = comp_q8
     new[C_COMP_Q8] = comp_q8

@@ -18,7 +18,7 @@ import numba
 import numpy as np
 
 from ecu.parity_space import ParityDesign
-from ecu.lpv_fixed_point import _sr, signed_tanh_q15
+from ecu.lpv_fixed_point import shift_round_int64, signed_tanh_q15
 from ecu.q_format import Q15, QV, exponent_for as _exponent, quantise as _q
 
 QE = 8  # whitened residual in Q8 (1/256 noise std)
@@ -92,17 +92,17 @@ def fdi_kernel(fx, sensors_raw, held_raw, e, scores, residuals, estimates):
         eu = np.int64(0)
         for j in range(4):
             eu += ku[r, j] * felt[j]
-        e[r] = _sr(ey, qy - QE) - _sr(eu, qu - QE)
+        e[r] = shift_round_int64(ey, qy - QE) - shift_round_int64(eu, qu - QE)
     for i in range(4):
         projection, residual, estimate = np.int64(0), np.int64(0), np.int64(0)
         for r in range(ky.shape[0]):
             projection += bases[i, r] * e[r]
             residual += residual_rows[i, r] * e[r]
             estimate += estimate_rows[i, r] * e[r]
-        projection = _sr(projection, qb)
+        projection = shift_round_int64(projection, qb)
         scores[i] = projection * projection
-        residuals[i] = _sr(residual, qr)
-        estimates[i] = _sr(estimate, qf + QE)
+        residuals[i] = shift_round_int64(residual, qr)
+        estimates[i] = shift_round_int64(estimate, qf + QE)
 
 
 def fdi_step(fx: FixedPointFdi, sensors_raw: np.ndarray, previous_current_raw: np.ndarray) -> FdiIntegers:

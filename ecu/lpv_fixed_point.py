@@ -149,7 +149,7 @@ def polytope_weights_q15(fx: FixedPointCorner, rho1_q15: int, rho2_q15: int) -> 
 
 
 @numba.njit(cache=True)
-def _sr(value, shift):
+def shift_round_int64(value, shift):
     """shift_round for int64 scalars inside the kernel."""
     if shift > 0:
         return (value + (np.int64(1) << (shift - 1))) >> shift
@@ -168,23 +168,23 @@ def _lookup(table, v_q20, ratio):
         return np.int64(ONE_Q15)
     frac = v & ((np.int64(1) << shift) - 1)
     low = table[index]
-    return low + _sr((table[index + 1] - low) * frac, shift)
+    return low + shift_round_int64((table[index + 1] - low) * frac, shift)
 
 
 @numba.njit(cache=True)
 def _weights(rho1, rho2, r1min, r1inv, r2min, r2inv):
     """Bilinear convex coordinates on the 4 vertices, Q15, the last one closing the sum."""
     one = np.int64(ONE_Q15)
-    a = min(max(_sr((rho1 - r1min) * r1inv, Q15), 0), one)
-    b = min(max(_sr((rho2 - r2min) * r2inv, Q15), 0), one)
-    xi0 = _sr((one - a) * (one - b), Q15)
-    xi1 = _sr(a * (one - b), Q15)
-    xi2 = _sr((one - a) * b, Q15)
+    a = min(max(shift_round_int64((rho1 - r1min) * r1inv, Q15), 0), one)
+    b = min(max(shift_round_int64((rho2 - r2min) * r2inv, Q15), 0), one)
+    xi0 = shift_round_int64((one - a) * (one - b), Q15)
+    xi1 = shift_round_int64(a * (one - b), Q15)
+    xi2 = shift_round_int64((one - a) * b, Q15)
     return xi0, xi1, xi2, one - xi0 - xi1 - xi2
 
 
 @numba.njit(cache=True)
-def _step_kernel(stacked, n, params, tanh_table, ratio_table, x, w, zdef_raw, zdefdot_raw, comp_q15):
+def step_kernel(stacked, n, params, tanh_table, ratio_table, x, w, zdef_raw, zdefdot_raw, comp_q15):
     """The integer step (see ``step``); params = FixedPointCorner.kernel_params()."""
     qa, qb, qc, qd, qx = params[0], params[1], params[2], params[3], params[4]
     kv_zdot, kv_z, fa, fb, wlim = params[5], params[6], params[7], params[8], params[9]
@@ -192,33 +192,35 @@ def _step_kernel(stacked, n, params, tanh_table, ratio_table, x, w, zdef_raw, zd
     one = np.int64(ONE_Q15)
     v = kv_zdot * zdefdot_raw + kv_z * zdef_raw  # Q20
     tanh_v = _lookup(tanh_table, v, False)
-    rho1 = _sr(tanh_v * _lookup(ratio_table, w, True), Q15)
-    rho2 = _sr((one + comp_q15) * _lookup(ratio_table, v, True), Q15)
+    rho1 = shift_round_int64(tanh_v * _lookup(ratio_table, w, True), Q15)
+    rho2 = shift_round_int64((one + comp_q15) * _lookup(ratio_table, v, True), Q15)
     xi0, xi1, xi2, xi3 = _weights(rho1, rho2, r1min, r1inv, r2min, r2inv)
     k_total = stacked.shape[1]
     blended = np.empty(k_total, dtype=np.int64)
     for k in range(k_total):  # every block blended with the Q15 weights
-        blended[k] = _sr(xi0 * stacked[0, k] + xi1 * stacked[1, k] + xi2 * stacked[2, k] + xi3 * stacked[3, k], Q15)
+        blended[k] = shift_round_int64(xi0 * stacked[0, k] + xi1 * stacked[1, k] + xi2 * stacked[2, k]
+                                       + xi3 * stacked[3, k], Q15)
     cols = n + 2
     acc_c = np.int64(0)
     for j in range(n):
         acc_c += blended[n * cols + j] * x[j]
     acc_d = blended[n * cols + n] * zdef_raw + blended[n * cols + n + 1] * zdefdot_raw
-    u_w = _sr(acc_c, qc + qx - QV) + _sr(acc_d, qd - QV)  # output u/In0, Q20, from the old state
+    # output u/In0, Q20, from the old state
+    u_w = shift_round_int64(acc_c, qc + qx - QV) + shift_round_int64(acc_d, qd - QV)
     tanh_w = _lookup(tanh_table, w, False)
     if w < 0:
         tanh_w = -tanh_w
     signed = tanh_w if v >= 0 else -tanh_w
-    current = min(max(_sr(unit * (one + signed), 2 * Q15), 0), cmax)
+    current = min(max(shift_round_int64(unit * (one + signed), 2 * Q15), 0), cmax)
     x_new = np.empty(n, dtype=np.int64)
     for i in range(n):
         acc_a = np.int64(0)
         for j in range(n):
             acc_a += blended[i * cols + j] * x[j]
         acc_b = blended[i * cols + n] * zdef_raw + blended[i * cols + n + 1] * zdefdot_raw
-        value = _sr(acc_a, qa) + _sr(acc_b, qb - qx)
+        value = shift_round_int64(acc_a, qa) + shift_round_int64(acc_b, qb - qx)
         x_new[i] = min(max(value, INT32_MIN), INT32_MAX)
-    w_new = min(max(_sr(fa * w + fb * u_w, 30), -wlim), wlim)
+    w_new = min(max(shift_round_int64(fa * w + fb * u_w, 30), -wlim), wlim)
     return x_new, w_new, current
 
 
@@ -246,10 +248,10 @@ def step(fx: FixedPointCorner, state: FixedPointState, zdef_raw: int, zdefdot_ra
     polytope weights (Q15, summing to 2^15) blend [[A, B], [C, D]]; u/In0 = C x + D y (Q20) from
     the old state; the current of the period In0*(1 + sign(v)*tanh(w)) in raw counts; x+ = A x + B y
     saturated to int32; w+ = af*w + (1 - af)*u clamped (anti-windup). ``compensation_current_q15``
-    is Ic in units of In0 (Q15). Compiled with numba; ``_step_kernel.py_func`` is the same code
+    is Ic in units of In0 (Q15). Compiled with numba; ``step_kernel.py_func`` is the same code
     in plain Python.
     """
-    x_new, w_new, current = _step_kernel(fx.stacked, fx.A.shape[1], fx.kernel_params(), TANH_Q15,
+    x_new, w_new, current = step_kernel(fx.stacked, fx.A.shape[1], fx.kernel_params(), TANH_Q15,
                                          TANH_RATIO_Q15, state.x, np.int64(state.w_q20),
                                          np.int64(zdef_raw), np.int64(zdefdot_raw),
                                          np.int64(compensation_current_q15))

@@ -54,9 +54,9 @@ A_PAPER, A_CONSTRAINED, A_CHASSIS = range(3)
 # CompForce range, In0 in counts (the constrained allocation's unobservable nominal), the DBC's
 # FtcState codes
 (G_CONTROLLER, G_ALLOCATION, G_THRESHOLD_Q, G_SEPARATION_Q16, G_PERSISTENCE, G_MIN_NUM, G_MIN_DEN, G_MAX_NUM,
- G_MAX_DEN, G_FORCE_MIN, G_FORCE_MAX, G_NOMINAL_DEFAULT, G_FTC) = range(13)
-FTC_CODES = (FTC_MONITORING, FTC_COMPENSATING_EQ25, FTC_COMPENSATING_CONSTRAINED, FTC_CHASSIS)
-N_SUPERVISOR_CONSTS = G_FTC + len(FTC_CODES)
+ G_MAX_DEN, G_FORCE_MIN, G_FORCE_MAX, G_NOMINAL_DEFAULT, G_FTC_MONITORING, G_FTC_EQ25, G_FTC_CONSTRAINED,
+ G_FTC_CHASSIS, N_SUPERVISOR_CONSTS) = range(17)
+FTC_CODES = (FTC_MONITORING, FTC_COMPENSATING_EQ25, FTC_COMPENSATING_CONSTRAINED, FTC_CHASSIS)  # G_FTC_..
 # state (int64): held currents (counts Q16), loss-ratio sums, the isolation candidate and its run
 # length (-1: none), the isolated corner (-1: none, latched), CompForce counts sent at k-1 and
 # k-2, tanh(v) at k-1 (Q15), the isolated damper's remaining share (Q15); the C's struct
@@ -106,10 +106,9 @@ class SupervisorConfig:
                                                          ).astype(np.int64))
         iso, (low, high) = self.isolation, self.wire.force_raw_range
         consts = np.zeros(N_SUPERVISOR_CONSTS, dtype=np.int64)
-        consts[:G_FTC] = (CONTROLLERS.index(self.controller), ALLOCATIONS.index(self.allocation), iso.threshold_q,
-                          iso.separation_q16, iso.persistence, *iso.min_ratio, *iso.max_ratio, low, high,
-                          self.constrained.nominal_default_raw)
-        consts[G_FTC:] = FTC_CODES
+        consts[:] = (CONTROLLERS.index(self.controller), ALLOCATIONS.index(self.allocation), iso.threshold_q,
+                     iso.separation_q16, iso.persistence, *iso.min_ratio, *iso.max_ratio, low, high,
+                     self.constrained.nominal_default_raw, *FTC_CODES)
         object.__setattr__(self, "kernel_consts", consts)
         lsb = self._chassis_lsb
         table, offsets = (self.chassis.kernel_table if self.chassis is not None
@@ -191,7 +190,7 @@ def supervisor_kernel(g, tables, s, new, times, chassis, chassis_new, sensors_ra
     cp, lp, realloc_q20, a_q16, col_norm2_q32, constrained_params, table, offsets, lsb = tables
     new[:] = s
     out[:] = 0
-    out[O_FTC_STATE] = g[G_FTC]
+    out[O_FTC_STATE] = g[G_FTC_MONITORING]
     if g[G_CONTROLLER] != 2:  # ftc only
         return
     held_q16, _ = cfp.held_currents_q16(cp, s[S_HELD:S_HELD + 4], previous_setpoints_raw)
@@ -245,7 +244,7 @@ def supervisor_kernel(g, tables, s, new, times, chassis, chassis_new, sensors_ra
         new[S_REMAINING] = remaining_share_q15(lp, new[S_LOSS_NUM], new[S_LOSS_DEN])
         out[O_ISOLATED] = c + 1
         if g[G_ALLOCATION] == A_PAPER:  # eq. 25: R[:, c] * F_hat_c (Q20, rounded half up), saturated
-            out[O_FTC_STATE] = g[G_FTC + 1]
+            out[O_FTC_STATE] = g[G_FTC_EQ25]
             for j in range(4):
                 out[O_FORCES + j] = min(max((realloc_q20[j, c] * estimates_n[c] + (1 << 19)) >> 20, g[G_FORCE_MIN]),
                                         g[G_FORCE_MAX])
@@ -259,7 +258,7 @@ def supervisor_kernel(g, tables, s, new, times, chassis, chassis_new, sensors_ra
                     cp, g[G_NOMINAL_DEFAULT], previous_setpoints_raw[j], s[S_COMMAND_BEFORE + j],
                     s[S_TANH_BEFORE + j], s[S_REMAINING] if j == c else ONE_Q15)
                 nominal_raw[j] = min(max(previous_setpoints_raw[j] - shadow[j], 0), cp[4])
-            out[O_FTC_STATE] = g[G_FTC + 2]
+            out[O_FTC_STATE] = g[G_FTC_CONSTRAINED]
             out[O_FORCES:O_FORCES + 4] = constrained_allocation.constrained_forces_raw(
                 a_q16, col_norm2_q32, constrained_params, cp[4], g[G_FORCE_MIN], g[G_FORCE_MAX], c, estimates_n[c],
                 new[S_REMAINING], tanh_q15, nominal_raw, shadow[c])
@@ -268,7 +267,7 @@ def supervisor_kernel(g, tables, s, new, times, chassis, chassis_new, sensors_ra
         law_out = np.empty(f32.N_OUTPUTS, dtype=table.dtype)
         raw = np.zeros(4, dtype=np.int64)
         f32.chassis_cycle(table, offsets, chassis, chassis_new, inputs.astype(table.dtype), law_out, raw)
-        out[O_FTC_STATE] = g[G_FTC + 3]
+        out[O_FTC_STATE] = g[G_FTC_CHASSIS]
         out[O_FORCES:O_FORCES + 4] = raw
     else:  # tanh(v) of k-1: the constrained allocation's
         new[S_TANH_BEFORE:S_TANH_BEFORE + 4] = tanh_q15

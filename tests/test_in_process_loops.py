@@ -113,3 +113,41 @@ def test_the_compiled_loop_is_the_same_code_in_plain_python(tmp_path, allocation
     assert np.array_equal(plain["compensation_forces_n_1"], jitted.compensation_forces_n)
     assert np.array_equal(plain["scores_1"], jitted.scores)
     assert np.allclose(plain["table_1"], jitted.table, rtol=0.0, atol=1e-9)
+
+
+def test_the_kernel_cache_is_keyed_by_every_source_file(tmp_path):
+    """dbc.compiled_cache: a kernel's cache must not outlive an edit of a kernel it calls in another
+    file (numba checks only its own file), so the cache directory is keyed by all our sources."""
+    from dbc import compiled_cache
+    for package in compiled_cache.PACKAGES:
+        (tmp_path / package).mkdir()
+        (tmp_path / package / "kernels.py").write_text("x = 1\n")
+    key = compiled_cache.source_key(tmp_path)
+    assert compiled_cache.source_key(tmp_path) == key
+    (tmp_path / "ecu" / "kernels.py").write_text("x = 2\n")
+    assert compiled_cache.source_key(tmp_path) != key
+
+
+_CACHED_KERNEL_RUN = """
+import numba
+from ecu import lpv_fixed_point
+from dbc import compiled_cache
+assert numba.config.CACHE_DIR == str(compiled_cache.cache_directory())
+lpv_fixed_point.signed_tanh_q15(1 << 20)
+print(numba.config.CACHE_DIR)
+"""
+
+
+def test_kernels_cache_in_the_source_keyed_directory_and_older_versions_are_removed(tmp_path):
+    from dbc import compiled_cache
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}
+    env.pop("NUMBA_DISABLE_JIT", None)
+    stale = tmp_path / compiled_cache.cache_directory().parent.name / "0123456789abcdef"
+    stale.mkdir(parents=True)
+    done = subprocess.run([sys.executable, "-c", _CACHED_KERNEL_RUN], capture_output=True, text=True, env=env,
+                          cwd=Path(__file__).resolve().parents[1], timeout=300)
+    assert done.returncode == 0, done.stderr
+    directory = Path(done.stdout.strip())
+    assert directory.parent.parent == tmp_path and directory.name == compiled_cache.source_key()
+    assert list(directory.rglob("*.nbi")), "no kernel was cached there"
+    assert not stale.exists()
