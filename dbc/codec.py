@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Callable
 
 import can
+import numba
 import cantools
 import numpy as np
 
@@ -587,8 +588,22 @@ def sensor_quantiser(codec) -> Callable[[np.ndarray], np.ndarray]:
     def quantise(sensors: np.ndarray) -> np.ndarray:
         return np.rint(np.clip(sensors, low, high) / lsb) * lsb
 
-    quantise.lsb, quantise.low, quantise.high = lsb, low, high
+    def counts(sensors: np.ndarray) -> np.ndarray:
+        """The raw CAN counts of the quantised values (``sensor_counts_into``)."""
+        out = np.empty(len(lsb), dtype=np.int64)
+        sensor_counts_into(np.asarray(sensors, dtype=float), low, high, lsb, out)
+        return out
+
+    quantise.lsb, quantise.low, quantise.high, quantise.counts = lsb, low, high, counts
     return quantise
+
+
+@numba.njit(cache=True)
+def sensor_counts_into(sensors, low, high, lsb, out):
+    """The raw counts of ``sensor_quantiser``'s values, element by element: rint(q / lsb) of
+    q = rint(clip(value) / lsb) * lsb (the in-process benches' and the plant's, compiled loops too)."""
+    for i in range(out.shape[0]):
+        out[i] = np.int64(np.rint(np.rint(min(max(sensors[i], low[i]), high[i]) / lsb[i]) * lsb[i] / lsb[i]))
 
 
 @dataclass

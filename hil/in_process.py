@@ -66,7 +66,7 @@ def lpv_fixed_point_corners(fixed: dict, codec) -> Callable[[np.ndarray], np.nda
     currents = np.zeros(4)
 
     def step(sensors: np.ndarray) -> np.ndarray:
-        raw = np.rint(quantise(sensors) / quantise.lsb).astype(np.int64)
+        raw = quantise.counts(sensors)
         zdef_raw, rate_raw = raw[ZDEF], raw[ZDEFDOT]
         for i, corner in enumerate(order):
             states[corner], setpoint = lpv_fixed_point.step(fixed[corner], states[corner],

@@ -34,7 +34,7 @@ from ecu.calibration import CORNERS, Calibration
 from ecu.current_allocation import CompensationStatus
 from ecu.fault_isolation import IsolationSettings
 from ecu.lpv_controller import load_controllers
-from dbc.codec import sensor_quantiser
+from dbc.codec import sensor_counts_into, sensor_quantiser
 from plant_sim import dynamics
 from plant_sim.bench_process import vehicle_speed_raw
 from plant_sim.simulation import PlantSimulation, advance_into, sample_into
@@ -93,7 +93,7 @@ class InProcessBench:
 
     def sensors_raw(self, sensors: np.ndarray) -> np.ndarray:
         """The plant's sensors as raw CAN counts (the codec's rounding and saturation)."""
-        return np.rint(self.quantise(sensors) / self.quantise.lsb).astype(np.int64)
+        return self.quantise.counts(sensors)
 
     def run(self, sim: PlantSimulation, progress: Callable[[float], None] | None = None,
             stage_s: dict[str, float] | None = None) -> ScenarioResult:
@@ -235,10 +235,9 @@ def compiled_loop(first, last, period_s, current_lsb_a, imax_a, speed_raw, plant
     currents = np.empty(4)
     ftc = sup_consts[supervisor_ecu.G_CONTROLLER] == 2
     for k in range(first, last):
-        for i in range(16):  # the sensors as the codec carries them (dbc.codec.sensor_quantiser), in counts
-            raw[i] = np.int64(np.rint(np.rint(min(max(sensors[i], low[i]), high[i]) / lsb[i]) * lsb[i] / lsb[i]))
+        sensor_counts_into(sensors, low, high, lsb, raw)  # the sensors as the codec carries them, in counts
         # the five nodes' integer FDI of this cycle has the same inputs: computed once here
-        held, held_raw = cfp.held_currents_q16(corner_cp[0], held_q16, previous_setpoints)
+        held, held_raw = cfp.held_currents_q16(sup_tables[0], held_q16, previous_setpoints)
         held_q16[:] = held
         if ftc:
             fdi_fixed_point.fdi_kernel(fdi, raw, held_raw, e, scores, residuals, estimates)

@@ -175,7 +175,7 @@ class PlantNode:
                     time.sleep(scheduled - now)
                 cycle_start = time.monotonic()
                 self.jitter_s.append(cycle_start - scheduled)
-            raw = np.rint(self.quantise(sample.sensors) / self.quantise.lsb).astype(np.int64)
+            raw = self.quantise.counts(sample.sensors)
             with shell.batch():  # the cycle's frames in one write per bus
                 self._sync(k, RUN_RUNNING)
                 if k % self.speed_every == 0:  # before the sensors: the supervisor has it at its first step

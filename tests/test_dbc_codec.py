@@ -535,3 +535,19 @@ def test_the_codecs_raw_bit_packing_is_cantools_for_every_message_and_random_val
             if info.e2e_data_id is not None:
                 expected[0] = compute_profile2_crc(bytes(expected), info.e2e_data_id)
             assert bytes(frame.data) == bytes(expected), info.name
+
+
+def test_the_sensor_counts_are_the_quantised_values_in_lsb_units():
+    """``sensor_quantiser(...).counts`` (compiled, element by element: the plant's and the in-process
+    benches') is numpy's rint(quantise(x) / lsb) on random values, values past the ranges, and exact
+    half-LSB ties."""
+    from dbc.codec import sensor_quantiser
+    quantise = sensor_quantiser(CODEC)
+    rng = np.random.default_rng(4)
+    span = quantise.high - quantise.low
+    cases = [quantise.low + rng.random((500, 16)) * span, quantise.low - span * rng.random((50, 16)),
+             quantise.high + span * rng.random((50, 16)),
+             (rng.integers(-2000, 2000, (200, 16)) + 0.5) * quantise.lsb]
+    for sensors in np.concatenate(cases):
+        expected = np.rint(quantise(sensors) / quantise.lsb).astype(np.int64)
+        assert np.array_equal(quantise.counts(sensors), expected)
