@@ -23,6 +23,11 @@ Per cycle, for corner i:
 All of it is integer arithmetic on the raw counts but the LPV law with ``float_law``: C reproduces
 it bit for bit (``ecu.codegen``'s corner_ecu.c, tests/test_codegen.py).
 
+The cycle is one numba kernel, ``corner_kernel``, on int64 vectors (state C_*, command M_*,
+outputs R_*); ``corner_step`` (the ECU process's call) packs its dataclass state into them, the
+in-process compiled loop (``hil.scenario``) keeps the vectors. ``NUMBA_DISABLE_JIT=1`` runs the
+same code as plain Python.
+
 Safe outputs: ``passive_output`` (0 A, PASSIVE_FALLBACK) when the corner's sensors are stale.
 """
 

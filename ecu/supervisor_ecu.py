@@ -20,6 +20,10 @@ The constrained allocation needs each corner's nominal (LPV) current and the lea
 compensation current, which the bus does not carry: the supervisor reconstructs those of cycle
 k-1 from the setpoint each corner sent and the force it had asked of it, as the corner computed
 it (``ecu.constrained_allocation.shadow_compensation_raw``, in integers like the allocation).
+
+The cycle is one numba kernel, ``supervisor_kernel``, on vectors (state S_*, times T_*, outputs
+O_*), the chassis law's float32 kernel inside; ``supervisor_step`` (the ECU process's call) packs
+its dataclass state into them, the in-process compiled loop (``hil.scenario``) keeps the vectors.
 """
 
 from __future__ import annotations
