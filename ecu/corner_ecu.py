@@ -243,12 +243,6 @@ def passive_output() -> CornerOutput:
     return CornerOutput(MODE_PASSIVE_FALLBACK, 0, 0, 0)
 
 
-def residual_norm_raw(config: CornerConfig, score_q: int) -> int:
-    """sqrt(score / threshold) in ResidualNorm counts, by integer square root."""
-    k = config.kernel_consts
-    return int(_residual_norm_raw(k, np.int64(score_q)))
-
-
 @numba.njit(cache=True)
 def isqrt_int64(n):
     """floor(sqrt(n)) for 0 <= n < 2^63 (math.isqrt), bit by bit as the C's isqrt64."""
@@ -266,7 +260,9 @@ def isqrt_int64(n):
 
 
 @numba.njit(cache=True)
-def _residual_norm_raw(k, score_q):
+def residual_norm_raw(k, score_q):
+    """sqrt(score / threshold) in ResidualNorm counts, by integer square root (``k``: the corner's
+    kernel constants)."""
     if k[K_THRESHOLD_Q] <= 0:
         return np.int64(0)
     scale = k[K_RESIDUAL_SCALE]
@@ -308,7 +304,7 @@ def corner_kernel(law, k, cp, lp, s, new, sensors_raw, previous_setpoints_raw, c
     if k[K_CONTROLLER] == 2:  # ftc: this corner's FDI (stateless for s = 0)
         estimate_n = fdi_estimates_n[i]
         out[R_RESIDUAL_Q] = fdi_residuals_q[i]
-        out[R_RESIDUAL] = _residual_norm_raw(k, fdi_scores_q[i])
+        out[R_RESIDUAL] = residual_norm_raw(k, fdi_scores_q[i])
         if isolated_here:
             nominal_force = nominal_force_int_n(lp, zdef_raw, rate_raw, held_q16[i], tanh_q15)
             new[C_LOSS_NUM], new[C_LOSS_DEN] = loss_ratio_step(s[C_LOSS_NUM], s[C_LOSS_DEN], estimate_n, nominal_force)

@@ -13,6 +13,7 @@ The float reference is ``ecu.parity_space`` / ``ecu.fdi``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numba
 import numpy as np
@@ -39,14 +40,11 @@ class FixedPointFdi:
     kv_zdot: int  # v (Q20) = kv_zdot * zdot_raw + kv_z * z_raw
     kv_z: int
 
+    @cached_property
     def kernel_args(self) -> tuple:
-        """The design as ``fdi_kernel``'s first argument (one tuple, built once)."""
-        args = self.__dict__.get("_kernel_args")
-        if args is None:
-            args = (self.ky, self.ku, self.bases, self.residual_rows, self.estimate_rows,
-                    np.array([self.qy, self.qu, self.qb, self.qr, self.qf, self.kv_zdot, self.kv_z], dtype=np.int64))
-            object.__setattr__(self, "_kernel_args", args)
-        return args
+        """The design as ``fdi_kernel``'s first argument."""
+        return (self.ky, self.ku, self.bases, self.residual_rows, self.estimate_rows,
+                np.array([self.qy, self.qu, self.qb, self.qr, self.qf, self.kv_zdot, self.kv_z], dtype=np.int64))
 
 
 def design_fixed_point(design: ParityDesign, sensor_lsb: np.ndarray, current_lsb_a: float,
@@ -79,7 +77,7 @@ class FdiIntegers:
 @numba.njit(cache=True)
 def fdi_kernel(fx, sensors_raw, held_raw, e, scores, residuals, estimates):
     """One cycle into ``e`` (m), ``scores``, ``residuals``, ``estimates`` (4 each, int64);
-    ``fx``: ``FixedPointFdi.kernel_args()``; the module docstring's formulas, every sum in int64."""
+    ``fx``: ``FixedPointFdi.kernel_args``; the module docstring's formulas, every sum in int64."""
     ky, ku, bases, residual_rows, estimate_rows, q = fx
     qy, qu, qb, qr, qf, kv_zdot, kv_z = q[0], q[1], q[2], q[3], q[4], q[5], q[6]
     felt = np.empty(4, dtype=np.int64)
@@ -108,7 +106,7 @@ def fdi_kernel(fx, sensors_raw, held_raw, e, scores, residuals, estimates):
 def fdi_step(fx: FixedPointFdi, sensors_raw: np.ndarray, previous_current_raw: np.ndarray) -> FdiIntegers:
     """One cycle: raw sensors (16 counts, DBC order) and the raw currents held over the last period."""
     out = FdiIntegers(np.empty(fx.ky.shape[0], dtype=np.int64), *(np.empty(4, dtype=np.int64) for _ in range(3)))
-    fdi_kernel(fx.kernel_args(), np.asarray(sensors_raw, dtype=np.int64),
+    fdi_kernel(fx.kernel_args, np.asarray(sensors_raw, dtype=np.int64),
                np.asarray(previous_current_raw, dtype=np.int64), out.e_q, out.scores_q, out.residuals_q,
                out.estimates_n)
     return out

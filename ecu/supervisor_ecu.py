@@ -199,9 +199,7 @@ def supervisor_kernel(g, tables, s, new, times, chassis, chassis_new, sensors_ra
         return
     held_q16, _ = cfp.held_currents_q16(cp, s[S_HELD:S_HELD + 4], previous_setpoints_raw)
     new[S_HELD:S_HELD + 4] = held_q16
-    tanh_q15 = np.empty(4, dtype=np.int64)
-    for j in range(4):
-        tanh_q15[j] = lpv_fixed_point.signed_tanh_q15(cfp.v_q20(cp, sensors_raw[8 + j], sensors_raw[12 + j]))
+    tanh_q15 = corner_tanh_q15(cp, sensors_raw)
     was_isolated = s[S_ISOLATED] >= 0
     if external_isolation != DECIDE_IN_KERNEL:
         new[S_ISOLATED] = external_isolation
@@ -267,7 +265,7 @@ def supervisor_kernel(g, tables, s, new, times, chassis, chassis_new, sensors_ra
                 a_q16, col_norm2_q32, constrained_params, cp[4], g[G_FORCE_MIN], g[G_FORCE_MAX], c, estimates_n[c],
                 new[S_REMAINING], tanh_q15, nominal_raw, shadow[c])
     if g[G_ALLOCATION] == A_CHASSIS:  # the chassis law every cycle, an isolated leak as its F_hat and alpha
-        inputs = chassis_law_inputs(g, lsb, cp, s, new, sensors_raw, estimates_n, vehicle_speed_raw)
+        inputs = chassis_law_inputs(g, lsb, cp, s, new, sensors_raw, tanh_q15, estimates_n, vehicle_speed_raw)
         law_out = np.empty(f32.N_OUTPUTS, dtype=table.dtype)
         raw = np.zeros(4, dtype=np.int64)
         f32.chassis_cycle(table, offsets, chassis, chassis_new, inputs.astype(table.dtype), law_out, raw)
@@ -280,10 +278,20 @@ def supervisor_kernel(g, tables, s, new, times, chassis, chassis_new, sensors_ra
 
 
 @numba.njit(cache=True)
-def chassis_law_inputs(g, lsb, cp, s, new, sensors_raw, estimates_n, vehicle_speed_raw):
+def corner_tanh_q15(cp, sensors_raw):
+    """tanh(v) of every corner at these sensors, Q15 (``cp``: ``CurrentIntegers.params()``)."""
+    tanh_q15 = np.empty(4, dtype=np.int64)
+    for j in range(4):
+        tanh_q15[j] = lpv_fixed_point.signed_tanh_q15(cfp.v_q20(cp, sensors_raw[8 + j], sensors_raw[12 + j]))
+    return tanh_q15
+
+
+@numba.njit(cache=True)
+def chassis_law_inputs(g, lsb, cp, s, new, sensors_raw, tanh_q15, estimates_n, vehicle_speed_raw):
     """The chassis law's input vector (``ecu.chassis_float32.INPUTS``, float32) of the cycle from
-    ``s`` to ``new`` (``supervisor_kernel``'s state vectors): each a float32 product count x LSB
-    (``lsb``: the last of ``SupervisorConfig.kernel_tables``), as the generated C computes it."""
+    ``s`` to ``new`` (``supervisor_kernel``'s state vectors; ``tanh_q15``: ``corner_tanh_q15`` of
+    the sensors): each a float32 product count x LSB (``lsb``: the last of
+    ``SupervisorConfig.kernel_tables``), as the generated C computes it."""
     inputs = np.zeros(f32.N_INPUTS, dtype=np.float32)
     for i in range(16):
         inputs[f32.I_SENSORS + i] = np.float32(sensors_raw[i]) * lsb[i]
@@ -294,8 +302,7 @@ def chassis_law_inputs(g, lsb, cp, s, new, sensors_raw, estimates_n, vehicle_spe
         inputs[f32.I_ALPHA + j] = np.float32(new[S_REMAINING] if isolated else ONE_Q15) * lsb[17]
         inputs[f32.I_LOST + j] = np.float32(estimates_n[j] if isolated else 0)
         # the setpoint each corner makes of the command of k-1 at these sensors
-        tanh_q15 = lpv_fixed_point.signed_tanh_q15(cfp.v_q20(cp, sensors_raw[8 + j], sensors_raw[12 + j]))
-        inputs[f32.I_APPLIED + j] = np.float32(cfp.chassis_setpoint_raw(cp, s[S_COMMAND + j], tanh_q15)) * lsb[18]
+        inputs[f32.I_APPLIED + j] = np.float32(cfp.chassis_setpoint_raw(cp, s[S_COMMAND + j], tanh_q15[j])) * lsb[18]
     inputs[f32.I_SPEED] = np.float32(vehicle_speed_raw) * lsb[19]
     inputs[f32.I_FORCE_LSB] = lsb[20]
     inputs[f32.I_FORCE_MIN], inputs[f32.I_FORCE_MAX] = g[G_FORCE_MIN], g[G_FORCE_MAX]

@@ -174,7 +174,7 @@ class InProcessBench:
         law_n = corners[0].kernel_law[1]
         nodes = (laws, np.stack([c.kernel_law[2] for c in corners]), np.stack([c.kernel_consts for c in corners]),
                  np.stack([c._current_params for c in corners]), np.stack([c._loss_params for c in corners]),
-                 sup.kernel_consts, sup.kernel_tables, sup.fdi.kernel_args())
+                 sup.kernel_consts, sup.kernel_tables, sup.fdi.kernel_args)
         quantise = (self.quantise.low, self.quantise.high, self.quantise.lsb)
         corner_states = np.stack([corner_ecu.state_vector(c, corner_ecu.initial_state(c)) for c in corners])
         sup_initial = supervisor_ecu.initial_state(sup)

@@ -424,10 +424,12 @@ def _recorded_chassis_cycles(monkeypatch, road: str, fault: LeakFault, duration_
 
     def recording_step(config, state, sensors, setpoints, t_s, fdi_out=None, vehicle_speed_raw=0):
         new_state, sup_out = real_step(config, state, sensors, setpoints, t_s, fdi_out, vehicle_speed_raw)
+        sensors = np.asarray(sensors, dtype=np.int64)
         inputs = supervisor_ecu.chassis_law_inputs(
             config.kernel_consts, config.kernel_tables[-1], config._current_params,
-            supervisor_ecu.state_vector(state)[0], supervisor_ecu.state_vector(new_state)[0],
-            np.asarray(sensors, dtype=np.int64), sup_out.estimates_n.astype(np.int64), np.int64(vehicle_speed_raw))
+            supervisor_ecu.state_vector(state)[0], supervisor_ecu.state_vector(new_state)[0], sensors,
+            supervisor_ecu.corner_tanh_q15(config._current_params, sensors), sup_out.estimates_n.astype(np.int64),
+            np.int64(vehicle_speed_raw))
         law_state, out = chassis_control.cycle(config.chassis, state.chassis, inputs)
         assert np.array_equal(law_state.vector, new_state.chassis.vector)
         assert out.command_raw == sup_out.command.compensation_force_raw
