@@ -50,7 +50,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dbc.codec import CanCodec  # noqa: E402
 from ecu import chassis_control  # noqa: E402
-from ecu.calibration import load_calibration  # noqa: E402
+from ecu.calibration import CalibrationError, load_calibration  # noqa: E402
 from hil import fdi_thresholds  # noqa: E402
 from ecu.fdi_calibration import load_isolation_settings  # noqa: E402
 from hil.scenario import InProcessBench, metrics  # noqa: E402
@@ -239,7 +239,10 @@ def search(ev: Evaluator, gains: dict, rounds: int, noise_seeds: int = 1, mode: 
             for factor in factors:
                 value = table[key] * factor if table[key] > 0 else (0.1 if factor > 1 else 0.0)
                 trial = dict(gains, **{mode: dict(table, **{key: value})}) if mode else dict(gains, **{key: value})
-                j, _ = evaluate(ev, trial, train)
+                try:
+                    j, _ = evaluate(ev, trial, train)
+                except CalibrationError:  # a step out of the calibration's rules (e.g. a schedule's ends crossed)
+                    continue
                 if j < best - 1e-4:
                     best, gains = j, trial
                     print(f"  {mode + '.' if mode else ''}{key} -> {value:.4g}: J = {j:.4f}", flush=True)
