@@ -43,11 +43,16 @@ def node(url: str, index: int, start_at: float, out: str) -> None:
         if sent < N_FRAMES:
             bus.send(can.Message(arbitration_id=0x600 + index, is_extended_id=False, data=sent.to_bytes(8, "little")))
             sent += 1
-        while (msg := bus.recv(0.0 if sent < N_FRAMES else 1.0)) is not None:
-            got += 1
-            if got >= expected and sent >= N_FRAMES:
+        # (never wait once everything is in: a node that had all the others' frames before its own
+        # last send waited the 1 s timeout here, and the raw rate read 18 000-19 800 frames/s
+        # instead of about 90 000 in every measurement before session 20)
+        lost = False
+        while got < expected:
+            if bus.recv(0.0 if sent < N_FRAMES else 1.0) is None:
+                lost = sent >= N_FRAMES  # 1 s without a frame after sending everything: the rest is lost
                 break
-        if sent >= N_FRAMES and msg is None and got < expected:
+            got += 1
+        if lost:
             break
     Path(out).write_text(json.dumps({"seconds": time.perf_counter() - started, "received": got}))
     bus.shutdown()

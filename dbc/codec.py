@@ -23,6 +23,7 @@ Rounding: physical values are converted to raw integers by cantools (round half 
 
 from __future__ import annotations
 
+import collections
 import enum
 import functools
 import math
@@ -253,6 +254,7 @@ class CanCodec:
         # (name, start bit, mask, sign bit or 0), to pack and unpack raw values without cantools
         # (tests/test_dbc_codec.py: the same bytes and values as cantools')
         self._bit_plan: dict[str, tuple[tuple[str, int, int, int], ...] | None] = {}
+        self._rx_plan: dict = {}  # per message: the bit plan with each signal's raw [min, max] (RxMonitor)
         self.network_names = _networks(self.database)
         for message in self.database.messages:
             data_id = None
@@ -291,6 +293,10 @@ class CanCodec:
             self._bit_plan[message.name] = tuple(
                 (sig.name, sig.start, (1 << sig.length) - 1, 1 << (sig.length - 1) if sig.is_signed else 0)
                 for sig in message.signals) if plain else None
+            limits = {name: (low, high) for name, low, high, *_ in self._range_limits[message.name]}
+            self._rx_plan[message.name] = tuple(
+                (name, start, mask, sign, *limits.get(name, (-math.inf, math.inf)))
+                for name, start, mask, sign in self._bit_plan[message.name]) if plain else None
             self._by_name[message.name] = (message, info)
             self._by_id[(message.frame_id, message.is_extended_frame)] = (message, info)
         self._tx_counters: dict[str, int] = {}
@@ -490,6 +496,24 @@ class CanCodec:
             raise CodecError(f"{info.name}: cannot decode: {exc}") from None
         return info, values
 
+    def decode_checked_raw(self, info: MessageInfo, data: bytes) -> tuple[dict[str, int], bool]:
+        """(raw signals, all within their DBC ranges) of a frame of ``info``'s length: ``decode(raw=True)``
+        and ``not out_of_range(raw=True)`` in one pass over the bit plan (a receiver's per-frame path)."""
+        plan = self._rx_plan[info.name]
+        if plan is None:
+            _, values = self.decode(info.frame_id, data, is_extended=info.is_extended, raw=True)
+            return values, not self.out_of_range(info, values, raw=True)
+        word = int.from_bytes(data, "little")
+        values, in_range = {}, True
+        for sig_name, start, mask, sign, low, high in plan:
+            value = (word >> start) & mask
+            if value & sign:
+                value -= sign << 1
+            values[sig_name] = value
+            if not low <= value <= high:
+                in_range = False
+        return values, in_range
+
     def out_of_range(self, info: MessageInfo, signals: dict, *, raw: bool) -> list[str]:
         """The signals of a decoded frame (raw or physical values) outside their DBC [min, max]."""
         if raw:
@@ -637,16 +661,31 @@ _TALLY = {E2EStatus.OK: "ok", E2EStatus.UNPROTECTED: "ok", E2EStatus.OK_SOME_LOS
           E2EStatus.RANGE_ERROR: "range_errors"}
 
 
-_ACCEPTED = (E2EStatus.OK, E2EStatus.OK_SOME_LOST, E2EStatus.UNPROTECTED)
+_ACCEPTED = (E2EStatus.OK, E2EStatus.OK_SOME_LOST, E2EStatus.UNPROTECTED)  # (tuples: an Enum hashes in Python)
 _ERRORS = (E2EStatus.CRC_ERROR, E2EStatus.LENGTH_ERROR, E2EStatus.RANGE_ERROR)
 
 
-@dataclass(frozen=True)
 class RxResult:
-    info: MessageInfo
-    signals: dict[str, float]  # empty for a frame of the wrong length (not decoded)
-    status: E2EStatus
-    state: E2EState = E2EState.VALID  # the message's state machine after this frame
+    """One received frame of a known message: its signals, its check result and the message's E2E
+    state after it (a plain slotted class: built once per frame on every node)."""
+
+    __slots__ = ("info", "signals", "status", "state")
+
+    def __init__(self, info: MessageInfo, signals: dict[str, float], status: E2EStatus,
+                 state: E2EState = E2EState.VALID):
+        self.info = info
+        self.signals = signals  # empty for a frame of the wrong length (not decoded)
+        self.status = status
+        self.state = state  # the message's state machine after this frame
+
+    def __repr__(self) -> str:
+        return f"RxResult({self.info.name}, {self.signals}, {self.status}, {self.state})"
+
+    def __eq__(self, other) -> bool:
+        return (isinstance(other, RxResult) and (self.info, self.signals, self.status, self.state)
+                == (other.info, other.signals, other.status, other.state))
+
+    __hash__ = None
 
     @property
     def valid(self) -> bool:
@@ -668,8 +707,15 @@ class _RxState:
     last_valid_s: float | None = None
     timed_out: bool = True
     machine: E2EState = E2EState.NODATA
-    window: list[E2EStatus] = field(default_factory=list)  # the last E2EWindowSize check results
+    # the last E2EWindowSize check results, and how many of them are accepted / errors
+    window: collections.deque = field(default_factory=collections.deque)
+    window_ok: int = 0
+    window_errors: int = 0
     last_intact_s: float | None = None  # the last frame the profile check accepted
+
+    def clear_window(self) -> None:
+        self.window.clear()
+        self.window_ok = self.window_errors = 0
 
 
 @dataclass
@@ -711,6 +757,10 @@ class RxMonitor:
     When no intact frame has come for ``timeout_periods`` periods, the machine starts again from
     NODATA (a restarted sender is taken back as at start). Every such window is wall-clock time;
     ``timeout_scale`` stretches them all on a host slower than the target (``--timeout-scale``).
+
+    Every node runs this once per received frame: ``receive`` is written for that (the checks of
+    one message precomputed from the codec on its first frame, the state machine's window kept
+    with running counts instead of recounted).
     """
 
     codec: CanCodec
@@ -722,53 +772,74 @@ class RxMonitor:
     cycle_seen_s: float | None = None  # when that PLANT_SYNC came (or was sent, by the plant)
     cycle_master: bool = False  # this node sends PLANT_SYNC (the plant): its cycle is always the current one
     _state: dict[str, _RxState] = field(default_factory=dict)
+    # per (frame ID, extended): (info, the message's _RxState, its RxCounts, whether it is the
+    # sync); built on a message's first frame
+    _plans: dict = field(default_factory=dict)
 
-    def receive(self, frame: can.Message, now_s: float, *, raw: bool = False) -> RxResult | None:
-        """Check and decode one received frame; None for IDs the DBC does not know."""
-        info = self.codec.lookup(frame.arbitration_id, frame.is_extended_id)
-        if info is None or frame.is_error_frame or frame.is_remote_frame:
-            self.counts.unknown_ids += 1
+    def _plan(self, key: tuple[int, bool]):
+        info = self.codec.lookup(*key)
+        if info is None:
             return None
         state = self._state.get(info.name)
         if state is None:
             state = self._state[info.name] = _RxState()
-        gap = 0
-        if len(frame.data) != info.length:
-            status, signals = E2EStatus.LENGTH_ERROR, {}
-        else:
-            _, signals = self.codec.decode(frame.arbitration_id, frame.data,
-                                           is_extended=frame.is_extended_id, raw=raw)
-            if info.e2e_data_id is not None and not self.codec.crc_ok(info, frame.data):
-                status = E2EStatus.CRC_ERROR
-            elif self.codec.out_of_range(info, signals, raw=raw):
-                status = E2EStatus.RANGE_ERROR
-            elif info.e2e_data_id is None:
-                status = E2EStatus.UNPROTECTED
-            else:
-                status, gap = self._sequence(info, int(signals[COUNTER_SIGNAL]), state, now_s)
         counts = self.per_message.get(info.name)
         if counts is None:
             counts = self.per_message[info.name] = RxCounts()
+        plan = self._plans[key] = (info, state, counts, info.name == SYNC_MESSAGE)
+        return plan
+
+    def receive(self, frame: can.Message, now_s: float, *, raw: bool = False) -> RxResult | None:
+        """Check and decode one received frame; None for IDs the DBC does not know."""
+        key = (frame.arbitration_id, frame.is_extended_id)
+        plan = self._plans.get(key)
+        if plan is None:
+            plan = self._plan(key)
+        if plan is None or frame.is_error_frame or frame.is_remote_frame:
+            self.counts.unknown_ids += 1
+            return None
+        info, state, counts, is_sync = plan
+        data = frame.data
+        protected = info.e2e_data_id is not None
+        gap = 0
+        if len(data) != info.length:
+            status, signals = E2EStatus.LENGTH_ERROR, {}
+        else:
+            if raw:
+                signals, in_range = self.codec.decode_checked_raw(info, data)
+            else:
+                _, signals = self.codec.decode(frame.arbitration_id, data, is_extended=frame.is_extended_id)
+                in_range = not self.codec.out_of_range(info, signals, raw=False)
+            if protected and profile2_crc(data, info.e2e_data_id) != data[0]:
+                status = E2EStatus.CRC_ERROR
+            elif not in_range:
+                status = E2EStatus.RANGE_ERROR
+            elif not protected:
+                status = E2EStatus.UNPROTECTED
+            else:
+                status, gap = self._sequence(info, int(signals[COUNTER_SIGNAL]), state, now_s)
         machine, entered_invalid = E2EState.VALID, False
-        if info.e2e_data_id is not None:
+        if protected:
             before = state.machine
             machine = self._state_machine(info, state, status, now_s)
             entered_invalid = machine is E2EState.INVALID and before is not E2EState.INVALID
         result = RxResult(info, signals, status, machine)
         tally_name = _TALLY[status]
+        accepted = status in _ACCEPTED
         resync = status is E2EStatus.OK_SOME_LOST and gap == 0
-        held_back = status in _ACCEPTED and machine is not E2EState.VALID  # intact, not valid
+        held_back = accepted and machine is not E2EState.VALID  # intact, not valid
         for tally in (self.counts, counts):
-            setattr(tally, tally_name, getattr(tally, tally_name) + 1)
+            values = tally.__dict__
+            values[tally_name] += 1
             if gap or resync or entered_invalid or held_back:
-                tally.lost_frames += gap
-                tally.resyncs += resync
-                tally.invalid_entries += entered_invalid
-                tally.not_valid_state += held_back
-        if result.valid:
+                values["lost_frames"] += gap
+                values["resyncs"] += resync
+                values["invalid_entries"] += entered_invalid
+                values["not_valid_state"] += held_back
+        if accepted and machine is E2EState.VALID:
             state.last_valid_s = now_s
             state.timed_out = False
-            if info.name == SYNC_MESSAGE and status is not E2EStatus.UNPROTECTED:
+            if is_sync and status is not E2EStatus.UNPROTECTED:
                 self.cycle_counter, self.cycle_seen_s = int(signals[COUNTER_SIGNAL]), now_s
         return result
 
@@ -776,19 +847,25 @@ class RxMonitor:
         """The message's E2E state after this frame's check result (class docstring)."""
         config = info.state_machine
         if state.machine is not E2EState.NODATA and self._silent(state.last_intact_s, info.cycle_time_s, now_s):
-            state.machine, state.window = E2EState.NODATA, []  # nothing intact for the timeout: start again
-        if status in _ACCEPTED:
+            state.machine = E2EState.NODATA  # nothing intact for the timeout: start again
+            state.clear_window()
+        accepted, error = status in _ACCEPTED, status in _ERRORS
+        if accepted:
             state.last_intact_s = now_s
         if state.machine is E2EState.NODATA:
-            if status in _ERRORS:
+            if error:
                 return state.machine
-            state.machine, state.window = E2EState.INIT, []
+            state.machine = E2EState.INIT
+            state.clear_window()
         window = state.window
-        window.append(status)
-        if len(window) > config.window_size:
-            del window[:len(window) - config.window_size]
-        ok = sum(s in _ACCEPTED for s in window)
-        errors = sum(s in _ERRORS for s in window)
+        window.append((accepted, error))
+        state.window_ok += accepted
+        state.window_errors += error
+        while len(window) > config.window_size:
+            old_accepted, old_error = window.popleft()
+            state.window_ok -= old_accepted
+            state.window_errors -= old_error
+        ok, errors = state.window_ok, state.window_errors
         if state.machine is E2EState.INIT:
             if errors > config.max_error_init:
                 state.machine = E2EState.INVALID
@@ -823,8 +900,11 @@ class RxMonitor:
         reproduced in threads with FL answering 60 ms and RR 120 ms after the sync: 9 stalls in 10.)"""
         if self.cycle_counter is None:
             return False
-        return self.cycle_master or not self._silent(self.cycle_seen_s, self.codec.info(SYNC_MESSAGE).cycle_time_s,
-                                                     now_s)
+        return self.cycle_master or not self._silent(self.cycle_seen_s, self._sync_period_s, now_s)
+
+    @functools.cached_property
+    def _sync_period_s(self) -> float | None:
+        return self.codec.info(SYNC_MESSAGE).cycle_time_s
 
     def _stale(self, info: MessageInfo, state: _RxState, now_s: float) -> bool:
         """No accepted frame of the message for ``timeout_periods`` of its periods (or none yet);

@@ -79,6 +79,9 @@ def decode_record(buffer: bytes | bytearray | memoryview, offset: int) -> tuple[
     end = offset + HEADER.size + length
     if len(buffer) < end:
         return None, offset
+    if not flags:  # a classic data frame with an 11-bit ID (the bench's every frame): the defaults
+        return can.Message(timestamp=timestamp, arbitration_id=can_id, is_extended_id=False, dlc=dlc,
+                           data=bytes(buffer[offset + HEADER.size:end]), check=False), end
     msg = can.Message(timestamp=timestamp, arbitration_id=can_id, is_extended_id=bool(flags & FLAG_EXTENDED),
                       is_remote_frame=bool(flags & FLAG_REMOTE), is_error_frame=bool(flags & FLAG_ERROR),
                       is_fd=bool(flags & FLAG_FD), bitrate_switch=bool(flags & FLAG_BRS),
@@ -540,6 +543,10 @@ class EmbeddedBusClient(can.BusABC):
             if not chunk:
                 raise EmbeddedBusDown(f"embedded bus at {self.url} went away: connection closed by the server")
             self._inbuf += chunk
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """python-can's ``recv`` without its per-frame wrapper: the hub has applied the filters."""
+        return self._recv_internal(timeout)[0]
 
     def send(self, msg: can.Message, timeout=None) -> None:
         self._write(encode_record(msg))

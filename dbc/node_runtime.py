@@ -59,6 +59,9 @@ def _partner_messages() -> dict[str, str]:
 PARTNER_MESSAGE = _partner_messages()
 
 
+SILENT_FOREVER = np.iinfo(np.int32).max  # periods_silent of a corner never heard
+
+
 class AppliedSetpoints:
     """Which current setpoint the plant applies at each corner over a period: the one rule the
     plant and every node's FDI and estimator share, so that they agree on what the dampers got.
@@ -72,9 +75,11 @@ class AppliedSetpoints:
     its passive damper as a leak). Counted in periods (syncs), not wall-clock time."""
 
     def __init__(self, n_corners: int):
-        self.latest = np.zeros(n_corners, dtype=np.int64)
-        self.periods_silent = np.full(n_corners, np.iinfo(np.int32).max, dtype=np.int64)
-        self._heard = np.zeros(n_corners, dtype=bool)
+        # plain lists: four values, once per frame and per sync on every node (numpy's per-call
+        # overhead on 4-element arrays was 16 us a sync)
+        self.latest = [0] * n_corners
+        self.periods_silent = [SILENT_FOREVER] * n_corners
+        self._heard = [False] * n_corners
 
     def setpoint(self, corner: int, raw: int) -> None:
         """An accepted setpoint frame of ``corner`` (raw value)."""
@@ -83,10 +88,13 @@ class AppliedSetpoints:
 
     def at_sync(self, mode: int) -> np.ndarray:
         """The raw setpoints applied over the period this sync ends (``mode``: PLANT_SYNC.TimingMode)."""
-        self.periods_silent = np.where(self._heard, 0, self.periods_silent + 1)
-        self._heard[:] = False
         hold = 0 if mode == LOCKSTEP else TIMEOUT_PERIODS - 1
-        return np.where(self.periods_silent <= hold, self.latest, 0)
+        silent, heard = self.periods_silent, self._heard
+        for i in range(len(silent)):
+            silent[i] = 0 if heard[i] else silent[i] + 1
+            heard[i] = False
+        return np.array([value if periods <= hold else 0 for value, periods in zip(self.latest, silent)],
+                        dtype=np.int64)
 
 
 class NodeError(Exception):
@@ -201,28 +209,32 @@ class NodeShell:
         """The next valid frame of a known message (None on timeout); bad frames are counted.
         With ``intact`` also the frames the profile check accepted but the message's E2E state
         machine holds back (``RxResult.intact``, not ``valid``: their data must not be used)."""
-        deadline = time.monotonic() + max(timeout_s, 0.0)
+        now = time.monotonic()
+        deadline = now + max(timeout_s, 0.0)
         while True:
-            self.flush_delayed()
-            remaining = deadline - time.monotonic()
+            if self._delayed:
+                self.flush_delayed()
+                now = time.monotonic()
+            remaining = deadline - now
             if self._delayed:  # wake up for the next held-back frame
-                remaining = min(remaining, self._delayed[0][0] - time.monotonic())
+                remaining = min(remaining, self._delayed[0][0] - now)
             frame = self.bus.recv(max(remaining, 0.0))
+            now = time.monotonic()
             if frame is None:
-                if self._delayed and time.monotonic() < deadline:
+                if self._delayed and now < deadline:
                     continue
                 return None
-            now = time.monotonic()
             try:
                 result = self.monitor.receive(frame, now, raw=True)
             except CodecError:
                 self.monitor.counts.unknown_ids += 1
                 result = None
             if result is not None:
-                sender = result.info.senders[0] if result.info.senders else None
-                if sender is not None and result.valid:
-                    self.last_heard_s[sender] = now
-                if result.valid:
+                valid = result.valid
+                if valid:
+                    senders = result.info.senders
+                    if senders:
+                        self.last_heard_s[senders[0]] = now
                     if result.info.name == SYNC_MESSAGE:
                         counter = int(result.signals["Counter"])
                         self.plant_cycle = next_cycle(max(self.plant_cycle, 0), self._plant_counter, counter)
@@ -230,7 +242,7 @@ class NodeShell:
                     return result
                 if intact and result.intact:
                     return result
-            if time.monotonic() >= deadline:
+            if now >= deadline:
                 return None
 
     def receive_all(self, timeout_s: float, limit: int = RECEIVE_BATCH) -> list[RxResult]:

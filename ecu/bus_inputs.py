@@ -17,6 +17,8 @@ from ecu.corner_ecu import SENSOR_SIGNALS, SupervisorCommand
 SENSOR_MESSAGES = tuple(f"PLANT_SENSORS_{c}" for c in CORNERS)
 OUTPUT_MESSAGES = tuple(f"ECU_{c}_OUT" for c in CORNERS)
 previous = previous_counter  # the counter of the cycle before
+_SENSOR_INDEX = {name: i for i, name in enumerate(SENSOR_MESSAGES)}
+_OUTPUT_INDEX = {name: i for i, name in enumerate(OUTPUT_MESSAGES)}
 
 
 class CycleInputs:
@@ -40,8 +42,8 @@ class CycleInputs:
     def add(self, name: str, signals: dict) -> int | None:
         """Store one decoded frame (raw signals); returns the counter of a sensor frame, else None."""
         counter = int(signals.get("Counter", -1))
-        if name in SENSOR_MESSAGES:
-            i = SENSOR_MESSAGES.index(name)
+        i = _SENSOR_INDEX.get(name)
+        if i is not None:
             if self.last_sensor_counter != counter:
                 self.sensors.pop(counter, None)  # a stale entry 16 cycles old
                 self.setpoints.pop(counter, None)
@@ -49,10 +51,10 @@ class CycleInputs:
                 self.commands.pop(counter, None)
                 self.last_sensor_counter = counter
                 self.sensor_cycles += 1
-            self.sensors.setdefault(counter, {})[i] = tuple(int(signals[s]) for s in SENSOR_SIGNALS)
+            self.sensors.setdefault(counter, {})[i] = tuple([int(signals[s]) for s in SENSOR_SIGNALS])
             return counter
-        if name in OUTPUT_MESSAGES:
-            i = OUTPUT_MESSAGES.index(name)
+        i = _OUTPUT_INDEX.get(name)
+        if i is not None:
             self.setpoints.setdefault(counter, {})[i] = int(signals["CurrentSetpoint"])
             self.estimates.setdefault(counter, {})[i] = int(signals["FaultEstimate"])
             self.latest_setpoint[i] = int(signals["CurrentSetpoint"])

@@ -514,8 +514,10 @@ def test_the_codecs_crc_is_cantools_profile2_crc_for_every_message_and_random_pa
 def test_the_codecs_raw_bit_packing_is_cantools_for_every_message_and_random_values():
     """Raw frames are packed and unpacked by the codec's own bit plan (fast path: the nodes send and
     receive raw counts): the same bytes as cantools' encode and the same values as its decode, for
-    every message, random payloads and random in-range values (signed signals' negative ones too)."""
+    every message, random payloads and random in-range values (signed signals' negative ones too);
+    the receivers' ``decode_checked_raw`` gives the same values and ``out_of_range``'s verdict."""
     rng = np.random.default_rng(8)
+    out_of_range_seen = set()
     for info in CODEC.messages():
         message = CODEC.database.get_message_by_name(info.name)
         for _ in range(200):
@@ -523,6 +525,12 @@ def test_the_codecs_raw_bit_packing_is_cantools_for_every_message_and_random_val
             _, ours = CODEC.decode(info.frame_id, payload, raw=True)
             theirs = message.decode(payload, scaling=False, decode_choices=False)
             assert ours == theirs and list(ours) == list(theirs), info.name
+            # the receivers' one-pass form: the same values, and the range check of out_of_range
+            checked, in_range = CODEC.decode_checked_raw(info, payload)
+            assert checked == theirs and list(checked) == list(theirs), info.name
+            assert in_range == (not CODEC.out_of_range(info, theirs, raw=True)), info.name
+            if not in_range:
+                out_of_range_seen.add(info.name)
             assert all(type(v) is int for v in ours.values())
             names = [n for n in CODEC.signal_names(info.name)]
             values = {n: int(rng.integers(CODEC.signal_raw_range(info.name, n)[0],
@@ -535,6 +543,7 @@ def test_the_codecs_raw_bit_packing_is_cantools_for_every_message_and_random_val
             if info.e2e_data_id is not None:
                 expected[0] = compute_profile2_crc(bytes(expected), info.e2e_data_id)
             assert bytes(frame.data) == bytes(expected), info.name
+    assert len(out_of_range_seen) >= 5  # random payloads do reach values past the DBC ranges
 
 
 def test_the_sensor_counts_are_the_quantised_values_in_lsb_units():
