@@ -520,7 +520,7 @@ class EmbeddedBusClient(can.BusABC):
         super().__init__(channel=url, can_filters=can_filters, **kwargs)
 
     def _recv_internal(self, timeout):
-        deadline = None if timeout is None else time.monotonic() + timeout
+        deadline = None  # read the clock only once the buffer holds no whole record
         while True:
             msg, end = decode_record(self._inbuf, self._offset)
             if msg is not None:
@@ -529,7 +529,14 @@ class EmbeddedBusClient(can.BusABC):
                     del self._inbuf[:self._offset]
                     self._offset = 0
                 return msg, True  # filtered by the hub
-            remaining = None if deadline is None else max(deadline - time.monotonic(), 0.0)
+            if timeout is None:
+                remaining = None
+            elif timeout <= 0.0:
+                remaining = 0.0  # a poll: no clock needed
+            elif deadline is None:
+                deadline, remaining = time.monotonic() + timeout, timeout
+            else:
+                remaining = max(deadline - time.monotonic(), 0.0)
             try:
                 ready, _, _ = select.select([self._sock], [], [], remaining)
             except (OSError, ValueError) as exc:

@@ -197,6 +197,7 @@ class NodeShell:
         self.extra_summary: dict = {}  # the node's own figures for its summary
         self.stop_requested = False
         self.last_heard_s: dict[str, float] = {}
+        self.clock_s = time.monotonic()  # the clock as the last receive read it (``receive``)
         if threading.current_thread() is threading.main_thread():  # (a node in a thread is stopped by its owner)
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, self._on_signal)
@@ -205,11 +206,16 @@ class NodeShell:
         self.stop_requested = True
 
     # -- receive ----------------------------------------------------------------------------
-    def receive(self, timeout_s: float, *, intact: bool = False) -> RxResult | None:
+    def receive(self, timeout_s: float, *, intact: bool = False, now_s: float | None = None) -> RxResult | None:
         """The next valid frame of a known message (None on timeout); bad frames are counted.
         With ``intact`` also the frames the profile check accepted but the message's E2E state
-        machine holds back (``RxResult.intact``, not ``valid``: their data must not be used)."""
-        now = time.monotonic()
+        machine holds back (``RxResult.intact``, not ``valid``: their data must not be used).
+
+        ``now_s``: a poll (``timeout_s`` 0) right after another receive, with the clock it read:
+        the frames already queued are taken as received then, without reading the clock again (a
+        system call each in User-Mode Linux, about 95 us there). ``clock_s`` holds the last reading."""
+        polling = now_s is not None
+        now = time.monotonic() if now_s is None else now_s
         deadline = now + max(timeout_s, 0.0)
         while True:
             if self._delayed:
@@ -219,7 +225,9 @@ class NodeShell:
             if self._delayed:  # wake up for the next held-back frame
                 remaining = min(remaining, self._delayed[0][0] - now)
             frame = self.bus.recv(max(remaining, 0.0))
-            now = time.monotonic()
+            if not polling or self._delayed:
+                now = time.monotonic()
+            self.clock_s = now
             if frame is None:
                 if self._delayed and now < deadline:
                     continue
@@ -255,21 +263,21 @@ class NodeShell:
         results = []
         while first is not None and len(results) < limit:
             results.append(first)
-            first = self.receive(0.0)
+            first = self.receive(0.0, now_s=self.clock_s)
         return results
 
     def partner_timed_out(self, partner: str, now_s: float | None = None) -> bool:
         return self.monitor.timed_out(PARTNER_MESSAGE[partner], time.monotonic() if now_s is None else now_s)
 
-    def message_recent(self, name: str, window_s: float) -> bool:
-        """Whether a valid frame of message ``name`` arrived within ``window_s``."""
+    def message_recent(self, name: str, window_s: float, now_s: float | None = None) -> bool:
+        """Whether a valid frame of message ``name`` arrived within ``window_s`` (of ``now_s``, or now)."""
         last = self.monitor.last_valid_s(name)
-        return last is not None and time.monotonic() - last <= window_s
+        return last is not None and (time.monotonic() if now_s is None else now_s) - last <= window_s
 
-    def heard_recently(self, partner: str, window_s: float) -> bool:
+    def heard_recently(self, partner: str, window_s: float, now_s: float | None = None) -> bool:
         """Whether any valid frame of ``partner`` (heartbeat included) arrived within ``window_s``."""
         heard = self.last_heard_s.get(partner)
-        return heard is not None and time.monotonic() - heard <= window_s
+        return heard is not None and (time.monotonic() if now_s is None else now_s) - heard <= window_s
 
     def timeout_mask(self) -> int:
         now = time.monotonic()
@@ -340,8 +348,9 @@ class NodeShell:
         for _, bus, frame in due:
             self._transmit(bus, frame)
 
-    def heartbeat_if_due(self) -> None:
-        now = time.monotonic()
+    def heartbeat_if_due(self, now_s: float | None = None) -> None:
+        """Send the heartbeat if its period has passed (at ``now_s``, or now)."""
+        now = time.monotonic() if now_s is None else now_s
         if now < self._next_heartbeat_s:
             return
         self._next_heartbeat_s = now + self.heartbeat_period_s

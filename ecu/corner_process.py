@@ -106,7 +106,7 @@ class CornerNode:
         self.presence_s, self.wait_s = PRESENCE_S * scale, WAIT_S * scale
         self.command_wait_s, self.sensor_wait_s = COMMAND_WAIT_S * scale, SENSOR_WAIT_S * scale
         self.shell.extra_summary["impl"] = args.impl
-        self.joined_s = time.monotonic()
+        self.joined_s = self.now_s = time.monotonic()  # now_s: the clock of the loop's pass
         # a supervisor not heard since joining counts as present for two of its heartbeat periods
         self.supervisor_unknown_s = 2 * codec.info("HB_SUPERVISOR").cycle_time_s * scale
         self.inputs = CycleInputs()
@@ -128,14 +128,14 @@ class CornerNode:
         pause between cycles) only once the plant itself, heartbeats included, is silent."""
         realtime = (self.inputs.sync or {}).get("TimingMode", LOCKSTEP) == REALTIME
         if realtime:
-            return self.shell.partner_timed_out("PLANT")
-        return not self.shell.heard_recently("PLANT", self.presence_s)
+            return self.shell.partner_timed_out("PLANT", self.now_s)
+        return not self.shell.heard_recently("PLANT", self.presence_s, self.now_s)
 
     def _run_finished(self) -> bool:
         return (self.inputs.sync or {}).get("RunState") == RUN_FINISHED
 
     def _recent_message(self, message: str) -> bool:
-        return self.shell.message_recent(message, self.presence_s)
+        return self.shell.message_recent(message, self.presence_s, self.now_s)
 
     def _corner_setpoints_missing(self, counter: int) -> bool:
         """Another present corner's setpoint of k-1 has not come (none before the first cycle computed)."""
@@ -149,10 +149,10 @@ class CornerNode:
         its heartbeat periods ago: unknown yet, so waited for (the plant starts once it has heard all
         five ECUs, and a corner that joined after the supervisor's last heartbeat had not: it ran cycle
         1 without the command of cycle 0, a chassis-law run differing from the in-process one there)."""
-        if self._recent_message("SUP_CMD") or self.shell.heard_recently("SUPERVISOR", self.presence_s):
+        if self._recent_message("SUP_CMD") or self.shell.heard_recently("SUPERVISOR", self.presence_s, self.now_s):
             return True
         never_heard = "SUPERVISOR" not in self.shell.last_heard_s
-        return never_heard and time.monotonic() - self.joined_s < self.supervisor_unknown_s
+        return never_heard and self.now_s - self.joined_s < self.supervisor_unknown_s
 
     def _inputs_complete(self, counter: int, corners_waited_out: bool = False) -> bool:
         if not corners_waited_out and self._corner_setpoints_missing(counter):
@@ -224,8 +224,9 @@ class CornerNode:
         shell = self.shell
         try:
             while not shell.stop_requested:
-                shell.heartbeat_if_due()
+                shell.heartbeat_if_due(self.now_s)
                 batch = shell.receive_all(0.002)
+                self.now_s = now = shell.clock_s  # one clock reading per pass (a system call in UML)
                 for result in batch:
                     if result.info.name == "SUP_CMD":
                         self.commands_waited_out = False
@@ -234,19 +235,19 @@ class CornerNode:
                     if counter is None or cycle == self.answered:
                         continue
                     if self.inputs.sensors_complete(counter):  # a stale ready one is dropped
-                        self.ready, self.ready_cycle, self.ready_since = counter, cycle, time.monotonic()
+                        self.ready, self.ready_cycle, self.ready_since = counter, cycle, now
                         self.partial = None
                     elif self.partial is None or self.partial[2] != cycle:
-                        self.partial = (counter, time.monotonic(), cycle)
+                        self.partial = (counter, now, cycle)
                 if len(batch) >= RECEIVE_BATCH:
                     continue  # more is queued (frozen, or fallen behind): answer once caught up, not stale cycles
                 if (self.ready is None and self.partial is not None and self.has_run
-                        and time.monotonic() - self.partial[1] > self.sensor_wait_s
+                        and now - self.partial[1] > self.sensor_wait_s
                         and self._sensor_rejections() > self.rejected_at_answer):
                     self._answer_passive(self.partial[0], self.partial[2])
                 if self.ready is not None:
                     realtime = (self.inputs.sync or {}).get("TimingMode", LOCKSTEP) == REALTIME
-                    waited = time.monotonic() - self.ready_since
+                    waited = now - self.ready_since
                     if realtime or self._inputs_complete(self.ready, waited > self.wait_s) or waited > self.command_wait_s:
                         if not realtime:
                             self._count_missing_inputs(self.ready)
@@ -258,7 +259,6 @@ class CornerNode:
                         self.commands_rejected_at_answer = self._command_rejections()
                         self._step(counter)
                 elif self.has_run and self._plant_gone() and not self._run_finished():
-                    now = time.monotonic()
                     if now >= self.next_fallback_s:
                         self.next_fallback_s = now + self.period_s
                         self._send(corner_ecu.passive_output(), None)  # own counter sequence: no cycle

@@ -83,12 +83,14 @@ class SupervisorNode:
         self.period_s = self.shell.codec.info("PLANT_SYNC").cycle_time_s
         self.ready: int | None = None
         self.ready_since = 0.0
+        self.now_s = time.monotonic()  # the clock of the loop's pass (``NodeShell.clock_s``)
         self.cycles = 0  # cycles stepped since start (labels the isolation time if no sync is seen)
         self.previous_setpoints = None
 
     def _inputs_complete(self, counter: int) -> bool:
         got = self.inputs.setpoints.get(previous(counter), {})
-        return all(i in got or not self.shell.message_recent(OUTPUT_MESSAGES[i], self.presence_s) for i in range(4))
+        return all(i in got or not self.shell.message_recent(OUTPUT_MESSAGES[i], self.presence_s, self.now_s)
+                   for i in range(4))
 
     def _step(self, counter: int) -> None:
         _, valid = self.inputs.setpoints_of(previous(counter))
@@ -112,25 +114,26 @@ class SupervisorNode:
         shell = self.shell
         try:
             while not shell.stop_requested:
-                shell.heartbeat_if_due()
+                shell.heartbeat_if_due(self.now_s)
                 result = shell.receive(0.002)
+                self.now_s = now = shell.clock_s  # one clock reading per pass (a system call in UML)
                 if result is not None:
                     name = result.info.name
                     counter = self.inputs.add(name, result.signals)
                     if counter is not None and self.inputs.sensors_complete(counter):
                         if self.ready is not None:  # every cycle gets its command, in order (corners wait for it)
                             self._step(self.ready)
-                        self.ready, self.ready_since = counter, time.monotonic()
+                        self.ready, self.ready_since = counter, now
                     if name == "PLANT_SYNC" and result.signals.get("RunState") == RUN_IDLE:
                         self.cycles = 0  # a new run (IDLE before the first cycle)
                 if self.ready is not None:
                     realtime = (self.inputs.sync or {}).get("TimingMode", LOCKSTEP) == REALTIME
-                    if realtime or self._inputs_complete(self.ready) or time.monotonic() - self.ready_since > self.wait_s:
+                    if realtime or self._inputs_complete(self.ready) or now - self.ready_since > self.wait_s:
                         if not realtime and self.cycles > 0 and not self._inputs_complete(self.ready):
                             shell.input_missing("ECU_OUT")  # (none before its first cycle)
                         counter, self.ready = self.ready, None
                         self._step(counter)
-                if self.ready is None and shell.partner_timed_out("PLANT"):
+                if self.ready is None and shell.partner_timed_out("PLANT", now):
                     shell.state = STATE_WAITING
         finally:
             shell.close(self.summary_path)

@@ -114,18 +114,23 @@ class PlantNode:
         got: dict[int, int] = {}
         unusable: set[int] = set()  # answered this cycle, but its message's E2E state is not VALID
         lockstep = self.mode == LOCKSTEP
+        now = time.monotonic()  # then the clock each receive read (NodeShell.clock_s: a system call in UML)
         while True:
             waiting = [i for i in range(4) if i not in got and i not in unusable
                        and (not lockstep or i not in self.absent)]
             if shell.stop_requested:
                 break
-            remaining = deadline_s - time.monotonic()
+            remaining = deadline_s - now
             # nothing (more) to wait for, or the deadline passed: still take what has arrived (a late
             # setpoint, a corner rejoining), so that "latest before the sync" is the same for every node
-            result = shell.receive(min(remaining, 0.05) if waiting and remaining > 0 else 0.0, intact=True)
+            if waiting and remaining > 0:
+                result = shell.receive(min(remaining, 0.05), intact=True)
+            else:
+                result = shell.receive(0.0, intact=True, now_s=now)
+            now = shell.clock_s
             if result is None and (not waiting or remaining <= 0):
                 break
-            shell.heartbeat_if_due()
+            shell.heartbeat_if_due(now)
             if result is None or not result.info.name.startswith("ECU_") or not result.info.name.endswith("_OUT"):
                 continue  # (a heartbeat alone does not end a corner's absence: see the module docstring)
             i = CORNERS.index(result.info.name[4:6])
@@ -195,8 +200,8 @@ class PlantNode:
             state, sample = sim.step(state, setpoints * self.current_lsb_a)
             k += 1
             self.cycle = k
-            if self.progress and time.monotonic() - last_progress > 1.0:
-                last_progress = time.monotonic()
+            if self.progress and shell.clock_s - last_progress > 1.0:
+                last_progress = shell.clock_s
                 print(f"plant-sim run: {k * self.period_s:.1f} / {sim.duration_s:g} s simulated", file=sys.stderr,
                       flush=True)
         wall_s = time.monotonic() - started
