@@ -791,11 +791,14 @@ class RxMonitor:
 
     def receive(self, frame: can.Message, now_s: float, *, raw: bool = False) -> RxResult | None:
         """Check and decode one received frame; None for IDs the DBC does not know."""
+        if frame.is_error_frame or frame.is_remote_frame:  # (before the plan: no entry for the message)
+            self.counts.unknown_ids += 1
+            return None
         key = (frame.arbitration_id, frame.is_extended_id)
         plan = self._plans.get(key)
         if plan is None:
             plan = self._plan(key)
-        if plan is None or frame.is_error_frame or frame.is_remote_frame:
+        if plan is None:
             self.counts.unknown_ids += 1
             return None
         info, state, counts, is_sync = plan
