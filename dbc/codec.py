@@ -481,14 +481,8 @@ class CanCodec:
         message, info = entry
         if len(data) < info.length:
             raise CodecError(f"{info.name}: {len(data)} data bytes, the DBC defines {info.length}")
-        bits = self._bit_plan[info.name] if raw else None
-        if bits is not None:
-            word = int.from_bytes(data[:info.length], "little")
-            values = {}
-            for sig_name, start, mask, sign in bits:
-                value = (word >> start) & mask
-                values[sig_name] = value - (sign << 1) if value & sign else value
-            return info, values
+        if raw and self._rx_plan[info.name] is not None:  # the codec's own bit plan, no cantools
+            return info, self.decode_checked_raw(info, data[:info.length])[0]
         try:
             values = message.decode(bytes(data[:info.length]), scaling=not raw,
                                     decode_choices=False)
