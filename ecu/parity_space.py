@@ -21,9 +21,21 @@ sensitivity, and the corner is chosen by the generalised likelihood ratio of the
 single-fault hypotheses (``glr_scores``): the noise-whitened residual energy each hypothesis
 explains.
 Estimation (eq. 16-18): with corner i isolated, the window F_i = [F_i,(k-s) .. F_i,k] is the
-regularised least-squares solution of eps = N G_Fi F_i and F_hat_k its last entry. This is an
-FIR inverse of N G_Fi(z), stable whatever the zeros of W G_Fi(z) (eq. 18 needs a minimum-phase
-polynomial; this does not).
+regularised least-squares solution of eps = N G_Fi F_i + N G_h h and F_hat_k its last entry. This
+is an FIR inverse of N G_Fi(z), stable whatever the zeros of W G_Fi(z) (eq. 18 needs a
+minimum-phase polynomial; this does not). h is an unknown vertical force on the body's centre of
+mass over the window, estimated with F_i and dropped: a sprung mass off the calibration (payload,
+the least known of the model's parameters) puts its error into the residual as exactly such a
+force (the body accelerates as the calibrated mass under the suspension forces plus h), so F_hat
+carries none of it. The least squares is weighted by the residual's noise covariance (on the
+whitened residual, the minimum-variance estimate with h free). Measured, in process, chassis law,
+the plant's ms 10 % above the calibration (2235 kg; with kt 210 kN/m, which the s = 0 relations
+do not contain): F_hat's RMS error on T1 with the FL leak 11.6 % -> 0.3 % (RR 8.0 % -> 0.2 %), on
+T2 2.7 % -> 0.8 %. The price: more noise with the calibrated plant (eq. 25 on T1 0.35 % ->
+0.66 %), and a roll or pitch inertia error, which the heave equation averaged out, shows more
+(10 % off, T2: 4.8 % -> 8.2 %); README, "Estimation". The isolation's scores keep the body heave:
+without it a leak at FL and one at RR move roll and pitch nearly in opposite directions (6
+degrees apart), and the scores could not tell them apart.
 """
 
 from __future__ import annotations
@@ -45,16 +57,18 @@ class StackedModel:
     G_um: np.ndarray  # currents felt by the accelerometers at t_j, j = k-s .. k
     G_r: np.ndarray  # road samples j = k-s .. k
     G_f: list[np.ndarray]  # per corner, fault samples j = k-s .. k
+    G_h: np.ndarray  # body heave force samples j = k-s .. k
     horizon: int
 
 
-def _window_outputs(model: DiscreteVehicle, s: int, x0, u, um, r, f) -> np.ndarray:
+def _window_outputs(model: DiscreteVehicle, s: int, x0, u, um, r, f, h) -> np.ndarray:
     x = x0.copy()
     ys = []
     for j in range(s + 1):
-        ys.append(model.C @ x + model.Di @ um[j] + model.Dr @ r[j] + model.Df @ f[j])
+        ys.append(model.C @ x + model.Di @ um[j] + model.Dr @ r[j] + model.Df @ f[j] + model.Dh @ h[j])
         if j < s:
-            x = model.A @ x + model.Bi @ u[j] + model.Br0 @ r[j] + model.Br1 @ r[j + 1] + model.Bf @ f[j]
+            x = (model.A @ x + model.Bi @ u[j] + model.Br0 @ r[j] + model.Br1 @ r[j + 1] + model.Bf @ f[j]
+                 + model.Bh @ h[j])
     return np.concatenate(ys)
 
 
@@ -62,7 +76,7 @@ def stack(model: DiscreteVehicle, s: int) -> StackedModel:
     """Build the stacked matrices column by column from unit responses (superposition)."""
     n = model.A.shape[0]
     zero = dict(x0=np.zeros(n), u=np.zeros((max(s, 1), 4)), um=np.zeros((s + 1, 4)),
-                r=np.zeros((s + 1, 4)), f=np.zeros((s + 1, 4)))
+                r=np.zeros((s + 1, 4)), f=np.zeros((s + 1, 4)), h=np.zeros((s + 1, 1)))
 
     def columns(name, shape):
         cols = []
@@ -78,7 +92,7 @@ def stack(model: DiscreteVehicle, s: int) -> StackedModel:
     G_r = columns("r", (s + 1, 4))
     G_f_all = columns("f", (s + 1, 4))  # column order: (j, corner)
     G_f = [G_f_all[:, [j * 4 + i for j in range(s + 1)]] for i in range(4)]
-    return StackedModel(H, G_u, G_um, G_r, G_f, s)
+    return StackedModel(H, G_u, G_um, G_r, G_f, columns("h", (s + 1, 1)), s)
 
 
 @dataclass(frozen=True)
@@ -88,7 +102,7 @@ class ParityDesign:
     whitening: np.ndarray  # L^-1 with Sigma_eps = L L^T
     hypothesis_bases: list[np.ndarray]  # per corner: orthonormal basis of L^-1 N G_Fi
     isolation: np.ndarray  # 4 x dim: w_i^T per corner, scaled to unit residual noise std
-    estimators: list[np.ndarray]  # per corner, (s+1) x dim: eps -> fault window
+    estimators: list[np.ndarray]  # per corner, (s+1) x dim: eps -> fault window (body heave force free)
     noise_std_per_sensor: np.ndarray
     fault_gain: np.ndarray  # 4 x 4: |response of residual i to a unit F_j step held over the window|
 
@@ -116,13 +130,15 @@ def design(model: DiscreteVehicle, s: int, noise_std_per_sensor: np.ndarray,
             w = -w
         isolation.append(w)
     isolation = np.array(isolation)
-    estimators = []
-    for i in range(4):
-        g = gains[i]
-        scale = np.trace(g.T @ g) / g.shape[1]
-        estimators.append(np.linalg.solve(g.T @ g + ridge * scale * np.eye(g.shape[1]), g.T))
     fault_gain = np.array([[abs(isolation[i] @ gains[j].sum(axis=1)) for j in range(4)] for i in range(4)])
     whitening = np.linalg.inv(np.linalg.cholesky(sigma_eps))
+    heave = N @ stacked.G_h
+    estimators = []
+    for i in range(4):  # weighted least squares of eps = N G_Fi F_i + N G_h h, the F_i rows
+        a = whitening @ np.hstack([gains[i], heave])
+        scale = np.trace(a.T @ a) / a.shape[1]
+        joint = np.linalg.solve(a.T @ a + ridge * scale * np.eye(a.shape[1]), a.T @ whitening)
+        estimators.append(joint[:gains[i].shape[1]])
     bases = [scipy.linalg.orth(whitening @ g) for g in gains]
     return ParityDesign(stacked, N, whitening, bases, isolation, estimators, noise_std_per_sensor, fault_gain)
 

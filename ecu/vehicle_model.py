@@ -2,8 +2,11 @@
 
 States (eq. 11): x = [z_sc, z_us1..4, theta, phi, zdot_sc, zdot_us1..4, thetadot, phidot].
 Inputs: I~ = rho1*I per corner with rho1 = tanh(a1*zdot_def + a2*z_def) pulled out of the
-damper (eq. 13), the road z_r per corner, and the lost force F_delta per corner. The damper
-force of corner i is b1*zdot_def + b2*z_def + fc*I~_i - F_delta,i, so the model is linear.
+damper (eq. 13), the road z_r per corner, the lost force F_delta per corner, and an unknown
+vertical force on the body at its centre of mass (N, up): what a sprung mass other than the
+calibration's looks like to the model (payload: the ECUs' ms is off the truth, the body's
+accelerations are those of the calibrated mass plus this force). The damper force of corner i is
+b1*zdot_def + b2*z_def + fc*I~_i - F_delta,i, so the model is linear.
 Outputs (the sensor set, chosen in ``ecu.parity_space``): the 8 accelerometers (z''_s1..4 at the
 corners, z''_us1..4), z_def and zdot_def per corner.
 
@@ -32,12 +35,14 @@ class ContinuousVehicle:
     B_current: np.ndarray  # 14 x 4, per unit I~ (A)
     B_road: np.ndarray  # 14 x 4
     B_fault: np.ndarray  # 14 x 4, per N of F_delta
-    C: dict  # sensor group -> (C 4x14, D_current 4x4, D_road 4x4, D_fault 4x4)
+    B_heave: np.ndarray  # 14 x 1, per N of vertical force on the body's centre of mass
+    C: dict  # sensor group -> (C 4x14, D_current 4x4, D_road 4x4, D_fault 4x4, D_heave 4x1)
 
 
 @dataclass(frozen=True)
 class DiscreteVehicle:
-    """x+ = A x + Bi I~_k + Br0 r_k + Br1 r_k+1 + Bf f_k;  y_k = C x_k + Di I~-_k + Dr r_k + Df f_k."""
+    """x+ = A x + Bi I~_k + Br0 r_k + Br1 r_k+1 + Bf f_k + Bh h_k;
+    y_k = C x_k + Di I~-_k + Dr r_k + Df f_k + Dh h_k (h: the body heave force, held like f)."""
 
     A: np.ndarray
     Bi: np.ndarray
@@ -48,6 +53,8 @@ class DiscreteVehicle:
     Di: np.ndarray
     Dr: np.ndarray
     Df: np.ndarray
+    Bh: np.ndarray
+    Dh: np.ndarray
     sensor_groups: tuple[str, ...]
     ts_s: float
 
@@ -92,8 +99,10 @@ def continuous_vehicle(calibration: Calibration) -> ContinuousVehicle:
     B_fault[7:] = -force_in
     B_road = np.zeros((N_STATES, 4))
     B_road[7 + 1 + np.arange(4), np.arange(4)] = kt / mus
+    B_heave = np.zeros((N_STATES, 1))
+    B_heave[7, 0] = 1.0 / v["ms_kg"]
     # outputs
-    acc_rows = A[7:], B_current[7:], B_road[7:], B_fault[7:]
+    acc_rows = A[7:], B_current[7:], B_road[7:], B_fault[7:], B_heave[7:]
     body_acc = [m[[0, 5, 6]] for m in acc_rows]  # z_sc'', theta'', phi''
 
     def corner_acc(m3):
@@ -102,17 +111,19 @@ def continuous_vehicle(calibration: Calibration) -> ContinuousVehicle:
     groups = {
         "acc_s": tuple(corner_acc(m) for m in body_acc),
         "acc_us": tuple(m[1:5] for m in acc_rows),
-        "zdef": (np.hstack([zdef, np.zeros((4, 7))]), np.zeros((4, 4)), np.zeros((4, 4)), np.zeros((4, 4))),
-        "zdefdot": (np.hstack([np.zeros((4, 7)), zdef]), np.zeros((4, 4)), np.zeros((4, 4)), np.zeros((4, 4))),
+        "zdef": (np.hstack([zdef, np.zeros((4, 7))]), np.zeros((4, 4)), np.zeros((4, 4)), np.zeros((4, 4)),
+                 np.zeros((4, 1))),
+        "zdefdot": (np.hstack([np.zeros((4, 7)), zdef]), np.zeros((4, 4)), np.zeros((4, 4)), np.zeros((4, 4)),
+                    np.zeros((4, 1))),
     }
-    return ContinuousVehicle(A, B_current, B_road, B_fault, groups)
+    return ContinuousVehicle(A, B_current, B_road, B_fault, B_heave, groups)
 
 
 def discretise(model: ContinuousVehicle, ts: float, sensor_groups=SENSOR_GROUPS) -> DiscreteVehicle:
-    """ZOH for current and fault, first-order hold for the road."""
+    """ZOH for current, fault and body heave force, first-order hold for the road."""
     n = N_STATES
     # augmented exponential for ZOH (inputs u) and FOH (road r, slope (r1 - r0)/ts)
-    b = np.hstack([model.B_current, model.B_fault, model.B_road])
+    b = np.hstack([model.B_current, model.B_fault, model.B_heave, model.B_road])
     m = b.shape[1]
     big = np.zeros((n + 2 * m, n + 2 * m))
     big[:n, :n] = model.A * ts
@@ -122,10 +133,10 @@ def discretise(model: ContinuousVehicle, ts: float, sensor_groups=SENSOR_GROUPS)
     ad = phi[:n, :n]
     gamma1 = phi[:n, n:n + m]  # ZOH input matrix
     gamma2 = phi[:n, n + m:]  # ramp part (per unit input over the step)
-    bi, bf = gamma1[:, :4], gamma1[:, 4:8]
-    road_zoh, road_ramp = gamma1[:, 8:12], gamma2[:, 8:12]
+    bi, bf, bh = gamma1[:, :4], gamma1[:, 4:8], gamma1[:, 8:9]
+    road_zoh, road_ramp = gamma1[:, 9:13], gamma2[:, 9:13]
     br1 = road_ramp  # road r(t) = r0 + (r1 - r0) t/ts
     br0 = road_zoh - road_ramp
     rows = [model.C[g] for g in sensor_groups]
-    C, Di, Dr, Df = (np.vstack([r[i] for r in rows]) for i in range(4))
-    return DiscreteVehicle(ad, bi, br0, br1, bf, C, Di, Dr, Df, tuple(sensor_groups), ts)
+    C, Di, Dr, Df, Dh = (np.vstack([r[i] for r in rows]) for i in range(5))
+    return DiscreteVehicle(ad, bi, br0, br1, bf, C, Di, Dr, Df, bh, Dh, tuple(sensor_groups), ts)

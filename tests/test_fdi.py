@@ -13,11 +13,12 @@ from ecu.fdi_calibration import FDI_CALIBRATION_PATH, FdiCalibrationError, load_
 from hil.fdi_thresholds import derive
 from ecu.vehicle_model import continuous_vehicle, discretise
 from dbc.codec import sensor_quantiser
-from hil.scenario import InProcessBench
+from hil.scenario import InProcessBench, metrics
 from plant_sim import dynamics as d
 from plant_sim.leak_fault import LeakFault
 from plant_sim.roads import road_from_spec
 from plant_sim.simulation import PlantSimulation
+from plant_sim.vehicle_parameters import VehicleParameters
 
 CALIBRATION = load_calibration()
 CODEC = CanCodec()
@@ -84,6 +85,30 @@ def test_t1_front_left_isolated_and_estimated_within_ten_percent():
     assert np.sqrt(np.mean((estimate - true) ** 2)) <= 0.10 * np.sqrt(np.mean(true ** 2))
 
 
+def test_every_estimate_is_blind_to_a_body_heave_force_and_unbiased_for_its_own_leak():
+    heave = DESIGN.N @ DESIGN.stacked.G_h
+    for i, estimator in enumerate(DESIGN.estimators):
+        own = DESIGN.N @ DESIGN.stacked.G_f[i]
+        assert (estimator @ own).item() == pytest.approx(1.0, abs=1e-5)
+        assert abs((estimator @ heave).item()) < 1e-5 * np.linalg.norm(estimator) * np.linalg.norm(heave)
+
+
+@pytest.mark.parametrize("ms_kg, corner", [(2235.0, "FL"), (1829.0, "FL"), (2235.0, "RR")])
+def test_a_sprung_mass_off_the_calibration_does_not_bias_the_estimate(ms_kg, corner):
+    """The plant 10 % heavier or lighter than the ECUs' ms (payload): F_hat on T1 stays within 5 %
+    (measured 0.7 %, 0.7 %, 4.2 %; without the heave force in its least squares 16.4 %, 19.7 %, 9.1 %)."""
+    params = VehicleParameters().with_overrides({"ms_kg": ms_kg})
+    sim = PlantSimulation(road_from_spec("T1", 30.0, 3.67, None, 0), 20.0, params=params,
+                          fault=LeakFault(corner, 0.5, 0.0))
+    result = BENCH.run(sim)
+    assert result.isolated_corner == corner
+    i = CORNERS.index(corner)
+    k0 = int(round(result.isolation_time_s / 0.005))
+    true = result.table[k0:-1, d.OUT_FDELTA + i]
+    estimate = result.fault_estimates_n[k0:-1, i]
+    assert np.sqrt(np.mean((estimate - true) ** 2)) <= 0.05 * np.sqrt(np.mean(true ** 2))
+
+
 @pytest.mark.parametrize("road, duration, seed", [("T1", 20.0, 7), ("T2", 6.0, 7), ("iso8608:A", 10.0, 7),
                                                   ("iso8608:B", 10.0, 7), ("iso8608:C", 10.0, 7)])
 def test_no_false_alarm_on_fault_free_roads(road, duration, seed):
@@ -117,8 +142,6 @@ def test_isolation_needs_persistence_and_separation_then_latches():
                                       {"ms_kg": 2133.6}])
 def test_calibration_mismatch_raises_no_alarm_and_the_leak_is_still_found(override):
     """The plant's dampers or mass a few percent off the ECUs' calibration (eq. 7 gate)."""
-    from hil.scenario import metrics
-    from plant_sim.vehicle_parameters import VehicleParameters
     params = VehicleParameters().with_overrides(override)
     bench = InProcessBench(CALIBRATION, CODEC, SETTINGS, "ftc")
     road = road_from_spec("T2", 30.0, 3.67, None, 0)
