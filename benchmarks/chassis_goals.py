@@ -11,6 +11,9 @@ the plant changes: the passive reference runs with the same --plant-param set):
   with the MR current lag (plant damper_tau_s = 0.015, the ECU calibration's
   current_time_constant_s = 0.015), the test set also with ECUs unaware of the lag, and with the
   calibration off the truth (plant ms_kg = 2235, kt_npm = 210000; the ECUs keep Table I);
+* the test set and T2 with the leak at each corner with the body's roll or pitch inertia 10 % above
+  the calibration (plant ixx_kgm2 = 928.4, iyy_kgm2 = 4877.4: beyond the issue's goals, the FDI's
+  known weakness);
 * T1 and T2 with the leak at each corner;
 and the isolation (corner, delay after onset, false alarms) and the F_hat error.
 Prints a table; asserts nothing.
@@ -42,7 +45,10 @@ PLANTS = {"nominal": ({}, {}, SensorNoise()),
           "acc. noise 1 LSB": ({}, {}, ACC_NOISE),
           "tau 15 ms": ({"damper_tau_s": 0.015}, {"current_time_constant_s": 0.015}, SensorNoise()),
           "tau 15 ms, ECUs unaware": ({"damper_tau_s": 0.015}, {}, SensorNoise()),
-          "ms 2235, kt 210k": ({"ms_kg": 2235.0, "kt_npm": 210000.0}, {}, SensorNoise())}
+          "ms 2235, kt 210k": ({"ms_kg": 2235.0, "kt_npm": 210000.0}, {}, SensorNoise()),
+          "Ixx +10 %": ({"ixx_kgm2": 928.4}, {}, SensorNoise()),
+          "Iyy +10 %": ({"iyy_kgm2": 4877.4}, {}, SensorNoise())}
+INERTIA_PLANTS = ("Ixx +10 %", "Iyy +10 %")  # the test set and the T2 leak at each corner only
 
 
 def scenarios():
@@ -92,6 +98,8 @@ def main(argv=None) -> int:
         rows = scenarios() + (corner_scenarios() if plant_name == "nominal" else [])
         if "unaware" in plant_name:
             rows = rows[:3]
+        if plant_name in INERTIA_PLANTS:
+            rows = rows[:3] + corner_scenarios()[3:]
         for name, *scenario in rows:
             r = run(bench, passive, *scenario, plant, noise)
             table[f"{plant_name} | {name}"] = r
