@@ -25,15 +25,17 @@ regularised least-squares solution of eps = N G_Fi F_i + N G_h h and F_hat_k its
 is an FIR inverse of N G_Fi(z), stable whatever the zeros of W G_Fi(z) (eq. 18 needs a
 minimum-phase polynomial; this does not). h is an unknown vertical force on the body's centre of
 mass over the window, estimated with F_i and dropped: a sprung mass off the calibration (payload,
-the least known of the model's parameters) puts its error into the residual as exactly such a
-force (the body accelerates as the calibrated mass under the suspension forces plus h), so F_hat
+the body parameter a load changes most) puts its error into the residual as exactly such a force
+(the body accelerates as the calibrated mass under the suspension forces plus h), so F_hat
 carries none of it. The least squares is weighted by the residual's noise covariance (on the
 whitened residual, the minimum-variance estimate with h free). Measured, in process, chassis law,
 the plant's ms 10 % above the calibration (2235 kg; with kt 210 kN/m, which the s = 0 relations
 do not contain): F_hat's RMS error on T1 with the FL leak 11.6 % -> 0.3 % (RR 8.0 % -> 0.2 %), on
 T2 2.7 % -> 0.8 %. The price: more noise with the calibrated plant (eq. 25 on T1 0.35 % ->
 0.66 %), and a roll or pitch inertia error, which the heave equation averaged out, shows more
-(10 % off, T2: 4.8 % -> 8.2 %); README, "Estimation". The isolation's scores keep the body heave:
+(10 % off: Ixx, eq. 25 on T2, 4.8 % -> 8.2 %; Iyy, chassis law on T1, 12.4 % -> 17.6 %); README,
+"Estimation", also for the variants measured and not kept (heave and pitch free: more false
+alarms through the eq. 7 gate with Ixx - 10 %). The isolation's scores keep the body heave:
 without it a leak at FL and one at RR move roll and pitch nearly in opposite directions (6
 degrees apart), and the scores could not tell them apart.
 """
