@@ -99,7 +99,7 @@ def main(argv=None) -> int:
         if "unaware" in plant_name:
             rows = rows[:3]
         if plant_name in INERTIA_PLANTS:
-            rows = rows[:3] + corner_scenarios()[3:]
+            rows = rows[:3] + [row for row in corner_scenarios() if row[1] == "T2"]
         for name, *scenario in rows:
             r = run(bench, passive, *scenario, plant, noise)
             table[f"{plant_name} | {name}"] = r
