@@ -3,6 +3,14 @@
 Every control frame of cycle k carries the counter k mod 16 (``dbc.codec.CanCodec.encode(cycle=)``),
 so a node gathers the four sensor frames, the four corner outputs and the supervisor command of a
 cycle by counter, not by arrival order (two senders may interleave differently at two receivers).
+
+A cycle whose sensor frames stay incomplete because one of them was rejected (damaged, or its
+message's E2E state not VALID at this receiver: ``dbc.codec.RxMonitor``) is answered after
+``SENSOR_WAIT_S`` all the same, by the corners with 0 A and by the supervisor with SUP_CMD
+NO_COMMAND: receivers may judge one frame differently (an E2E state machine's timeout is wall
+clock), and a corner that had the cycle's sensors waited for a command of it that the supervisor,
+without them, never sent (measured on the fault matrix's bad-CRC flood: every corner waited out
+its 0.5 s command window in 2 of 17 host runs).
 """
 
 from __future__ import annotations
@@ -12,13 +20,20 @@ import numpy as np
 from dbc.codec import next_cycle, previous_counter
 from dbc.node_runtime import LOCKSTEP, AppliedSetpoints
 from ecu.calibration import CORNERS
-from ecu.corner_ecu import SENSOR_SIGNALS, SupervisorCommand
+from ecu.corner_ecu import FTC_NO_COMMAND, SENSOR_SIGNALS, SupervisorCommand
 
 SENSOR_MESSAGES = tuple(f"PLANT_SENSORS_{c}" for c in CORNERS)
 OUTPUT_MESSAGES = tuple(f"ECU_{c}_OUT" for c in CORNERS)
 previous = previous_counter  # the counter of the cycle before
+SENSOR_WAIT_S = 0.05  # lockstep: the rest of a cycle's sensor frames after one of them was rejected
 _SENSOR_INDEX = {name: i for i, name in enumerate(SENSOR_MESSAGES)}
 _OUTPUT_INDEX = {name: i for i, name in enumerate(OUTPUT_MESSAGES)}
+
+
+def sensor_rejections(monitor) -> int:
+    """Sensor frames ``monitor`` (a node's ``dbc.codec.RxMonitor``) has rejected or held back so far."""
+    counts = monitor.per_message
+    return sum(counts[m].errors + counts[m].not_valid_state for m in SENSOR_MESSAGES if m in counts)
 
 
 class CycleInputs:
@@ -28,7 +43,7 @@ class CycleInputs:
         self.sensors: dict[int, dict[int, tuple[int, int, int, int]]] = {}
         self.setpoints: dict[int, dict[int, int]] = {}  # counter -> corner index -> CurrentSetpoint raw
         self.estimates: dict[int, dict[int, int]] = {}  # counter -> corner index -> FaultEstimate raw
-        self.commands: dict[int, SupervisorCommand] = {}
+        self.commands: dict[int, SupervisorCommand | None] = {}  # None: SUP_CMD NO_COMMAND (none for that cycle)
         self.latest_setpoint: dict[int, int] = {}  # corner index -> last CurrentSetpoint raw
         self.latest_command: SupervisorCommand | None = None
         self.last_sensor_counter: int | None = None
@@ -60,8 +75,9 @@ class CycleInputs:
             self.latest_setpoint[i] = int(signals["CurrentSetpoint"])
             self.applied.setpoint(i, int(signals["CurrentSetpoint"]))
         elif name == "SUP_CMD":
-            command = SupervisorCommand(int(signals["FtcState"]), int(signals["IsolatedCorner"]),
-                                        tuple(int(signals[f"CompForce{c}"]) for c in CORNERS))
+            state = int(signals["FtcState"])
+            command = None if state == FTC_NO_COMMAND else SupervisorCommand(
+                state, int(signals["IsolatedCorner"]), tuple(int(signals[f"CompForce{c}"]) for c in CORNERS))
             self.commands[counter] = command
             self.latest_command = command
         elif name == "VEHICLE_SPEED":

@@ -24,7 +24,9 @@ its own clock. A cycle whose sensor frames stay incomplete because one of them w
 (damaged, or its message's E2E state not VALID: ``dbc.codec.RxMonitor``) is answered with the
 passive output after ``SENSOR_WAIT_S``, its counter the cycle's: the plant applies 0 A there as
 it would after a stall, every node's FDI sees the same 0 A, and the plant need not wait out its
-stall guard (the corner's law and FDI do not step that cycle, as when it was skipped).
+stall guard (the corner's law and FDI do not step that cycle, as when it was skipped). The supervisor
+answers such a cycle of its own with SUP_CMD NO_COMMAND (``ecu.bus_inputs``): a corner that had the
+sensors takes it as the cycle's command, none, and does not wait for another.
 Heartbeats report missing partners. Every such window (and the E2E timeouts) is wall-clock time, x
 ``--timeout-scale`` on a slow host.
 """
@@ -36,7 +38,7 @@ import time
 
 from dbc.codec import CanCodec
 from ecu import generated_c, corner_ecu
-from ecu.bus_inputs import OUTPUT_MESSAGES, SENSOR_MESSAGES, CycleInputs, previous
+from ecu.bus_inputs import OUTPUT_MESSAGES, SENSOR_MESSAGES, SENSOR_WAIT_S, CycleInputs, previous, sensor_rejections
 from ecu.calibration import CORNERS, CalibrationError, load_calibration
 from ecu.fdi_calibration import load_isolation_settings
 from dbc.node_runtime import (LOCKSTEP, RECEIVE_BATCH, REALTIME, RUN_FINISHED, STATE_DEGRADED, STATE_RUNNING,
@@ -46,7 +48,6 @@ from dbc.node_runtime import (LOCKSTEP, RECEIVE_BATCH, REALTIME, RUN_FINISHED, S
 PRESENCE_S = 0.5  # a partner counts as present if a control frame of it arrived this recently
 WAIT_S = 0.02  # lockstep: longest wait for another corner's setpoint of k-1 (causally there already)
 COMMAND_WAIT_S = 0.5  # lockstep: longest wait for the supervisor's command of k-1 (half the plant's 1 s stall timeout)
-SENSOR_WAIT_S = 0.05  # the rest of a cycle's sensor frames after one of them was rejected
 IMPLEMENTATIONS = ("python", "c")
 
 
@@ -203,8 +204,7 @@ class CornerNode:
 
     def _sensor_rejections(self) -> int:
         """Sensor frames this node has rejected or held back (E2E) so far."""
-        counts = self.shell.monitor.per_message
-        return sum(counts[m].errors + counts[m].not_valid_state for m in SENSOR_MESSAGES if m in counts)
+        return sensor_rejections(self.shell.monitor)
 
     def _answer_passive(self, counter: int, cycle: int) -> None:
         """The cycle's sensors will not be complete (one was rejected): 0 A for it, on the bus."""

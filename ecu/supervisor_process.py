@@ -6,7 +6,11 @@ Each plant cycle k: gather the four sensor frames (alive counter k mod 16) and t
 CurrentSetpoints of cycle k-1, step, send SUP_CMD with the cycle's counter; the corners apply it
 at cycle k+1. In lockstep it waits (at most ``WAIT_S``) for the setpoints of k-1 of corners that
 are present (an output frame within ``PRESENCE_S``); in real time it uses the latest it has. Both
-windows are wall-clock time, x ``--timeout-scale`` on a slow host.
+windows are wall-clock time, x ``--timeout-scale`` on a slow host. A cycle whose sensor frames stay
+incomplete because one of them was rejected (``ecu.bus_inputs``) is answered after ``SENSOR_WAIT_S``
+(or at once when a later cycle's sensors come first) with SUP_CMD NO_COMMAND (CompForce 0, the isolation so far; counted, ``cycles_without_command``):
+the FDI and the allocation do not step it, and a corner that had that cycle's sensors does not wait
+for a command the supervisor cannot compute.
 Started alone it sends nothing but its heartbeat (no command = no compensation at the corners).
 """
 
@@ -17,10 +21,11 @@ import time
 
 from dbc.codec import CanCodec
 from ecu import generated_c, supervisor_ecu
-from ecu.bus_inputs import SENSOR_MESSAGES, OUTPUT_MESSAGES, CycleInputs, previous
+from ecu.bus_inputs import (SENSOR_MESSAGES, SENSOR_WAIT_S, OUTPUT_MESSAGES, CycleInputs, previous,
+                            sensor_rejections)
 from ecu.calibration import CORNERS, CalibrationError, load_calibration
 from ecu.fdi_calibration import FdiCalibrationError, load_isolation_settings
-from ecu.corner_ecu import CONTROLLERS
+from ecu.corner_ecu import CONTROLLERS, FTC_NO_COMMAND
 from dbc.node_runtime import (LOCKSTEP, REALTIME, RUN_IDLE, STATE_DEGRADED, STATE_RUNNING, STATE_WAITING, NodeError,
                               NodeShell, OneLineParser, add_timeout_scale_argument, run_node)
 
@@ -77,7 +82,8 @@ class SupervisorNode:
         # join the bus last: frames queued while starting would be answered late
         self.shell = NodeShell("SUPERVISOR", args.bus, codec=codec, listen=listen, inject=args.inject,
                                timeout_scale=args.timeout_scale)
-        self.presence_s, self.wait_s = PRESENCE_S * args.timeout_scale, WAIT_S * args.timeout_scale
+        scale = args.timeout_scale
+        self.presence_s, self.wait_s, self.sensor_wait_s = PRESENCE_S * scale, WAIT_S * scale, SENSOR_WAIT_S * scale
         self.shell.extra_summary["impl"] = args.impl
         self.inputs = CycleInputs()
         self.period_s = self.shell.codec.info("PLANT_SYNC").cycle_time_s
@@ -86,6 +92,11 @@ class SupervisorNode:
         self.now_s = time.monotonic()  # the clock of the loop's pass (``NodeShell.clock_s``)
         self.cycles = 0  # cycles stepped since start (labels the isolation time if no sync is seen)
         self.previous_setpoints = None
+        self.partial: tuple[int, float, int] | None = None  # (counter, since, cycle) of incomplete sensors
+        self.answered_without: int | None = None  # CycleInputs.sensor_cycles of the last NO_COMMAND cycle
+        self.rejected_at_answer = 0  # sensor frames rejected when the last cycle was answered
+        self.isolated_corner_raw = 0  # IsolatedCorner of the last command sent
+        self.cycles_without_command = 0
 
     def _inputs_complete(self, counter: int) -> bool:
         got = self.inputs.setpoints.get(previous(counter), {})
@@ -107,8 +118,23 @@ class SupervisorNode:
         signals = {"FtcState": c.ftc_state, "IsolatedCorner": c.isolated_corner}
         signals.update({f"CompForce{name}": c.compensation_force_raw[i] for i, name in enumerate(CORNERS)})
         self.shell.send("SUP_CMD", signals, cycle=counter)
+        self.isolated_corner_raw, self.rejected_at_answer = c.isolated_corner, sensor_rejections(self.shell.monitor)
         self.cycles += 1
         self.shell.state = STATE_RUNNING if valid.all() or self.cycles == 1 else STATE_DEGRADED
+
+    def _sensors_rejected(self) -> bool:
+        """A sensor frame rejected since the last cycle answered (none before the first stepped)."""
+        return self.cycles > 0 and sensor_rejections(self.shell.monitor) > self.rejected_at_answer
+
+    def _answer_without_command(self, counter: int, cycle: int) -> None:
+        """The cycle's sensors will not be complete (one was rejected): SUP_CMD NO_COMMAND for it."""
+        self.partial, self.answered_without = None, cycle
+        signals = {"FtcState": FTC_NO_COMMAND, "IsolatedCorner": self.isolated_corner_raw}
+        signals.update({f"CompForce{name}": 0 for name in CORNERS})
+        self.shell.send("SUP_CMD", signals, cycle=counter)
+        self.cycles_without_command += 1
+        self.shell.extra_summary["cycles_without_command"] = self.cycles_without_command
+        self.shell.state = STATE_DEGRADED
 
     def loop(self) -> int:
         shell = self.shell
@@ -120,12 +146,24 @@ class SupervisorNode:
                 if result is not None:
                     name = result.info.name
                     counter = self.inputs.add(name, result.signals)
-                    if counter is not None and self.inputs.sensors_complete(counter):
-                        if self.ready is not None:  # every cycle gets its command, in order (corners wait for it)
-                            self._step(self.ready)
-                        self.ready, self.ready_since = counter, now
+                    cycle = self.inputs.sensor_cycles  # of this frame (a sensor frame's counter wraps)
+                    if counter is not None and cycle != self.answered_without:
+                        if self.inputs.sensors_complete(counter):
+                            if self.ready is not None:  # every cycle gets its command, in order (corners wait for it)
+                                self._step(self.ready)
+                            self.ready, self.ready_since, self.partial = counter, now, None
+                        elif self.partial is None or self.partial[2] != cycle:
+                            if self.partial is not None and self._sensors_rejected():
+                                # the plant has gone on: it stays incomplete (the rejection may be of the new
+                                # cycle's first frame already, so the count is not taken as answered)
+                                self._answer_without_command(*self.partial[::2])
+                            self.partial = (counter, now, cycle)
                     if name == "PLANT_SYNC" and result.signals.get("RunState") == RUN_IDLE:
                         self.cycles = 0  # a new run (IDLE before the first cycle)
+                if (self.ready is None and self.partial is not None and now - self.partial[1] > self.sensor_wait_s
+                        and self._sensors_rejected()):
+                    self.rejected_at_answer = sensor_rejections(shell.monitor)
+                    self._answer_without_command(*self.partial[::2])
                 if self.ready is not None:
                     realtime = (self.inputs.sync or {}).get("TimingMode", LOCKSTEP) == REALTIME
                     if realtime or self._inputs_complete(self.ready) or now - self.ready_since > self.wait_s:

@@ -80,6 +80,19 @@ def stalls_at_most(n: int) -> Check:
     return check
 
 
+def no_command_waited_out() -> Check:
+    """No corner waited out its command window (``ecu.corner_process.COMMAND_WAIT_S``, half the plant's
+    stall timeout): every cycle it stepped had the supervisor's command, or its NO_COMMAND, in time."""
+    def check(run: RunResult, spec: str) -> list[str]:
+        problems = []
+        for path in sorted(run.out.glob("nodes/ECU_*.json")):
+            waited = (json.loads(path.read_text()).get("lockstep_inputs_missing") or {}).get("SUP_CMD_wait_timed_out")
+            if waited:
+                problems.append(f"{path.stem} waited out the supervisor's command {waited} time(s)")
+        return problems
+    return check
+
+
 def completed() -> Check:
     def check(run: RunResult, spec: str) -> list[str]:
         summary = run.out / "nodes" / "PLANT.json"
@@ -263,20 +276,25 @@ def matrix() -> list[MatrixRun]:
         MatrixRun("sensor-frames", (*FAULT_FREE, "--duration", "3.5"), (
             Case("crc:PLANT_SENSORS_FL@0.5+0.05", "damaged sensor frames: rejected by every receiver; no corner "
                  "can compute those cycles (each needs all four), so each answers them with 0 A "
-                 "(PASSIVE_FALLBACK, the cycle's counter) and the plant does not stall",
+                 "(PASSIVE_FALLBACK, the cycle's counter) and the supervisor with SUP_CMD NO_COMMAND; the plant "
+                 "does not stall",
                  (rejected("PLANT_SENSORS_FL", "crc_errors", CORNERS_AND_SUPERVISOR),
-                  reaction("CornerMode NOMINAL -> PASSIVE_FALLBACK"), ok)),
-            Case("skip:PLANT_SYNC:3@1.8+0.05", "a cycle marker 3 ahead: wrong sequence at every node, not "
-                 "believed; the bench recovers", (rejected("PLANT_SYNC", "wrong_sequence", ("ECU_FL", "SUPERVISOR")),
-                                                  ok)),
-            Case("flood:0x101:1000@2.4+0.3", "1 000 bad-CRC frames/s on PLANT_SENSORS_FL's ID (the issue's flood, "
+                  reaction("CornerMode NOMINAL -> PASSIVE_FALLBACK"), reaction("FtcState MONITORING -> NO_COMMAND"),
+                  ok)),
+            Case("flood:0x101:1000@1.2+0.3", "1 000 bad-CRC frames/s on PLANT_SENSORS_FL's ID (the issue's flood, "
                  "which had stalled the bench 11 times and isolated RL): rejected and counted; while the damaged "
                  "frames outnumber the genuine ones PLANT_SENSORS_FL's E2E state is INVALID at every receiver "
-                 "(intact frames not used, counted), so the corners answer those cycles with 0 A, no stall; "
-                 "VALID again after the flood; no false alarm",
+                 "(intact frames not used, counted), so the corners answer those cycles with 0 A and the "
+                 "supervisor with NO_COMMAND, no stall; a receiver that has had no intact frame for the E2E "
+                 "timeout takes the next one as at start (it may differ from the others: no corner waits out "
+                 "its command window then); VALID again after the flood; no false alarm",
                  (rejected("PLANT_SENSORS_FL", "crc_errors", CORNERS_AND_SUPERVISOR),
                   counted("PLANT_SENSORS_FL", ("invalid_entries",), CORNERS_AND_SUPERVISOR), ok)),
-        ), run_checks=(completed(), stalls_at_most(1))),  # (the cycle markers' skip may stall once)
+            Case("skip:PLANT_SYNC:3@2.2+0.05", "a cycle marker 3 ahead: wrong sequence at every node, not "
+                 "believed; the bench recovers (after one stall the plant runs on without the corners, 0 A, until "
+                 "their answers catch up with it: 14-200 cycles on this machine, so the last case of its run)",
+                 (rejected("PLANT_SYNC", "wrong_sequence", ("ECU_FL", "SUPERVISOR")), ok)),
+        ), run_checks=(completed(), stalls_at_most(1), no_command_waited_out())),  # (the markers' skip may stall once)
     ]
 
 

@@ -177,6 +177,40 @@ def test_a_lost_command_is_counted_and_not_waited_out():
     assert missing == [{"SUP_CMD": 1}] * 4 and not identical
 
 
+def test_cycles_whose_sensors_only_the_supervisor_rejected_are_answered_no_command_and_not_waited_out():
+    """Two FL sensor frames in a row damaged at the supervisor alone (receivers may judge one frame
+    differently: the E2E state machine's timeout is wall clock; on the fault matrix's bad-CRC flood
+    every corner waited out its 0.5 s command window in 2 of 17 runs): the supervisor answers those
+    cycles with SUP_CMD NO_COMMAND, the corners, who had the sensors, step them and the next one
+    without a command and without waiting it out, and the leak after them is isolated."""
+    nodes = Nodes()
+    supervisor = nodes.supervisor
+    fl_id = supervisor.shell.codec.info("PLANT_SENSORS_FL").frame_id
+    recv, seen = supervisor.shell.bus.recv, []
+
+    def damaging_recv(timeout=None):
+        frame = recv(timeout)
+        if frame is not None and frame.arbitration_id == fl_id:
+            seen.append(frame)
+            if len(seen) in (150, 151):  # before the leak (cycle 200)
+                frame = can.Message(arbitration_id=fl_id, is_extended_id=False,
+                                    data=bytes([frame.data[0] ^ 0xFF, *frame.data[1:]]))
+        return frame
+
+    supervisor.shell.bus.recv = damaging_recv
+    try:
+        plant, summary = run_plant(nodes, simulation())
+    finally:
+        nodes.stop()
+    assert summary["completed"] and summary["stalls"] == 0
+    assert supervisor.cycles_without_command == 2
+    assert supervisor.shell.monitor.per_message["PLANT_SENSORS_FL"].crc_errors == 2
+    for corner in nodes.corners.values():
+        assert corner.shell.monitor.per_message["PLANT_SENSORS_FL"].crc_errors == 0
+        assert corner.shell.lockstep_inputs_missing == {}  # NO_COMMAND is the cycle's command: none
+    assert CORNERS[supervisor.isolated_corner_raw - 1] == "FL"  # (IsolatedCorner 1..4 = FL..RR)
+
+
 def test_a_corner_that_has_not_heard_the_supervisor_yet_waits_for_its_command(monkeypatch):
     """Each corner joins the bus just after a supervisor heartbeat, and the plant starts as soon as
     it has heard the last one: at cycle 1 that corner had not heard the supervisor yet (its next
