@@ -256,8 +256,10 @@ def test_a_corner_takes_the_supervisor_as_present_until_it_has_had_time_to_hear_
     node = corner_process.CornerNode(corner_process.parse_args(["--corner", "FL", "--bus", "virtual:presence"]))
     try:
         assert node._supervisor_present()  # just joined, nothing heard: unknown, so waited for
-        node.joined_s -= node.supervisor_unknown_s
-        assert not node._supervisor_present()  # two heartbeat periods without one: absent
+        # two heartbeat periods (and a millisecond: exactly at the boundary the float subtraction
+        # rounds either way, by the clock's value) without one: absent
+        node.joined_s -= node.supervisor_unknown_s + 1e-3
+        assert not node._supervisor_present()
         node.shell.last_heard_s["SUPERVISOR"] = time.monotonic()
         assert node._supervisor_present()
     finally:
