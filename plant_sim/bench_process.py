@@ -9,6 +9,11 @@ DBC's second bus), TRUTH_SYNC with the cycle index and the truth frames; then
   at most ``--stall-timeout`` (x ``--timeout-scale``) of wall clock; a corner that misses it is reported (a stall) and
   not waited for again until a setpoint frame of it is heard (a restarted corner's heartbeat comes
   first, but it has not seen the current cycle's sensors: waiting for it then was a second stall);
+  while a corner is absent the plant runs no faster than real time (each cycle at least one
+  period of wall clock, taking what arrives meanwhile): sprinting through cycles it waited for no
+  one, it kept every corner's receive batches full, and a corner answers only once caught up
+  (``ecu.corner_process``), so none was heard again for 14-200 cycles after the fault matrix's
+  cycle-marker skip had stalled them all;
   a corner whose frame of cycle k came intact while its message's E2E state machine holds it
   back (INVALID after a burst of damaged frames, ``dbc.codec.RxMonitor``) is not waited for:
   0 A there, as at every other node, whose state machine saw the same frames;
@@ -107,8 +112,9 @@ class PlantNode:
                 raise TimeoutError(f"partners missing after {self.start_timeout_s:g} s: {', '.join(missing)}")
         return False
 
-    def _collect(self, k: int, deadline_s: float) -> np.ndarray:
-        """Setpoints (raw) of cycle k: received ones, else the latest valid one or 0."""
+    def _collect(self, k: int, deadline_s: float, pace_until_s: float | None = None) -> np.ndarray:
+        """Setpoints (raw) of cycle k: received ones, else the latest valid one or 0. In lockstep
+        with a corner absent, frames are taken until ``pace_until_s`` too (the cycle's real-time end)."""
         shell = self.shell
         counter = counter_of(k)
         got: dict[int, int] = {}
@@ -121,14 +127,16 @@ class PlantNode:
             if shell.stop_requested:
                 break
             remaining = deadline_s - now
+            if not (waiting and remaining > 0):  # pacing while a corner is absent (class docstring)
+                remaining = pace_until_s - now if lockstep and self.absent and pace_until_s is not None else 0.0
             # nothing (more) to wait for, or the deadline passed: still take what has arrived (a late
             # setpoint, a corner rejoining), so that "latest before the sync" is the same for every node
-            if waiting and remaining > 0:
+            if remaining > 0:
                 result = shell.receive(min(remaining, 0.05), intact=True)
             else:
                 result = shell.receive(0.0, intact=True, now_s=now)
             now = shell.clock_s
-            if result is None and (not waiting or remaining <= 0):
+            if result is None and remaining <= 0:
                 break
             shell.heartbeat_if_due(now)
             if result is None or not result.info.name.startswith("ECU_") or not result.info.name.endswith("_OUT"):
@@ -193,9 +201,12 @@ class PlantNode:
                     for name, signals in truth_frames(sample.truth).items():
                         shell.send(name, signals, raw=False)
                 shell.heartbeat_if_due()
-            deadline = (started + (k + 1) * self.period_s if self.mode == REALTIME
-                        else time.monotonic() + self.stall_timeout_s)
-            setpoints = self._collect(k, deadline)
+            if self.mode == REALTIME:
+                deadline, pace_until = started + (k + 1) * self.period_s, None
+            else:  # (the pace matters only while a corner is absent)
+                sent_s = time.monotonic()
+                deadline, pace_until = sent_s + self.stall_timeout_s, sent_s + self.period_s
+            setpoints = self._collect(k, deadline, pace_until)
             self.setpoint_log[k] = setpoints
             state, sample = sim.step(state, setpoints * self.current_lsb_a)
             k += 1

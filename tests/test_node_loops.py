@@ -313,6 +313,29 @@ def test_a_corner_that_stops_is_a_stall_then_passive_and_a_restarted_one_is_hear
     assert nodes.supervisor.state.isolation.isolated is None
 
 
+def test_while_a_corner_is_absent_the_lockstep_plant_runs_no_faster_than_real_time():
+    """Every corner stopped at cycle 100 of 300: a stall, then the plant takes at least a period
+    of wall clock per cycle (sprinting, it kept every corner's receive batches full: after the fault
+    matrix's cycle-marker skip none was heard again for 14-200 cycles; 11, the skip's own, since)."""
+    nodes = Nodes()
+    sim = simulation(1.5, LeakFault())
+    plant = make_plant(nodes, sim, stall_timeout_s=0.2)
+    marks = {}
+
+    def stop_every_corner():
+        wait_for(lambda: plant.cycle >= 100)
+        for corner in CORNERS:
+            nodes.corners[corner].shell.stop_requested = True
+        wait_for(lambda: plant.absent == set(range(4)))  # (after one stall or two: they stop a cycle apart)
+        marks["stall"], marks["stall_s"] = plant.cycle, time.monotonic()
+
+    plant, summary = run_plant_meanwhile(nodes, sim, plant, stop_every_corner)
+    assert summary["completed"] and 1 <= summary["stalls"] <= 2 and plant.absent == set(range(4))
+    after_s = time.monotonic() - marks["stall_s"]
+    assert after_s >= (sim.n_periods - marks["stall"] - 1) * plant.period_s
+    assert not plant.setpoint_log[marks["stall"] + 1:].any()  # 0 A (passive) there
+
+
 def _rogue_frames(codec, cycle):
     """Frames a second client puts on the bus at plant cycle ``cycle``: each has a valid CRC, but a
     counter out of sequence, the wrong length or a value outside the DBC's range."""
