@@ -8,9 +8,9 @@ at cycle k+1. In lockstep it waits (at most ``WAIT_S``) for the setpoints of k-1
 are present (an output frame within ``PRESENCE_S``); in real time it uses the latest it has. Both
 windows are wall-clock time, x ``--timeout-scale`` on a slow host. A cycle whose sensor frames stay
 incomplete because one of them was rejected (``ecu.bus_inputs``) is answered after ``SENSOR_WAIT_S``
-(or at once when a later cycle's sensors come first) with SUP_CMD NO_COMMAND (CompForce 0, the isolation so far; counted, ``cycles_without_command``):
-the FDI and the allocation do not step it, and a corner that had that cycle's sensors does not wait
-for a command the supervisor cannot compute.
+(or at once when a later cycle's sensors come first) with SUP_CMD NO_COMMAND (CompForce 0, the
+isolation so far; counted, ``cycles_without_command``): the FDI and the allocation do not step it,
+and a corner that had that cycle's sensors does not wait for a command the supervisor cannot compute.
 Started alone it sends nothing but its heartbeat (no command = no compensation at the corners).
 """
 

@@ -291,8 +291,8 @@ def matrix() -> list[MatrixRun]:
                  (rejected("PLANT_SENSORS_FL", "crc_errors", CORNERS_AND_SUPERVISOR),
                   counted("PLANT_SENSORS_FL", ("invalid_entries",), CORNERS_AND_SUPERVISOR), ok)),
             Case("skip:PLANT_SYNC:3@2.2+0.05", "a cycle marker 3 ahead: wrong sequence at every node, not "
-                 "believed; the bench recovers (after one stall the plant runs on without the corners, 0 A, until "
-                 "their answers catch up with it: 14-200 cycles on this machine, so the last case of its run)",
+                 "believed; the bench recovers (after one stall the plant runs the corners at 0 A until it hears them "
+                 "again: 11 cycles on this machine; the last case of its run)",
                  (rejected("PLANT_SYNC", "wrong_sequence", ("ECU_FL", "SUPERVISOR")), ok)),
         ), run_checks=(completed(), stalls_at_most(1), no_command_waited_out())),  # (the markers' skip may stall once)
     ]
