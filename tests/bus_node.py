@@ -1,6 +1,7 @@
 """A test node on a bus (run as a subprocess by the bus tests).
 
-    python tests/bus_node.py exchange SPEC NODE_INDEX N_NODES N_FRAMES START_EPOCH OUT.json
+    python tests/bus_node.py exchange SPEC NODE_INDEX N_NODES N_FRAMES OUT.json
+        (prints READY once on the bus, sends after a line on stdin: the test's start barrier)
     python tests/bus_node.py block SPEC      (blocks in recv; reports how it ended)
 """
 
@@ -16,10 +17,11 @@ from dbc.embedded_bus import EmbeddedBusDown
 BASE_ID = 0x600
 
 
-def exchange(spec, index, n_nodes, n_frames, start_epoch, out_path):
-    bus = open_bus(spec)
+def exchange(spec, index, n_nodes, n_frames, out_path):
+    bus = open_bus(spec)  # returns once the hub has this node's hello: every later frame reaches it
     received = {str(i): [] for i in range(n_nodes) if i != index}
-    time.sleep(max(0.0, start_epoch - time.time()))
+    print("READY", flush=True)
+    sys.stdin.readline()  # every node is on the bus before any sends (a start time could come first)
     expected = (n_nodes - 1) * n_frames
     sent = 0
     count = 0
@@ -57,8 +59,7 @@ def block(spec):
 if __name__ == "__main__":
     try:
         if sys.argv[1] == "exchange":
-            exchange(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5]),
-                     float(sys.argv[6]), sys.argv[7])
+            exchange(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5]), sys.argv[6])
         else:
             block(sys.argv[2])
     except BusError as exc:

@@ -36,10 +36,15 @@ def embedded_server():
 
 def test_six_processes_each_receive_every_other_frame_in_sender_order(embedded_server, tmp_path):
     n_nodes, n_frames = 6, 300
-    start = time.time() + 2.0
     procs = [subprocess.Popen([sys.executable, NODE, "exchange", f"embedded:{embedded_server.url}",
-                               str(i), str(n_nodes), str(n_frames), str(start),
-                               str(tmp_path / f"node{i}.json")]) for i in range(n_nodes)]
+                               str(i), str(n_nodes), str(n_frames), str(tmp_path / f"node{i}.json")],
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+             for i in range(n_nodes)]
+    for proc in procs:  # a barrier, not a start time: six interpreters starting on two cores took > 2 s
+        assert proc.stdout.readline().strip() == "READY"
+    for proc in procs:
+        proc.stdin.write("GO\n")
+        proc.stdin.close()
     for proc in procs:
         assert proc.wait(60) == 0
     for i in range(n_nodes):
