@@ -36,6 +36,67 @@ def sensor_rejections(monitor) -> int:
     return sum(counts[m].errors + counts[m].not_valid_state for m in SENSOR_MESSAGES if m in counts)
 
 
+class SensorCycleTracker:
+    """Which plant cycle's sensor frames a node (corner or supervisor) is gathering: complete
+    (``ready``, to be stepped) or incomplete (``partial``), the last cycle answered, and whether an
+    incomplete one is overdue, i.e. to be answered without its sensors (module docstring): a sensor
+    frame rejected since the last cycle answered, and ``wait_s`` passed since the cycle's first frame.
+
+    Cycles are told apart by ``CycleInputs.sensor_cycles`` (the counter wraps every 16 cycles).
+    One copy of the bookkeeping for both shells; what each answers (0 A, NO_COMMAND) stays theirs."""
+
+    def __init__(self, monitor, wait_s: float):
+        self.monitor, self.wait_s = monitor, wait_s
+        self.ready: int | None = None  # counter of a cycle whose sensors are complete, not yet stepped
+        self.ready_cycle = 0  # its sensor_cycles
+        self.ready_since = 0.0  # when it became complete
+        self.partial: tuple[int, float, int] | None = None  # (counter, since, cycle) of incomplete sensors
+        self.answered: int | None = None  # sensor_cycles of the last cycle answered (stepped or not)
+        self.rejected_at_answer = 0  # sensor frames rejected when the last cycle was answered
+        self.superseded: tuple[int, float, int] | None = None  # the partial cycle the last "new" frame replaced
+
+    def frame(self, counter: int | None, cycle: int, complete: bool, now_s: float) -> str | None:
+        """A received frame (``CycleInputs.add``'s counter, None if not a sensor frame; ``cycle``
+        its sensor_cycles; ``complete``: its cycle's four sensor frames are in): "ready" if it
+        completed its cycle (now ``ready``), "new" if it began an incomplete one (``partial``; the
+        one before, if any, returned by ``superseded``), else None (not a sensor frame, or of a
+        cycle answered or already partial)."""
+        self.superseded = None
+        if counter is None or cycle == self.answered:
+            return None
+        if complete:
+            self.ready, self.ready_cycle, self.ready_since, self.partial = counter, cycle, now_s, None
+            return "ready"
+        if self.partial is None or self.partial[2] != cycle:
+            self.superseded, self.partial = self.partial, (counter, now_s, cycle)
+            return "new"
+        return None
+
+    def rejected_since_answer(self) -> bool:
+        """A sensor frame rejected or held back since the last cycle was answered."""
+        return sensor_rejections(self.monitor) > self.rejected_at_answer
+
+    def overdue(self, now_s: float) -> bool:
+        """No cycle ready, and the partial one's sensors will not come: rejected, waited ``wait_s``."""
+        return (self.ready is None and self.partial is not None and now_s - self.partial[1] > self.wait_s
+                and self.rejected_since_answer())
+
+    def take_ready(self) -> int:
+        """The ready cycle's counter, now answered (the rejections so far counted as before it)."""
+        counter, self.ready = self.ready, None
+        self.mark_answered(self.ready_cycle)
+        return counter
+
+    def mark_answered(self, cycle: int, count_rejections: bool = True) -> None:
+        """Cycle ``cycle`` answered (stepped, or without its sensors); ``count_rejections`` False
+        leaves the rejection count where it was (a rejection may be of the next cycle's frame)."""
+        if self.partial is not None and self.partial[2] == cycle:
+            self.partial = None
+        self.answered = cycle
+        if count_rejections:
+            self.rejected_at_answer = sensor_rejections(self.monitor)
+
+
 class CycleInputs:
     """What a node has received, per counter value (the last 16 cycles)."""
 

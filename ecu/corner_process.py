@@ -38,7 +38,7 @@ import time
 
 from dbc.codec import CanCodec
 from ecu import generated_c, corner_ecu
-from ecu.bus_inputs import OUTPUT_MESSAGES, SENSOR_MESSAGES, SENSOR_WAIT_S, CycleInputs, previous, sensor_rejections
+from ecu.bus_inputs import OUTPUT_MESSAGES, SENSOR_MESSAGES, SENSOR_WAIT_S, CycleInputs, SensorCycleTracker, previous
 from ecu.calibration import CORNERS, CalibrationError, load_calibration
 from ecu.fdi_calibration import load_isolation_settings
 from dbc.node_runtime import (LOCKSTEP, RECEIVE_BATCH, REALTIME, RUN_FINISHED, STATE_DEGRADED, STATE_RUNNING,
@@ -111,13 +111,8 @@ class CornerNode:
         # a supervisor not heard since joining counts as present for two of its heartbeat periods
         self.supervisor_unknown_s = 2 * codec.info("HB_SUPERVISOR").cycle_time_s * scale
         self.inputs = CycleInputs()
-        self.ready: int | None = None  # counter of a cycle whose sensors are complete
-        self.ready_cycle = 0  # its CycleInputs.sensor_cycles (the counter wraps every 16 cycles)
-        self.ready_since = 0.0
-        self.partial: tuple[int, float, int] | None = None  # (counter, since, cycle) of incomplete sensors
-        self.answered: int | None = None  # CycleInputs.sensor_cycles of the last cycle answered
-        self.rejected_at_answer = 0  # sensor frames rejected when the last cycle was answered
-        self.commands_rejected_at_answer = 0  # SUP_CMD frames rejected then
+        self.sensor_tracker = SensorCycleTracker(self.shell.monitor, self.sensor_wait_s)  # ready / incomplete cycles
+        self.commands_rejected_at_answer = 0  # SUP_CMD frames rejected when the last cycle was answered
         self.commands_waited_out = False  # a command wait timed out; no more waiting until a SUP_CMD is heard
         self.longest_wait_s = 0.0  # lockstep: the longest wait for inputs of k-1 once the sensors of k were in
         self.has_run = False
@@ -202,14 +197,9 @@ class CornerNode:
         counts = self.shell.monitor.per_message.get("SUP_CMD")
         return 0 if counts is None else counts.errors + counts.not_valid_state
 
-    def _sensor_rejections(self) -> int:
-        """Sensor frames this node has rejected or held back (E2E) so far."""
-        return sensor_rejections(self.shell.monitor)
-
     def _answer_passive(self, counter: int, cycle: int) -> None:
         """The cycle's sensors will not be complete (one was rejected): 0 A for it, on the bus."""
-        self.partial, self.answered = None, cycle
-        self.rejected_at_answer = self._sensor_rejections()
+        self.sensor_tracker.mark_answered(cycle)
         self.commands_rejected_at_answer = self._command_rejections()
         self._send(corner_ecu.passive_output(), counter)
         self.inputs.sent_setpoint(self.index, 0)
@@ -221,7 +211,7 @@ class CornerNode:
                                         "ResidualNorm": out.residual_norm_raw}, cycle=counter)
 
     def loop(self) -> int:
-        shell = self.shell
+        shell, tracker = self.shell, self.sensor_tracker
         try:
             while not shell.stop_requested:
                 shell.heartbeat_if_due(self.now_s)
@@ -231,31 +221,23 @@ class CornerNode:
                     if result.info.name == "SUP_CMD":
                         self.commands_waited_out = False
                     counter = self.inputs.add(result.info.name, result.signals)
-                    cycle = self.inputs.sensor_cycles  # of this frame (a sensor frame's counter wraps)
-                    if counter is None or cycle == self.answered:
-                        continue
-                    if self.inputs.sensors_complete(counter):  # a stale ready one is dropped
-                        self.ready, self.ready_cycle, self.ready_since = counter, cycle, now
-                        self.partial = None
-                    elif self.partial is None or self.partial[2] != cycle:
-                        self.partial = (counter, now, cycle)
+                    # (a sensor frame's counter wraps: sensor_cycles tells its cycle; a stale ready one is dropped)
+                    tracker.frame(counter, self.inputs.sensor_cycles,
+                                  counter is not None and self.inputs.sensors_complete(counter), now)
                 if len(batch) >= RECEIVE_BATCH:
                     continue  # more is queued (frozen, or fallen behind): answer once caught up, not stale cycles
-                if (self.ready is None and self.partial is not None and self.has_run
-                        and now - self.partial[1] > self.sensor_wait_s
-                        and self._sensor_rejections() > self.rejected_at_answer):
-                    self._answer_passive(self.partial[0], self.partial[2])
-                if self.ready is not None:
+                if self.has_run and tracker.overdue(now):
+                    self._answer_passive(tracker.partial[0], tracker.partial[2])
+                if tracker.ready is not None:
                     realtime = (self.inputs.sync or {}).get("TimingMode", LOCKSTEP) == REALTIME
-                    waited = now - self.ready_since
-                    if realtime or self._inputs_complete(self.ready, waited > self.wait_s) or waited > self.command_wait_s:
+                    waited = now - tracker.ready_since
+                    if realtime or self._inputs_complete(tracker.ready, waited > self.wait_s) or waited > self.command_wait_s:
                         if not realtime:
-                            self._count_missing_inputs(self.ready)
+                            self._count_missing_inputs(tracker.ready)
                             if self.has_run and waited > self.longest_wait_s:
                                 self.longest_wait_s = waited
                                 shell.extra_summary["longest_lockstep_wait_s"] = round(waited, 4)
-                        counter, self.ready = self.ready, None
-                        self.answered, self.rejected_at_answer = self.ready_cycle, self._sensor_rejections()
+                        counter = tracker.take_ready()
                         self.commands_rejected_at_answer = self._command_rejections()
                         self._step(counter)
                 elif self.has_run and self._plant_gone() and not self._run_finished():

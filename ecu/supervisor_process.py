@@ -21,8 +21,8 @@ import time
 
 from dbc.codec import CanCodec
 from ecu import generated_c, supervisor_ecu
-from ecu.bus_inputs import (SENSOR_MESSAGES, SENSOR_WAIT_S, OUTPUT_MESSAGES, CycleInputs, previous,
-                            sensor_rejections)
+from ecu.bus_inputs import (SENSOR_MESSAGES, SENSOR_WAIT_S, OUTPUT_MESSAGES, CycleInputs, SensorCycleTracker,
+                            previous)
 from ecu.calibration import CORNERS, CalibrationError, load_calibration
 from ecu.fdi_calibration import FdiCalibrationError, load_isolation_settings
 from ecu.corner_ecu import CONTROLLERS, FTC_NO_COMMAND
@@ -87,14 +87,10 @@ class SupervisorNode:
         self.shell.extra_summary["impl"] = args.impl
         self.inputs = CycleInputs()
         self.period_s = self.shell.codec.info("PLANT_SYNC").cycle_time_s
-        self.ready: int | None = None
-        self.ready_since = 0.0
         self.now_s = time.monotonic()  # the clock of the loop's pass (``NodeShell.clock_s``)
         self.cycles = 0  # cycles stepped since start (labels the isolation time if no sync is seen)
         self.previous_setpoints = None
-        self.partial: tuple[int, float, int] | None = None  # (counter, since, cycle) of incomplete sensors
-        self.answered_without: int | None = None  # CycleInputs.sensor_cycles of the last NO_COMMAND cycle
-        self.rejected_at_answer = 0  # sensor frames rejected when the last cycle was answered
+        self.sensor_tracker = SensorCycleTracker(self.shell.monitor, self.sensor_wait_s)  # ready / incomplete cycles
         self.isolated_corner_raw = 0  # IsolatedCorner of the last command sent
         self.cycles_without_command = 0
 
@@ -118,17 +114,13 @@ class SupervisorNode:
         signals = {"FtcState": c.ftc_state, "IsolatedCorner": c.isolated_corner}
         signals.update({f"CompForce{name}": c.compensation_force_raw[i] for i, name in enumerate(CORNERS)})
         self.shell.send("SUP_CMD", signals, cycle=counter)
-        self.isolated_corner_raw, self.rejected_at_answer = c.isolated_corner, sensor_rejections(self.shell.monitor)
+        self.isolated_corner_raw = c.isolated_corner
         self.cycles += 1
         self.shell.state = STATE_RUNNING if valid.all() or self.cycles == 1 else STATE_DEGRADED
 
-    def _sensors_rejected(self) -> bool:
-        """A sensor frame rejected since the last cycle answered (none before the first stepped)."""
-        return self.cycles > 0 and sensor_rejections(self.shell.monitor) > self.rejected_at_answer
-
-    def _answer_without_command(self, counter: int, cycle: int) -> None:
+    def _answer_without_command(self, counter: int, cycle: int, count_rejections: bool = True) -> None:
         """The cycle's sensors will not be complete (one was rejected): SUP_CMD NO_COMMAND for it."""
-        self.partial, self.answered_without = None, cycle
+        self.sensor_tracker.mark_answered(cycle, count_rejections)
         signals = {"FtcState": FTC_NO_COMMAND, "IsolatedCorner": self.isolated_corner_raw}
         signals.update({f"CompForce{name}": 0 for name in CORNERS})
         self.shell.send("SUP_CMD", signals, cycle=counter)
@@ -137,7 +129,7 @@ class SupervisorNode:
         self.shell.state = STATE_DEGRADED
 
     def loop(self) -> int:
-        shell = self.shell
+        shell, tracker = self.shell, self.sensor_tracker
         try:
             while not shell.stop_requested:
                 shell.heartbeat_if_due(self.now_s)
@@ -147,31 +139,25 @@ class SupervisorNode:
                     name = result.info.name
                     counter = self.inputs.add(name, result.signals)
                     cycle = self.inputs.sensor_cycles  # of this frame (a sensor frame's counter wraps)
-                    if counter is not None and cycle != self.answered_without:
-                        if self.inputs.sensors_complete(counter):
-                            if self.ready is not None:  # every cycle gets its command, in order (corners wait for it)
-                                self._step(self.ready)
-                            self.ready, self.ready_since, self.partial = counter, now, None
-                        elif self.partial is None or self.partial[2] != cycle:
-                            if self.partial is not None and self._sensors_rejected():
-                                # the plant has gone on: it stays incomplete (the rejection may be of the new
-                                # cycle's first frame already, so the count is not taken as answered)
-                                self._answer_without_command(*self.partial[::2])
-                            self.partial = (counter, now, cycle)
+                    complete = counter is not None and self.inputs.sensors_complete(counter)
+                    if complete and cycle != tracker.answered and tracker.ready is not None:
+                        self._step(tracker.take_ready())  # every cycle gets its command, in order (corners wait for it)
+                    if (tracker.frame(counter, cycle, complete, now) == "new" and tracker.superseded is not None
+                            and self.cycles > 0 and tracker.rejected_since_answer()):
+                        # the plant has gone on: it stays incomplete (the rejection may be of the new
+                        # cycle's first frame already, so the count is not taken as answered)
+                        self._answer_without_command(*tracker.superseded[::2], count_rejections=False)
                     if name == "PLANT_SYNC" and result.signals.get("RunState") == RUN_IDLE:
                         self.cycles = 0  # a new run (IDLE before the first cycle)
-                if (self.ready is None and self.partial is not None and now - self.partial[1] > self.sensor_wait_s
-                        and self._sensors_rejected()):
-                    self.rejected_at_answer = sensor_rejections(shell.monitor)
-                    self._answer_without_command(*self.partial[::2])
-                if self.ready is not None:
+                if self.cycles > 0 and tracker.overdue(now):  # (none before the first cycle stepped)
+                    self._answer_without_command(*tracker.partial[::2])
+                if tracker.ready is not None:
                     realtime = (self.inputs.sync or {}).get("TimingMode", LOCKSTEP) == REALTIME
-                    if realtime or self._inputs_complete(self.ready) or now - self.ready_since > self.wait_s:
-                        if not realtime and self.cycles > 0 and not self._inputs_complete(self.ready):
+                    if realtime or self._inputs_complete(tracker.ready) or now - tracker.ready_since > self.wait_s:
+                        if not realtime and self.cycles > 0 and not self._inputs_complete(tracker.ready):
                             shell.input_missing("ECU_OUT")  # (none before its first cycle)
-                        counter, self.ready = self.ready, None
-                        self._step(counter)
-                if self.ready is None and shell.partner_timed_out("PLANT", now):
+                        self._step(tracker.take_ready())
+                if tracker.ready is None and shell.partner_timed_out("PLANT", now):
                     shell.state = STATE_WAITING
         finally:
             shell.close(self.summary_path)

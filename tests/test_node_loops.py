@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 from cantools.autosar.end_to_end import compute_profile2_crc
 
-from dbc.codec import CanCodec
+from dbc.codec import CanCodec, RxCounts, RxMonitor
 from dbc.node_runtime import RECEIVE_BATCH, STATE_DEGRADED
 from ecu import generated_c, corner_process, supervisor_process
+from ecu.bus_inputs import SensorCycleTracker
 from ecu.calibration import CORNERS, load_calibration
 from ecu.fdi_calibration import load_isolation_settings
 from hil.scenario import InProcessBench
@@ -209,6 +210,35 @@ def test_cycles_whose_sensors_only_the_supervisor_rejected_are_answered_no_comma
         assert corner.shell.monitor.per_message["PLANT_SENSORS_FL"].crc_errors == 0
         assert corner.shell.lockstep_inputs_missing == {}  # NO_COMMAND is the cycle's command: none
     assert CORNERS[supervisor.isolated_corner_raw - 1] == "FL"  # (IsolatedCorner 1..4 = FL..RR)
+
+
+def test_the_sensor_cycle_tracker_answers_an_incomplete_cycle_only_after_a_rejection_and_its_wait():
+    """The one copy of the corner's and the supervisor's bookkeeping (``SensorCycleTracker``): a
+    cycle is overdue only with a sensor frame rejected since the last answer and ``wait_s`` passed;
+    an answered cycle's late frames are ignored; a cycle begun replaces (and reports) the one before."""
+    monitor = RxMonitor(CanCodec())
+    tracker = SensorCycleTracker(monitor, wait_s=0.05)
+
+    def reject_one():
+        monitor.per_message.setdefault("PLANT_SENSORS_RR", RxCounts()).crc_errors += 1
+
+    assert tracker.frame(None, 0, False, 0.0) is None  # not a sensor frame
+    assert tracker.frame(3, 1, False, 0.0) == "new" and tracker.superseded is None
+    assert tracker.frame(3, 1, False, 0.001) is None  # the same cycle's second frame
+    assert not tracker.overdue(1.0)  # incomplete, but nothing rejected: the rest may yet come
+    reject_one()
+    assert not tracker.overdue(0.04) and tracker.overdue(0.051)
+    tracker.mark_answered(tracker.partial[2])
+    assert tracker.partial is None and not tracker.rejected_since_answer()
+    assert tracker.frame(3, 1, True, 0.06) is None  # its late last frame: the cycle was answered
+    assert tracker.ready is None
+    assert tracker.frame(4, 2, True, 0.07) == "ready" and (tracker.ready, tracker.ready_since) == (4, 0.07)
+    assert tracker.frame(5, 3, False, 0.08) == "new"  # the next cycle begins while 4 waits for its inputs
+    assert tracker.take_ready() == 4 and tracker.answered == 2 and tracker.partial[:2] == (5, 0.08)
+    reject_one()
+    assert tracker.frame(6, 4, False, 0.09) == "new" and tracker.superseded == (5, 0.08, 3)
+    tracker.mark_answered(3, count_rejections=False)  # (the rejection may be of cycle 4's frame)
+    assert tracker.partial == (6, 0.09, 4) and tracker.rejected_since_answer()
 
 
 def test_a_corner_that_has_not_heard_the_supervisor_yet_waits_for_its_command(monkeypatch):
