@@ -98,8 +98,16 @@ def test_lockstep_in_threads_is_the_in_process_bench_frame_for_frame():
         nodes.stop()
     assert summary["completed"] and summary["stalls"] == 0
     reference = InProcessBench(load_calibration(), CanCodec(), load_isolation_settings(), "ftc").run(simulation())
-    n = simulation().n_periods
-    assert np.array_equal(plant.setpoint_log, reference.setpoints_raw[:n])
+    expected = reference.setpoints_raw[:simulation().n_periods]
+    differ = np.flatnonzero((plant.setpoint_log != expected).any(axis=1))
+    # (failed once in session 22, not reproduced since in 40 runs beside a busy loop: the plant applied
+    # 0 A at cycles 1-2 at every corner; what the nodes saw is in the message, for the next time)
+    corners = nodes.corners.values()
+    assert differ.size == 0, (
+        f"cycles {differ[:8].tolist()} differ: on the bus {plant.setpoint_log[differ[:3]].tolist()}, in process "
+        f"{expected[differ[:3]].tolist()}; plant E2E {summary['e2e_by_message']}, rtf {summary['rtf']:.2f}; corners' "
+        f"missing inputs {[c.shell.lockstep_inputs_missing for c in corners]}, E2E counts other than ok "
+        f"{[{k: v for k, v in c.shell.monitor.counts.as_dict().items() if v and k != 'ok'} for c in corners]}")
     assert reference.isolated_corner == "FL"
 
 
