@@ -40,13 +40,19 @@ def test_six_processes_each_receive_every_other_frame_in_sender_order(embedded_s
                                str(i), str(n_nodes), str(n_frames), str(tmp_path / f"node{i}.json")],
                               stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
              for i in range(n_nodes)]
-    for proc in procs:  # a barrier, not a start time: six interpreters starting on two cores took > 2 s
-        assert proc.stdout.readline().strip() == "READY"
-    for proc in procs:
-        proc.stdin.write("GO\n")
-        proc.stdin.close()
-    for proc in procs:
-        assert proc.wait(60) == 0
+    try:
+        for proc in procs:  # a barrier, not a start time: six interpreters starting on two cores took > 2 s
+            assert proc.stdout.readline().strip() == "READY"
+        for proc in procs:
+            proc.stdin.write("GO\n")
+            proc.stdin.close()
+        for proc in procs:
+            assert proc.wait(60) == 0
+    finally:  # (a node that failed to join leaves the others waiting at the barrier)
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
     for i in range(n_nodes):
         received = json.loads((tmp_path / f"node{i}.json").read_text())
         assert set(received) == {str(j) for j in range(n_nodes) if j != i}
