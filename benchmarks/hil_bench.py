@@ -1,6 +1,8 @@
 """HIL bench figures (prints, asserts nothing): ``python benchmarks/hil_bench.py [--quick]``.
 
-1. Lockstep on the embedded bus, T1 with the FL leak (20 s): real-time factor and frames/s.
+1. Lockstep on the embedded bus, T1 with the FL leak (20 s): real-time factor and frames/s, and
+   each node's CPU per cycle on the bus (its thread's user + system time from joining the bus to
+   leaving it, start-up excluded: ``cpu_on_bus_s`` in its summary).
 2. The same hub's raw rate: six processes each sending as fast as they can and receiving every
    other's frames (frames on the bus per second), measured right after run 1; the ratio of the
    bench's frame rate to that raw rate.
@@ -28,16 +30,18 @@ import can  # noqa: E402
 
 from benchmark_args import parser_for  # noqa: E402
 from dbc.bus import open_bus  # noqa: E402
+from dbc.codec import SYNC_MESSAGE, CanCodec  # noqa: E402
 from dbc.embedded_bus import EmbeddedBusProcess  # noqa: E402
 
 N_NODES, N_FRAMES = 6, 4000
 
 
-def node(url: str, index: int, start_at: float, out: str) -> None:
-    bus = open_bus(f"embedded:{url}")
+def node(url: str, index: int, out: str) -> None:
+    bus = open_bus(f"embedded:{url}")  # returns once the hub has the hello: every later frame reaches it
     expected = (N_NODES - 1) * N_FRAMES
     got = sent = 0
-    time.sleep(max(0.0, start_at - time.time()))
+    print("READY", flush=True)
+    sys.stdin.readline()  # the start barrier (raw_rate)
     started = time.perf_counter()
     while sent < N_FRAMES or got < expected:
         if sent < N_FRAMES:
@@ -59,10 +63,16 @@ def node(url: str, index: int, start_at: float, out: str) -> None:
 
 
 def raw_rate(url: str, tmp: Path) -> float:
-    """Frames/s on the hub with N_NODES processes sending N_FRAMES each and receiving all others'."""
-    start_at = time.time() + 2.0
-    procs = [subprocess.Popen([sys.executable, __file__, "--node", url, str(i), str(start_at), str(tmp / f"n{i}.json")])
-             for i in range(N_NODES)]
+    """Frames/s on the hub with N_NODES processes sending N_FRAMES each and receiving all others'.
+    They start together once all have joined (a start time 2 s ahead, as before, was too short for
+    six interpreters starting on two cores: a late node missed the first frames)."""
+    procs = [subprocess.Popen([sys.executable, __file__, "--node", url, str(i), str(tmp / f"n{i}.json")],
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True) for i in range(N_NODES)]
+    for p in procs:
+        p.stdout.readline()
+    for p in procs:
+        p.stdin.write("GO\n")
+        p.stdin.close()
     for p in procs:
         p.wait(300)
     results = [json.loads((tmp / f"n{i}.json").read_text()) for i in range(N_NODES)]
@@ -81,6 +91,21 @@ def hil_run(bus: str, out: Path, *flags: str) -> dict:
     return json.loads((out / "metrics.json").read_text())
 
 
+def print_node_cpu(nodes_dir: Path, sim_s: float, period_s: float, rtf: float) -> None:
+    """Each node's CPU per plant cycle on the bus, and their sum against what two cores give a cycle."""
+    cycles = sim_s / period_s
+    per_cycle_ms = {}
+    for path in sorted(nodes_dir.glob("*.json")):
+        cpu_s = json.loads(path.read_text()).get("cpu_on_bus_s")
+        if cpu_s is not None:
+            per_cycle_ms[path.stem] = 1e3 * cpu_s / cycles
+    if per_cycle_ms:
+        wall_ms = 1e3 * sim_s / cycles / rtf
+        print("  CPU per cycle on the bus, ms: " + ", ".join(f"{k} {v:.3f}" for k, v in per_cycle_ms.items())
+              + f"; the {len(per_cycle_ms)} nodes {sum(per_cycle_ms.values()):.2f} ms of the {2 * wall_ms:.2f} ms "
+              f"two cores have in a {wall_ms:.2f} ms cycle (the rest: the hub, the logger, the MCAP follower)")
+
+
 def main(argv=None) -> int:
     parser = parser_for(__doc__)
     parser.add_argument("--quick", action="store_true", help="shorter runs (T1 6 s, real time 10 s)")
@@ -89,6 +114,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     quick, bus = args.quick, args.bus
     t1_s, rt_s = ("6", "10") if quick else ("20", "60")
+    period_s = CanCodec().info(SYNC_MESSAGE).cycle_time_s  # the plant's cycle
     with tempfile.TemporaryDirectory() as tmp_dir, \
             (contextlib.nullcontext() if bus else EmbeddedBusProcess(0)) as server:
         tmp = Path(tmp_dir)
@@ -98,16 +124,18 @@ def main(argv=None) -> int:
         print(f"lockstep, {spec}, T1 {t1_s} s: RTF {m['rtf']:.2f}x (goal >= 2), {m['frames_logged']} frames, "
               f"{bench_rate:.0f} frames/s on the bus, stalls {m['stalls']}, lost {m['frames_lost']}, "
               f"E2E errors {m['e2e_errors']}")
+        print_node_cpu(tmp / "t1" / "nodes", float(t1_s), period_s, m["rtf"])
         if not bus:
             raw = raw_rate(server.url, tmp)
             print(f"embedded bus raw rate, {N_NODES} processes: {raw:.0f} frames/s; bench/raw ratio "
                   f"{bench_rate / raw:.2f} (goal >= 0.5)")
         r = hil_run(spec, tmp / "rt", "--road", "iso8608:C", "--duration", rt_s, "--fault-corner", "FL",
                     "--alpha", "0.2", "--fault-time", "10" if not quick else "5", "--mode", "realtime")
-        cycles = round(float(rt_s) / 0.005)
-        print(f"real time, {spec}, 200 Hz, {rt_s} s: deadline misses {r['deadline_misses']} of {4 * cycles} corner "
-              f"setpoints, jitter p50 {r['jitter_p50_ms']:.3f} ms, p99 {r['jitter_p99_ms']:.3f} ms, RTF {r['rtf']:.3f}, "
-              f"isolated {r['isolated_corner']} at {r['isolation_time_s']}")
+        cycles = round(float(rt_s) / period_s)
+        print(f"real time, {spec}, {1 / period_s:.0f} Hz, {rt_s} s: deadline misses {r['deadline_misses']} of "
+              f"{4 * cycles} corner setpoints, jitter p50 {r['jitter_p50_ms']:.3f} ms, "
+              f"p99 {r['jitter_p99_ms']:.3f} ms, RTF {r['rtf']:.3f}, isolated {r['isolated_corner']} at "
+              f"{r['isolation_time_s']}")
         print(f"measured bus load (real-time log): {r['bus_load_percent']:.2f} % worst case, "
               f"{r['bus_load_unstuffed_percent']:.2f} % unstuffed (goal <= 50 %); lockstep log: "
               f"{m['bus_load_percent']:.2f} %")
@@ -116,6 +144,6 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == "--node":
-        node(sys.argv[2], int(sys.argv[3]), float(sys.argv[4]), sys.argv[5])
+        node(sys.argv[2], int(sys.argv[3]), sys.argv[4])
         sys.exit(0)
     sys.exit(main())

@@ -198,6 +198,7 @@ class NodeShell:
         self.stop_requested = False
         self.last_heard_s: dict[str, float] = {}
         self.clock_s = time.monotonic()  # the clock as the last receive read it (``receive``)
+        self._cpu_at_join_s = time.thread_time()  # this node's thread: start-up (imports, kernels) excluded
         if threading.current_thread() is threading.main_thread():  # (a node in a thread is stopped by its owner)
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, self._on_signal)
@@ -366,13 +367,19 @@ class NodeShell:
                                    if c.as_dict()["errors"] or c.lost_frames or c.resyncs or c.timeouts}}
 
     def summary(self) -> dict:
-        data = {"node": self.node, "frames_sent": self.frames_sent, **self.e2e_summary()}
+        data = {"node": self.node, "frames_sent": self.frames_sent, **self.e2e_summary(),
+                "cpu_on_bus_s": self.cpu_on_bus_s()}
         if self.tx_faults:
             data["frames_injected"] = self.tx_faults.applied
         if self.lockstep_inputs_missing:
             data["lockstep_inputs_missing"] = dict(sorted(self.lockstep_inputs_missing.items()))
         data.update(self.extra_summary)
         return data
+
+    def cpu_on_bus_s(self) -> float:
+        """CPU time (user + system) of this node's thread since it joined the bus: its work on the
+        bench, without the start-up (imports, compiled kernels) before it."""
+        return round(time.thread_time() - self._cpu_at_join_s, 3)
 
     def input_missing(self, what: str) -> None:
         """Lockstep: the node steps a cycle without ``what`` of a partner that is present (lost, or

@@ -225,7 +225,7 @@ class PlantNode:
                 "jitter_max_ms": float(jitter.max() * 1e3) if jitter is not None else None,
                 "wall_s": wall_s, "sim_s": k * self.period_s,
                 "rtf": (k * self.period_s / wall_s) if wall_s > 0 else None,
-                **shell.e2e_summary()}
+                "cpu_on_bus_s": shell.cpu_on_bus_s(), **shell.e2e_summary()}
 
 
 def write_summary(path: str, data: dict) -> None:

@@ -66,6 +66,9 @@ def test_t2_over_the_bus_reproduces_the_in_process_run(t2_run):
     assert bus["frames_lost"] == 0 and bus["frames_sent"] == bus["frames_logged"] > 10000
     assert bus["e2e_errors"] == 0 and bus["stalls"] == 0
     assert bus["sim_s"] == pytest.approx(6.0)
+    for node in ("ECU_FL", "ECU_FR", "ECU_RL", "ECU_RR", "SUPERVISOR", "PLANT"):  # (benchmarks/hil_bench.py)
+        cpu_s = json.loads((t2_run.out / "nodes" / f"{node}.json").read_text())["cpu_on_bus_s"]
+        assert 0.05 < cpu_s < bus["wall_s"] + 10.0, (node, cpu_s)  # 1 200 cycles stepped; not its start-up
     passive = in_process("T2", 6.0, LeakFault("FL", 0.2, 1.5), "passive")
     assert bus["roll_rms_normalised"] == pytest.approx(bus["roll_rms_rad"] / passive["roll_rms_rad"])
     assert bus["tyre_force_rms_normalised"] is None  # (no tyre force on the bus)
