@@ -68,13 +68,21 @@ def raw_rate(url: str, tmp: Path) -> float:
     six interpreters starting on two cores: a late node missed the first frames)."""
     procs = [subprocess.Popen([sys.executable, __file__, "--node", url, str(i), str(tmp / f"n{i}.json")],
                               stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True) for i in range(N_NODES)]
-    for p in procs:
-        p.stdout.readline()
-    for p in procs:
-        p.stdin.write("GO\n")
-        p.stdin.close()
-    for p in procs:
-        p.wait(300)
+    try:
+        joined = [p.stdout.readline().strip() == "READY" for p in procs]
+        if not all(joined):
+            print(f"  raw exchange: {joined.count(False)} of {N_NODES} processes could not join the bus")
+            return float("nan")
+        for p in procs:
+            p.stdin.write("GO\n")
+            p.stdin.close()
+        for p in procs:
+            p.wait(300)
+    finally:  # (one that failed to join leaves the others waiting at the barrier)
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
     results = [json.loads((tmp / f"n{i}.json").read_text()) for i in range(N_NODES)]
     seconds = max(r["seconds"] for r in results)
     lost = sum((N_NODES - 1) * N_FRAMES - r["received"] for r in results)

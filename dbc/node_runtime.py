@@ -378,8 +378,12 @@ class NodeShell:
 
     def cpu_on_bus_s(self) -> float:
         """CPU time (user + system) of this node's thread since it joined the bus: its work on the
-        bench, without the start-up (imports, compiled kernels) before it."""
+        bench, without the start-up (imports, compiled kernels) before it (``start_up_done``)."""
         return round(time.thread_time() - self._cpu_at_join_s, 3)
+
+    def start_up_done(self) -> None:
+        """A node that loads its compiled kernels after joining the bus: ``cpu_on_bus_s`` from now."""
+        self._cpu_at_join_s = time.thread_time()
 
     def input_missing(self, what: str) -> None:
         """Lockstep: the node steps a cycle without ``what`` of a partner that is present (lost, or

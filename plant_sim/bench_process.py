@@ -168,6 +168,7 @@ class PlantNode:
     def run(self) -> dict:
         shell, sim = self.shell, self.sim
         dynamics.warm_up()
+        shell.start_up_done()  # (loading the kernels is start-up, not the bench's work)
         if not self._wait_for_partners():
             return {"interrupted": True}
         shell.state = STATE_RUNNING
