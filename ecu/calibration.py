@@ -44,6 +44,7 @@ class Calibration:
     lpv_design: dict
     source: str
     chassis: dict | None = None  # [chassis]: the chassis-level supervisor law (ecu.chassis_control)
+    fdi: dict | None = None  # [fdi]: the supervisor's isolation beyond the thresholds (ecu.body_adaptation)
 
     @property
     def ts_s(self) -> float:
@@ -79,6 +80,7 @@ REQUIRED_KEYS = {
                                     "road_holding_gain", "road_holding_hz", "control_gain", "noise_zdef_m",
                                     "noise_zdefdot_mps", "input_filter_hz", "pole_disk_radius")}
     | {"pole_disk_center": ""},
+    "fdi": {"body_adaptation_prior": "0+"},
 }
 
 
@@ -115,4 +117,4 @@ def load_calibration(path: str | Path | None = None) -> Calibration:
     if not data["control"]["rho1_min"] < 1 or not data["control"]["rho2_min_a"] < data["control"]["rho2_max_a"]:
         raise CalibrationError(f"calibration {path}: [control] needs rho1_min < 1 and rho2_min_a < rho2_max_a")
     return Calibration(data["vehicle"], data["damper"], data["control"], data["lpv_design"], str(path),
-                       data["chassis"])
+                       data["chassis"], data["fdi"])

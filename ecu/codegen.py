@@ -40,7 +40,8 @@ from pathlib import Path
 import numpy as np
 
 from dbc.codec import CanCodec
-from ecu import chassis_codegen, chassis_control, constrained_allocation, corner_ecu, fdi_fixed_point, supervisor_ecu
+from ecu import (body_adaptation, chassis_codegen, chassis_control, constrained_allocation, corner_ecu, fdi_fixed_point,
+                 supervisor_ecu)
 from ecu import current_fixed_point as cfp
 from ecu.calibration import CORNERS, CalibrationError, load_calibration
 from ecu.fault_isolation import LOSS_SUM_BITS, SCORE_SATURATION
@@ -621,6 +622,7 @@ typedef struct {{
     int32_t command[4], command_before[4]; /* CompForce counts sent at k-1, k-2 */
     int64_t tanh_before[4];        /* tanh(v) at k-1, Q15 */
     int64_t remaining_q15;         /* the isolated damper's remaining share alpha */
+    int64_t body_sums[6];          /* ecu/body_adaptation.py: numerators, then denominators, per body axis */
     float chassis[CHASSIS_STATE_SIZE]; /* the chassis law's state (chassis_law.h) */
 }} supervisor_ecu_state;
 
@@ -754,6 +756,77 @@ def supervisor_config_values(config) -> list:
 CONTROLLER_CODES = {"passive": 0, "lpv": 1, "ftc": 2}  # corner_ecu.h / supervisor_ecu.h *_PASSIVE, _LPV, _FTC
 
 
+def _body_adaptation(body, fx) -> str:
+    """C of ``ecu.body_adaptation.adapted_residual`` and the scores and estimates of its residual
+    (``fdi_fixed_point.projections``), with the body tables in ROM."""
+    _fits_int32("body adaptation K", body.k_q)
+    rows = ",\n".join("    {" + ", ".join("{" + _int_list(cell) + "}" for cell in axis) + "}" for axis in body.k_q)
+    b = body_adaptation
+    return f"""/* ecu/body_adaptation.py: f = K @ acc_raw / 2^qk per body axis (heave, roll, pitch), whole noise stds */
+static const int32_t BODY_K[3][M][4] = {{
+{rows}
+}};
+#define BODY_ENABLED {int(body.enabled)}
+#define BODY_QK {body.qk}
+#define BODY_PRIOR ((int64_t){body.prior})
+
+/* body_adaptation.adapted_residual, then fdi_fixed_point.projections of the adapted residual into
+   decision (scores) and gate (F_hat); the sums updated with this cycle's raw residual */
+static void body_adapted(int64_t *sums, const int32_t *sensors, const int64_t *e, int64_t *decision, int64_t *gate)
+{{
+    int64_t f[3][M], adapted[M], next[6];
+    int axis, r, j;
+    for (axis = 0; axis < 3; axis++) {{
+        for (r = 0; r < M; r++) {{
+            int64_t acc = 0;
+            for (j = 0; j < 4; j++) {{
+                acc += (int64_t)BODY_K[axis][r][j] * sensors[j];
+            }}
+            f[axis][r] = sr(acc, BODY_QK);
+        }}
+    }}
+    for (r = 0; r < M; r++) {{
+        int64_t correction = 0;
+        for (axis = 0; axis < 3; axis++) {{
+            const int64_t theta = floor_div(sums[axis] * ((int64_t)1 << {b.THETA_Q - fdi_fixed_point.QE}),
+                                            sums[3 + axis] + BODY_PRIOR);
+            correction += theta * f[axis][r];
+        }}
+        adapted[r] = e[r] - sr(correction, {b.CORRECTION_SHIFT});
+    }}
+    for (axis = 0; axis < 3; axis++) {{
+        int64_t num = 0, den = 0;
+        for (r = 0; r < M; r++) {{
+            num += f[axis][r] * e[r];
+            den += f[axis][r] * f[axis][r];
+        }}
+        num += sums[axis];
+        den += sums[3 + axis];
+        if (den >= ((int64_t)1 << {b.SUM_BITS}) || num >= ((int64_t)1 << {b.NUM_BITS})
+            || num <= -((int64_t)1 << {b.NUM_BITS})) {{
+            num = floor_shift(num, 1);
+            den = floor_shift(den, 1);
+        }}
+        next[axis] = num;
+        next[3 + axis] = den;
+    }}
+    for (j = 0; j < 4; j++) {{
+        int64_t projection = 0, est = 0;
+        for (r = 0; r < M; r++) {{
+            projection += (int64_t)FDI_BASES[j][r] * adapted[r];
+            est += (int64_t)FDI_ESTIMATE[j][r] * adapted[r];
+        }}
+        projection = sr(projection, {fx.qb});
+        decision[j] = projection * projection;
+        gate[j] = sr(est, {fx.qf} + QE);
+    }}
+    for (j = 0; j < 6; j++) {{
+        sums[j] = next[j];
+    }}
+}}
+"""
+
+
 def supervisor_source(config) -> str:
     """supervisor_ecu.c: ``ecu.supervisor_ecu.supervisor_step`` (integer FDI, allocation paper,
     constrained or chassis, chosen by the configuration's ``allocation``), operation for operation;
@@ -812,9 +885,13 @@ void supervisor_ecu_init(supervisor_ecu_state *s)
         s->tanh_before[j] = 0;
     }}
     s->remaining_q15 = ONE_Q15;
+    for (j = 0; j < 6; j++) {{
+        s->body_sums[j] = 0;
+    }}
     chassis_law_init(s->chassis);
 }}
 
+{_body_adaptation(config.body, fx)}
 /* supervisor_ecu.supervisor_kernel: the chassis law every cycle, an isolated leak as its F_hat and alpha */
 static void chassis_cycle(const supervisor_ecu_config *c, supervisor_ecu_state *s, const supervisor_ecu_inputs *in,
                           const int64_t *tanh_v, const int64_t *estimate, supervisor_ecu_outputs *out)
@@ -853,7 +930,7 @@ void supervisor_ecu_step(const supervisor_ecu_config *c, supervisor_ecu_state *s
 {{
     const int64_t *p = c->currents;
     const int64_t *lp = c->loss;
-    int64_t held_raw[4], tanh_v[4], e[M], score[4], estimate[4], top, second, max_score;
+    int64_t held_raw[4], tanh_v[4], e[M], score[4], estimate[4], decision[4], gate[4], top, second, max_score;
     const int was_isolated = s->isolated >= 0;
     int j, r, best, strong;
 
@@ -879,30 +956,38 @@ void supervisor_ecu_step(const supervisor_ecu_config *c, supervisor_ecu_state *s
         projection = sr(projection, {fx.qb});
         score[j] = projection * projection;
         estimate[j] = sr(est, {fx.qf} + QE);
-        if (j == 0 || score[j] > max_score) {{
-            max_score = score[j];
+        decision[j] = score[j];
+        gate[j] = estimate[j];
+    }}
+    if (BODY_ENABLED) {{ /* the body's learnt mass and inertia errors out of the isolation's residual */
+        body_adapted(s->body_sums, in->sensors, e, decision, gate);
+    }}
+    max_score = 0;
+    for (j = 0; j < 4; j++) {{
+        if (j == 0 || decision[j] > max_score) {{
+            max_score = decision[j];
         }}
     }}
     if (!was_isolated) {{ /* supervisor_ecu.supervisor_kernel: the isolation decision */
         best = 0;
         for (j = 1; j < 4; j++) {{
-            if (score[j] >= score[best]) {{
+            if (decision[j] >= decision[best]) {{
                 best = j;
             }}
         }}
         second = -1;
         for (j = 0; j < 4; j++) {{
-            if (j != best && (second < 0 || score[j] > second)) {{
-                second = score[j];
+            if (j != best && (second < 0 || decision[j] > second)) {{
+                second = decision[j];
             }}
         }}
-        top = score[best] < SCORE_SATURATION ? score[best] : SCORE_SATURATION;
+        top = decision[best] < SCORE_SATURATION ? decision[best] : SCORE_SATURATION;
         second = second < SCORE_SATURATION ? second : SCORE_SATURATION;
         strong = top > c->threshold_q && top * ((int64_t)1 << 16) > c->separation_q16 * (second > 0 ? second : 0);
         if (strong && max_score > c->threshold_q) {{ /* the eq. 7 gate vetoes the best */
             const int64_t zdef = in->sensors[8 + best], rate = in->sensors[12 + best];
             const int64_t nom = nominal_force(lp, zdef, rate, s->held_q16[best], tanh_v[best]);
-            const int64_t est = estimate[best];
+            const int64_t est = gate[best];
             if (nom > 0) {{
                 strong = est * c->min_ratio_den >= c->min_ratio_num * nom && est * c->max_ratio_den <= c->max_ratio_num * nom;
             }} else if (nom < 0) {{

@@ -79,7 +79,7 @@ def fdi_kernel(fx, sensors_raw, held_raw, e, scores, residuals, estimates):
     """One cycle into ``e`` (m), ``scores``, ``residuals``, ``estimates`` (4 each, int64);
     ``fx``: ``FixedPointFdi.kernel_args``; the module docstring's formulas, every sum in int64."""
     ky, ku, bases, residual_rows, estimate_rows, q = fx
-    qy, qu, qb, qr, qf, kv_zdot, kv_z = q[0], q[1], q[2], q[3], q[4], q[5], q[6]
+    qy, qu, kv_zdot, kv_z = q[0], q[1], q[5], q[6]
     felt = np.empty(4, dtype=np.int64)
     for j in range(4):  # tanh(v) * the held current, Q15 * raw
         felt[j] = signed_tanh_q15(kv_zdot * sensors_raw[12 + j] + kv_z * sensors_raw[8 + j]) * held_raw[j]
@@ -91,6 +91,15 @@ def fdi_kernel(fx, sensors_raw, held_raw, e, scores, residuals, estimates):
         for j in range(4):
             eu += ku[r, j] * felt[j]
         e[r] = shift_round_int64(ey, qy - QE) - shift_round_int64(eu, qu - QE)
+    projections(fx, e, scores, residuals, estimates)
+
+
+@numba.njit(cache=True)
+def projections(fx, e, scores, residuals, estimates):
+    """The scores, eq. (15) residuals and F_hat of a whitened residual ``e`` (``fdi_kernel``'s last
+    step; the supervisor's isolation also runs it on ``ecu.body_adaptation``'s adapted residual)."""
+    ky, ku, bases, residual_rows, estimate_rows, q = fx
+    qb, qr, qf = q[2], q[3], q[4]
     for i in range(4):
         projection, residual, estimate = np.int64(0), np.int64(0), np.int64(0)
         for r in range(ky.shape[0]):

@@ -158,7 +158,7 @@ def supervisor_structs(chassis_state_size: int = 0):
                     ("candidate", ctypes.c_int32), ("run_length", ctypes.c_int32), ("isolated", ctypes.c_int32),
                     ("command", ctypes.c_int32 * 4), ("command_before", ctypes.c_int32 * 4),
                     ("tanh_before", ctypes.c_int64 * 4), ("remaining_q15", ctypes.c_int64),
-                    ("chassis", ctypes.c_float * chassis_state_size)]
+                    ("body_sums", ctypes.c_int64 * 6), ("chassis", ctypes.c_float * chassis_state_size)]
 
     class Config(ctypes.Structure):
         _fields_ = [("controller", ctypes.c_int32), ("currents", ctypes.c_int64 * len(cfp.PARAM_NAMES)),

@@ -34,7 +34,7 @@ import numba
 import numpy as np
 
 from dbc.codec import KMH_TO_MPS
-from ecu import chassis_control, constrained_allocation
+from ecu import body_adaptation, chassis_control, constrained_allocation
 from ecu import chassis_float32 as f32
 from ecu import current_fixed_point as cfp
 from ecu import fdi, fdi_fixed_point, lpv_fixed_point
@@ -63,10 +63,11 @@ A_PAPER, A_CONSTRAINED, A_CHASSIS = range(3)
 FTC_CODES = (FTC_MONITORING, FTC_COMPENSATING_EQ25, FTC_COMPENSATING_CONSTRAINED, FTC_CHASSIS)  # G_FTC_..
 # state (int64): held currents (counts Q16), loss-ratio sums, the isolation candidate and its run
 # length (-1: none), the isolated corner (-1: none, latched), CompForce counts sent at k-1 and
-# k-2, tanh(v) at k-1 (Q15), the isolated damper's remaining share (Q15); the C's struct
+# k-2, tanh(v) at k-1 (Q15), the isolated damper's remaining share (Q15), the body adaptation's sums
+# (ecu.body_adaptation: numerators, then denominators, per body axis); the C's struct
 S_HELD, S_LOSS_NUM, S_LOSS_DEN, S_CANDIDATE, S_RUN, S_ISOLATED, S_COMMAND = 0, 4, 5, 6, 7, 8, 9
-S_COMMAND_BEFORE, S_TANH_BEFORE, S_REMAINING = 13, 17, 21
-N_SUPERVISOR_STATE = 22
+S_COMMAND_BEFORE, S_TANH_BEFORE, S_REMAINING, S_BODY = 13, 17, 21, 22
+N_SUPERVISOR_STATE = 28
 # times (float64): the candidate's first cycle, the isolation's cycle (s)
 T_RUN_START, T_ISOLATED_AT = range(2)
 # outputs: SUP_CMD's FtcState, IsolatedCorner (0: none, 1..4), CompForceFL..RR (counts)
@@ -91,6 +92,7 @@ class SupervisorConfig:
     constrained: ConstrainedIntegers
     currents: cfp.CurrentIntegers  # the corners' current arithmetic (held currents, the chassis-law current)
     loss: LossRatioIntegers
+    body: body_adaptation.BodyAdaptation  # the isolation's online body mass / inertia errors
     chassis: chassis_control.ChassisDesign | None = None
 
     def __post_init__(self):
@@ -119,7 +121,8 @@ class SupervisorConfig:
                           else (np.zeros(1, dtype=np.float32), np.zeros(1, dtype=np.int64)))
         object.__setattr__(self, "kernel_tables", (
             self._current_params, self._loss_params, self.realloc_q20, self.constrained.a_q16,
-            self.constrained.col_norm2_q32, self._constrained_params, table, offsets,
+            self.constrained.col_norm2_q32, self._constrained_params, table, offsets, self.fdi.kernel_args,
+            self.body.kernel_args,
             np.concatenate([lsb["sensors"], np.array([lsb[k] for k in ("held", "alpha", "current", "speed", "force")],
                                                      dtype=np.float32)])))
 
@@ -138,12 +141,13 @@ class SupervisorState:
     # (ecu.current_fixed_point.held_currents_q16: counts Q16)
     held_q16: np.ndarray = field(default_factory=lambda: np.zeros(4, dtype=np.int64))
     command_raw: tuple[int, int, int, int] = (0, 0, 0, 0)  # CompForce counts of the command of k-1
+    body_sums: np.ndarray = field(default_factory=lambda: np.zeros(6, dtype=np.int64))  # ecu.body_adaptation
 
 
 @dataclass(frozen=True, slots=True)
 class SupervisorOutput:
     command: SupervisorCommand
-    scores: np.ndarray  # GLR score per hypothesis (noise variances)
+    scores: np.ndarray  # GLR score per hypothesis (noise variances) the isolation decided on (adapted)
     estimates_n: np.ndarray  # the estimates the supervisor used
     isolated_corner: str | None
     isolated_at_s: float | None
@@ -169,7 +173,7 @@ def make_supervisor_config(calibration: Calibration, codec, settings: IsolationS
                             make_constrained_integers(calibration.vehicle, damper, wire.current_lsb_a, wire.force_lsb_n),
                             current_integers(wire, damper, floor),
                             make_loss_ratio_integers(d, wire.zdef_lsb_m, wire.zdefdot_lsb_mps, wire.current_lsb_a),
-                            chassis)
+                            body_adaptation.make_body_adaptation(design, calibration, wire.sensor_lsb), chassis)
 
 
 def initial_state(config: SupervisorConfig) -> SupervisorState:
@@ -184,16 +188,19 @@ def idle_command() -> SupervisorCommand:
 
 @numba.njit(cache=True)
 def supervisor_kernel(g, tables, s, new, times, chassis, chassis_new, sensors_raw, previous_setpoints_raw,
-                      vehicle_speed_raw, t_s, scores_q, estimates_n, external_isolation, out):
+                      vehicle_speed_raw, t_s, scores_q, estimates_n, e_q, external_isolation, out, decision_scores):
     """One cycle of the supervisor (the module docstring; ``supervisor_step``) on vectors: ``g``
     ``SupervisorConfig.kernel_consts``, ``tables`` its ``kernel_tables``; the state ``s`` (S_*) into
     ``new``, ``times`` (T_*) in place, the chassis law's state ``chassis`` into ``chassis_new``; the
-    FDI's scores and estimates of these inputs; ``external_isolation``: DECIDE_IN_KERNEL (the
-    integer decision here), else the corner isolated by the caller's (float) decision (-1: none);
-    SUP_CMD into ``out`` (O_*). The C's supervisor_ecu_step, operation for operation."""
-    cp, lp, realloc_q20, a_q16, col_norm2_q32, constrained_params, table, offsets, lsb = tables
+    FDI's scores, estimates and whitened residual ``e_q`` of these inputs; ``external_isolation``:
+    DECIDE_IN_KERNEL (the integer decision here, on the residual with the body's learnt mass and
+    inertia errors taken out: ``ecu.body_adaptation``), else the corner isolated by the caller's
+    (float) decision (-1: none); SUP_CMD into ``out`` (O_*), the scores the decision took into
+    ``decision_scores``. The C's supervisor_ecu_step, operation for operation."""
+    cp, lp, realloc_q20, a_q16, col_norm2_q32, constrained_params, table, offsets, fdi_args, body_args, lsb = tables
     new[:] = s
     out[:] = 0
+    decision_scores[:] = scores_q
     out[O_FTC_STATE] = g[G_FTC_MONITORING]
     if g[G_CONTROLLER] != 2:  # ftc only
         return
@@ -201,6 +208,14 @@ def supervisor_kernel(g, tables, s, new, times, chassis, chassis_new, sensors_ra
     new[S_HELD:S_HELD + 4] = held_q16
     tanh_q15 = corner_tanh_q15(cp, sensors_raw)
     was_isolated = s[S_ISOLATED] >= 0
+    gate_estimates = estimates_n
+    if external_isolation == DECIDE_IN_KERNEL and body_args[1][2] != 0:  # the body's errors out of the residual
+        e_adapted = np.empty_like(e_q)
+        body_adaptation.adapted_residual(body_args, s[S_BODY:S_BODY + 6], sensors_raw, e_q, e_adapted,
+                                         new[S_BODY:S_BODY + 6])
+        gate_estimates = np.empty(4, dtype=np.int64)
+        fdi_fixed_point.projections(fdi_args, e_adapted, decision_scores, np.empty(4, dtype=np.int64), gate_estimates)
+    scores_q = decision_scores
     if external_isolation != DECIDE_IN_KERNEL:
         new[S_ISOLATED] = external_isolation
     elif not was_isolated:  # fault_isolation.isolation_step on the integer scores, the eq. 7 gate on the best
@@ -217,7 +232,7 @@ def supervisor_kernel(g, tables, s, new, times, chassis, chassis_new, sensors_ra
         if strong:
             nominal = nominal_force_int_n(lp, sensors_raw[8 + best], sensors_raw[12 + best], held_q16[best],
                                           tanh_q15[best])
-            estimate = estimates_n[best]
+            estimate = gate_estimates[best]
             if nominal > 0:
                 strong = (estimate * g[G_MIN_DEN] >= g[G_MIN_NUM] * nominal
                           and estimate * g[G_MAX_DEN] <= g[G_MAX_NUM] * nominal)
@@ -322,6 +337,7 @@ def state_vector(state: SupervisorState) -> tuple[np.ndarray, np.ndarray]:
     s[S_COMMAND_BEFORE:S_COMMAND_BEFORE + 4] = state.command_before_raw
     s[S_TANH_BEFORE:S_TANH_BEFORE + 4] = state.tanh_before_q15
     s[S_REMAINING] = round(state.remaining * ONE_Q15)
+    s[S_BODY:S_BODY + 6] = state.body_sums
     times = np.array([np.nan if iso.run_start_s is None else iso.run_start_s,
                       np.nan if iso.isolated_at_s is None else iso.isolated_at_s])
     return s, times
@@ -360,20 +376,24 @@ def supervisor_step(config: SupervisorConfig, state: SupervisorState, sensors_ra
         isolated = float_state.isolation.isolated
         external = -1 if isolated is None else CORNERS.index(isolated)
         scores_q, estimates_n = np.zeros(4, dtype=np.int64), np.trunc(estimates).astype(np.int64)
+        e_q = np.zeros(config.fdi.ky.shape[0], dtype=np.int64)
     else:
         if fdi_out is None:
             _, held_raw = cfp.held_currents_q16(config._current_params, state.held_q16, previous_setpoints_raw)
             fdi_out = fdi_fixed_point.fdi_step(config.fdi, sensors_raw, held_raw)
-        scores_q, estimates_n = fdi_out.scores_q, fdi_out.estimates_n
-        scores, estimates = scores_q / 2.0 ** (2 * fdi_fixed_point.QE), estimates_n.astype(float)
+        scores_q, estimates_n, e_q = fdi_out.scores_q, fdi_out.estimates_n, fdi_out.e_q
+        estimates = estimates_n.astype(float)
     s, times = state_vector(state)
     new = np.empty_like(s)
     chassis = state.chassis.vector if state.chassis is not None else np.zeros(1, dtype=np.float32)
     chassis_new = np.empty_like(chassis)
     out = np.empty(N_SUPERVISOR_OUTPUTS, dtype=np.int64)
+    decision_scores = np.empty(4, dtype=np.int64)
     supervisor_kernel(config.kernel_consts, config.kernel_tables, s, new, times, chassis, chassis_new, sensors_raw,
-                      previous_setpoints_raw, np.int64(vehicle_speed_raw), float(t_s), scores_q, estimates_n,
-                      np.int64(external), out)
+                      previous_setpoints_raw, np.int64(vehicle_speed_raw), float(t_s), scores_q, estimates_n, e_q,
+                      np.int64(external), out, decision_scores)
+    if not config.float_fdi:
+        scores = decision_scores / 2.0 ** (2 * fdi_fixed_point.QE)
     isolation = float_state.isolation if config.float_fdi else isolation_of(new, times)
     chassis_state = (chassis_control.ChassisState(chassis_new, state.chassis.horizon_steps, state.chassis.history_steps)
                      if state.chassis is not None else None)
@@ -381,6 +401,6 @@ def supervisor_step(config: SupervisorConfig, state: SupervisorState, sensors_ra
     new_state = SupervisorState(isolation, float_state, int(new[S_LOSS_NUM]), int(new[S_LOSS_DEN]),
                                 tuple(int(f) for f in new[S_COMMAND_BEFORE:S_COMMAND_BEFORE + 4]),
                                 new[S_TANH_BEFORE:S_TANH_BEFORE + 4], int(new[S_REMAINING]) / ONE_Q15, chassis_state,
-                                new[S_HELD:S_HELD + 4], forces_raw)
+                                new[S_HELD:S_HELD + 4], forces_raw, new[S_BODY:S_BODY + 6].copy())
     command = SupervisorCommand(int(out[O_FTC_STATE]), int(out[O_ISOLATED]), forces_raw)
     return new_state, SupervisorOutput(command, scores, estimates, isolation.isolated, isolation.isolated_at_s)

@@ -218,19 +218,20 @@ def compiled_loop(first, last, period_s, current_lsb_a, imax_a, speed_raw, plant
     """Cycles ``first`` .. ``last`` - 1 of ``InProcessBench.run`` (the module docstring), every
     state in the arrays passed (updated in place); ``nodes``: the corners' and the supervisor's
     kernel arguments; ``logs``: setpoints, FaultEstimate, CompForce, status codes, ResidualNorm
-    counts and GLR scores (Q(2 QE)) per cycle."""
+    counts and the GLR scores the isolation decided on (Q(2 QE)) per cycle."""
     laws, law_params, corner_consts, corner_cp, corner_lp, sup_consts, sup_tables, fdi = nodes
     low, high, lsb = quantise
     x, damper_currents, truth, sensors, previous_setpoints, held_q16, command = loop
     setpoint_log, estimate_log, force_log, status_log, residual_log, score_log = logs
     raw = np.empty(16, dtype=np.int64)
-    e = np.empty(fdi[0].shape[0], dtype=np.int64)
+    e = np.zeros(fdi[0].shape[0], dtype=np.int64)
     scores, residuals, estimates = np.zeros(4, np.int64), np.zeros(4, np.int64), np.zeros(4, np.int64)
     corner_new = np.empty(corner_states.shape[1], dtype=np.int64)
     corner_out = np.empty(corner_ecu.N_CORNER_OUTPUTS, dtype=np.int64)
     sup_new = np.empty_like(sup_state)
     chassis_new = np.empty_like(chassis)
     sup_out = np.empty(supervisor_ecu.N_SUPERVISOR_OUTPUTS, dtype=np.int64)
+    decision_scores = np.zeros(4, np.int64)
     setpoints = np.empty(4, dtype=np.int64)
     currents = np.empty(4)
     ftc = sup_consts[supervisor_ecu.G_CONTROLLER] == 2
@@ -253,12 +254,12 @@ def compiled_loop(first, last, period_s, current_lsb_a, imax_a, speed_raw, plant
         if command[corner_ecu.M_VALID] != 0:
             force_log[k] = command[corner_ecu.M_FORCES:corner_ecu.M_FORCES + 4]
         supervisor_ecu.supervisor_kernel(sup_consts, sup_tables, sup_state, sup_new, sup_times, chassis, chassis_new,
-                                         raw, previous_setpoints, speed_raw, k * period_s, scores, estimates,
-                                         np.int64(supervisor_ecu.DECIDE_IN_KERNEL), sup_out)
+                                         raw, previous_setpoints, speed_raw, k * period_s, scores, estimates, e,
+                                         np.int64(supervisor_ecu.DECIDE_IN_KERNEL), sup_out, decision_scores)
         sup_state[:] = sup_new
         chassis[:] = chassis_new
         if ftc:
-            score_log[k] = scores
+            score_log[k] = decision_scores
         setpoint_log[k] = setpoints
         command[corner_ecu.M_VALID] = 1
         command[corner_ecu.M_FTC_STATE] = sup_out[supervisor_ecu.O_FTC_STATE]
