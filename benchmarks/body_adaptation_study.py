@@ -28,7 +28,6 @@ nothing; the design study behind ``[fdi] body_adaptation_prior``, not the ECUs' 
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -49,6 +48,7 @@ from plant_sim.roads import road_from_spec  # noqa: E402
 from plant_sim.simulation import PlantSimulation, SensorNoise  # noqa: E402
 from plant_sim.vehicle_parameters import VehicleParameters  # noqa: E402
 
+from benchmark_args import parser_for  # noqa: E402
 from chassis_tuning import training_set  # noqa: E402
 
 PLANTS = {"nominal": {}, "ms +10 %": {"ms_kg": 2235.0}, "Ixx +10 %": {"ixx_kgm2": 928.4},
@@ -176,10 +176,10 @@ def threshold_runs():
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = parser_for(__doc__)
     parser.add_argument("--set", choices=("training", "test", "all"), default="training")
-    parser.add_argument("--plants", nargs="*", default=list(PLANTS))
-    parser.add_argument("--variants", nargs="*", default=["inertia", "diag", "joint"])
+    parser.add_argument("--plants", nargs="*", choices=list(PLANTS), default=list(PLANTS))
+    parser.add_argument("--variants", nargs="*", choices=("inertia", "diag", "joint"), default=["inertia", "diag", "joint"])
     parser.add_argument("--priors", nargs="*", type=float, default=[1e3, 1e4, 1e5, 1e6])
     args = parser.parse_args(argv)
     calibration, codec, settings = load_calibration(), CanCodec(), load_isolation_settings()
