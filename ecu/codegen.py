@@ -756,9 +756,29 @@ def supervisor_config_values(config) -> list:
 CONTROLLER_CODES = {"passive": 0, "lpv": 1, "ftc": 2}  # corner_ecu.h / supervisor_ecu.h *_PASSIVE, _LPV, _FTC
 
 
-def _body_adaptation(body, fx) -> str:
+def _fdi_projections(fx) -> str:
+    """C of ``fdi_fixed_point.projections`` (scores and F_hat; the supervisor needs no eq. 15 residual)."""
+    return f"""/* fdi_fixed_point.projections: the GLR scores and F_hat of a whitened residual */
+static void fdi_projections(const int64_t *e, int64_t *score, int64_t *estimate)
+{{
+    int j, r;
+    for (j = 0; j < 4; j++) {{
+        int64_t projection = 0, est = 0;
+        for (r = 0; r < M; r++) {{
+            projection += (int64_t)FDI_BASES[j][r] * e[r];
+            est += (int64_t)FDI_ESTIMATE[j][r] * e[r];
+        }}
+        projection = sr(projection, {fx.qb});
+        score[j] = projection * projection;
+        estimate[j] = sr(est, {fx.qf} + QE);
+    }}
+}}
+"""
+
+
+def _body_adaptation(body) -> str:
     """C of ``ecu.body_adaptation.adapted_residual`` and the scores and estimates of its residual
-    (``fdi_fixed_point.projections``), with the body tables in ROM."""
+    (``fdi_projections``), with the body tables in ROM."""
     _fits_int32("body adaptation K", body.k_q)
     rows = ",\n".join("    {" + ", ".join("{" + _int_list(cell) + "}" for cell in axis) + "}" for axis in body.k_q)
     b = body_adaptation
@@ -810,16 +830,7 @@ static void body_adapted(int64_t *sums, const int32_t *sensors, const int64_t *e
         next[axis] = num;
         next[3 + axis] = den;
     }}
-    for (j = 0; j < 4; j++) {{
-        int64_t projection = 0, est = 0;
-        for (r = 0; r < M; r++) {{
-            projection += (int64_t)FDI_BASES[j][r] * adapted[r];
-            est += (int64_t)FDI_ESTIMATE[j][r] * adapted[r];
-        }}
-        projection = sr(projection, {fx.qb});
-        decision[j] = projection * projection;
-        gate[j] = sr(est, {fx.qf} + QE);
-    }}
+    fdi_projections(adapted, decision, gate);
     for (j = 0; j < 6; j++) {{
         sums[j] = next[j];
     }}
@@ -865,6 +876,7 @@ static const float CHASSIS_FORCE_LSB = {chassis_codegen.float_list([lsb["force"]
 #define Q_COMP {cfp.Q_COMP}
 
 {_fdi_tables(fx)}
+{_fdi_projections(fx)}
 {_constrained_functions()}
 const supervisor_ecu_config SUPERVISOR_ECU = {{
     {c_values}
@@ -891,7 +903,7 @@ void supervisor_ecu_init(supervisor_ecu_state *s)
     chassis_law_init(s->chassis);
 }}
 
-{_body_adaptation(config.body, fx)}
+{_body_adaptation(config.body)}
 /* supervisor_ecu.supervisor_kernel: the chassis law every cycle, an isolated leak as its F_hat and alpha */
 static void chassis_cycle(const supervisor_ecu_config *c, supervisor_ecu_state *s, const supervisor_ecu_inputs *in,
                           const int64_t *tanh_v, const int64_t *estimate, supervisor_ecu_outputs *out)
@@ -946,16 +958,8 @@ void supervisor_ecu_step(const supervisor_ecu_config *c, supervisor_ecu_state *s
         tanh_v[j] = lpv_signed_tanh_q15(p[0] * in->sensors[12 + j] + p[1] * in->sensors[8 + j]);
     }}
     /* fdi_fixed_point.fdi_step */
-{_whitened_residual(fx, "    ")}    max_score = 0;
+{_whitened_residual(fx, "    ")}    fdi_projections(e, score, estimate);
     for (j = 0; j < 4; j++) {{
-        int64_t projection = 0, est = 0;
-        for (r = 0; r < M; r++) {{
-            projection += (int64_t)FDI_BASES[j][r] * e[r];
-            est += (int64_t)FDI_ESTIMATE[j][r] * e[r];
-        }}
-        projection = sr(projection, {fx.qb});
-        score[j] = projection * projection;
-        estimate[j] = sr(est, {fx.qf} + QE);
         decision[j] = score[j];
         gate[j] = estimate[j];
     }}
