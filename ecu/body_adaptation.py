@@ -27,7 +27,8 @@ start, whose own loads drive the body's motion, is otherwise learnt as an inerti
 training chirp with a front leak from 0 s isolated the wrong corner at 1e2-1e4). Chosen by
 ``benchmarks/body_adaptation_study.py`` on training runs (not T1 / T2). The F_hat the corners and
 the supervisor use for the loss ratio and the allocations is not adapted (the corners, which
-compute their own, would otherwise differ from the supervisor).
+compute their own, would otherwise differ from the supervisor). The float reference FDI
+(``--float-fdi``, ``ecu.fdi``) decides without it.
 
 Integers: f_l = (K_l @ acc_raw) / 2^qk, K (3, m, 4) the offline product of w_l, J_cal,l, the
 least-squares rows and the accelerometers' LSB, in whole noise standard deviations; the residual
