@@ -10,7 +10,8 @@ Per cycle:
 * the GLR scores and estimates of the four single-leak hypotheses from the integer parity FDI
   (s = 0, eq. 14-18, ``ecu.fdi_fixed_point``; ``float_fdi``: the float reference ``ecu.fdi``), and
   the isolation decision (``ecu.fault_isolation``: threshold, separation, persistence, latch and
-  the eq. 7 loss-ratio gate); the corners send their own F_hat too (ECU_xx_OUT), for the record;
+  the eq. 7 loss-ratio gate) on the residual with the body's mass and inertia errors, learnt online,
+  taken out (``ecu.body_adaptation``); the corners send their own F_hat too (ECU_xx_OUT), for the record;
 * once a corner is isolated, the compensation forces from its F_hat: eq. (25) on the healthy
   dampers (``ecu.reallocation``), or the constrained allocation over all four
   (``ecu.constrained_allocation``);
