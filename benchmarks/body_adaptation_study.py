@@ -36,7 +36,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dbc.codec import CanCodec  # noqa: E402
-from ecu import fdi_fixed_point  # noqa: E402
+from ecu import body_adaptation, fdi_fixed_point  # noqa: E402
 from ecu.calibration import CORNERS, load_calibration  # noqa: E402
 from ecu.fault_isolation import (MAX_LOSS_RATIO, MIN_LOSS_RATIO, IsolationSettings,  # noqa: E402
                                  nominal_damper_force_n)
@@ -82,14 +82,8 @@ class Model:
         self.lsb = np.asarray(wire.sensor_lsb, dtype=float)
         self.current_lsb = wire.current_lsb_a
         whiten_n = design.whitening @ design.N
-        v = calibration.vehicle
-        roll_arm = np.array([-v["tf_m"], v["tf_m"], -v["tr_m"], v["tr_m"]])
-        pitch_arm = np.array([v["lf_m"], v["lf_m"], -v["lr_m"], -v["lr_m"]])
-        self.body_rows = np.linalg.pinv(np.column_stack([np.ones(4), roll_arm, pitch_arm]))  # acc_s -> (z'', roll'', pitch'')
-        loads = np.zeros((16, 3))  # sensor response per unit load on each body axis (s = 0: accelerometers only)
-        loads[0:4, 0], loads[0:4, 1], loads[0:4, 2] = 1.0 / v["ms_kg"], roll_arm / v["ixx_kgm2"], pitch_arm / v["iyy_kgm2"]
-        self.d_body = whiten_n @ loads  # (m, 3)
-        self.inertia = np.array([v["ms_kg"], v["ixx_kgm2"], v["iyy_kgm2"]])
+        # f_l per raw accelerometer count, the supervisor's own table before quantisation
+        self.k = body_adaptation.load_directions(design, calibration, wire.sensor_lsb)  # (3, m, 4)
         self.d_leak = np.column_stack([whiten_n @ g[:, -1] for g in design.stacked.G_f])  # (m, 4) per N lost
         self.bases = np.array([b[:, 0] for b in design.hypothesis_bases])  # (4, m)
         l = np.linalg.inv(design.whitening)
@@ -98,16 +92,14 @@ class Model:
 
     def regressors(self, run: dict) -> tuple[np.ndarray, np.ndarray]:
         """(inertia regressors (n, m, 3), nominal forces (n, 4))."""
-        acc = run["raw"][:, 0:4] * self.lsb[0:4]
-        body = acc @ self.body_rows.T  # (n, 3)
-        phi_j = -self.d_body[None, :, :] * (self.inertia * body)[:, None, :]
+        phi_j = np.einsum("lrj,nj->nrl", self.k, run["raw"][:, 0:4].astype(float))
         zdef, zdot = run["raw"][:, 8:12] * self.lsb[8:12], run["raw"][:, 12:16] * self.lsb[12:16]
         nominal = nominal_damper_force_n(self.damper, zdef, zdot, run["held"] * self.current_lsb)
         return phi_j, nominal
 
 
 def replay(model: Model, run: dict, variant: str, prior: float, forget_cycles: float | None,
-           settings: IsolationSettings, onset_s: float | None):
+           settings: IsolationSettings):
     """Scores per cycle and the isolation (corner index, time) of one variant; ``prior``: ridge on
     theta (in units of the regressors' squared sum, per parameter), ``forget_cycles``: the sums'
     time constant (None: no forgetting)."""
@@ -202,8 +194,7 @@ def main(argv=None) -> int:
             run = record(bench, sim)
             cells = []
             for variant, prior, forget in variants:
-                scores, isolated, thetas = replay(model, run, variant, prior or 0.0, forget, settings,
-                                                  fault.onset_s if fault.corner else None)
+                scores, isolated, thetas = replay(model, run, variant, prior or 0.0, forget, settings)
                 if fault.corner is None:
                     cell = f"{persistent_score(scores):8.0f}" + (f" {CORNERS[isolated[0]]}!" if isolated else "    ")
                 elif isolated is None:

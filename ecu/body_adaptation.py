@@ -71,8 +71,9 @@ class BodyAdaptation:
         return self.k_q, np.array([self.qk, self.prior, int(self.enabled)], dtype=np.int64)
 
 
-def make_body_adaptation(design, calibration: Calibration, sensor_lsb: np.ndarray) -> BodyAdaptation:
-    """The tables from the supervisor's float parity design (``ecu.fdi.make_design``) and calibration."""
+def load_directions(design, calibration: Calibration, sensor_lsb: np.ndarray) -> np.ndarray:
+    """K (3, m, 4) in float: f_l (whitened residual per unit theta_l, noise stds) per raw count of
+    each sprung accelerometer, from the float parity design (``ecu.fdi.make_design``)."""
     v = calibration.vehicle
     roll_arm = np.array([-v["tf_m"], v["tf_m"], -v["tr_m"], v["tr_m"]])
     pitch_arm = np.array([v["lf_m"], v["lf_m"], -v["lr_m"], -v["lr_m"]])
@@ -82,7 +83,12 @@ def make_body_adaptation(design, calibration: Calibration, sensor_lsb: np.ndarra
     loads = np.zeros((16, 3))  # sensors per unit load on each body axis (s = 0: the accelerometers)
     loads[0:4, 0], loads[0:4, 1], loads[0:4, 2] = 1.0 / inertia[0], roll_arm / inertia[1], pitch_arm / inertia[2]
     w = design.whitening @ design.N @ loads  # (m, 3) whitened residual per unit load
-    k = -w.T[:, :, None] * (inertia[:, None] * body_rows * np.asarray(sensor_lsb)[None, 0:4])[:, None, :]
+    return -w.T[:, :, None] * (inertia[:, None] * body_rows * np.asarray(sensor_lsb)[None, 0:4])[:, None, :]
+
+
+def make_body_adaptation(design, calibration: Calibration, sensor_lsb: np.ndarray) -> BodyAdaptation:
+    """The integer tables (``load_directions`` quantised) and the calibration's prior."""
+    k = load_directions(design, calibration, sensor_lsb)
     qk = exponent_for(k)
     prior = float((calibration.fdi or {}).get("body_adaptation_prior", 0.0))
     return BodyAdaptation(quantise(k, qk), qk, int(round(prior)), prior > 0)
@@ -109,11 +115,13 @@ def adapted_residual(args, sums, sensors_raw, e, e_adapted, sums_new):
             for j in range(4):
                 acc += k_q[axis, r, j] * sensors_raw[j]
             f[axis, r] = shift_round_int64(acc, qk)
+    theta_q = np.empty(3, dtype=np.int64)
+    for axis in range(3):
+        theta_q[axis] = (sums[axis] << (THETA_Q - QE)) // (sums[3 + axis] + prior)  # floor
     for r in range(m):
         correction = np.int64(0)
         for axis in range(3):
-            theta_q = (sums[axis] << (THETA_Q - QE)) // (sums[3 + axis] + prior)  # floor
-            correction += theta_q * f[axis, r]
+            correction += theta_q[axis] * f[axis, r]
         e_adapted[r] = e[r] - shift_round_int64(correction, CORRECTION_SHIFT)
     for axis in range(3):
         num, den = np.int64(0), np.int64(0)

@@ -794,7 +794,7 @@ static const int32_t BODY_K[3][M][4] = {{
    decision (scores) and gate (F_hat); the sums updated with this cycle's raw residual */
 static void body_adapted(int64_t *sums, const int32_t *sensors, const int64_t *e, int64_t *decision, int64_t *gate)
 {{
-    int64_t f[3][M], adapted[M], next[6];
+    int64_t f[3][M], adapted[M], next[6], theta[3];
     int axis, r, j;
     for (axis = 0; axis < 3; axis++) {{
         for (r = 0; r < M; r++) {{
@@ -805,12 +805,13 @@ static void body_adapted(int64_t *sums, const int32_t *sensors, const int64_t *e
             f[axis][r] = sr(acc, BODY_QK);
         }}
     }}
+    for (axis = 0; axis < 3; axis++) {{
+        theta[axis] = floor_div(sums[axis] * ((int64_t)1 << {b.THETA_Q - fdi_fixed_point.QE}), sums[3 + axis] + BODY_PRIOR);
+    }}
     for (r = 0; r < M; r++) {{
         int64_t correction = 0;
         for (axis = 0; axis < 3; axis++) {{
-            const int64_t theta = floor_div(sums[axis] * ((int64_t)1 << {b.THETA_Q - fdi_fixed_point.QE}),
-                                            sums[3 + axis] + BODY_PRIOR);
-            correction += theta * f[axis][r];
+            correction += theta[axis] * f[axis][r];
         }}
         adapted[r] = e[r] - sr(correction, {b.CORRECTION_SHIFT});
     }}
