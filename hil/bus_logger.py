@@ -18,7 +18,8 @@ writes them (``emb0`` / ``emb1`` for the embedded bus's two networks).
   the log to its last whole line and finishes the file (summary, footer). candump.log is written
   through once per cycle (at each PLANT_SYNC), so a logger killed outright loses at most the
   cycle it was in; ``mcap_from_log`` rebuilds a complete run.mcap from it (``hil run`` does if
-  run.mcap is unfinished after its logger died).
+  run.mcap is unfinished after its logger died, and the logger itself if other work on the machine
+  starves the follower after the run: ``BusLogger.finish_mcap``).
 
 While recording, a frame costs the logger one receive and one log line; the MCAP encoding
 (≈ 40 us a frame here) is the follower's, on the CPU the bench leaves idle, so the logger keeps
@@ -71,6 +72,21 @@ EVENT_SCHEMA = {"type": "object", "properties": {
     "text": {"type": "string"}}}
 FRAME_STEP_S = 1e-6
 DRAIN_S = 0.3
+# the logger stops a follower that gets less than this share of a core over this window after the
+# run (other work starves it: it runs at nice 19 where it cannot return to the logger's priority)
+# and rebuilds run.mcap itself; on an idle machine the follower gets a whole core
+FOLLOWER_STARVED_SHARE = 0.2
+FOLLOWER_STARVED_WINDOW_S = 2.0
+
+
+def process_cpu_s(pid: int) -> float | None:
+    """User + system CPU seconds of a running process, from /proc (None where there is none)."""
+    try:
+        with open(f"/proc/{pid}/stat") as handle:
+            fields = handle.read().rpartition(")")[2].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 def message_schema(comment: str, signals) -> dict:
@@ -271,10 +287,14 @@ class BusLogger:
         if network == 0 and frame.arbitration_id == self.sync_id:  # written through once per cycle
             self.log.flush()
 
-    def run(self, ready_file: str | None = None) -> int:
+    def start_follower(self) -> None:
+        """The MCAP follower on candump.log (``hil.mcap_follower``), its pipe from this process open."""
         self.follower = subprocess.Popen(
             [sys.executable, "-m", "hil.mcap_follower", str(self.out_dir / "candump.log"), str(self.mcap_path),
              "--dbc", str(self.codec.dbc_path), "--settings", json.dumps(self.settings)], stdin=subprocess.PIPE)
+
+    def run(self, ready_file: str | None = None) -> int:
+        self.start_follower()
         if ready_file:
             Path(ready_file).write_text("ready\n")
         while not self.stop_requested:
@@ -293,14 +313,38 @@ class BusLogger:
         """candump.log complete (the frames counted, the summary can be written)."""
         self.log.close()
 
-    def finish_mcap(self) -> None:
+    def finish_mcap(self) -> bool:
         """run.mcap finished by the follower (or, without one, from the log): after the summary,
-        since the follower runs at the lowest CPU priority and may take a while on a busy machine."""
+        since the follower runs at the lowest CPU priority and may take a while on a busy machine.
+        A follower that other work starves (under ``FOLLOWER_STARVED_SHARE`` of a core over
+        ``FOLLOWER_STARVED_WINDOW_S``, by its CPU time in /proc) is stopped and run.mcap rebuilt
+        from candump.log here, at the logger's priority; returns whether that happened."""
         if self.follower is None:
             mcap_from_log(self.out_dir / "candump.log", self.mcap_path, self.codec, self.settings)
-            return
+            return False
         self.follower.stdin.close()  # the follower reads the log to its end and finishes the file
+        # the run is over: the follower at this process's priority where the kernel allows it (root;
+        # a follower at SCHED_IDLE beside busy work may not get the CPU to leave it by itself)
+        try:
+            os.sched_setscheduler(self.follower.pid, os.SCHED_OTHER, os.sched_param(0))
+            os.setpriority(os.PRIO_PROCESS, self.follower.pid, os.getpriority(os.PRIO_PROCESS, 0))
+        except (AttributeError, OSError):
+            pass
+        while True:
+            before = process_cpu_s(self.follower.pid)
+            try:
+                self.follower.wait(FOLLOWER_STARVED_WINDOW_S)
+                return False
+            except subprocess.TimeoutExpired:
+                pass
+            after = process_cpu_s(self.follower.pid)
+            if before is not None and after is not None \
+                    and after - before < FOLLOWER_STARVED_SHARE * FOLLOWER_STARVED_WINDOW_S:
+                break
+        self.follower.kill()
         self.follower.wait()
+        mcap_from_log(self.out_dir / "candump.log", self.mcap_path, self.codec, self.settings)
+        return True
 
 
 class McapFormatError(ValueError):
@@ -456,7 +500,10 @@ def main(args) -> int:
                 "frames_dropped_by_kernel": sum(known) if known else None}) + "\n")
             os.replace(tmp, args.summary)
     finally:
-        logger.finish_mcap()
+        rebuilt = logger.finish_mcap()
+    if rebuilt:
+        print(f"hil log: the MCAP writer got no CPU beside the machine's other work: {out}/run.mcap "
+              "rebuilt from candump.log", file=sys.stderr)
     names = " + ".join(name for _, name in buses)
     print(f"hil log: {count} frames ({names}) -> {out}/candump.log, {out}/run.mcap", file=sys.stderr)
     return 0

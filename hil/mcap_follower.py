@@ -11,7 +11,9 @@ it may leave it again: root, or RLIMIT_NICE >= 1; else nice 19 alone) and takes 
 bench leaves idle (measured on this 2-core machine: encoding inside the logger process cost the
 lockstep bench a quarter of its speed, 0.87x against 1.18x real time on T1; at nice 19 alone the
 follower still cost it 10 %: 1.89x against 2.08x with it stopped); once the logger has gone, back
-to the normal policy at nice 19 for the backlog. Its standard input is a pipe from the logger:
+to the normal policy at the logger's own nice value for the backlog where the kernel allows that
+(root, or RLIMIT_NICE high enough), else at nice 19 (the logger takes over from a follower other
+work starves: ``hil.bus_logger.BusLogger.finish_mcap``). Its standard input is a pipe from the logger:
 when that closes (the logger finished, or was killed) it reads the log to its last whole line,
 finishes the file (summary, footer) and exits.
 """
@@ -86,11 +88,17 @@ def _can_leave_idle_policy() -> bool:
         return False
 
 
-def _leave_idle_policy() -> None:
-    """The run is over: back to the normal policy (at nice 19), so that other busy processes cannot
-    starve the backlog's end."""
+def _leave_idle_policy(nice: int) -> None:
+    """The run is over: back to the normal policy, at ``nice`` (the logger's) where the kernel lets
+    this process lower its nice value again, so that other busy processes cannot starve the
+    backlog's end (measured: beside three busy loops on this 2-core machine a follower at nice 19
+    had not finished a 10 s real-time run's run.mcap when ``hil run`` gave up on its logger, 120 s)."""
     try:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (AttributeError, OSError):
+        pass
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
     except (AttributeError, OSError):
         pass
 
@@ -105,6 +113,7 @@ def main(argv=None) -> int:
     # it ends when the logger closes the pipe, not on the terminal's Ctrl-C (the logger drains first)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    logger_nice = os.getpriority(os.PRIO_PROCESS, 0)  # (inherited from the logger)
     try:
         os.nice(19)
     except OSError:
@@ -116,7 +125,8 @@ def main(argv=None) -> int:
             pass
     try:
         follow(Path(args.log), Path(args.mcap), CanCodec(args.dbc) if args.dbc else CanCodec(),
-               json.loads(args.settings), lambda: _writer_gone(sys.stdin), _leave_idle_policy)
+               json.loads(args.settings), lambda: _writer_gone(sys.stdin),
+               lambda: _leave_idle_policy(logger_nice))
     except (OSError, LogFormatError, CodecError, ValueError) as exc:
         print(f"hil.mcap_follower: error: {exc}", file=sys.stderr)
         return 2

@@ -323,6 +323,67 @@ def test_the_follower_is_idle_priority_while_the_logger_runs(tmp_path):
         assert follower.wait(timeout=60) == 0
 
 
+def test_the_follower_returns_to_the_loggers_priority_for_the_backlog(tmp_path):
+    """Once the logger has gone the follower leaves SCHED_IDLE and nice 19 for the logger's own nice
+    value (where the kernel allows: root), so other work cannot starve the end of run.mcap."""
+    if os.geteuid() != 0:
+        pytest.skip("only root may lower a nice value again")
+    follower = _follow(tmp_path, 3000)  # 15 000 frames: about a second of the follower's CPU
+    seen = set()
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not (tmp_path / "run.mcap").exists():
+            time.sleep(0.01)
+        seen.add((os.sched_getscheduler(follower.pid), os.getpriority(os.PRIO_PROCESS, follower.pid)))
+        follower.stdin.close()
+        while follower.poll() is None:
+            try:
+                seen.add((os.sched_getscheduler(follower.pid), os.getpriority(os.PRIO_PROCESS, follower.pid)))
+            except OSError:  # (it has just ended)
+                break
+            time.sleep(0.005)
+    finally:
+        follower.stdin.close()
+        assert follower.wait(timeout=60) == 0
+    assert (os.SCHED_IDLE, 19) in seen and (os.SCHED_OTHER, os.getpriority(os.PRIO_PROCESS, 0)) in seen
+
+
+def test_a_logger_takes_over_from_a_follower_that_gets_no_cpu(tmp_path):
+    """Beside other busy work the follower (nice 19 where it cannot return to the logger's priority)
+    could take minutes for run.mcap after the run, and ``hil run`` killed the logger waiting for it
+    (exit -9, the run reported failed). The logger stops a follower that gets under a fifth of a core
+    over 2 s and rebuilds run.mcap itself: complete, every frame of candump.log."""
+    logger = BusLogger([(None, "vcan0"), (None, "vcan1")], CanCodec(), tmp_path, "sim", {})
+    logger.start_follower()
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and not (tmp_path / "run.mcap").exists():
+        time.sleep(0.02)
+    os.kill(logger.follower.pid, signal.SIGSTOP)  # a follower given no CPU
+    _logged_cycles(logger, 600)
+    logger.close_log()
+    start = time.monotonic()
+    assert logger.finish_mcap() is True
+    assert time.monotonic() - start < 30 and logger.follower.returncode == -signal.SIGKILL
+    with open(tmp_path / "run.mcap", "rb") as handle:
+        frames, complete = read_mcap_frames(handle)
+    with open(tmp_path / "candump.log") as handle:
+        logged = list(read_log(handle))
+    assert complete and len(frames) == len(logged) == 3000
+    assert [(f.timestamp_text, f.can_id, f.data) for f in frames] == [(f.timestamp_text, f.can_id, f.data) for f in logged]
+
+
+def test_a_logger_waits_for_a_follower_that_works(tmp_path):
+    """A follower with CPU to work on a backlog is not stopped: it finishes run.mcap itself."""
+    logger = BusLogger([(None, "vcan0"), (None, "vcan1")], CanCodec(), tmp_path, "sim", {})
+    logger.start_follower()
+    _logged_cycles(logger, 3000)
+    logger.close_log()
+    assert logger.finish_mcap() is False and logger.follower.returncode == 0
+    with open(tmp_path / "run.mcap", "rb") as handle:
+        frames, complete = read_mcap_frames(handle)
+    assert complete and len(frames) == 15000
+
+
 def test_the_follower_keeps_lines_written_just_before_the_logger_left(tmp_path):
     """The logger's last lines and its pipe closing can fall between the follower's empty read and
     its look at the pipe; the follower looks first, so an empty read after that is the end."""
