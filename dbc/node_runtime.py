@@ -88,12 +88,18 @@ class AppliedSetpoints:
 
     def at_sync(self, mode: int) -> np.ndarray:
         """The raw setpoints applied over the period this sync ends (``mode``: PLANT_SYNC.TimingMode)."""
-        hold = 0 if mode == LOCKSTEP else TIMEOUT_PERIODS - 1
+        applied = self.peek(mode)
         silent, heard = self.periods_silent, self._heard
         for i in range(len(silent)):
             silent[i] = 0 if heard[i] else silent[i] + 1
             heard[i] = False
-        return np.array([value if periods <= hold else 0 for value, periods in zip(self.latest, silent)],
+        return applied
+
+    def peek(self, mode: int) -> np.ndarray:
+        """What ``at_sync`` would give now, without ending the period."""
+        hold = 0 if mode == LOCKSTEP else TIMEOUT_PERIODS - 1
+        return np.array([value if (0 if heard else periods + 1) <= hold else 0
+                         for value, periods, heard in zip(self.latest, self.periods_silent, self._heard)],
                         dtype=np.int64)
 
 
@@ -145,7 +151,7 @@ class NodeShell:
 
     def __init__(self, node: str, bus_spec: str | None, codec: CanCodec | None = None,
                  listen: tuple[str, ...] | None = None, other_networks: dict[str, str | None] | None = None,
-                 inject: list[str] | None = None, timeout_scale: float = 1.0):
+                 inject: list[str] | None = None, timeout_scale: float = 1.0, own_echo: str | None = None):
         if node not in NODES:
             raise NodeError(f"unknown node {node!r}")
         self.node = node
@@ -167,14 +173,22 @@ class NodeShell:
         self.cycle_s = self.codec.info(SYNC_MESSAGE).cycle_time_s
         self.monitor = RxMonitor(self.codec, timeout_scale=timeout_scale)  # (add_timeout_scale_argument)
         self.partners = tuple(n for n in NODES if n != node)
+        # own_echo: a message of this node's that comes back to it from the bus (receive_own_messages),
+        # its place among the other nodes' frames being the one they all see (``receive``, ``echo``),
+        # checked as its receivers check it, apart from this node's own receive counts
+        self._echo_id = self.codec.info(own_echo).frame_id if own_echo else None
+        self._sync_id = self.codec.info(SYNC_MESSAGE).frame_id
+        self._echo_monitor = RxMonitor(self.codec, timeout_scale=timeout_scale)
+        self.echo: RxResult | None = None  # the last frame of own_echo's ID received, checked
         filters = None
         if listen is not None:
             filters = [{"can_id": self.codec.info(name).frame_id, "can_mask": 0x7FF, "extended": False}
-                       for name in listen]
+                       for name in (*listen, *([own_echo] if own_echo else []))]
         networks = self.codec.networks()
         self.buses: dict[str, can.BusABC] = {}
         try:
-            self.bus = self.buses[networks[0]] = open_bus(bus_spec, can_filters=filters)
+            self.bus = self.buses[networks[0]] = open_bus(bus_spec, can_filters=filters,
+                                                          receive_own_messages=own_echo is not None)
             for network, spec in (other_networks or {}).items():
                 if network not in networks[1:]:
                     raise NodeError(f"the DBC names no network {network!r} besides {networks[0]!r}")
@@ -214,7 +228,12 @@ class NodeShell:
 
         ``now_s``: a poll (``timeout_s`` 0) right after another receive, with the clock it read:
         the frames already queued are taken as received then, without reading the clock again (a
-        system call each in User-Mode Linux, about 95 us there). ``clock_s`` holds the last reading."""
+        system call each in User-Mode Linux, about 95 us there). ``clock_s`` holds the last reading.
+
+        A frame with the ID of the node's ``own_echo`` message (its own, come back, or a foreign one)
+        is not returned: checked as the message's receivers check it (the plant cycle this node
+        knows), it goes to ``echo`` and the call returns None at once, so that the caller sees
+        where it fell among the other frames."""
         polling = now_s is not None
         now = time.monotonic() if now_s is None else now_s
         deadline = now + max(timeout_s, 0.0)
@@ -232,6 +251,14 @@ class NodeShell:
             if frame is None:
                 if self._delayed and now < deadline:
                     continue
+                return None
+            if frame.arbitration_id == self._echo_id and not frame.is_extended_id:
+                echo_monitor, monitor = self._echo_monitor, self.monitor
+                echo_monitor.cycle_counter, echo_monitor.cycle_seen_s = monitor.cycle_counter, monitor.cycle_seen_s
+                echo_monitor.cycle_master = monitor.cycle_master
+                self.echo = echo = echo_monitor.receive(frame, now, raw=True)
+                if self._echo_id == self._sync_id and echo is not None and echo.intact:
+                    self._own_cycle(int(echo.signals["Counter"]), now)
                 return None
             try:
                 result = self.monitor.receive(frame, now, raw=True)
@@ -253,6 +280,11 @@ class NodeShell:
                     return result
             if now >= deadline:
                 return None
+
+    def _own_cycle(self, counter: int, now_s: float) -> None:
+        """The plant: the cycle of the sync it sent is the current one for its receive checks."""
+        self.monitor.cycle_counter, self.monitor.cycle_seen_s = counter, now_s
+        self.monitor.cycle_master = True
 
     def receive_all(self, timeout_s: float, limit: int = RECEIVE_BATCH) -> list[RxResult]:
         """The next valid frame (waiting up to ``timeout_s``) and every one already queued behind it,
@@ -297,8 +329,8 @@ class NodeShell:
         frame = self.codec.encode(name, signals, raw=raw, saturate=True, cycle=cycle)
         if name == SYNC_MESSAGE and cycle is not None:  # the plant: its own sync is the cycle clock
             self.plant_cycle = cycle
-            self.monitor.cycle_counter, self.monitor.cycle_seen_s = counter_of(cycle), time.monotonic()
-            self.monitor.cycle_master = True
+            if self._echo_id != self._sync_id:  # (else from the sync's echo: where the receivers' cycle moves)
+                self._own_cycle(counter_of(cycle), time.monotonic())
         self.flush_delayed()
         if not self.tx_faults:
             self._transmit(bus, frame)

@@ -152,8 +152,16 @@ class CycleInputs:
         return None
 
     def sent_setpoint(self, corner: int, raw: int) -> None:
-        """The node's own setpoint frame, just sent (a node does not receive its own frames)."""
+        """The node's own setpoint frame, just sent: its latest setpoint (the fallback of a cycle
+        without one). It counts for the plant's rule where it comes back from the bus (``own_setpoint``)."""
         self.latest_setpoint[corner] = raw
+
+    def own_setpoint(self, corner: int, raw: int) -> None:
+        """The node's own setpoint frame, heard back from the bus (``NodeShell.echo``): the applied
+        setpoints count it there, before or after a PLANT_SYNC, as every other node counts it
+        (counted when sent, it preceded a sync still in flight at the corner that the frame
+        followed on the bus: measured in real time beside three busy loops, each corner's model of
+        its own damper's current was one period off the plant's in 1 of 2 000 periods)."""
         self.applied.setpoint(corner, raw)
 
     def sensors_complete(self, counter: int) -> bool:

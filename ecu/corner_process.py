@@ -102,7 +102,7 @@ class CornerNode:
             corner_ecu.corner_step(self.config, self.state, [0] * 16, [0] * 4, None)
         # join the bus last: frames queued while starting would be answered late
         self.shell = NodeShell(f"ECU_{corner}", args.bus, codec=codec, listen=listen, inject=args.inject,
-                               timeout_scale=args.timeout_scale)
+                               timeout_scale=args.timeout_scale, own_echo=self.out_name)
         scale = args.timeout_scale  # the module's windows, stretched on a slow host (--timeout-scale)
         self.presence_s, self.wait_s = PRESENCE_S * scale, WAIT_S * scale
         self.command_wait_s, self.sensor_wait_s = COMMAND_WAIT_S * scale, SENSOR_WAIT_S * scale
@@ -224,6 +224,9 @@ class CornerNode:
                     # (a sensor frame's counter wraps: sensor_cycles tells its cycle; a stale ready one is dropped)
                     tracker.frame(counter, self.inputs.sensor_cycles,
                                   counter is not None and self.inputs.sensors_complete(counter), now)
+                echo, shell.echo = shell.echo, None  # (a batch ends where the own setpoint came back)
+                if echo is not None and echo.valid:
+                    self.inputs.own_setpoint(self.index, int(echo.signals["CurrentSetpoint"]))
                 if len(batch) >= RECEIVE_BATCH:
                     continue  # more is queued (frozen, or fallen behind): answer once caught up, not stale cycles
                 if self.has_run and tracker.overdue(now):

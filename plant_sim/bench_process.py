@@ -24,6 +24,15 @@ whose frames stopped gets 0 A (the passive damper). Which setpoint is applied fo
 ``dbc.node_runtime.AppliedSetpoints``, the rule every ECU's FDI uses too (lockstep: the one
 received in the period, else 0 A; real time: the latest of the last 10 periods, else 0 A). At the end: PLANT_SYNC with RunState
 FINISHED, and ``--summary`` JSON (frames sent, stalls, deadline misses, jitter, wall time).
+
+A real-time period (and a lockstep one for which a corner's setpoint has not come: absent, or
+held back) ends with the next PLANT_SYNC sent alone, and the plant reads on until it hears that
+sync back from the bus (it receives its own PLANT_SYNC): the setpoints before it there are the
+ones every node counts for the period, a late one still in flight when the plant sent the sync
+included; the rest of the next cycle's frames follow once the plant has advanced (stepped while
+the sync is on its way, with the setpoints it has then, and again if the echo brought others).
+In lockstep with every setpoint of the cycle in, nothing is in flight (the corners answer the
+next cycle only once they have its sensors), and the sync goes with the next cycle's frames.
 """
 
 from __future__ import annotations
@@ -45,6 +54,7 @@ CORNERS, SENSOR_SIGNALS = _LAYOUT.corners, _LAYOUT.sensor_signals
 ECU_NODES = tuple(n for n in _LAYOUT.nodes if n != "PLANT")
 PRESENCE_S = 0.5
 MODES = {"lockstep": LOCKSTEP, "realtime": REALTIME}
+ECHO_TIMEOUT_PERIODS = 10  # how long a period's end waits at most for its PLANT_SYNC's echo (_end_period)
 
 
 def vehicle_speed_raw(codec, sim: PlantSimulation) -> int:
@@ -68,10 +78,10 @@ class PlantNode:
                  inject: list[str] | None = None, timeout_scale: float = 1.0):
         listen = (*(f"ECU_{c}_OUT" for c in CORNERS), *(f"HB_{n}" for n in ECU_NODES))
         codec = CanCodec()
+        self.sim, self.mode = sim, MODES[mode]
         self.shell = NodeShell("PLANT", bus_spec, codec, listen=listen,
                                other_networks={codec.info("TRUTH_SYNC").network: bench_bus_spec}, inject=inject,
-                               timeout_scale=timeout_scale)
-        self.sim, self.mode = sim, MODES[mode]
+                               timeout_scale=timeout_scale, own_echo="PLANT_SYNC")
         self.period_s = codec.info("PLANT_SYNC").cycle_time_s
         if not math.isclose(self.period_s, sim.ecu_period_s):
             raise ValueError(f"the DBC cycle {self.period_s} s differs from the plant's period {sim.ecu_period_s} s")
@@ -91,9 +101,62 @@ class PlantNode:
         self.absent: set[int] = set()
         self.applied = AppliedSetpoints(len(CORNERS))
         self.setpoint_log = np.zeros((sim.n_periods, 4), dtype=np.int64)
+        self.sync_echoes_missed = 0  # periods ended without the sync's echo (``_end_period``)
+        self.synced, self.synced_state = -1, RUN_RUNNING  # the last PLANT_SYNC sent by _end_period
+        self.sync_sent_s = 0.0
+        self.stepped = None  # (state, sample) after the period, stepped by _end_period
+        self.echo_timeout_s = ECHO_TIMEOUT_PERIODS * self.period_s * timeout_scale
 
     def _sync(self, k: int, run_state: int) -> None:
         self.shell.send("PLANT_SYNC", {"RunState": run_state, "TimingMode": self.mode}, cycle=k)
+
+    def _take_setpoint(self, result) -> int | None:
+        """An accepted setpoint frame into the applied-setpoint rule; returns its corner (None: not one)."""
+        if not result.info.name.startswith("ECU_") or not result.info.name.endswith("_OUT"):
+            return None  # (a heartbeat alone does not end a corner's absence: see the module docstring)
+        i = CORNERS.index(result.info.name[4:6])
+        if result.valid:
+            self.absent.discard(i)
+            self.applied.setpoint(i, int(result.signals["CurrentSetpoint"]))
+        return i
+
+    def _end_period(self, k: int, run_state: int, state, at_s: float | None = None) -> np.ndarray:
+        """Send the PLANT_SYNC of cycle k, which ends the period (at ``at_s``, real time: its
+        schedule), and take every setpoint until it comes back from the bus (its own echo);
+        meanwhile the plant steps from ``state`` with the setpoints it has (``stepped``: kept if
+        the echo brought no other). The nodes count the
+        setpoints that precede the sync in the bus's order; the plant, reading its socket until it
+        sent the sync, missed a late one still in flight (measured in real time: in 420 of 2 000
+        periods of a 10 s run beside three busy loops the plant applied other setpoints than every
+        node's FDI assumed, and one such run isolated a leak 5 s before its onset). Without the echo
+        within ``ECHO_TIMEOUT_PERIODS`` (a dropped or delayed sync) the period ends at that timeout.
+        (In real time a hybrid that took this path only for a late setpoint, the sync going with the
+        sensors otherwise, still parted from the nodes beside three busy loops: 5 periods of 2 000,
+        a false alarm at 0.21 s; a corner's passive frame on its own clock can be in flight too.)"""
+        shell = self.shell
+        shell.echo = None
+        if at_s is not None and (wait_s := at_s - time.monotonic()) > 0:
+            time.sleep(wait_s)  # (what arrives meanwhile is read before the echo: it precedes the sync)
+        self.sync_sent_s = time.monotonic()
+        self._sync(k, run_state)
+        self.synced, self.synced_state = k, run_state
+        guess = self.applied.peek(self.mode)
+        speculative = self.sim.step(state, guess * self.current_lsb_a) if state.period < self.sim.n_periods else None
+        deadline = time.monotonic() + self.echo_timeout_s
+        while not shell.stop_requested:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                self.sync_echoes_missed += 1
+                break
+            result = shell.receive(remaining, intact=True)
+            if shell.echo is not None:  # (whatever its checks: a sync an injection damaged or moved on still
+                break  # ends the period here; waiting on for the counter sent took later frames in)
+            if result is not None:
+                self._take_setpoint(result)
+                shell.heartbeat_if_due(shell.clock_s)
+        setpoints = self.applied.at_sync(self.mode)
+        self.stepped = speculative if speculative is not None and (setpoints == guess).all() else None
+        return setpoints
 
     def _wait_for_partners(self) -> bool:
         shell = self.shell
@@ -112,7 +175,7 @@ class PlantNode:
                 raise TimeoutError(f"partners missing after {self.start_timeout_s:g} s: {', '.join(missing)}")
         return False
 
-    def _collect(self, k: int, deadline_s: float, pace_until_s: float | None = None) -> np.ndarray:
+    def _collect(self, k: int, deadline_s: float, pace_until_s: float | None, state) -> np.ndarray:
         """Setpoints (raw) of cycle k: received ones, else the latest valid one or 0. In lockstep
         with a corner absent, frames are taken until ``pace_until_s`` too (the cycle's real-time end)."""
         shell = self.shell
@@ -139,15 +202,13 @@ class PlantNode:
             if result is None and remaining <= 0:
                 break
             shell.heartbeat_if_due(now)
-            if result is None or not result.info.name.startswith("ECU_") or not result.info.name.endswith("_OUT"):
-                continue  # (a heartbeat alone does not end a corner's absence: see the module docstring)
-            i = CORNERS.index(result.info.name[4:6])
+            i = self._take_setpoint(result) if result is not None else None
+            if i is None:
+                continue
             if not result.valid:  # intact, its channel INVALID (E2E state machine): 0 A, no wait
                 if int(result.signals["Counter"]) == counter:
                     unusable.add(i)
                 continue
-            self.absent.discard(i)
-            self.applied.setpoint(i, int(result.signals["CurrentSetpoint"]))
             if int(result.signals["Counter"]) == counter:
                 got[i] = int(result.signals["CurrentSetpoint"])
         late = [i for i in range(4) if i not in got and i not in unusable]
@@ -162,8 +223,11 @@ class PlantNode:
                     self.absent.update(stalled)
             else:
                 self.deadline_misses += len(late)
-        setpoints = self.applied.at_sync(self.mode)  # the rule every node's FDI shares
-        return setpoints
+        self.stepped = None
+        if lockstep and len(got) == len(CORNERS):  # every setpoint of the cycle in: nothing in flight
+            return self.applied.at_sync(self.mode)  # the rule every node's FDI shares
+        return self._end_period(k + 1, RUN_RUNNING if k + 1 < self.sim.n_periods else RUN_FINISHED, state,
+                                None if lockstep else deadline_s)
 
     def run(self) -> dict:
         shell, sim = self.shell, self.sim
@@ -175,7 +239,6 @@ class PlantNode:
         state = sim.initial_state()
         sample = sim.sample(state)
         started = time.monotonic()
-        cycle_start = started
         k = 0
         last_progress = started
         self.applied.at_sync(self.mode)  # PLANT_SYNC 0 ends the period before the run, as every node counts
@@ -184,14 +247,17 @@ class PlantNode:
         while k < sim.n_periods and not shell.stop_requested:
             if self.mode == REALTIME:
                 scheduled = started + k * self.period_s
-                now = time.monotonic()
-                if now < scheduled:
-                    time.sleep(scheduled - now)
-                cycle_start = time.monotonic()
-                self.jitter_s.append(cycle_start - scheduled)
+                if self.synced < k:
+                    now = time.monotonic()
+                    if now < scheduled:
+                        time.sleep(scheduled - now)
+                    self.jitter_s.append(time.monotonic() - scheduled)
+                else:  # (its sync went out as period k - 1 ended: _end_period)
+                    self.jitter_s.append(self.sync_sent_s - scheduled)
             raw = self.quantise.counts(sample.sensors)
             with shell.batch():  # the cycle's frames in one write per bus
-                self._sync(k, RUN_RUNNING)
+                if self.synced < k:  # (else sent as period k - 1 ended: _end_period)
+                    self._sync(k, RUN_RUNNING)
                 if k % self.speed_every == 0:  # before the sensors: the supervisor has it at its first step
                     shell.send("VEHICLE_SPEED", {"VehicleSpeed": self.speed_raw})
                 for i, corner in enumerate(CORNERS):
@@ -207,9 +273,12 @@ class PlantNode:
             else:  # (the pace matters only while a corner is absent)
                 sent_s = time.monotonic()
                 deadline, pace_until = sent_s + self.stall_timeout_s, sent_s + self.period_s
-            setpoints = self._collect(k, deadline, pace_until)
+            setpoints = self._collect(k, deadline, pace_until, state)
             self.setpoint_log[k] = setpoints
-            state, sample = sim.step(state, setpoints * self.current_lsb_a)
+            if self.stepped is not None:  # (stepped while its sync was on the way: _end_period)
+                state, sample = self.stepped
+            else:
+                state, sample = sim.step(state, setpoints * self.current_lsb_a)
             k += 1
             self.cycle = k
             if self.progress and shell.clock_s - last_progress > 1.0:
@@ -217,14 +286,15 @@ class PlantNode:
                 print(f"plant-sim run: {k * self.period_s:.1f} / {sim.duration_s:g} s simulated", file=sys.stderr,
                       flush=True)
         wall_s = time.monotonic() - started
-        self._sync(k, RUN_FINISHED)
+        if self.synced < k or self.synced_state != RUN_FINISHED:  # (or the last period's end sent it)
+            self._sync(max(k, self.synced + 1), RUN_FINISHED)
         jitter = np.abs(np.array(self.jitter_s)) if self.jitter_s else None
         return {"cycles": k, "completed": k == sim.n_periods, "frames_sent": shell.frames_sent,
                 "stalls": self.stalls, "deadline_misses": self.deadline_misses if self.mode == REALTIME else 0,
                 "jitter_p50_ms": float(np.percentile(jitter, 50) * 1e3) if jitter is not None else None,
                 "jitter_p99_ms": float(np.percentile(jitter, 99) * 1e3) if jitter is not None else None,
                 "jitter_max_ms": float(jitter.max() * 1e3) if jitter is not None else None,
-                "wall_s": wall_s, "sim_s": k * self.period_s,
+                "sync_echoes_missed": self.sync_echoes_missed, "wall_s": wall_s, "sim_s": k * self.period_s,
                 "rtf": (k * self.period_s / wall_s) if wall_s > 0 else None,
                 "cpu_on_bus_s": shell.cpu_on_bus_s(), **shell.e2e_summary()}
 

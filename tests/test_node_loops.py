@@ -11,7 +11,8 @@ import pytest
 from cantools.autosar.end_to_end import compute_profile2_crc
 
 from dbc.codec import CanCodec, RxCounts, RxMonitor
-from dbc.node_runtime import RECEIVE_BATCH, STATE_DEGRADED
+from dbc.embedded_bus import EmbeddedBusClient, EmbeddedBusServer
+from dbc.node_runtime import RECEIVE_BATCH, STATE_DEGRADED, AppliedSetpoints, NodeShell
 from ecu import generated_c, corner_process, supervisor_process
 from ecu.bus_inputs import SensorCycleTracker
 from ecu.calibration import CORNERS, load_calibration
@@ -583,3 +584,70 @@ def test_impl_c_refuses_a_c_step_that_differs_from_the_python_run_time(monkeypat
     monkeypatch.setattr(generated_c, "c_structs", skewed)
     with pytest.raises(generated_c.GeneratedCError, match="differs from the Python run time"):
         generated_c.CCornerStep(config, library=library)
+
+
+def test_in_real_time_the_plant_applies_what_every_node_counts_even_for_a_setpoint_racing_its_sync():
+    """The plant ends a real-time period with its PLANT_SYNC and applies the setpoints before it on
+    the bus, as every node's FDI counts them (``dbc.node_runtime.AppliedSetpoints``). Reading its
+    socket until it sent the sync, it missed a setpoint still in flight then (one that precedes
+    the sync on the bus): under load its currents and every node's model of them parted (420 of
+    2 000 periods in a 10 s run beside three busy loops; a leak isolated 5 s before its onset).
+    Here scripted corners answer each cycle around the next sync (a real hub orders the frames)
+    and a listener applies the nodes' rule to what it hears: the plant's setpoints are the same in
+    every period, and some answers did straddle the syncs."""
+    server = EmbeddedBusServer()
+    hub = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
+    hub.start()
+    url = f"embedded:{server.url}"
+    codec = CanCodec()
+    period_s = codec.info("PLANT_SYNC").cycle_time_s
+    listener = EmbeddedBusClient(server.url)
+    ecus = {name: NodeShell(name, url) for name in ("ECU_FL", "ECU_FR", "ECU_RL", "ECU_RR", "SUPERVISOR")}
+    stop = threading.Event()
+    rng = np.random.default_rng(5)
+
+    def corners():  # the corners answer cycle k one period after its sync, -2..+0.5 ms: about the next sync
+        due: list[tuple[float, int]] = []
+        shell = ecus["ECU_FL"]
+        while not stop.is_set():
+            for each in ecus.values():
+                each.heartbeat_if_due()
+            result = shell.receive(0.0005)
+            if result is not None and result.info.name == "PLANT_SYNC":
+                due.append((shell.clock_s + period_s + rng.uniform(-2.0e-3, 0.5e-3), int(result.signals["Counter"])))
+            while due and time.monotonic() >= due[0][0]:
+                _, counter = due.pop(0)
+                for i, corner in enumerate(CORNERS):
+                    ecus[f"ECU_{corner}"].send(f"ECU_{corner}_OUT", {
+                        "CornerMode": 1, "CurrentSetpoint": 300 + 50 * i + counter, "FaultEstimate": 0,
+                        "ResidualNorm": 0}, cycle=counter)
+
+    responder = threading.Thread(target=corners, daemon=True)
+    responder.start()
+    plant = PlantNode(simulation(0.6, LeakFault()), url, "realtime", stall_timeout_s=1.0, start_timeout_s=30.0)
+    try:
+        summary = plant.run()
+    finally:
+        plant.shell.close()
+        stop.set()
+        responder.join(10.0)
+    monitor, applied, heard = RxMonitor(codec), AppliedSetpoints(4), []
+    while (frame := listener.recv(0.2)) is not None:
+        result = monitor.receive(frame, frame.timestamp, raw=True)  # (as it came: the sender's time)
+        if result is None or not result.valid:
+            continue
+        if result.info.name == "PLANT_SYNC":
+            heard.append(applied.at_sync(int(result.signals["TimingMode"])))
+        elif result.info.name.endswith("_OUT"):
+            applied.setpoint(CORNERS.index(result.info.name[4:6]), int(result.signals["CurrentSetpoint"]))
+    listener.shutdown()
+    for shell in ecus.values():
+        shell.close()
+    server.shutdown()
+    server.server_close()
+    assert summary["completed"] and summary["sync_echoes_missed"] == 0
+    periods = np.array(heard[1:1 + summary["cycles"]])  # (PLANT_SYNC 0 ends the period before the run)
+    assert periods.shape == plant.setpoint_log.shape
+    assert 0 < summary["deadline_misses"] < 4 * summary["cycles"]  # answers on both sides of the syncs
+    bad = np.argwhere(periods != plant.setpoint_log)[:, 0]
+    assert not len(bad), (bad[:6], periods[bad[0] - 2:bad[0] + 3].tolist(), plant.setpoint_log[bad[0] - 2:bad[0] + 3].tolist(), summary["deadline_misses"])
