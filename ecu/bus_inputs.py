@@ -160,8 +160,8 @@ class CycleInputs:
         """The node's own setpoint frame, heard back from the bus (``NodeShell.echo``): the applied
         setpoints count it there, before or after a PLANT_SYNC, as every other node counts it
         (counted when sent, it preceded a sync still in flight at the corner that the frame
-        followed on the bus: measured in real time beside three busy loops, each corner's model of
-        its own damper's current was one period off the plant's in 1 of 2 000 periods)."""
+        followed on the bus: measured in real time beside three busy loops, three of the four
+        corners' models of their own damper's current were off the plant's in 1 of 2 000 periods)."""
         self.applied.setpoint(corner, raw)
 
     def sensors_complete(self, counter: int) -> bool:

@@ -124,12 +124,12 @@ class PlantNode:
         """Send the PLANT_SYNC of cycle k, which ends the period (at ``at_s``, real time: its
         schedule), and take every setpoint until it comes back from the bus (its own echo);
         meanwhile the plant steps from ``state`` with the setpoints it has (``stepped``: kept if
-        the echo brought no other). The nodes count the
-        setpoints that precede the sync in the bus's order; the plant, reading its socket until it
-        sent the sync, missed a late one still in flight (measured in real time: in 420 of 2 000
-        periods of a 10 s run beside three busy loops the plant applied other setpoints than every
-        node's FDI assumed, and one such run isolated a leak 5 s before its onset). Without the echo
-        within ``ECHO_TIMEOUT_PERIODS`` (a dropped or delayed sync) the period ends at that timeout.
+        the echo brought no other). The nodes count the setpoints that precede the sync in the
+        bus's order; the plant, reading its socket until it sent the sync, missed a late one still
+        in flight (measured in real time: in 420 of 2 000 periods of a 10 s run beside three busy
+        loops the plant applied other setpoints than every node's FDI assumed, and one such run
+        isolated a leak 5 s before its onset). Without the echo within ``ECHO_TIMEOUT_PERIODS`` (a
+        dropped or delayed sync) the period ends at that timeout.
         (In real time a hybrid that took this path only for a late setpoint, the sync going with the
         sensors otherwise, still parted from the nodes beside three busy loops: 5 periods of 2 000,
         a false alarm at 0.21 s; a corner's passive frame on its own clock can be in flight too.)"""
