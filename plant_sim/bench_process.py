@@ -104,7 +104,6 @@ class PlantNode:
         self.sync_echoes_missed = 0  # periods ended without the sync's echo (``_end_period``)
         self.synced, self.synced_state = -1, RUN_RUNNING  # the last PLANT_SYNC sent by _end_period
         self.sync_sent_s = 0.0
-        self.stepped = None  # (state, sample) after the period, stepped by _end_period
         self.echo_timeout_s = ECHO_TIMEOUT_PERIODS * self.period_s * timeout_scale
 
     def _sync(self, k: int, run_state: int) -> None:
@@ -120,11 +119,12 @@ class PlantNode:
             self.applied.setpoint(i, int(result.signals["CurrentSetpoint"]))
         return i
 
-    def _end_period(self, k: int, run_state: int, state, at_s: float | None = None) -> np.ndarray:
+    def _end_period(self, k: int, run_state: int, state, at_s: float | None = None) -> tuple[np.ndarray, tuple | None]:
         """Send the PLANT_SYNC of cycle k, which ends the period (at ``at_s``, real time: its
         schedule), and take every setpoint until it comes back from the bus (its own echo);
-        meanwhile the plant steps from ``state`` with the setpoints it has (``stepped``: kept if
-        the echo brought no other). The nodes count the setpoints that precede the sync in the
+        meanwhile the plant steps from ``state`` with the setpoints it has. Returns the setpoints
+        and that (state, sample) after the period, or None where the echo brought other setpoints
+        (stepped again by the caller). The nodes count the setpoints that precede the sync in the
         bus's order; the plant, reading its socket until it sent the sync, missed a late one still
         in flight (measured in real time: in 420 of 2 000 periods of a 10 s run beside three busy
         loops the plant applied other setpoints than every node's FDI assumed, and one such run
@@ -155,8 +155,7 @@ class PlantNode:
                 self._take_setpoint(result)
                 shell.heartbeat_if_due(shell.clock_s)
         setpoints = self.applied.at_sync(self.mode)
-        self.stepped = speculative if speculative is not None and (setpoints == guess).all() else None
-        return setpoints
+        return setpoints, speculative if speculative is not None and (setpoints == guess).all() else None
 
     def _wait_for_partners(self) -> bool:
         shell = self.shell
@@ -175,7 +174,7 @@ class PlantNode:
                 raise TimeoutError(f"partners missing after {self.start_timeout_s:g} s: {', '.join(missing)}")
         return False
 
-    def _collect(self, k: int, deadline_s: float, pace_until_s: float | None, state) -> np.ndarray:
+    def _collect(self, k: int, deadline_s: float, pace_until_s: float | None, state) -> tuple[np.ndarray, tuple | None]:
         """Setpoints (raw) of cycle k: received ones, else the latest valid one or 0. In lockstep
         with a corner absent, frames are taken until ``pace_until_s`` too (the cycle's real-time end)."""
         shell = self.shell
@@ -223,9 +222,8 @@ class PlantNode:
                     self.absent.update(stalled)
             else:
                 self.deadline_misses += len(late)
-        self.stepped = None
         if lockstep and len(got) == len(CORNERS):  # every setpoint of the cycle in: nothing in flight
-            return self.applied.at_sync(self.mode)  # the rule every node's FDI shares
+            return self.applied.at_sync(self.mode), None  # the rule every node's FDI shares
         return self._end_period(k + 1, RUN_RUNNING if k + 1 < self.sim.n_periods else RUN_FINISHED, state,
                                 None if lockstep else deadline_s)
 
@@ -273,10 +271,10 @@ class PlantNode:
             else:  # (the pace matters only while a corner is absent)
                 sent_s = time.monotonic()
                 deadline, pace_until = sent_s + self.stall_timeout_s, sent_s + self.period_s
-            setpoints = self._collect(k, deadline, pace_until, state)
+            setpoints, stepped = self._collect(k, deadline, pace_until, state)
             self.setpoint_log[k] = setpoints
-            if self.stepped is not None:  # (stepped while its sync was on the way: _end_period)
-                state, sample = self.stepped
+            if stepped is not None:  # (stepped while its sync was on the way: _end_period)
+                state, sample = stepped
             else:
                 state, sample = sim.step(state, setpoints * self.current_lsb_a)
             k += 1
