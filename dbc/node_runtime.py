@@ -115,6 +115,7 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 RECEIVE_BATCH = 256  # frames per NodeShell.receive_all at most
+HEARTBEAT_FRESH_SHARE = 0.8  # a heartbeat at least this often (of its receivers' timeout) while cycles run
 TIMEOUT_SCALE_ENV = "HIL_TIMEOUT_SCALE"  # the default of every node's --timeout-scale
 
 
@@ -204,7 +205,10 @@ class NodeShell:
             raise
         self.heartbeat_name = f"HB_{node}"
         self.heartbeat_period_s = self.codec.info(self.heartbeat_name).cycle_time_s or 0.1
-        self._next_heartbeat_s = 0.0
+        self.heartbeat_cycles = max(1, round(self.heartbeat_period_s / self.cycle_s))  # its period in plant cycles
+        self._heartbeat_sent_s = -math.inf
+        self._next_heartbeat_cycle = 0
+        self._cycle_advanced_s: float | None = None  # when plant_cycle last moved on (heard, or sent)
         self.state = STATE_WAITING
         self.frames_sent = 0
         self.lockstep_inputs_missing: dict[str, int] = {}  # lockstep: input stepped without -> cycles
@@ -275,6 +279,7 @@ class NodeShell:
                         counter = int(result.signals["Counter"])
                         self.plant_cycle = next_cycle(max(self.plant_cycle, 0), self._plant_counter, counter)
                         self._plant_counter = counter
+                        self._cycle_advanced_s = now
                     return result
                 if intact and result.intact:
                     return result
@@ -328,7 +333,7 @@ class NodeShell:
             raise NodeError(f"{name} travels on the {network} network, which {self.node} has not joined")
         frame = self.codec.encode(name, signals, raw=raw, saturate=True, cycle=cycle)
         if name == SYNC_MESSAGE and cycle is not None:  # the plant: its own sync is the cycle clock
-            self.plant_cycle = cycle
+            self.plant_cycle, self._cycle_advanced_s = cycle, self.clock_s
             if self._echo_id != self._sync_id:  # (else from the sync's echo: where the receivers' cycle moves)
                 self._own_cycle(counter_of(cycle), time.monotonic())
         self.flush_delayed()
@@ -382,11 +387,30 @@ class NodeShell:
             self._transmit(bus, frame)
 
     def heartbeat_if_due(self, now_s: float | None = None) -> None:
-        """Send the heartbeat if its period has passed (at ``now_s``, or now)."""
+        """Send the heartbeat if it is due (at ``now_s``, or now), on the bench's clock: while the
+        plant's cycles run (the plant cycle moved on within one heartbeat period, x the timeout
+        scale), at the first cycle of every ``heartbeat_cycles`` (100 ms of plant time), or when
+        none has gone out for ``HEARTBEAT_FRESH_SHARE`` of its receivers' timeout (cycles so slow
+        that 20 of them would outlast it); otherwise (waiting for the partners, a stall, the plant gone) every heartbeat
+        period of the wall clock.
+        So a lockstep run carries the DBC's schedule at any speed: paced by the wall clock alone
+        a 20 s run at 2.65x real time had 80 heartbeats a node, not 200, and a log of User-Mode
+        Linux at 0.17x measured 54.9 % on the ECUs' bus against the schedule's 49.92 %."""
         now = time.monotonic() if now_s is None else now_s
-        if now < self._next_heartbeat_s:
+        monitor = self.monitor
+        if (self._cycle_advanced_s is not None
+                and now - self._cycle_advanced_s <= self.heartbeat_period_s * monitor.timeout_scale):
+            stale_s = HEARTBEAT_FRESH_SHARE * monitor.timeout_periods * self.heartbeat_period_s * monitor.timeout_scale
+            if self.plant_cycle < self._next_heartbeat_cycle and now < self._heartbeat_sent_s + stale_s:
+                return
+        elif now < self._heartbeat_sent_s + self.heartbeat_period_s:
             return
-        self._next_heartbeat_s = now + self.heartbeat_period_s
+        self._send_heartbeat(now)
+
+    def _send_heartbeat(self, now_s: float) -> None:
+        self._heartbeat_sent_s = now_s
+        cycles = self.heartbeat_cycles
+        self._next_heartbeat_cycle = self.plant_cycle - self.plant_cycle % cycles + cycles
         self.send(self.heartbeat_name, {"NodeState": self.state, "TimeoutMask": self.timeout_mask(),
                                         "E2EErrors": min(self.monitor.counts.errors, 255)})
 
@@ -426,8 +450,7 @@ class NodeShell:
     def close(self, summary_path: str | None = None) -> None:
         self.state = STATE_STOPPING
         try:
-            self._next_heartbeat_s = 0.0
-            self.heartbeat_if_due()
+            self._send_heartbeat(time.monotonic())
         except (can.CanError, CodecError, OSError):
             pass
         self._shutdown_buses()

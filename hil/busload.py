@@ -7,6 +7,14 @@ CAN FD frames are counted with the same formulas at the nominal bit rate (an upp
 Each DBC network (message attribute ``Network``) is a bus of its own: the schedule is reported
 per network, a log per channel (interface name); the goal (<= 50 % worst case) is the ECUs'
 network's.
+
+A bench log is measured over its run: from the first PLANT_SYNC to the last (the cycle marker
+ends each period; the last one, RunState FINISHED, ends the run), the frames outside it left
+out and counted (``run_window``). Before the first sync the nodes wait for each other and send
+nothing but heartbeats, for as long as start-up takes (seconds where the kernels compile); a
+lockstep log stamps those frames at the run's first cycle, so a 20 s run measured from its first
+frame counted a first run's start-up heartbeats in its 20 s (50.5 % against the schedule's
+49.92 %). A log without two PLANT_SYNC frames is measured from its first frame to its last.
 """
 
 from __future__ import annotations
@@ -15,7 +23,7 @@ from collections import Counter, OrderedDict, defaultdict
 from dataclasses import dataclass
 from typing import Iterable
 
-from dbc.codec import CanCodec
+from dbc.codec import SYNC_MESSAGE, CanCodec
 from hil.candump_log import LogFrame
 
 DEFAULT_BITRATE = 500_000
@@ -49,6 +57,7 @@ class LoadReport:
     duration_s: float | None = None  # measured reports
     skipped: int = 0  # frames left out (error frames); unknown IDs are rows of their own
     has_goal: bool = True  # the load goal applies (the ECUs' network)
+    outside_run: int | None = None  # measured over the run (``run_window``): frames before or after it
 
     def percent(self, bits_per_s: float) -> float:
         return 100.0 * bits_per_s / self.bitrate
@@ -84,13 +93,30 @@ def schedule_load(codec: CanCodec, bitrate: int = DEFAULT_BITRATE,
                        has_goal=network == codec.networks()[0]), event_messages)
 
 
+def run_window(frames: Iterable[LogFrame], codec: CanCodec) -> tuple[float, float] | None:
+    """(start, end) of the bench run a log holds: the times of its first and last PLANT_SYNC
+    (whatever their content: the ID marks the period); None without two at distinct times."""
+    sync_id = codec.info(SYNC_MESSAGE).frame_id
+    first = last = None
+    for frame in frames:
+        if frame.can_id == sync_id and not frame.is_extended and not frame.is_error and not frame.is_remote:
+            first = frame.timestamp_s if first is None else first
+            last = frame.timestamp_s
+    return (first, last) if first is not None and last > first else None
+
+
 def measured_load(frames: Iterable[LogFrame], codec: CanCodec, bitrate: int = DEFAULT_BITRATE,
-                  source: str = "log", has_goal: bool = True) -> LoadReport:
-    """Load measured over a log's time span (first to last frame), all its frames as one bus."""
+                  source: str = "log", has_goal: bool = True,
+                  window: tuple[float, float] | None = None) -> LoadReport:
+    """Load measured over a log's time span (first to last frame), all its frames as one bus; or
+    over ``window`` (start, end: ``run_window``), the frames at start <= t < end."""
     tally: "OrderedDict[tuple[int, bool], list]" = OrderedDict()
     first = last = None
-    skipped = 0
+    skipped = outside = 0
     for frame in frames:
+        if window is not None and not window[0] <= frame.timestamp_s < window[1]:
+            outside += 1
+            continue
         first = frame.timestamp_s if first is None else first
         last = frame.timestamp_s
         if frame.is_error:
@@ -102,16 +128,20 @@ def measured_load(frames: Iterable[LogFrame], codec: CanCodec, bitrate: int = DE
         entry[1] += worst
         entry[2] += unstuffed
         entry[3] = max(entry[3], frame.length)
-    if first is None or last <= first:
+    if window is not None:
+        span = window[1] - window[0]
+    elif first is None or last <= first:
         raise ValueError(f"{source}: needs frames spanning a time interval to measure a load")
-    span = last - first
+    else:
+        span = last - first
     rows = []
     for (can_id, extended), (count, worst, unstuffed, length) in sorted(tally.items()):
         info = codec.lookup(can_id, extended)
         name = info.name if info else f"unknown 0x{can_id:X}"
         rows.append(LoadRow(name, can_id, extended, length, count / span, worst / span,
                             unstuffed / span, bool(info and info.e2e_data_id is not None)))
-    return LoadReport(rows, bitrate, source, duration_s=span, skipped=skipped, has_goal=has_goal)
+    return LoadReport(rows, bitrate, source, duration_s=span, skipped=skipped, has_goal=has_goal,
+                      outside_run=outside if window is not None else None)
 
 
 def channel_networks(frames: Iterable[LogFrame], codec: CanCodec) -> dict[str, str]:
@@ -127,26 +157,32 @@ def channel_networks(frames: Iterable[LogFrame], codec: CanCodec) -> dict[str, s
 
 def measured_load_per_channel(frames: Iterable[LogFrame], codec: CanCodec, bitrate: int = DEFAULT_BITRATE,
                               source: str = "log") -> list[LoadReport]:
-    """One report per channel of a log (each interface is a bus); the goal applies to a channel
-    most of whose DBC frames are on the ECUs' network."""
+    """One report per channel of a log (each interface is a bus), each over the log's run
+    (``run_window``) where it holds one; the goal applies to a channel most of whose DBC frames
+    are on the ECUs' network."""
+    frames = list(frames)
     by_channel: "OrderedDict[str, list[LogFrame]]" = OrderedDict()
     for frame in frames:
         by_channel.setdefault(frame.channel, []).append(frame)
-    network_of = channel_networks([f for kept in by_channel.values() for f in kept], codec)
+    network_of = channel_networks(frames, codec)
+    window = run_window(frames, codec)
     reports = []
     for channel, kept in by_channel.items():
         network = network_of.get(channel)
         label = f"{source}, channel {channel}" + (f" ({network} network)" if network else "")
         reports.append(measured_load(kept, codec, bitrate, source=label,
-                                     has_goal=network in (None, codec.networks()[0])))
+                                     has_goal=network in (None, codec.networks()[0]), window=window))
     if not reports:
         raise ValueError(f"{source}: needs frames spanning a time interval to measure a load")
     return reports
 
 
 def format_report(report: LoadReport, event_messages: list[str] | None = None) -> str:
-    lines = [f"Bus load at {report.bitrate / 1000:g} kbit/s, {report.source}"
-             + (f", over {report.duration_s:.3f} s" if report.duration_s else "") + ":",
+    over = f", over {report.duration_s:.3f} s" if report.duration_s else ""
+    if report.outside_run is not None:
+        over += (f" (the run: first to last {SYNC_MESSAGE}; {report.outside_run} frames outside it "
+                 "not counted)")
+    lines = [f"Bus load at {report.bitrate / 1000:g} kbit/s, {report.source}{over}:",
              f"{'message':<22}{'id':>10}{'bytes':>6}{'frames/s':>10}{'worst %':>9}{'unstuffed %':>13}"]
     for row in report.rows:
         ident = f"0x{row.frame_id:08X}" if row.is_extended else f"0x{row.frame_id:03X}"

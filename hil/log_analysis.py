@@ -11,8 +11,8 @@ roll/pitch/heave-acceleration RMS from TRUTH_BODY; the isolated corner and the i
 by their alive counter, see ``_cycle_of``); false alarms (a corner isolated other
 than the one whose TRUTH_FDELTA is non-zero, or before its loss starts); the fault-estimate
 error (that corner's FaultEstimate against its F_delta at the truth samples after isolation); the
-largest CurrentSetpoint; E2E errors; and the bus load measured over the log
-(``hil.busload.measured_load``, 55 + 10 n bits per frame) per network: a channel (the log's
+largest CurrentSetpoint; E2E errors; and the bus load measured over the log's run (first to last
+PLANT_SYNC: ``hil.busload.run_window``, ``measured_load``, 55 + 10 n bits per frame) per network: a channel (the log's
 interface name) belongs to the DBC network most of its frames belong to. Bench-network frames
 (the truth) belong to the cycle of the TRUTH_SYNC before them.
 """
@@ -30,7 +30,7 @@ import numpy as np
 from dbc.codec import CanCodec, CodecError, RxMonitor, latest_cycle_with, nearest_cycle
 from ecu.calibration import CORNERS
 from hil.bus_logger import MCAP_MAGIC, read_mcap_frames
-from hil.busload import DEFAULT_BITRATE, channel_networks, measured_load
+from hil.busload import DEFAULT_BITRATE, channel_networks, measured_load, run_window
 from hil.candump_log import LogFrame, read_log
 from hil.reference import NORMALISED
 
@@ -116,10 +116,11 @@ def decode_frames(frames: Iterable[LogFrame], codec: CanCodec, source: str = "lo
     decoded.e2e = {"e2e_errors": counts.errors, **{k: v for k, v in counts.as_dict().items()
                                                    if k not in ("errors", "ok", "unknown_ids")}}
     network_of = channel_networks(kept, codec)
+    window = run_window(kept, codec)  # (the run: start-up's heartbeats left out)
     for network in codec.networks():
         frames = [f for f in kept if network_of.get(f.channel, ecu_network) == network]
         try:
-            report = measured_load(frames, codec, bitrate, source=source)
+            report = measured_load(frames, codec, bitrate, source=source, window=window)
         except ValueError:
             continue
         if network != ecu_network:

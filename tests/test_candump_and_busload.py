@@ -12,7 +12,8 @@ import can
 import pytest
 
 from dbc.codec import CanCodec
-from hil.busload import format_report, frame_bits, measured_load, measured_load_per_channel, schedule_load
+from hil.busload import (format_report, frame_bits, measured_load, measured_load_per_channel, run_window,
+                         schedule_load)
 from hil.bus_logger import BusLogger, mcap_complete, read_mcap_frames
 from hil.candump_log import LogFormatError, format_line, parse_line, read_log
 from hil.log_analysis import decode_log
@@ -120,6 +121,38 @@ def test_measured_load_of_a_log_following_the_schedule_matches_the_schedule():
     report = measured_load(read_log(lines), codec)
     expected = sum(schedule_load(codec, network=n)[0].worst_percent for n in codec.networks())
     assert report.worst_percent == pytest.approx(expected, rel=0.01)
+
+
+def test_a_bench_log_is_measured_over_its_run_without_the_start_up_before_the_first_sync():
+    """As a lockstep log stamps them: a first run's 30 s wait for partners (heartbeats of six
+    nodes every 100 ms of wall clock) at the first cycle's time, then 10 s of the schedule, then
+    the closing heartbeats. Measured from the first frame it read 3.4 points over the schedule."""
+    codec = CanCodec()
+    heartbeats = [info for info in codec.messages() if info.name.startswith("HB_")]
+    lines, t = [], 100.0
+    for _ in range(300):
+        for info in heartbeats:
+            lines.append(format_line(t, "vcan0", info.frame_id, bytes(info.length)))
+            t += 1e-6
+    for k in range(2001):  # the sync of cycle 2000 ends the run
+        for info in codec.messages():
+            if info.network == "Ecu" and (k < 2000 or info.name == "PLANT_SYNC") \
+                    and k % round(info.cycle_time_s / 0.005) == 0:
+                t = max(100.0 + k * 0.005, t + 1e-6)
+                lines.append(format_line(t, "vcan0", info.frame_id, bytes(info.length)))
+    for info in heartbeats:
+        t += 1e-6
+        lines.append(format_line(t, "vcan0", info.frame_id, bytes(info.length)))
+    frames = list(read_log(lines))
+    schedule = schedule_load(codec)[0].worst_percent
+    assert measured_load(frames, codec).worst_percent > schedule + 3
+    window = run_window(frames, codec)
+    assert window is not None and window[1] - window[0] == pytest.approx(10.0, abs=3e-3)
+    (report,) = measured_load_per_channel(frames, codec)
+    assert report.worst_percent == pytest.approx(schedule, abs=0.05)
+    assert report.outside_run == 300 * len(heartbeats) + len(heartbeats) + 1  # (the closing sync too)
+    assert "first to last PLANT_SYNC; 1807 frames outside it not counted" in format_report(report)
+    assert run_window(frames[:1800], codec) is None  # no sync: measured from first frame to last
 
 
 def test_measured_load_per_channel_reports_each_network_and_the_goal_on_the_ecus():

@@ -10,7 +10,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections import defaultdict
+from collections import Counter, defaultdict
 from pathlib import Path
 
 import can
@@ -21,6 +21,7 @@ from ecu import corner_ecu, supervisor_ecu
 from ecu.calibration import load_calibration
 from ecu.fdi_calibration import load_isolation_settings
 from hil.bus_run import Bench
+from hil.busload import measured_load, run_window, schedule_load
 from hil.candump_log import read_log
 from hil.scenario import InProcessBench, metrics as in_process_metrics
 from plant_sim.leak_fault import LeakFault
@@ -39,7 +40,8 @@ def in_process(road, duration, fault, controller="ftc"):
 
 
 def payloads_by_sender(lines, skip_prefix="HB_"):
-    """Payload sequence of every message but the wall-clock paced heartbeats."""
+    """Payload sequence of every message but the heartbeats (paced by the wall clock before the
+    run, for as long as start-up takes)."""
     sequences = defaultdict(list)
     for frame in read_log(lines):
         info = CODEC.lookup(frame.can_id, frame.is_extended)
@@ -97,6 +99,26 @@ def test_two_lockstep_runs_give_identical_payloads_per_sender(hil_bench, t2_run)
     assert set(first) == set(second) and len(first["ECU_FL_OUT"]) >= 1200
     for name in first:
         assert first[name] == second[name], name
+
+
+def test_a_lockstep_run_carries_the_heartbeats_of_the_schedule_and_measures_the_schedules_load(t2_run):
+    """While the plant's cycles run, each node's heartbeat follows them (100 ms of plant time), not
+    the wall clock: 60 per node in a 6 s run at any speed (paced by the wall clock alone, a 20 s
+    run at 2.65x real time had 80, not 200), so the load measured over the run is the DBC
+    schedule's. A cycle slower than a heartbeat period of wall clock (a stall) may add one by the
+    wall clock."""
+    frames = list(read_log(t2_run.log_lines))
+    window = run_window(frames, CODEC)
+    assert window is not None and window[1] - window[0] == pytest.approx(6.0, abs=1e-3)
+    heartbeats = Counter(CODEC.lookup(f.can_id).name for f in frames
+                         if window[0] <= f.timestamp_s < window[1] and CODEC.lookup(f.can_id).name.startswith("HB_"))
+    assert set(heartbeats) == {f"HB_{node}" for node in ("PLANT", "ECU_FL", "ECU_FR", "ECU_RL", "ECU_RR",
+                                                          "SUPERVISOR")}
+    assert all(60 <= n <= 63 for n in heartbeats.values()), heartbeats
+    ecu_frames = [f for f in frames if CODEC.lookup(f.can_id).network == "Ecu"]
+    measured = measured_load(ecu_frames, CODEC, window=window)
+    assert measured.worst_percent == pytest.approx(schedule_load(CODEC)[0].worst_percent, abs=0.05)
+    assert measured.outside_run > 0  # (the heartbeats of the wait for partners, and the closing ones)
 
 
 def test_the_in_process_run_is_the_bus_run_frame_for_frame(t2_run):
@@ -377,7 +399,6 @@ def test_bad_flags_give_one_line_errors(hil_bench):
 
 
 def test_a_corner_killed_and_restarted_mid_run_rejoins(hil_bench, tmp_path):
-    from hil.bus_run import Bench
     bench = Bench(tmp_path)
     try:
         for corner in ("FL", "FR", "RL", "RR"):

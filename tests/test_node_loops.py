@@ -651,3 +651,53 @@ def test_in_real_time_the_plant_applies_what_every_node_counts_even_for_a_setpoi
     assert 0 < summary["deadline_misses"] < 4 * summary["cycles"]  # answers on both sides of the syncs
     bad = np.argwhere(periods != plant.setpoint_log)[:, 0]
     assert not len(bad), (bad[:6], periods[bad[0] - 2:bad[0] + 3].tolist(), plant.setpoint_log[bad[0] - 2:bad[0] + 3].tolist(), summary["deadline_misses"])
+
+
+def _heartbeat_times(cycle_times_s, end_s, step_s=0.002):
+    """Times at which a corner's shell sends its heartbeat, on a clock driven by the test: the
+    plant's syncs (python-can's virtual bus) at ``cycle_times_s``, the corner's loop every ``step_s``."""
+    plant, corner = NodeShell("PLANT", "virtual:hb-pacing"), NodeShell("ECU_FL", "virtual:hb-pacing")
+    sent, cycles, k, t = [], list(cycle_times_s), 0, 0.0
+    try:
+        while t <= end_s:
+            while cycles and cycles[0] <= t:
+                plant.send("PLANT_SYNC", {"RunState": 1, "TimingMode": 0}, cycle=k)
+                cycles.pop(0)
+                k += 1
+            while corner.receive(0.0, now_s=t) is not None:
+                pass
+            before = corner.frames_sent
+            corner.heartbeat_if_due(t)
+            if corner.frames_sent > before:
+                sent.append(t)
+            t = round(t + step_s, 9)
+    finally:
+        plant.close()
+        corner.close()
+    return np.array(sent)
+
+
+@pytest.mark.parametrize("cycle_wall_s", [0.001, 0.03])  # lockstep at 5x and at 0.17x real time (UML)
+def test_while_the_plant_cycles_run_a_heartbeat_goes_every_twenty_cycles_whatever_their_wall_clock(cycle_wall_s):
+    """100 ms of plant time, the DBC's period, at any speed of a lockstep run (paced by the wall
+    clock, 200 cycles gave 2 heartbeats at 5x and 60 at 0.17x, and a slow run's log measured 54.9 %
+    on the ECUs' bus against the schedule's 49.92 %); before the first cycle, and once the cycles
+    stop for longer than a heartbeat period, every 100 ms of wall clock."""
+    start_s, n = 0.5, 200
+    times = _heartbeat_times([start_s + k * cycle_wall_s for k in range(n)], start_s + n * cycle_wall_s + 0.5,
+                             step_s=min(0.002, cycle_wall_s))
+    waiting = times[times < start_s]
+    running = times[(times >= start_s) & (times < start_s + n * cycle_wall_s)]
+    stopped = times[times >= start_s + n * cycle_wall_s]
+    assert len(waiting) == 5 and np.allclose(np.diff(waiting), 0.1, atol=0.003)
+    assert len(running) == n // 20  # cycles 0, 20, ..., 180
+    assert np.allclose(np.diff(running), 20 * cycle_wall_s, atol=0.003)
+    assert 3 <= len(stopped) <= 5 and np.allclose(np.diff(stopped), 0.1, atol=0.003)
+
+
+def test_cycles_too_slow_for_twenty_within_the_receive_timeout_still_keep_the_heartbeat_fresh():
+    """Cycles of 80 ms of wall clock (20 take 1.6 s, more than the heartbeat's 1 s receive timeout):
+    no gap between two heartbeats longer than 0.8 s of that timeout and a step of the loop."""
+    times = _heartbeat_times([0.3 + k * 0.08 for k in range(40)], 0.3 + 40 * 0.08)
+    gaps = np.diff(times[times >= 0.3])
+    assert len(gaps) >= 3 and gaps.max() <= 0.8 + 0.003
