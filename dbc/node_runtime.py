@@ -391,8 +391,8 @@ class NodeShell:
         plant's cycles run (the plant cycle moved on within one heartbeat period, x the timeout
         scale), at the first cycle of every ``heartbeat_cycles`` (100 ms of plant time), or when
         none has gone out for ``HEARTBEAT_FRESH_SHARE`` of its receivers' timeout (cycles so slow
-        that 20 of them would outlast it); otherwise (waiting for the partners, a stall, the plant gone) every heartbeat
-        period of the wall clock.
+        that 20 of them would outlast it); otherwise (waiting for the partners, a stall, the
+        plant gone) every heartbeat period of the wall clock.
         So a lockstep run carries the DBC's schedule at any speed: paced by the wall clock alone
         a 20 s run at 2.65x real time had 80 heartbeats a node, not 200, and a log of User-Mode
         Linux at 0.17x measured 54.9 % on the ECUs' bus against the schedule's 49.92 %."""

@@ -95,8 +95,12 @@ def schedule_load(codec: CanCodec, bitrate: int = DEFAULT_BITRATE,
 
 def run_window(frames: Iterable[LogFrame], codec: CanCodec) -> tuple[float, float] | None:
     """(start, end) of the bench run a log holds: the times of its first and last PLANT_SYNC
-    (whatever their content: the ID marks the period); None without two at distinct times."""
-    sync_id = codec.info(SYNC_MESSAGE).frame_id
+    (whatever their content: the ID marks the period); None without two at distinct times, or
+    with a DBC that has no such message (another car's log, measured from first frame to last)."""
+    sync = [info for info in codec.messages() if info.name == SYNC_MESSAGE]
+    if not sync:
+        return None
+    sync_id = sync[0].frame_id
     first = last = None
     for frame in frames:
         if frame.can_id == sync_id and not frame.is_extended and not frame.is_error and not frame.is_remote:

@@ -155,6 +155,17 @@ def test_a_bench_log_is_measured_over_its_run_without_the_start_up_before_the_fi
     assert run_window(frames[:1800], codec) is None  # no sync: measured from first frame to last
 
 
+def test_another_cars_log_is_measured_with_its_own_dbc_that_has_no_plant_sync(tmp_path):
+    dbc = tmp_path / "car.dbc"
+    dbc.write_text('VERSION ""\n\nNS_ :\n\nBS_:\n\nBU_: ECM\n\nBO_ 256 ENGINE: 8 ECM\n'
+                   ' SG_ Rpm : 0|16@1+ (1,0) [0|65535] "rpm" Vector__XXX\n')
+    log = tmp_path / "car.log"
+    log.write_text("".join(f"({k * 0.01:.6f}) can0 100#0011223344556677\n" for k in range(3)))
+    result = hil("busload", "--dbc", str(dbc), str(log))
+    assert result.returncode == 0, result.stderr
+    assert "ENGINE" in result.stdout and "over 0.020 s:" in result.stdout and "4.05" in result.stdout
+
+
 def test_measured_load_per_channel_reports_each_network_and_the_goal_on_the_ecus():
     codec = CanCodec()
     lines = []
