@@ -136,7 +136,7 @@ def _cmd_run(args) -> int:
     iso = (f"{data['isolated_corner']} at {data['isolation_time_s']:.3f} s" if data["isolated_corner"] else "none")
     print(f"{args.controller} on {sim.road.name}, {sim.duration_s:g} s: {data['verdict']}; roll RMS "
           f"{data['roll_rms_rad']:.5g} rad, heave acc RMS {data['heave_acc_rms_mps2']:.4g} m/s^2, isolated {iso}, "
-          f"{sim.duration_s / data['wall_s']:.0f}x real time -> {out}/metrics.json")
+          f"{sim.duration_s / data['wall_s']:.3g}x real time -> {out}/metrics.json")
     return 0
 
 

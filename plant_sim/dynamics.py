@@ -228,6 +228,43 @@ def evaluate_outputs(x, currents_a, alpha, zr_m, p, out):
         out[OUT_ZUS + i] = x[1 + i]
 
 
+def linearised(p, currents_a) -> np.ndarray:
+    """Jacobian of eq. (1)-(7) at rest (x = 0, zero road, healthy dampers) with the currents held:
+    the MR force's slope is steepest there (tanh' = 1), so these are the plant's fastest modes."""
+    jacobian = np.empty((N_STATES, N_STATES))
+    ones, road = np.ones(4), np.zeros(4)
+    step = 1e-7
+    for j in range(N_STATES):
+        dx = np.zeros(N_STATES)
+        dx[j] = step
+        jacobian[:, j] = (continuous_derivative(dx, currents_a, ones, road, p)
+                          - continuous_derivative(-dx, currents_a, ones, road, p)) / (2 * step)
+    return jacobian
+
+
+def rk4_growth(h_lambda: np.ndarray) -> np.ndarray:
+    """|R(h lambda)| of one classic RK4 step on y' = lambda y (stable: <= 1)."""
+    z = h_lambda
+    return np.abs(1 + z + z ** 2 / 2 + z ** 3 / 6 + z ** 4 / 24)
+
+
+def modes_at_rest(p) -> np.ndarray:
+    """Eigenvalues (1/s) of ``linearised`` with every damper at 0 A and at Imax, in one array."""
+    return np.concatenate([np.linalg.eigvals(linearised(p, np.full(4, current))) for current in (0.0, p[P_IMAX])])
+
+
+def growing_mode(modes: np.ndarray) -> float | None:
+    """The growth rate (1/s) of the fastest-growing mode, if one grows: the springs do not hold
+    the body (the MR term's negative stiffness b2 outweighs a spring); else None."""
+    growing = modes.real[modes.real > 1e-6 * max(1.0, float(np.abs(modes).max()))]
+    return float(growing.max()) if growing.size else None
+
+
+def rk4_stable(modes: np.ndarray, step_s: float) -> bool:
+    """Whether RK4 steps of ``step_s`` keep every mode bounded (|R(h lambda)| <= 1)."""
+    return bool(rk4_growth(step_s * modes).max() <= 1.0 + 1e-9)
+
+
 def warm_up() -> None:
     """Compile (or load from numba's cache) every kernel, so that timing excludes it."""
     packed = pack_parameters(VehicleParameters())

@@ -159,6 +159,7 @@ class Iso8608Road(Road):
 
 
 CSV_COLUMNS = ("t", "zr_fl", "zr_fr", "zr_rl", "zr_rr")
+CSV_HEIGHT_LIMIT_M = 1000.0  # |z_r| beyond this is no road (a profile with its grade fits): 1e300 m overflowed the plant
 
 
 class CsvRoad(Road):
@@ -194,6 +195,11 @@ class CsvRoad(Road):
         if bad.any():
             line_no = int(np.argwhere(bad)[0][0]) + 2
             raise RoadError(f"road CSV {path} line {line_no}: NaN or infinite value")
+        high = np.abs(values[:, 1:]) > CSV_HEIGHT_LIMIT_M
+        if high.any():
+            row, column = (int(i) for i in np.argwhere(high)[0])
+            raise RoadError(f"road CSV {path} line {row + 2}: {CSV_COLUMNS[column + 1]} = {values[row, column + 1]:g} m "
+                            f"is beyond +-{CSV_HEIGHT_LIMIT_M:g} m")
         t = values[:, 0]
         steps = np.diff(t)
         if (steps <= 0).any():

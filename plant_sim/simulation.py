@@ -5,7 +5,8 @@ state is explicit and passed in and out of ``step``. Timing (section "Timing" of
 
 * the ECU period is Ts (default 5 ms); ``step`` holds the given currents (zero-order hold,
   clipped to 0..Imax) over one period and integrates with ``substeps`` classic RK4 steps
-  (default 10, i.e. 0.5 ms: the MR knee tanh(a1*zdot_def) is steep, see the accuracy test);
+  (default 10, i.e. 0.5 ms: the MR knee tanh(a1*zdot_def) is steep, see the accuracy test;
+  more where the parameters make a mode too fast for that step, ``stable_substeps``);
 * a sample at t_k = k*Ts is computed from x(t_k), the road at t_k and the currents held over the
   period that ends at t_k: the sensors are read before the ECUs' new setpoint takes effect;
 * the fault switches on at the first internal step that starts at or after the onset time;
@@ -30,7 +31,41 @@ SENSOR_GROUPS = ("acc_s", "acc_us", "zdef", "zdefdot")
 
 
 class SimulationError(ValueError):
-    """A run that cannot be set up (bad duration, road too short, bad noise spec)."""
+    """A run that cannot be set up (bad duration, road too short, bad noise spec, a plant that
+    cannot be integrated)."""
+
+
+DEFAULT_SUBSTEPS = 10  # RK4 steps per ECU period: 0.5 ms at Ts = 5 ms
+MAX_SUBSTEPS = 1000  # beyond this a parameter set is refused (a mode of about 10^6 1/s at Ts = 5 ms)
+
+
+def stable_substeps(packed: np.ndarray, period_s: float, substeps: int | None = None) -> int:
+    """RK4 steps per period that keep the plant's every mode bounded: ``substeps`` if given (an
+    error if too few), else the least from ``DEFAULT_SUBSTEPS`` on. The modes are those at rest
+    with the dampers at 0 A and at Imax (``dynamics.modes_at_rest``: the MR knee is steepest
+    there). With Table I the fastest mode is 2 015 1/s at 6 A, |h lambda| = 1.0 at 0.5 ms; an
+    unsprung mass of 20 kg makes it 7 244 1/s (15 steps), and a tyre of 1e15 N/m (3.5e6 1/s),
+    or a sprung mass of 1e-9 kg, made the run's numbers overflow: the compiled in-process loop
+    segfaulted on them. A plant with a mode that grows at rest (a spring weaker than the MR
+    term's negative stiffness b2) is refused too."""
+    modes = dynamics.modes_at_rest(packed)
+    growth_per_s = dynamics.growing_mode(modes)
+    if growth_per_s is not None:
+        raise SimulationError(f"the plant is unstable at rest (a mode grows at {growth_per_s:.3g} 1/s: a "
+                              "spring does not hold the body against the dampers' b2); check the plant parameters")
+    fastest_per_s = float(np.abs(modes).max())
+    if substeps is not None:
+        if not dynamics.rk4_stable(modes, period_s / substeps):
+            raise SimulationError(f"{substeps} RK4 steps per period cannot integrate this plant (a mode of "
+                                  f"{fastest_per_s:.3g} 1/s, |h lambda| = {period_s / substeps * fastest_per_s:.3g})")
+        return substeps
+    n = DEFAULT_SUBSTEPS
+    while not dynamics.rk4_stable(modes, period_s / n):
+        n = max(n + 1, math.ceil(n * 1.1))
+        if n > MAX_SUBSTEPS:
+            raise SimulationError(f"the plant has a mode too fast to integrate ({fastest_per_s:.3g} 1/s would need "
+                                  f"more than {MAX_SUBSTEPS} RK4 steps per period); check the plant parameters")
+    return n
 
 
 @dataclass(frozen=True)
@@ -81,11 +116,11 @@ class PlantSimulation:
     """Plant truth of one run and the step function that advances it by one ECU period."""
 
     def __init__(self, road: Road, duration_s: float, params: VehicleParameters | None = None,
-                 fault: LeakFault | None = None, ecu_period_s: float = 0.005, substeps: int = 10,
+                 fault: LeakFault | None = None, ecu_period_s: float = 0.005, substeps: int | None = None,
                  noise: SensorNoise | None = None, seed: int = 0):
         if not (math.isfinite(duration_s) and duration_s > 0.0):
             raise SimulationError(f"duration must be > 0 s, got {duration_s}")
-        if not (ecu_period_s > 0.0 and substeps >= 1):
+        if not (ecu_period_s > 0.0 and (substeps is None or substeps >= 1)):
             raise SimulationError("ECU period must be > 0 and substeps >= 1")
         if duration_s > road.end_time_s + 1e-9:
             raise RoadError(f"road {road.name} ends at {road.end_time_s} s, before the run's "
@@ -95,12 +130,12 @@ class PlantSimulation:
         self.fault = fault or LeakFault()
         self.noise = noise or SensorNoise()
         self.ecu_period_s = ecu_period_s
-        self.substeps = substeps
+        self._packed = dynamics.pack_parameters(self.params)
+        self.substeps = substeps = stable_substeps(self._packed, ecu_period_s, substeps)
         self.internal_step_s = ecu_period_s / substeps
         self.n_periods = int(round(duration_s / ecu_period_s))
         if self.n_periods < 1:
             raise SimulationError(f"duration {duration_s} s is shorter than one ECU period")
-        self._packed = dynamics.pack_parameters(self.params)
         n_internal = self.n_periods * substeps
         t_half = np.arange(2 * n_internal + 1) * (0.5 * self.internal_step_s)
         self._road_half_m = np.ascontiguousarray(road.heights_m(t_half))

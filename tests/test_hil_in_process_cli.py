@@ -58,6 +58,10 @@ def test_a_run_too_short_for_the_road_to_reach_the_car_gives_no_ratio(tmp_path):
     (["--in-process", "--road", "T2", "--ecu-impl", "c"], "not with --in-process"),
     (["--road", "T2", "--ecu-impl", "c", "--float"], "not with --float"),
     (["--road", "T2", "--ecu-impl", "rust"], "invalid choice"),
+    # (the compiled in-process loop segfaulted on these, exit -11)
+    (["--in-process", "--road", "T2", "--plant-param", "kt_npm=1e15"], "mode too fast to integrate"),
+    (["--in-process", "--road", "T2", "--plant-param", "ms_kg=1e-9"], "mode too fast to integrate"),
+    (["--road", "T2", "--plant-param", "kt_npm=1e15"], "mode too fast to integrate"),  # (before any process)
 ])
 def test_bad_run_input_is_one_line_exit_2(tmp_path, args, message):
     result = hil("run", *args, "--out", str(tmp_path / "x"))

@@ -7,7 +7,7 @@ from conftest import FunctionRoad, column
 from plant_sim import dynamics
 from plant_sim.leak_fault import FaultError, LeakFault
 from plant_sim.roads import road_from_spec
-from plant_sim.simulation import PlantSimulation, PlantState, SensorNoise, run_open_loop
+from plant_sim.simulation import PlantSimulation, PlantState, SensorNoise, SimulationError, run_open_loop
 from plant_sim.vehicle_parameters import VehicleParameters
 
 PARAMS = VehicleParameters()
@@ -163,3 +163,33 @@ def test_mr_current_lags_its_setpoint_with_the_damper_time_constant(flat_road):
     state, sample = immediate.step(immediate.initial_state(), [6.0, 0.0, 3.0, 6.0])
     np.testing.assert_array_equal(sample.truth[dynamics.OUT_CURRENT:dynamics.OUT_CURRENT + 4], [6.0, 0.0, 3.0, 6.0])
 
+
+
+def _roll_and_wheel(sim):
+    state, roll, wheel = sim.initial_state(), [], []
+    for _ in range(sim.n_periods):
+        state, sample = sim.step(state, np.full(4, 6.0))  # 6 A: the MR knee at its steepest
+        roll.append(sample.truth[dynamics.OUT_ROLL])
+        wheel.append(sample.truth[dynamics.OUT_ZUS])
+    return np.array(roll), np.array(wheel)
+
+
+def test_the_integration_step_follows_the_plants_fastest_mode():
+    """Table I keeps 10 RK4 steps a period (its fastest mode, 2 015 1/s at 6 A, is |h lambda| =
+    1.0 at 0.5 ms); a 20 kg unsprung mass needs 15, and with them matches 60 steps; a plant no
+    step can hold, or one that falls at rest, is refused with the reason."""
+    road = road_from_spec("T2", 30.0, PARAMS.wheelbase_m, 2.0, 0)
+    assert PlantSimulation(road, 2.0).substeps == 10
+    assert PlantSimulation(road, 2.0, substeps=5).substeps == 5  # (the accuracy benchmark's 1 ms: stable)
+    light = VehicleParameters(mus_front_kg=20.0)
+    auto = PlantSimulation(road, 2.0, params=light)
+    assert auto.substeps == 15
+    with pytest.raises(SimulationError, match="10 RK4 steps per period cannot integrate"):
+        PlantSimulation(road, 2.0, params=light, substeps=10)
+    fine = PlantSimulation(road, 2.0, params=light, substeps=60)
+    for got, reference in zip(_roll_and_wheel(auto), _roll_and_wheel(fine)):
+        assert np.abs(got - reference).max() < 1e-3 * np.abs(reference).max()
+    with pytest.raises(SimulationError, match="mode too fast to integrate"):
+        PlantSimulation(road, 2.0, params=VehicleParameters(kt_npm=1e15))
+    with pytest.raises(SimulationError, match="unstable at rest"):
+        PlantSimulation(road, 2.0, params=VehicleParameters(ks_front_npm=1.0))

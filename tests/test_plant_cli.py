@@ -69,6 +69,8 @@ BAD_INPUTS = [
     (["--road", "T1", "--current", "7"], "--current must be in [0, 6.0]"),
     (["--road", "T1", "--plant-param", "bogus=1"], "unknown plant parameter"),
     (["--road", "T1", "--plant-param", "ms_kg=-5"], "ms_kg must be > 0"),
+    (["--road", "T1", "--plant-param", "kt_npm=1e15"], "mode too fast to integrate"),  # (a segfault before)
+    (["--road", "T1", "--plant-param", "ks_front_npm=1"], "unstable at rest"),
     (["--road", "T1", "--sensor-noise", "acc=1"], "--sensor-noise"),
     (["--road", "T1", "--alpha", "x"], "invalid float value"),
     (["--road", "iso8608:Z"], "class must be one of A..E"),

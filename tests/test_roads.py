@@ -93,6 +93,7 @@ def test_csv_road_is_resampled_to_the_plant_grid(tmp_path):
     ("t,zr_fl,zr_fr,zr_rl,zr_rr\n0,0,0,0,0\n1,0,0,0,0\n1,0,0,0,0\n", "line 4: t is not increasing"),
     ("t,zr_fl,zr_fr,zr_rl,zr_rr\n0,0,0,0,0\n1,nan,0,0,0\n", "line 3: NaN"),
     ("t,zr_fl,zr_fr,zr_rl,zr_rr\n0,0,0,0,0\n1,abc,0,0,0\n", "line 3: not 5 numbers"),
+    ("t,zr_fl,zr_fr,zr_rl,zr_rr\n0,0,0,0,0\n1,0,0,1e300,0\n", "line 3: zr_rl = 1e.300 m is beyond"),
     ("t,zr_fl,zr_fr,zr_rl,zr_rr\n0,0,0,0,0\n", "at least 2 data rows"),
     ("", "is empty"),
 ])
