@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dbc.codec import KMH_TO_MPS
+from dbc.codec import KMH_TO_MPS, load_database
 
 
 class RoadError(ValueError):
@@ -223,11 +223,20 @@ def write_road_csv(path: str, t_s: np.ndarray, heights_m: np.ndarray) -> None:
     np.savetxt(path, table, delimiter=",", header=",".join(CSV_COLUMNS), comments="", fmt="%.12g")
 
 
+def speed_limit_kmh() -> float:
+    """The highest speed the bus carries: VEHICLE_SPEED.VehicleSpeed's range in the DBC (a run
+    faster than that would tell the supervisor's preview the saturated speed, silently)."""
+    return float(load_database().get_message_by_name("VEHICLE_SPEED").get_signal_by_name("VehicleSpeed").maximum)
+
+
 def road_from_spec(spec: str, speed_kmh: float, wheelbase_m: float, duration_s: float | None,
                    seed: int) -> Road:
     """Build the road named on the command line: T1, T2, iso8608:A..E or csv:PATH."""
     if not (math.isfinite(speed_kmh) and speed_kmh > 0.0):
         raise RoadError(f"speed must be > 0 km/h, got {speed_kmh}")
+    if speed_kmh > speed_limit_kmh():
+        raise RoadError(f"speed must be <= {speed_limit_kmh():g} km/h (what VEHICLE_SPEED carries, the DBC), "
+                        f"got {speed_kmh:g}")
     speed_mps = speed_kmh * KMH_TO_MPS
     if spec == "T1":
         return ChirpRoad(speed_mps, wheelbase_m)

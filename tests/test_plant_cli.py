@@ -66,6 +66,7 @@ BAD_INPUTS = [
     (["--road", "T1", "--fault-corner", "FL"], "needs --alpha"),
     (["--road", "T1", "--duration", "-2"], "--duration must be > 0"),
     (["--road", "T1", "--speed", "0"], "speed must be > 0"),
+    (["--road", "T1", "--speed", "700"], "speed must be <= 655.35 km/h (what VEHICLE_SPEED carries"),
     (["--road", "T1", "--current", "7"], "--current must be in [0, 6.0]"),
     (["--road", "T1", "--plant-param", "bogus=1"], "unknown plant parameter"),
     (["--road", "T1", "--plant-param", "ms_kg=-5"], "ms_kg must be > 0"),
