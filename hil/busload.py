@@ -13,8 +13,9 @@ ends each period; the last one, RunState FINISHED, ends the run), the frames out
 out and counted (``run_window``). Before the first sync the nodes wait for each other and send
 nothing but heartbeats, for as long as start-up takes (seconds where the kernels compile); a
 lockstep log stamps those frames at the run's first cycle, so a 20 s run measured from its first
-frame counted a first run's start-up heartbeats in its 20 s (50.5 % against the schedule's
-49.92 %). A log without two PLANT_SYNC frames is measured from its first frame to its last.
+frame counted a first run's start-up heartbeats in its 20 s (a fresh clone's main job: 905 of
+them, "bus load 50.1 %" against the schedule's 49.92 %), and a real-time log's wait diluted its
+run (49.24 %). A log without two PLANT_SYNC frames is measured from its first frame to its last.
 """
 
 from __future__ import annotations
