@@ -6,9 +6,10 @@
                                                         one scenario, plant + ECU steps in one process
     hil log --bus SPEC --out DIR [--time {wall,sim}]    record the bus: candump.log + run.mcap
     hil analyze LOG [--dbc PATH] [--out DIR] [--bitrate B]  metrics and plots from a candump log or run.mcap
+                                                        (or a run's directory: its candump.log, else run.mcap)
     hil paper --in-process [--out DIR]                  the paper's T1/T2 study, table and figures
     hil sweep SPEC --out DIR [--scheduler ADDR] [--workers N]  many scenarios in process on Dask
-    hil busload [--dbc PATH] [--bitrate 500000] [LOG]   bus load from the DBC schedule or a candump log
+    hil busload [--dbc PATH] [--bitrate 500000] [LOG]   bus load from the DBC schedule or a log (as analyze's)
     hil bus serve [--port N]                            run an embedded bus in the foreground
     hil bus start | stop | status                       a background embedded bus for separately started nodes
 
@@ -42,8 +43,8 @@ from ecu.supervisor_ecu import ALLOCATIONS
 from hil import busload
 from hil.bus_logger import McapFormatError, main as log_main
 from hil.bus_run import EXIT_USAGE, BenchError, bench_bus_for_run, run_bench
-from hil.candump_log import LogFormatError, read_log
-from hil.log_analysis import LogContentError, analyze_file, format_report, write_plots
+from hil.candump_log import LogFormatError
+from hil.log_analysis import LogContentError, analyze_file, format_report, read_log_file, write_plots
 from hil.paper import format_table, run_study, study_duration_s, write_study
 from hil.progress import Progress
 from hil.reference import in_process_run, passive_reference
@@ -76,12 +77,12 @@ def _cmd_busload(args) -> int:
         print("\n\n".join(busload.format_report(*busload.schedule_load(codec, args.bitrate, network))
                            for network in codec.networks()))
         return 0
+    path = _log_path(args.log)
     try:
-        with open(args.log, errors="strict") as handle:
-            reports = busload.measured_load_per_channel(read_log(handle, source=args.log), codec, args.bitrate,
-                                                        source=args.log)
+        frames, _ = read_log_file(path)
+        reports = busload.measured_load_per_channel(frames, codec, args.bitrate, source=str(path))
     except UnicodeDecodeError:
-        raise UsageError(f"{args.log} is not a text candump log") from None
+        raise UsageError(f"{path} is neither a text candump log nor an MCAP file") from None
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     print("\n\n".join(busload.format_report(report) for report in reports))
@@ -185,11 +186,23 @@ def _cmd_log(args) -> int:
         raise UsageError(str(exc)) from None
 
 
+def _log_path(text: str) -> Path:
+    """A log file, or a run's output directory (``hil run --out``, ``hil log --out``): its
+    candump.log, else its run.mcap."""
+    path = Path(text)
+    if path.is_dir():
+        for name in ("candump.log", "run.mcap"):
+            if (path / name).is_file():
+                return path / name
+        raise UsageError(f"{text} is a directory without candump.log or run.mcap")
+    if not path.is_file():
+        raise UsageError(f"{text}: no such file")
+    return path
+
+
 def _cmd_analyze(args) -> int:
     codec = CanCodec(args.dbc) if args.dbc else CanCodec()
-    path = Path(args.log)
-    if not path.is_file():
-        raise UsageError(f"{args.log}: no such log file")
+    path = _log_path(args.log)
     if args.bitrate <= 0:
         raise UsageError(f"--bitrate must be > 0, got {args.bitrate}")
     try:
@@ -332,7 +345,8 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.set_defaults(handler=_cmd_sweep)
     analyze = sub.add_parser("analyze", help="decode a candump log, recompute the run's metrics and plots")
     analyze.add_argument("log", help="candump -L / -l log (ours or can-utils'), or an MCAP file of hil log "
-                         "(also one whose logger was killed: read up to its last complete chunk)")
+                         "(also one whose logger was killed: read up to its last complete chunk), or a run's "
+                         "directory (its candump.log, else its run.mcap)")
     analyze.add_argument("--dbc", default=None, help="DBC file (default: the project's)")
     analyze.add_argument("--out", default=None, metavar="DIR", help="write metrics.json, report.md, plots here")
     analyze.add_argument("--bitrate", type=int, default=busload.DEFAULT_BITRATE,
@@ -346,7 +360,8 @@ def build_parser() -> argparse.ArgumentParser:
     load = sub.add_parser("busload", help="bus load from the DBC schedule or a candump log")
     load.add_argument("--dbc", default=None, help="DBC file (default: the project's)")
     load.add_argument("--bitrate", type=int, default=busload.DEFAULT_BITRATE, help="bit/s (default 500000)")
-    load.add_argument("log", nargs="?", default=None, help="candump -L log to measure")
+    load.add_argument("log", nargs="?", default=None,
+                      help="candump -L log, MCAP file of hil log, or a run's directory to measure")
     load.set_defaults(handler=_cmd_busload)
 
     bus = sub.add_parser("bus", help="the embedded bus (for kernels without vcan)")

@@ -321,20 +321,26 @@ def format_report(metrics: dict, settings: dict | None = None, plots=()) -> str:
     return "\n".join(lines) + "\n"
 
 
-def analyze_file(path: Path, codec: CanCodec, bitrate: int = DEFAULT_BITRATE) -> tuple[DecodedLog, dict]:
-    """Decode and measure a log: a candump log, or an MCAP file (``hil log``'s run.mcap, its raw
-    frames; one whose writer was killed is read up to its last complete chunk, and
-    ``DecodedLog.mcap_complete`` says so). A log with no valid frame of the DBC is a LogContentError."""
+def read_log_file(path: Path) -> tuple[list[LogFrame], bool | None]:
+    """The frames of a candump log or of an MCAP file (``hil log``'s run.mcap: its raw frames, up to
+    its last complete chunk if its writer was killed), and whether the MCAP is complete (None: a
+    candump log). A bad line is a LogFormatError; a binary file not MCAP, a UnicodeDecodeError."""
     with open(path, "rb") as handle:
         is_mcap = handle.read(len(MCAP_MAGIC)) == MCAP_MAGIC
     if is_mcap:
         with open(path, "rb") as handle:
-            frames, complete = read_mcap_frames(handle, str(path))
-        decoded = decode_frames(frames, codec, source=str(path), bitrate=bitrate)
-        decoded.mcap_complete = complete
-    else:
-        with open(path, encoding="ascii", errors="strict") as handle:
-            decoded = decode_log(handle, codec, source=str(path), bitrate=bitrate)
+            return read_mcap_frames(handle, str(path))
+    with open(path, encoding="ascii", errors="strict") as handle:
+        return list(read_log(handle, str(path))), None
+
+
+def analyze_file(path: Path, codec: CanCodec, bitrate: int = DEFAULT_BITRATE) -> tuple[DecodedLog, dict]:
+    """Decode and measure a log: a candump log, or an MCAP file (``hil log``'s run.mcap, its raw
+    frames; one whose writer was killed is read up to its last complete chunk, and
+    ``DecodedLog.mcap_complete`` says so). A log with no valid frame of the DBC is a LogContentError."""
+    frames, complete = read_log_file(path)
+    decoded = decode_frames(frames, codec, source=str(path), bitrate=bitrate)
+    decoded.mcap_complete = complete
     if not decoded.series:
         what = ("has no frames" if decoded.frames == 0
                 else f"has {decoded.frames} frames, none of them a valid frame of {codec.dbc_path.name}")

@@ -14,7 +14,7 @@ import pytest
 from dbc.codec import CanCodec
 from hil.busload import (format_report, frame_bits, measured_load, measured_load_per_channel, run_window,
                          schedule_load)
-from hil.bus_logger import BusLogger, mcap_complete, read_mcap_frames
+from hil.bus_logger import BusLogger, mcap_complete, mcap_from_log, read_mcap_frames
 from hil.candump_log import LogFormatError, format_line, parse_line, read_log
 from hil.log_analysis import decode_log
 
@@ -231,6 +231,27 @@ def _bench_like_log(cycles: int) -> list[str]:
             frame = CODEC.encode(name, signals, raw=True, cycle=k)
             lines.append(format_line(k * 0.005, "vcan0", frame.arbitration_id, bytes(frame.data)))
     return lines
+
+
+def test_analyze_and_busload_take_a_runs_directory_and_busload_its_mcap(tmp_path):
+    """`hil analyze hil_out` and `hil busload hil_out` read the run's candump.log (a directory was
+    "no such log file"); busload reads run.mcap as analyze does (it was "not a text candump log")."""
+    run = tmp_path / "hil_out"
+    run.mkdir()
+    (run / "candump.log").write_text("\n".join(_bench_like_log(400)) + "\n")
+    mcap_from_log(run / "candump.log", run / "run.mcap", CODEC, {})
+    analyzed = hil("analyze", str(run))
+    assert analyzed.returncode == 0, analyzed.stderr
+    assert analyzed.stdout.startswith(f"{run / 'candump.log'}: 800 frames")
+    from_dir, from_mcap = hil("busload", str(run)), hil("busload", str(run / "run.mcap"))
+    assert from_dir.returncode == 0 and from_mcap.returncode == 0, from_dir.stderr + from_mcap.stderr
+    total = [line for line in from_dir.stdout.splitlines() if line.startswith("total")]
+    assert total and total == [line for line in from_mcap.stdout.splitlines() if line.startswith("total")]
+    (run / "candump.log").unlink()
+    assert hil("analyze", str(run)).stdout.startswith(f"{run / 'run.mcap'}: 800 frames")
+    (run / "run.mcap").unlink()
+    empty = hil("analyze", str(run))
+    assert empty.returncode == 2 and "is a directory without candump.log or run.mcap" in empty.stderr
 
 
 def test_analyze_survives_a_foreign_frame_and_does_not_believe_it(tmp_path):
