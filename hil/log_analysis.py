@@ -11,10 +11,10 @@ roll/pitch/heave-acceleration RMS from TRUTH_BODY; the isolated corner and the i
 by their alive counter, see ``_cycle_of``); false alarms (a corner isolated other
 than the one whose TRUTH_FDELTA is non-zero, or before its loss starts); the fault-estimate
 error (that corner's FaultEstimate against its F_delta at the truth samples after isolation); the
-largest CurrentSetpoint; E2E errors; and the bus load measured over the log's run (first to last
-PLANT_SYNC: ``hil.busload.run_window``, ``measured_load``, 55 + 10 n bits per frame) per network: a channel (the log's
-interface name) belongs to the DBC network most of its frames belong to. Bench-network frames
-(the truth) belong to the cycle of the TRUTH_SYNC before them.
+largest CurrentSetpoint; E2E errors; and the bus load measured over the log's run (first to
+last PLANT_SYNC: ``hil.busload.run_window``, ``measured_load``, 55 + 10 n bits per frame) per
+network: a channel (the log's interface name) belongs to the DBC network most of its frames
+belong to. Bench-network frames (the truth) belong to the cycle of the TRUTH_SYNC before them.
 """
 
 from __future__ import annotations
