@@ -206,6 +206,11 @@ class NodeShell:
         self.heartbeat_name = f"HB_{node}"
         self.heartbeat_period_s = self.codec.info(self.heartbeat_name).cycle_time_s or 0.1
         self.heartbeat_cycles = max(1, round(self.heartbeat_period_s / self.cycle_s))  # its period in plant cycles
+        # (heartbeat_if_due) the plant's cycles count as running for a heartbeat period (x the scale);
+        # meanwhile a heartbeat goes at least every HEARTBEAT_FRESH_SHARE of its receivers' timeout
+        self._cycles_running_s = self.heartbeat_period_s * timeout_scale
+        self._heartbeat_fresh_s = (HEARTBEAT_FRESH_SHARE * self.monitor.timeout_periods * self.heartbeat_period_s
+                                   * timeout_scale)
         self._heartbeat_sent_s = -math.inf
         self._next_heartbeat_cycle = 0
         self._cycle_advanced_s: float | None = None  # when plant_cycle last moved on (heard, or sent)
@@ -397,11 +402,8 @@ class NodeShell:
         a 20 s run at 2.65x real time had 80 heartbeats a node, not 200, and a log of User-Mode
         Linux at 0.17x measured 54.9 % on the ECUs' bus against the schedule's 49.92 %."""
         now = time.monotonic() if now_s is None else now_s
-        monitor = self.monitor
-        if (self._cycle_advanced_s is not None
-                and now - self._cycle_advanced_s <= self.heartbeat_period_s * monitor.timeout_scale):
-            stale_s = HEARTBEAT_FRESH_SHARE * monitor.timeout_periods * self.heartbeat_period_s * monitor.timeout_scale
-            if self.plant_cycle < self._next_heartbeat_cycle and now < self._heartbeat_sent_s + stale_s:
+        if self._cycle_advanced_s is not None and now - self._cycle_advanced_s <= self._cycles_running_s:
+            if self.plant_cycle < self._next_heartbeat_cycle and now < self._heartbeat_sent_s + self._heartbeat_fresh_s:
                 return
         elif now < self._heartbeat_sent_s + self.heartbeat_period_s:
             return

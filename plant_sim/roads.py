@@ -234,9 +234,8 @@ def road_from_spec(spec: str, speed_kmh: float, wheelbase_m: float, duration_s: 
     """Build the road named on the command line: T1, T2, iso8608:A..E or csv:PATH."""
     if not (math.isfinite(speed_kmh) and speed_kmh > 0.0):
         raise RoadError(f"speed must be > 0 km/h, got {speed_kmh}")
-    if speed_kmh > speed_limit_kmh():
-        raise RoadError(f"speed must be <= {speed_limit_kmh():g} km/h (what VEHICLE_SPEED carries, the DBC), "
-                        f"got {speed_kmh:g}")
+    if speed_kmh > (limit_kmh := speed_limit_kmh()):
+        raise RoadError(f"speed must be <= {limit_kmh:g} km/h (what VEHICLE_SPEED carries, the DBC), got {speed_kmh:g}")
     speed_mps = speed_kmh * KMH_TO_MPS
     if spec == "T1":
         return ChirpRoad(speed_mps, wheelbase_m)
