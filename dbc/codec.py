@@ -698,7 +698,8 @@ class _RxState:
     last_counter: int | None = None  # of the last accepted frame
     candidate: int | None = None  # counter of the last frame rejected for its sequence
     candidate_run: int = 0  # rejected frames in a row, each one counter step after the one before
-    last_valid_s: float | None = None
+    last_valid_s: float | None = None  # (the frames' now_s: their arrival on the bus, at a node)
+    last_valid_read_s: float | None = None  # when the receiver read that frame (its present-tense queries)
     timed_out: bool = True
     machine: E2EState = E2EState.NODATA
     # the last E2EWindowSize check results, and how many of them are accepted / errors
@@ -749,8 +750,11 @@ class RxMonitor:
     makes the message unusable until it has been clean for a while (counted: ``invalid_entries``,
     and intact frames not used meanwhile ``not_valid_state``). Data is used only while VALID.
     When no intact frame has come for ``timeout_periods`` periods, the machine starts again from
-    NODATA (a restarted sender is taken back as at start). Every such window is wall-clock time;
-    ``timeout_scale`` stretches them all on a host slower than the target (``--timeout-scale``).
+    NODATA (a restarted sender is taken back as at start). Every such window is wall-clock time,
+    between the ``now_s`` of the frames given (a bus node gives each frame's arrival on the bus,
+    ``dbc.node_runtime.NodeShell.arrival_s``, so that all its receivers judge a frame alike; a log's
+    replay, its timestamps); ``timeout_scale`` stretches them all on a host slower than the target
+    (``--timeout-scale``).
 
     Every node runs this once per received frame: ``receive`` is written for that (the checks of
     one message precomputed from the codec on its first frame, the state machine's window kept
@@ -783,8 +787,10 @@ class RxMonitor:
         plan = self._plans[key] = (info, state, counts, info.name == SYNC_MESSAGE)
         return plan
 
-    def receive(self, frame: can.Message, now_s: float, *, raw: bool = False) -> RxResult | None:
-        """Check and decode one received frame; None for IDs the DBC does not know."""
+    def receive(self, frame: can.Message, now_s: float, *, raw: bool = False,
+                read_s: float | None = None) -> RxResult | None:
+        """Check and decode one received frame (arrived at ``now_s``, read by the receiver at
+        ``read_s``, default the same); None for IDs the DBC does not know."""
         if frame.is_error_frame or frame.is_remote_frame:  # (before the plan: no entry for the message)
             self.counts.unknown_ids += 1
             return None
@@ -835,6 +841,7 @@ class RxMonitor:
                 values["not_valid_state"] += held_back
         if accepted and machine is E2EState.VALID:
             state.last_valid_s = now_s
+            state.last_valid_read_s = now_s if read_s is None else read_s
             state.timed_out = False
             if is_sync and status is not E2EStatus.UNPROTECTED:
                 self.cycle_counter, self.cycle_seen_s = int(signals[COUNTER_SIGNAL]), now_s
@@ -948,17 +955,20 @@ class RxMonitor:
         return E2EStatus.WRONG_SEQUENCE, 0
 
     def last_valid_s(self, name: str) -> float | None:
-        """Receive time of the last valid frame of ``name`` (None: none yet)."""
+        """When the receiver read the last valid frame of ``name`` (None: none yet)."""
         state = self._state.get(name)
-        return None if state is None else state.last_valid_s
+        return None if state is None else state.last_valid_read_s
 
     def timed_out(self, name: str, now_s: float) -> bool:
-        """True if no valid frame of ``name`` arrived within timeout_periods cycle times."""
+        """True if no valid frame of ``name`` was read within timeout_periods cycle times of
+        ``now_s``. (On the receiver's reading, not the frame's arrival: a node asks it in the
+        present, between two reads, with more frames perhaps queued; on their arrival a node
+        descheduled for a window would find its partners gone on waking.)"""
         info = self.codec.info(name)
         state = self._state.setdefault(name, _RxState())
-        if state.last_valid_s is None:
+        if state.last_valid_read_s is None:
             return True
-        stale = self._silent(state.last_valid_s, info.cycle_time_s, now_s)
+        stale = self._silent(state.last_valid_read_s, info.cycle_time_s, now_s)
         if stale and not state.timed_out:
             state.timed_out = True
             self.counts.timeouts += 1

@@ -15,7 +15,11 @@ Wire protocol (ours; version 1): the client sends one JSON line ``{"version": 1,
 "receive_own_messages": bool, "network": name}`` (``network`` optional, default ""), the hub
 answers ``OK\\n``; then both sides exchange records of
 a 15-byte little-endian header (timestamp f64 s, arbitration id u32, flags u8: 1 extended,
-2 remote, 4 error, 8 FD, 16 BRS, 32 ESI, DLC u8, data length u8) and the data bytes. One
+2 remote, 4 error, 8 FD, 16 BRS, 32 ESI, DLC u8, data length u8) and the data bytes. The hub
+stamps each record it forwards with its arrival there (Unix time; what the sender wrote is
+replaced), so every receiver of a frame gets the same timestamp, as SocketCAN's kernel stamps a
+frame on vcan (the nodes judge the E2E windows on it: ``dbc.node_runtime.NodeShell.arrival_s``;
+a replay with a log's old times, ``python -m can.player``, is stamped anew). One
 thread and one ``selectors`` loop serve all clients; what a client cannot take at once is
 queued for it (a client whose queue passes ``MAX_QUEUE_BYTES`` is dropped: a stuck node must
 not stall the bus). A client that disappears (even by SIGKILL) is dropped when its socket
@@ -53,6 +57,7 @@ READY_PREFIX = "READY "
 STATE_ENV = "FTC_EMBEDDED_BUS"  # URL of the embedded bus to join, overrides the state file
 PROTOCOL_VERSION = 1
 HEADER = struct.Struct("<dIBBB")
+STAMP = struct.Struct("<d")  # the header's first field, the timestamp
 FLAG_EXTENDED, FLAG_REMOTE, FLAG_ERROR, FLAG_FD, FLAG_BRS, FLAG_ESI = 1, 2, 4, 8, 16, 32
 MAX_QUEUE_BYTES = 64 << 20
 SHUTDOWN_DRAIN_S = 0.5
@@ -68,7 +73,7 @@ def encode_record(msg: can.Message) -> bytes:
              | (FLAG_ERROR if msg.is_error_frame else 0) | (FLAG_FD if msg.is_fd else 0)
              | (FLAG_BRS if msg.bitrate_switch else 0) | (FLAG_ESI if msg.error_state_indicator else 0))
     data = bytes(msg.data or b"")
-    return HEADER.pack(msg.timestamp or time.time(), msg.arbitration_id, flags, msg.dlc, len(data)) + data
+    return HEADER.pack(msg.timestamp, msg.arbitration_id, flags, msg.dlc, len(data)) + data  # (restamped by the hub)
 
 
 def decode_record(buffer: bytes | bytearray | memoryview, offset: int) -> tuple[can.Message | None, int]:
@@ -249,11 +254,14 @@ class EmbeddedBusServer:
         if not client.hello_done and not self._hello(client):
             return
         buffer, offset = client.inbuf, 0
+        stamp = None  # the arrival of this read's records (one clock reading)
         while True:
             end = _record_end(buffer, offset)
             if end < 0:
                 break
-            record = bytes(buffer[offset:end])
+            if stamp is None:
+                stamp = STAMP.pack(time.time())
+            record = stamp + bytes(buffer[offset + STAMP.size:end])
             can_id, flags = struct.unpack_from("<IB", record, 8)
             extended = bool(flags & FLAG_EXTENDED)
             key = (can_id, extended)

@@ -115,6 +115,8 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 RECEIVE_BATCH = 256  # frames per NodeShell.receive_all at most
+# a frame's bus stamp older than this at its reading is taken for another clock's (NodeShell.arrival_s)
+ARRIVAL_PLAUSIBLE_S = 60.0
 HEARTBEAT_FRESH_SHARE = 0.8  # a heartbeat at least this often (of its receivers' timeout) while cycles run
 TIMEOUT_SCALE_ENV = "HIL_TIMEOUT_SCALE"  # the default of every node's --timeout-scale
 
@@ -221,6 +223,7 @@ class NodeShell:
         self.stop_requested = False
         self.last_heard_s: dict[str, float] = {}
         self.clock_s = time.monotonic()  # the clock as the last receive read it (``receive``)
+        self._take_clock_offset()  # (``arrival_s``)
         self._cpu_at_join_s = time.thread_time()  # this node's thread: start-up (imports, kernels) excluded
         if threading.current_thread() is threading.main_thread():  # (a node in a thread is stopped by its owner)
             for sig in (signal.SIGINT, signal.SIGTERM):
@@ -238,6 +241,15 @@ class NodeShell:
         ``now_s``: a poll (``timeout_s`` 0) right after another receive, with the clock it read:
         the frames already queued are taken as received then, without reading the clock again (a
         system call each in User-Mode Linux, about 95 us there). ``clock_s`` holds the last reading.
+
+        A frame's E2E windows between frames (a message silent for its timeout, the plant cycle's
+        freshness) are judged on its arrival on the bus (``arrival_s``), not on when this node read
+        it, so that every receiver takes or rejects it alike: judged at reading, in User-Mode Linux
+        at RTF 0.3 (each node descheduled for longer than a window at times) the plant accepted 337
+        of FL's outputs and the supervisor 335, and the supervisor isolated FL at 1.075 s and
+        2.225 s for a leak at 5 s. The node's questions in the present (``partner_timed_out``,
+        ``message_recent``, ``heard_recently``) stay on its reading: asked between two reads with
+        more frames perhaps queued, a node descheduled for a window would find every partner gone.
 
         A frame with the ID of the node's ``own_echo`` message (its own, come back, or a foreign one)
         is not returned: checked as the message's receivers check it (the plant cycle this node
@@ -261,16 +273,17 @@ class NodeShell:
                 if self._delayed and now < deadline:
                     continue
                 return None
+            arrived = self.arrival_s(frame, now)  # the E2E windows are judged on it, as at every receiver
             if frame.arbitration_id == self._echo_id and not frame.is_extended_id:
                 echo_monitor, monitor = self._echo_monitor, self.monitor
                 echo_monitor.cycle_counter, echo_monitor.cycle_seen_s = monitor.cycle_counter, monitor.cycle_seen_s
                 echo_monitor.cycle_master = monitor.cycle_master
-                self.echo = echo = echo_monitor.receive(frame, now, raw=True)
+                self.echo = echo = echo_monitor.receive(frame, arrived, raw=True, read_s=now)
                 if self._echo_id == self._sync_id and echo is not None and echo.intact:
-                    self._own_cycle(int(echo.signals["Counter"]), now)
+                    self._own_cycle(int(echo.signals["Counter"]), arrived)
                 return None
             try:
-                result = self.monitor.receive(frame, now, raw=True)
+                result = self.monitor.receive(frame, arrived, raw=True, read_s=now)
             except CodecError:
                 self.monitor.counts.unknown_ids += 1
                 result = None
@@ -290,6 +303,20 @@ class NodeShell:
                     return result
             if now >= deadline:
                 return None
+
+    def arrival_s(self, frame: can.Message, read_s: float) -> float:
+        """When ``frame`` arrived on the bus, on this node's monotonic clock: its bus's stamp (the
+        SocketCAN kernel's, the embedded hub's, python-can's virtual bus's: Unix time, the same
+        for every receiver of the frame) less the wall clock's offset, if that falls within
+        ``ARRIVAL_PLAUSIBLE_S`` before ``read_s`` (the time it was read); else (no stamp, another
+        clock's, a wall clock stepped since the offset was taken) ``read_s``."""
+        arrived = frame.timestamp - self._wall_minus_monotonic_s
+        return arrived if read_s - ARRIVAL_PLAUSIBLE_S <= arrived <= read_s else read_s
+
+    def _take_clock_offset(self) -> None:
+        """The wall clock less the monotonic one (``arrival_s``), taken again at every heartbeat: a
+        wall clock stepped (NTP, by hand) misdates at most one heartbeat period of frames."""
+        self._wall_minus_monotonic_s = time.time() - time.monotonic()
 
     def _own_cycle(self, counter: int, now_s: float) -> None:
         """The plant: the cycle of the sync it sent is the current one for its receive checks."""
@@ -411,6 +438,7 @@ class NodeShell:
 
     def _send_heartbeat(self, now_s: float) -> None:
         self._heartbeat_sent_s = now_s
+        self._take_clock_offset()
         cycles = self.heartbeat_cycles
         self._next_heartbeat_cycle = self.plant_cycle - self.plant_cycle % cycles + cycles
         self.send(self.heartbeat_name, {"NodeState": self.state, "TimeoutMask": self.timeout_mask(),

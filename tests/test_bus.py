@@ -152,20 +152,26 @@ def test_a_client_that_stops_reading_is_dropped_not_waited_for():
 
 def test_frames_keep_their_fields_across_the_hub(embedded_server):
     sender = open_bus(f"embedded:{embedded_server.url}")
-    receiver = open_bus(f"embedded:{embedded_server.url}")
+    receivers = [open_bus(f"embedded:{embedded_server.url}") for _ in range(2)]
     time.sleep(0.1)
     sent = [can.Message(arbitration_id=0x1ABCDE0, is_extended_id=True, data=b"\x01\x02", timestamp=12.5),
             can.Message(arbitration_id=0x7A0, is_extended_id=False, is_remote_frame=True, dlc=3),
             can.Message(arbitration_id=0x123, is_extended_id=False, is_fd=True, bitrate_switch=True,
                         data=bytes(range(12)))]
+    before_s = time.time()
     for msg in sent:
         sender.send(msg)
-    got = [receiver.recv(1.0) for _ in sent]
-    for a, b in zip(sent, got):
+    got = [[receiver.recv(1.0) for _ in sent] for receiver in receivers]
+    after_s = time.time()
+    for a, b in zip(sent, got[0]):
         assert b is not None and a.equals(b, timestamp_delta=None), (a, b)
-    assert got[0].timestamp == 12.5  # the sender's timestamp is kept
+    # stamped by the hub at its arrival there (a sender's old time, e.g. a log's replayed, replaced),
+    # the same stamp for every receiver, as SocketCAN's kernel stamps a frame
+    assert all(before_s <= frame.timestamp <= after_s for frame in got[0])
+    assert [f.timestamp for f in got[0]] == [f.timestamp for f in got[1]]
     sender.shutdown()
-    receiver.shutdown()
+    for receiver in receivers:
+        receiver.shutdown()
 
 
 def test_send_many_is_one_write_and_arrives_as_the_frames_one_by_one(embedded_server, monkeypatch):

@@ -701,3 +701,69 @@ def test_cycles_too_slow_for_twenty_within_the_receive_timeout_still_keep_the_he
     times = _heartbeat_times([0.3 + k * 0.08 for k in range(40)], 0.3 + 40 * 0.08)
     gaps = np.diff(times[times >= 0.3])
     assert len(gaps) >= 3 and gaps.max() <= 0.8 + 0.003
+
+
+def _receive_checks(reader_pauses_s: dict[int, float]):
+    """Two receivers of one scripted stream (PLANT_SYNC and ECU_FL_OUT every 5 ms, FL silent in
+    cycle 10 as a corner behind answers only the latest cycle): one reads every frame as it comes,
+    the other pauses for ``reader_pauses_s[k]`` after reading sync k (a node descheduled with the
+    cycle's output queued). Each receiver's (message, counter, status) of every intact frame and
+    its counts per message."""
+    channel = f"arrival-{next(_names)}"
+    codec = CanCodec()
+    sender = can.Bus(interface="virtual", channel=channel)
+    prompt, paused = NodeShell("SUPERVISOR", f"virtual:{channel}"), NodeShell("ECU_RR", f"virtual:{channel}")
+    seen = {prompt.node: [], paused.node: []}
+
+    def read(shell, pause_after_sync=None):
+        while (result := shell.receive(0.0, intact=True)) is not None:
+            seen[shell.node].append((result.info.name, int(result.signals["Counter"]), result.status.name))
+            if result.info.name == "PLANT_SYNC" and pause_after_sync is not None:
+                time.sleep(pause_after_sync.get(sum(name == "PLANT_SYNC" for name, *_ in seen[shell.node]) - 1, 0.0))
+
+    try:
+        for k in range(30):
+            sender.send(codec.encode("PLANT_SYNC", {"RunState": 1, "TimingMode": 0}, cycle=k))
+            if k != 10:
+                sender.send(codec.encode("ECU_FL_OUT", {"CornerMode": 1, "CurrentSetpoint": 300 + k,
+                                                        "FaultEstimate": 0, "ResidualNorm": 0}, raw=True, cycle=k))
+            read(prompt)
+            time.sleep(0.005)
+        deadline = time.monotonic() + 5.0
+        while len(seen[paused.node]) < len(seen[prompt.node]) and time.monotonic() < deadline:
+            read(paused, reader_pauses_s)
+    finally:
+        sender.shutdown()
+        prompt.close()
+        paused.close()
+    # (less the timeouts: those count the node's own questions in the present, ``partner_timed_out``)
+    counts = [{name: {kind: n for kind, n in c.as_dict().items() if kind != "timeouts"}
+               for name, c in sorted(shell.monitor.per_message.items()) if name in ("PLANT_SYNC", "ECU_FL_OUT")}
+              for shell in (prompt, paused)]
+    return seen[prompt.node], seen[paused.node], counts
+
+
+def test_a_receiver_reading_late_judges_every_frame_as_a_prompt_one_on_its_arrival_on_the_bus():
+    """The E2E windows between frames (a message silent for 10 periods, the plant cycle's freshness)
+    are judged on when a frame arrived on the bus, as every receiver sees it, not on when this
+    node read it: judged at reading, a node paused 120 ms (more than the 50 ms windows) after
+    reading sync 11 took FL's next output after a timeout (a resync) where the prompt one counted
+    one frame lost, and in User-Mode Linux the plant and the supervisor accepted 337 and 335 of
+    FL's outputs and the supervisor isolated FL seconds before its leak."""
+    prompt, paused, counts = _receive_checks({9: 0.12, 11: 0.12, 20: 0.12})  # (after the cycles' syncs)
+    assert len(prompt) == 59 and paused == prompt
+    assert counts[0] == counts[1]
+    assert counts[0]["ECU_FL_OUT"]["lost_frames"] == 1 and counts[0]["ECU_FL_OUT"]["resyncs"] == 0
+
+
+def test_a_frame_without_a_plausible_bus_stamp_is_taken_as_arrived_when_read():
+    """No stamp (0), another clock's (a device's seconds since boot), one in the future: the read time."""
+    shell = NodeShell("ECU_FL", f"virtual:arrival-{next(_names)}")
+    try:
+        read_s = time.monotonic()
+        wall_s = time.time()
+        for stamp in (0.0, 1234.5, wall_s + 5.0, wall_s - 3600.0):
+            assert shell.arrival_s(can.Message(timestamp=stamp), read_s) == read_s
+        assert shell.arrival_s(can.Message(timestamp=wall_s - 0.2), read_s) == pytest.approx(read_s - 0.2, abs=0.01)
+    finally:
+        shell.close()
