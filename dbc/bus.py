@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import errno
 import re
+import socket
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,6 +35,16 @@ AUTO_BENCH_VCAN = "vcan1"  # the bench network's bus beside it (network_spec)
 PYTHON_CAN_CONFIGURATION = "config"  # the spec of python-can's own configuration
 ARPHRD_CAN = 280
 IFF_UP = 0x1
+# A kernel (SocketCAN) socket's receive buffer, for every node and the logger (``open_bus``): the
+# kernel's default (net.core.rmem_default, 208 KiB here: about 280 frames) overflowed at the
+# supervisor in User-Mode Linux's real-time runs (its thread descheduled for half a second at
+# times): it lost 72 of 2 001 PLANT_SYNCs and some of every corner's outputs the plant had applied,
+# and isolated a corner before the leak (or another corner). 8 MiB hold about 10 000 frames.
+RECEIVE_BUFFER_BYTES = 8 << 20
+# Linux socket options python's socket module does not name (asm-generic/socket.h).
+SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
+SO_MEMINFO = getattr(socket, "SO_MEMINFO", 55)
+SK_MEMINFO_DROPS = 8  # index of the drop count in SO_MEMINFO's u32 array (linux/sock_diag.h)
 
 
 class BusError(Exception):
@@ -125,7 +137,7 @@ def open_bus(spec: str | BusSpec | None, *, can_filters=None,
     if bus_spec.interface is not None:
         kwargs.update(interface=bus_spec.interface, channel=bus_spec.channel)
     try:
-        return can.Bus(**kwargs)
+        bus = can.Bus(**kwargs)
     except OSError as exc:
         raise BusError(_describe_os_error(bus_spec, exc)) from None
     except (can.CanError, ValueError, NotImplementedError, ImportError) as exc:
@@ -134,6 +146,51 @@ def open_bus(spec: str | BusSpec | None, *, can_filters=None,
             raise BusError("no bus given (--bus) and python-can's configuration names none "
                            f"usable: {detail}") from None
         raise BusError(f"cannot open {bus_spec}: {detail}") from None
+    enlarge_receive_buffer(bus)
+    return bus
+
+
+def _kernel_socket(bus) -> socket.socket | None:
+    sock = getattr(bus, "socket", None)
+    return sock if isinstance(sock, socket.socket) else None
+
+
+def enlarge_receive_buffer(bus, size: int = RECEIVE_BUFFER_BYTES) -> int | None:
+    """A larger kernel receive buffer for a SocketCAN bus (``open_bus`` gives every one), so that
+    its reader rides out seconds without the CPU (a loaded machine, User-Mode Linux), reading its
+    backlog late, instead of losing frames the other nodes have. SO_RCVBUFFORCE (root or
+    CAP_NET_ADMIN) passes ``net.core.rmem_max``; otherwise SO_RCVBUF, capped by it. Returns the
+    size the kernel granted (twice what was asked; None: not a kernel socket)."""
+    sock = _kernel_socket(bus)
+    if sock is None:
+        return None
+    for option in (SO_RCVBUFFORCE, socket.SO_RCVBUF):
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, option, size)
+            break
+        except OSError:  # (SO_RCVBUFFORCE without the capability: EPERM)
+            continue
+    return receive_buffer_bytes(bus)
+
+
+def receive_buffer_bytes(bus) -> int | None:
+    """The kernel receive buffer's size of a SocketCAN bus (None: not a kernel socket)."""
+    sock = _kernel_socket(bus)
+    return None if sock is None else sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+
+
+def kernel_drops(bus) -> int | None:
+    """Frames the kernel dropped for this socket because its receive buffer was full
+    (SO_MEMINFO's drop count, Linux >= 4.6; None where there is no such count)."""
+    sock = _kernel_socket(bus)
+    if sock is None:
+        return None
+    try:
+        raw = sock.getsockopt(socket.SOL_SOCKET, SO_MEMINFO, 4 * 16)
+    except OSError:
+        return None
+    values = struct.unpack(f"{len(raw) // 4}I", raw[:len(raw) // 4 * 4])
+    return values[SK_MEMINFO_DROPS] if len(values) > SK_MEMINFO_DROPS else None
 
 
 def _describe_os_error(spec: BusSpec, exc: OSError) -> str:

@@ -27,7 +27,7 @@ import numpy as np
 
 from dbc.codec import (SYNC_MESSAGE, TIMEOUT_PERIODS, CanCodec, CodecError, RxMonitor, RxResult, counter_of,
                        load_database, next_cycle, value_table, wire_layout)
-from dbc.bus import BusError, network_spec, open_bus
+from dbc.bus import BusError, kernel_drops, network_spec, open_bus
 from dbc.injection import SENDER_KINDS, InjectionError, TxFaults, parse_injections
 from dbc.embedded_bus import EmbeddedBusDown
 
@@ -483,6 +483,9 @@ class NodeShell:
             self._send_heartbeat(time.monotonic())
         except (can.CanError, CodecError, OSError):
             pass
+        dropped = kernel_drops(self.bus)  # (SocketCAN: frames lost at this node's full receive buffer)
+        if dropped is not None:
+            self.extra_summary["frames_dropped_by_kernel"] = dropped
         self._shutdown_buses()
         if summary_path:
             write_json_atomic(summary_path, self.summary())

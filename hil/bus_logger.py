@@ -43,7 +43,6 @@ import json
 import os
 import select
 import signal
-import socket as socket_module
 import struct
 import subprocess
 import sys
@@ -55,7 +54,7 @@ from mcap.exceptions import McapError
 from mcap.records import Channel, Footer, Message
 from mcap.stream_reader import StreamReader
 
-from dbc.bus import BusSpec, network_spec, open_bus, parse_bus_spec
+from dbc.bus import BusSpec, kernel_drops, network_spec, open_bus, parse_bus_spec, receive_buffer_bytes
 from dbc.codec import CanCodec, CodecError, nearest_cycle, next_cycle
 from hil.candump_log import LogFrame, format_line, read_log
 
@@ -407,49 +406,6 @@ def mcap_from_log(log_path: Path, mcap_path: Path, codec: CanCodec, settings: di
     return count
 
 
-# Linux socket options python's socket module does not name (asm-generic/socket.h).
-SO_RCVBUFFORCE = getattr(socket_module, "SO_RCVBUFFORCE", 33)
-SO_MEMINFO = getattr(socket_module, "SO_MEMINFO", 55)
-SK_MEMINFO_DROPS = 8  # index of the drop count in SO_MEMINFO's u32 array (linux/sock_diag.h)
-RECEIVE_BUFFER_BYTES = 8 << 20
-
-
-def _kernel_socket(bus) -> socket_module.socket | None:
-    sock = getattr(bus, "socket", None)
-    return sock if isinstance(sock, socket_module.socket) else None
-
-
-def enlarge_receive_buffer(bus, size: int = RECEIVE_BUFFER_BYTES) -> int | None:
-    """A larger kernel receive buffer for a SocketCAN logger, so it rides out seconds without the
-    CPU (a loaded machine, User-Mode Linux) instead of losing frames. SO_RCVBUFFORCE (root or
-    CAP_NET_ADMIN) passes ``net.core.rmem_max``; otherwise SO_RCVBUF, capped by it. Returns the
-    size the kernel granted (None: not a kernel socket)."""
-    sock = _kernel_socket(bus)
-    if sock is None:
-        return None
-    for option in (SO_RCVBUFFORCE, socket_module.SO_RCVBUF):
-        try:
-            sock.setsockopt(socket_module.SOL_SOCKET, option, size)
-            break
-        except OSError:
-            continue
-    return sock.getsockopt(socket_module.SOL_SOCKET, socket_module.SO_RCVBUF)
-
-
-def kernel_drops(bus) -> int | None:
-    """Frames the kernel dropped for this socket because its receive buffer was full
-    (SO_MEMINFO's drop count, Linux >= 4.6; None where there is no such count)."""
-    sock = _kernel_socket(bus)
-    if sock is None:
-        return None
-    try:
-        raw = sock.getsockopt(socket_module.SOL_SOCKET, SO_MEMINFO, 4 * 16)
-    except OSError:
-        return None
-    values = struct.unpack(f"{len(raw) // 4}I", raw[:len(raw) // 4 * 4])
-    return values[SK_MEMINFO_DROPS] if len(values) > SK_MEMINFO_DROPS else None
-
-
 def channel_name_for(spec: BusSpec, index: int = 0) -> str:
     """The interface name written in the log: the SocketCAN interface, or ``emb0``, ``emb1``, ...
     for the embedded bus's networks."""
@@ -473,7 +429,7 @@ def main(args) -> int:
     try:
         for index, bus_spec in enumerate(specs):
             bus = open_bus(bus_spec)
-            buffers.append(enlarge_receive_buffer(bus))
+            buffers.append(receive_buffer_bytes(bus))  # (open_bus enlarged it)
             buses.append((bus, channel_name_for(bus_spec, index)))
     except Exception:
         _shutdown(buses)

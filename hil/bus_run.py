@@ -409,6 +409,12 @@ def run_bench(args, out: Path, settings: dict, reference: PassiveReference | Non
         print(f"hil run: {accounting['frames_sent']} frames sent, {accounting['frames_lost']} of them not "
               f"logged{why}", file=sys.stderr)
         code = 1
+    dropped_at = {n: c for n, c in (accounting["frames_dropped_at_nodes"] or {}).items() if c}
+    if dropped_at:
+        print(f"hil run: the kernel dropped frames at full receive buffers of "
+              f"{', '.join(f'{n} ({c})' for n, c in dropped_at.items())}: these nodes lacked CPU and saw "
+              f"another bus than the others (their decisions, the isolation among them, may differ from a "
+              f"run without losses); raise net.core.rmem_max or run them as root", file=sys.stderr)
     if not plant_summary.get("completed"):
         code = code or 1
     return code, metrics
@@ -453,7 +459,16 @@ def frame_accounting(summaries: dict, senders: list[str], decoded, logger_summar
             "frames_foreign": max(0, foreign + decoded.unknown_ids + decoded.skipped_other - injected),
             "frames_injected": injected,
             "frames_unaccounted": unaccounted,
-            "frames_dropped_at_logger": logger_summary.get("frames_dropped_by_kernel")}
+            "frames_dropped_at_logger": logger_summary.get("frames_dropped_by_kernel"),
+            "frames_dropped_at_nodes": _dropped_at_nodes(summaries, senders)}
+
+
+def _dropped_at_nodes(summaries: dict, senders: list[str]) -> dict[str, int] | None:
+    """Frames the kernel dropped at each node's full receive buffer (SocketCAN; None on a bus
+    without that count): such a node's view of the bus differs from the others'."""
+    counts = {n: (summaries.get(n) or {}).get("frames_dropped_by_kernel") for n in senders}
+    known = {n: int(c) for n, c in counts.items() if c is not None}
+    return known or None
 
 
 def _trim_partial_line(path: Path) -> None:

@@ -6,6 +6,7 @@ import os
 import pty
 import select
 import signal
+import socket
 import struct
 import subprocess
 import sys
@@ -18,7 +19,8 @@ import can
 import pytest
 
 from dbc import embedded_bus as hub_module
-from dbc.bus import BusError, BusSpec, interface_is_up, network_spec, open_bus, parse_bus_spec
+from dbc.bus import (RECEIVE_BUFFER_BYTES, BusError, BusSpec, enlarge_receive_buffer, interface_is_up, network_spec,
+                     open_bus, parse_bus_spec)
 from dbc.embedded_bus import EmbeddedBusClient, EmbeddedBusProcess, EmbeddedBusServer
 from dbc.node_runtime import NodeError, NodeShell
 from hil.bus_run import Bench, bus_for_run
@@ -511,3 +513,22 @@ def test_can_viewer_joins_a_running_bus_and_shows_its_frames(embedded_server):
         os.close(master)
     text = screen.decode(errors="replace")
     assert "0x123" in text and "DE AD" in text
+
+
+def test_a_socketcan_socket_gets_a_wide_receive_buffer():
+    """(On any socket: this kernel has no SocketCAN; the vcan case is in test_socketcan_vcan.)
+    Beyond net.core.rmem_max where the process may (root, as in User-Mode Linux), else up to it."""
+    class FakeSocketcanBus:
+        socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    bus = FakeSocketcanBus()
+    try:
+        size = enlarge_receive_buffer(bus)
+        rmem_max = int(Path("/proc/sys/net/core/rmem_max").read_text())
+        wanted = RECEIVE_BUFFER_BYTES if os.geteuid() == 0 else min(RECEIVE_BUFFER_BYTES, rmem_max)
+
+        assert size == bus.socket.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) >= 2 * wanted  # (the kernel doubles it)
+    finally:
+        bus.socket.close()
+    virtual = can.Bus(interface="virtual", channel="no-socket")
+    assert enlarge_receive_buffer(virtual) is None
+    virtual.shutdown()

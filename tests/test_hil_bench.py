@@ -479,6 +479,11 @@ def test_realtime_mode_reports_deadline_misses_and_jitter(hil_bench):
     assert m["rtf"] <= 1.02  # paced by the wall clock, never ahead of it
     if m["deadline_misses"] < 0.05 * setpoints:  # a machine fast enough for 200 Hz
         assert m["rtf"] > 0.95 and m["isolated_corner"] == "RR"
+    # at any speed no false alarm: every node takes the same frames (judged on their arrival, none
+    # lost at a receiver), so the supervisor's FDI knows the currents the plant applied (in User-Mode
+    # Linux at 0.3x real time, judged on reading or with SocketCAN's default receive buffers, it
+    # isolated another corner than the leaking one, or before the leak, in each of 6 runs)
+    assert m["false_alarms"] == 0 and m["isolated_corner"] in (None, "RR"), m
 
 
 def _processes_mentioning(text: str) -> list[int]:

@@ -18,8 +18,7 @@ import can
 import pytest
 
 from dbc.codec import CanCodec
-from dbc.bus import interface_is_up, open_bus
-from hil.bus_logger import enlarge_receive_buffer, kernel_drops
+from dbc.bus import RECEIVE_BUFFER_BYTES, enlarge_receive_buffer, interface_is_up, kernel_drops, open_bus, receive_buffer_bytes
 from hil.candump_log import read_log
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -48,16 +47,18 @@ def test_vcan_up_succeeds_and_is_idempotent():
     assert down.returncode == 0 and not interface_is_up("vcan7")
 
 
-def test_the_logger_gets_its_large_buffer_and_counts_what_the_kernel_dropped():
-    """A reader that does not read while 3000 frames pass loses some at its full buffer; the
-    count the logger reports (SO_MEMINFO) is exactly the frames it did not receive."""
+def test_every_socketcan_bus_gets_a_large_buffer_and_a_small_ones_drops_are_counted():
+    """Every bus open_bus gives (each node's, the logger's) rides out 3000 frames unread; a reader
+    with a small buffer (64 KiB) loses some, and the count the nodes and the logger report
+    (SO_MEMINFO) is exactly the frames it did not receive."""
     small = open_bus("socketcan:vcan0")
     large = open_bus("socketcan:vcan0")
     sender = open_bus("socketcan:vcan0")
     try:
-        granted = enlarge_receive_buffer(large)
         if os.geteuid() == 0:  # SO_RCVBUFFORCE passes net.core.rmem_max
-            assert granted >= 8 << 20
+            assert receive_buffer_bytes(large) >= RECEIVE_BUFFER_BYTES
+        enlarge_receive_buffer(small, 1 << 15)  # (the kernel doubles it)
+        assert receive_buffer_bytes(small) < 1 << 17
         assert kernel_drops(small) == 0
         sent = 3000
         for k in range(sent):
