@@ -245,9 +245,10 @@ class NodeShell:
         A frame's E2E windows between frames (a message silent for its timeout, the plant cycle's
         freshness) are judged on its arrival on the bus (``arrival_s``), not on when this node read
         it, so that every receiver takes or rejects it alike: judged at reading, in User-Mode Linux
-        at RTF 0.3 (each node descheduled for longer than a window at times) the plant accepted 337
-        of FL's outputs and the supervisor 335, and the supervisor isolated FL at 1.075 s and
-        2.225 s for a leak at 5 s. The node's questions in the present (``partner_timed_out``,
+        at RTF 0.3 (each node descheduled for longer than a window at times; no receive buffer
+        overflowing, ``dbc.bus.enlarge_receive_buffer``) the plant took 341 of RR's outputs as OK
+        and the supervisor 338, and the supervisor isolated RR at 0.270 s and 1.395 s for an FL
+        leak at 5 s (on arrival: 335 each, FL isolated). The node's questions in the present (``partner_timed_out``,
         ``message_recent``, ``heard_recently``) stay on its reading: asked between two reads with
         more frames perhaps queued, a node descheduled for a window would find every partner gone.
 

@@ -20,9 +20,10 @@ from dbc.codec import CanCodec
 from ecu import corner_ecu, supervisor_ecu
 from ecu.calibration import load_calibration
 from ecu.fdi_calibration import load_isolation_settings
-from hil.bus_run import Bench
+from hil.bus_run import Bench, frame_accounting
 from hil.busload import measured_load, run_window, schedule_load
 from hil.candump_log import read_log
+from hil.log_analysis import DecodedLog
 from hil.scenario import InProcessBench, metrics as in_process_metrics
 from plant_sim.leak_fault import LeakFault
 from plant_sim.roads import road_from_spec
@@ -558,3 +559,15 @@ def test_a_run_into_a_used_directory_does_not_inherit_the_previous_runs_files(tm
     (tmp_path / "keep.txt").write_text("the user's")
     Bench(tmp_path)
     assert not any(path.exists() for path in stale) and (tmp_path / "keep.txt").exists()
+
+
+def test_the_frames_each_node_lost_at_its_receive_buffer_are_in_the_accounting():
+    """SocketCAN nodes report their kernel drops (``frames_dropped_by_kernel``); on a bus without
+    that count (the embedded one) there is none to report."""
+    decoded = DecodedLog()
+    summaries = {"PLANT": {"frames_sent": 0, "frames_dropped_by_kernel": 0},
+                 "SUPERVISOR": {"frames_sent": 0, "frames_dropped_by_kernel": 72}, "ECU_FL": {"frames_sent": 0}}
+    accounting = frame_accounting(summaries, ["PLANT", "SUPERVISOR", "ECU_FL"], decoded, {})
+    assert accounting["frames_dropped_at_nodes"] == {"PLANT": 0, "SUPERVISOR": 72}
+    embedded = {n: {"frames_sent": 0} for n in summaries}
+    assert frame_accounting(embedded, list(embedded), decoded, {})["frames_dropped_at_nodes"] is None

@@ -18,6 +18,7 @@ import can
 import pytest
 
 from dbc.codec import CanCodec
+from dbc.node_runtime import NodeShell
 from dbc.bus import RECEIVE_BUFFER_BYTES, enlarge_receive_buffer, interface_is_up, kernel_drops, open_bus, receive_buffer_bytes
 from hil.candump_log import read_log
 
@@ -74,6 +75,21 @@ def test_every_socketcan_bus_gets_a_large_buffer_and_a_small_ones_drops_are_coun
     finally:
         for bus in (small, large, sender):
             bus.shutdown()
+
+
+def test_a_node_that_lost_frames_at_its_receive_buffer_says_so_in_its_summary(tmp_path):
+    """A node's summary carries the kernel's drops at its socket (metrics.json sums them per node:
+    ``frames_dropped_at_nodes``, and ``hil run`` warns)."""
+    shell = NodeShell("ECU_FL", "socketcan:vcan0")
+    sender = open_bus("socketcan:vcan0")
+    try:
+        enlarge_receive_buffer(shell.bus, 1 << 15)  # a node that does not read with a small buffer
+        for k in range(3000):
+            sender.send(can.Message(arbitration_id=0x123, is_extended_id=False, data=k.to_bytes(2, "big")))
+    finally:
+        sender.shutdown()
+        shell.close(str(tmp_path / "ECU_FL.json"))
+    assert json.loads((tmp_path / "ECU_FL.json").read_text())["frames_dropped_by_kernel"] > 0
 
 
 def test_kernel_receive_filters_take_effect():
