@@ -469,12 +469,13 @@ class _Listener:
 
 
 def test_realtime_mode_reports_deadline_misses_and_jitter(hil_bench):
-    run = hil_bench.run("--road", "T2", "--duration", "3", "--fault-corner", "RR", "--alpha", "0.2",
-                        "--fault-time", "1.5", "--mode", "realtime")
+    # (ISO C for 10 s, the leak at 5 s: the run in which User-Mode Linux raised its false alarms)
+    run = hil_bench.run("--road", "iso8608:C", "--duration", "10", "--fault-corner", "RR", "--alpha", "0.2",
+                        "--fault-time", "5", "--mode", "realtime")
     assert run.returncode == 0, run.stderr
     m = run.metrics
-    setpoints = 4 * 600
-    assert m["mode"] == "realtime" and m["frames_lost"] == 0 and m["sim_s"] == pytest.approx(3.0)
+    setpoints = 4 * 2000
+    assert m["mode"] == "realtime" and m["frames_lost"] == 0 and m["sim_s"] == pytest.approx(10.0)
     assert isinstance(m["deadline_misses"], int) and 0 <= m["deadline_misses"] <= setpoints
     assert 0.0 <= m["jitter_p50_ms"] <= m["jitter_p99_ms"]
     assert m["rtf"] <= 1.02  # paced by the wall clock, never ahead of it
