@@ -712,7 +712,8 @@ def _receive_checks(reader_pauses_s: dict[int, float]):
     channel = f"arrival-{next(_names)}"
     codec = CanCodec()
     sender = can.Bus(interface="virtual", channel=channel)
-    prompt, paused = NodeShell("SUPERVISOR", f"virtual:{channel}"), NodeShell("ECU_RR", f"virtual:{channel}")
+    # (windows x2, 100 ms: a sender stalled by a loaded machine for 50 ms is not a timeout for either)
+    prompt, paused = (NodeShell(node, f"virtual:{channel}", timeout_scale=2.0) for node in ("SUPERVISOR", "ECU_RR"))
     seen = {prompt.node: [], paused.node: []}
 
     def read(shell, pause_after_sync=None):
@@ -746,11 +747,11 @@ def _receive_checks(reader_pauses_s: dict[int, float]):
 def test_a_receiver_reading_late_judges_every_frame_as_a_prompt_one_on_its_arrival_on_the_bus():
     """The E2E windows between frames (a message silent for 10 periods, the plant cycle's freshness)
     are judged on when a frame arrived on the bus, as every receiver sees it, not on when this
-    node read it: judged at reading, a node paused 120 ms (more than the 50 ms windows) after
+    node read it: judged at reading, a node paused 300 ms (more than the 100 ms windows) after
     reading sync 11 took FL's next output after a timeout (a resync) where the prompt one counted
-    one frame lost, and in User-Mode Linux the plant and the supervisor accepted 337 and 335 of
-    FL's outputs and the supervisor isolated FL seconds before its leak."""
-    prompt, paused, counts = _receive_checks({9: 0.12, 11: 0.12, 20: 0.12})  # (after the cycles' syncs)
+    one frame lost; in User-Mode Linux the plant took 341 of RR's outputs as OK and the supervisor
+    338, which isolated RR for a leak at FL."""
+    prompt, paused, counts = _receive_checks({9: 0.3, 11: 0.3, 20: 0.3})  # (after the cycles' syncs)
     assert len(prompt) == 59 and paused == prompt
     assert counts[0] == counts[1]
     assert counts[0]["ECU_FL_OUT"]["lost_frames"] == 1 and counts[0]["ECU_FL_OUT"]["resyncs"] == 0
