@@ -254,14 +254,15 @@ class EmbeddedBusServer:
         if not client.hello_done and not self._hello(client):
             return
         buffer, offset = client.inbuf, 0
-        stamp = None  # the arrival of this read's records (one clock reading)
+        arrived_s = None  # the arrival of this read's records (one clock reading)
         while True:
             end = _record_end(buffer, offset)
             if end < 0:
                 break
-            if stamp is None:
-                stamp = STAMP.pack(time.time())
-            record = stamp + bytes(buffer[offset + STAMP.size:end])
+            if arrived_s is None:
+                arrived_s = time.time()
+            record = buffer[offset:end]  # (a copy)
+            STAMP.pack_into(record, 0, arrived_s)
             can_id, flags = struct.unpack_from("<IB", record, 8)
             extended = bool(flags & FLAG_EXTENDED)
             key = (can_id, extended)

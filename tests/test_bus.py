@@ -525,7 +525,6 @@ def test_a_socketcan_socket_gets_a_wide_receive_buffer():
         size = enlarge_receive_buffer(bus)
         rmem_max = int(Path("/proc/sys/net/core/rmem_max").read_text())
         wanted = RECEIVE_BUFFER_BYTES if os.geteuid() == 0 else min(RECEIVE_BUFFER_BYTES, rmem_max)
-
         assert size == bus.socket.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) >= 2 * wanted  # (the kernel doubles it)
     finally:
         bus.socket.close()

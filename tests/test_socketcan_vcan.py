@@ -78,7 +78,7 @@ def test_every_socketcan_bus_gets_a_large_buffer_and_a_small_ones_drops_are_coun
 
 
 def test_a_node_that_lost_frames_at_its_receive_buffer_says_so_in_its_summary(tmp_path):
-    """A node's summary carries the kernel's drops at its socket (metrics.json sums them per node:
+    """A node's summary carries the kernel's drops at its socket (metrics.json lists them by node,
     ``frames_dropped_at_nodes``, and ``hil run`` warns)."""
     shell = NodeShell("ECU_FL", "socketcan:vcan0")
     sender = open_bus("socketcan:vcan0")
