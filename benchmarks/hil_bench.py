@@ -6,6 +6,9 @@
 2. The same hub's raw rate: six processes each sending as fast as they can and receiving every
    other's frames (frames on the bus per second), measured right after run 1; the ratio of the
    bench's frame rate to that raw rate.
+   And the lockstep floor (``lockstep_floor.py``): the same exchange of frames by six processes
+   (and a logger) that do no work, whose real-time factor is the most node code can reach on this
+   bus with this many processes; the ratio of the bench's RTF to it.
 3. Real time at 200 Hz for 60 s (ISO 8608 C, FL leak from 10 s): deadline misses, cycle jitter
    p50/p99, and the bus load measured from its log.
 Goals (issue 6): RTF >= 2, ratio >= 0.5, bus load <= 50 % at 500 kbit/s.
@@ -29,6 +32,7 @@ sys.path.insert(0, str(ROOT))
 import can  # noqa: E402
 
 from benchmark_args import parser_for  # noqa: E402
+from lockstep_floor import FloorError, floor, print_floor  # noqa: E402
 from dbc.bus import open_bus  # noqa: E402
 from dbc.codec import SYNC_MESSAGE, CanCodec  # noqa: E402
 from dbc.embedded_bus import EmbeddedBusProcess  # noqa: E402
@@ -137,6 +141,14 @@ def main(argv=None) -> int:
             raw = raw_rate(server.url, tmp)
             print(f"embedded bus raw rate, {N_NODES} processes: {raw:.0f} frames/s; bench/raw ratio "
                   f"{bench_rate / raw:.2f} (goal >= 0.5)")
+            floor_cycles = round(float(t1_s) / period_s)
+            try:
+                floor_rtf, floor_rate = print_floor(floor(server.url, server.pid, tmp, floor_cycles, logger=True),
+                                                    floor_cycles, period_s)
+                print(f"  bench/floor RTF ratio {m['rtf'] / floor_rtf:.2f}; floor/raw frame-rate ratio "
+                      f"{floor_rate / raw:.2f} (the most any node code reaches against the raw rate)")
+            except FloorError as exc:
+                print(f"  {exc}")
         r = hil_run(spec, tmp / "rt", "--road", "iso8608:C", "--duration", rt_s, "--fault-corner", "FL",
                     "--alpha", "0.2", "--fault-time", "10" if not quick else "5", "--mode", "realtime")
         cycles = round(float(rt_s) / period_s)

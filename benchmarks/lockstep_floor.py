@@ -1,0 +1,229 @@
+"""The lockstep bench's floor (prints, asserts nothing): ``python benchmarks/lockstep_floor.py``.
+
+The bench's lockstep exchange over the embedded bus with nodes that do no work: six processes in
+the plant's, the four corners' and the supervisor's places, each joining with that node's receive
+filters and sending that node's frames of each cycle (IDs, lengths, networks and periods from the
+DBC; the payload only the cycle's number), and waiting for what that node waits for:
+
+- the plant: cycle k's sync, four sensor frames (and the speed, the heartbeat, the truth frames on
+  the bench network when due) in one write, then the four corners' outputs of k;
+- a corner: cycle k's sync and four sensor frames, and SUP_CMD of k-1; then its output of k;
+- the supervisor: cycle k's sensor frames and the outputs of k-1; then SUP_CMD of k;
+- with ``--logger``, a seventh process receiving every frame of both networks (as the bench's
+  logger does, without writing).
+
+No decoding, no E2E checks, no step: what is left is the sockets, the hub and the scheduling of
+that many processes on this machine's cores. Its real-time factor is the most any node code can
+reach over this bus with this many processes; ``hil_bench.py``'s lockstep run is the bench with
+the work. Printed: RTF (5 ms a cycle over the wall time), frames/s, each process's CPU per cycle.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import can  # noqa: E402
+
+from benchmark_args import parser_for  # noqa: E402
+from dbc.bus import open_bus  # noqa: E402
+from dbc.codec import SYNC_MESSAGE, CanCodec  # noqa: E402
+from dbc.embedded_bus import EmbeddedBusProcess, network_url  # noqa: E402
+from hil.bus_logger import process_cpu_s  # noqa: E402
+
+CORNERS = ("FL", "FR", "RL", "RR")
+SENSORS = tuple(f"PLANT_SENSORS_{c}" for c in CORNERS)
+OUTPUTS = tuple(f"ECU_{c}_OUT" for c in CORNERS)
+HEARTBEATS = ("HB_PLANT", *(f"HB_ECU_{c}" for c in CORNERS), "HB_SUPERVISOR")
+TRUTH = ("TRUTH_SYNC", "TRUTH_BODY", "TRUTH_FDELTA", "TRUTH_DAMPER_FORCE")
+LOGGER_QUIET_S = 2.0  # the logger stops once neither network has had a frame for this long
+ROLES = ("PLANT", *(f"ECU_{c}" for c in CORNERS), "SUPERVISOR")
+# what each node listens to (as plant_sim.bench_process, ecu.corner_process, ecu.supervisor_process)
+LISTEN = {"PLANT": (*OUTPUTS, *HEARTBEATS[1:]),
+          "SUPERVISOR": (SYNC_MESSAGE, "VEHICLE_SPEED", *SENSORS, *OUTPUTS, *HEARTBEATS[:5])}
+for _c in CORNERS:
+    LISTEN[f"ECU_{_c}"] = (SYNC_MESSAGE, *SENSORS, *OUTPUTS, "SUP_CMD", *HEARTBEATS)
+
+
+class FloorError(RuntimeError):
+    """The exchange did not run to its end (a process could not join, or died)."""
+
+
+def positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise ValueError(text)
+    return value
+
+
+class Frames:
+    """The frames of one node's cycle k, from the DBC (payload: k, then zeros)."""
+
+    def __init__(self, codec: CanCodec):
+        self.codec = codec
+        self.period_s = codec.info(SYNC_MESSAGE).cycle_time_s
+
+    def every(self, name: str) -> int:
+        return max(1, round((self.codec.info(name).cycle_time_s or self.period_s) / self.period_s))
+
+    def frame(self, name: str, k: int) -> can.Message:
+        info = self.codec.info(name)
+        data = (k & 0xFFFFFFFF).to_bytes(4, "little")[:info.length].ljust(info.length, b"\0")
+        return can.Message(arbitration_id=info.frame_id, is_extended_id=info.is_extended, data=data)
+
+    def ids(self, *names: str) -> set[int]:
+        return {self.codec.info(n).frame_id for n in names}
+
+
+def frame_cycle(msg: can.Message) -> int:
+    """The cycle a frame of ``Frames.frame`` belongs to (a 2-byte sync holds it below 65 536)."""
+    return int.from_bytes(bytes(msg.data[:4]), "little")
+
+
+def run_role(url: str, role: str, cycles: int, out: str) -> None:
+    codec = CanCodec()
+    f = Frames(codec)
+    bench_network = codec.info("TRUTH_SYNC").network
+    filters = None
+    if role != "LOGGER":
+        filters = [{"can_id": codec.info(n).frame_id, "can_mask": 0x7FF, "extended": False} for n in LISTEN[role]]
+    bus = open_bus(f"embedded:{url}", can_filters=filters)
+    bench = open_bus(f"embedded:{network_url(url, bench_network.lower())}",
+                     can_filters=None if role == "LOGGER" else [{"can_id": 0, "can_mask": 0x7FF, "extended": True}])
+    print("READY", flush=True)
+    sys.stdin.readline()  # the start barrier
+    cpu0, wall0 = time.process_time(), time.perf_counter()
+    got = sent = 0
+    sync_id, sup_id = f.ids(SYNC_MESSAGE).pop(), f.ids("SUP_CMD").pop()
+    sensor_ids, output_ids = f.ids(*SENSORS), f.ids(*OUTPUTS)
+    heard: dict[int, set[int]] = {}  # cycle -> frame IDs of it heard
+
+    def wait_for(k: int, ids: set[int]) -> bool:
+        nonlocal got
+        while not ids <= heard.get(k, set()):
+            msg = bus.recv(2.0)
+            if msg is None:
+                return False
+            got += 1
+            heard.setdefault(frame_cycle(msg), set()).add(msg.arbitration_id)
+        return True
+
+    ok = True
+    if role == "LOGGER":  # every frame of both networks, until both are quiet for LOGGER_QUIET_S
+        quiet_since = time.perf_counter()
+        while time.perf_counter() - quiet_since < LOGGER_QUIET_S:
+            ready, _, _ = select.select([bus, bench], [], [], LOGGER_QUIET_S / 4)
+            for ready_bus in ready:
+                while ready_bus.recv(0.0) is not None:
+                    got += 1
+            if ready:
+                quiet_since = time.perf_counter()
+    else:
+        for k in range(cycles):
+            if role == "PLANT":
+                frames = [f.frame(SYNC_MESSAGE, k), *(f.frame(n, k) for n in SENSORS)]
+                if k % f.every("VEHICLE_SPEED") == 0:
+                    frames.append(f.frame("VEHICLE_SPEED", k))
+                if k % f.every("HB_PLANT") == 0:
+                    frames.append(f.frame("HB_PLANT", k))
+                bus.send_many(frames)
+                sent += len(frames)
+                if k % f.every("TRUTH_BODY") == 0:
+                    bench.send_many([f.frame(n, k) for n in TRUTH])
+                    sent += len(TRUTH)
+                ok = wait_for(k, output_ids)
+            elif role == "SUPERVISOR":
+                ok = wait_for(k, sensor_ids) and (k == 0 or wait_for(k - 1, output_ids))
+                frames = [f.frame("SUP_CMD", k)] + ([f.frame("HB_SUPERVISOR", k)] if k % f.every("HB_SUPERVISOR") == 0 else [])
+                bus.send_many(frames)
+                sent += len(frames)
+            else:
+                ok = wait_for(k, {sync_id} | sensor_ids) and (k == 0 or wait_for(k - 1, {sup_id}))
+                frames = [f.frame(f"{role}_OUT", k)] + ([f.frame(f"HB_{role}", k)] if k % f.every(f"HB_{role}") == 0 else [])
+                heard.setdefault(k, set()).add(codec.info(f"{role}_OUT").frame_id)  # (its own, not echoed)
+                bus.send_many(frames)
+                sent += len(frames)
+            heard.pop(k - 2, None)
+            if not ok:
+                break
+    Path(out).write_text(json.dumps({"wall_s": time.perf_counter() - wall0, "cpu_s": time.process_time() - cpu0,
+                                     "received": got, "sent": sent, "ok": ok}))
+    bus.shutdown()
+    bench.shutdown()
+
+
+def floor(url: str, hub_pid: int, tmp: Path, cycles: int, logger: bool) -> dict:
+    """Each process's wall and CPU seconds from the start barrier (``run_role``), and the hub's CPU
+    over the same exchange (``HUB``)."""
+    roles = (*ROLES, *(("LOGGER",) if logger else ()))
+    procs = {r: subprocess.Popen([sys.executable, __file__, "--role", url, r, str(cycles), str(tmp / f"{r}.json")],
+                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True) for r in roles}
+    try:
+        late = [r for r, p in procs.items() if p.stdout.readline().strip() != "READY"]
+        if late:
+            raise FloorError(f"lockstep floor: {', '.join(late)} could not join the bus")
+        hub_cpu0 = process_cpu_s(hub_pid)
+        for p in procs.values():
+            p.stdin.write("GO\n")
+            p.stdin.flush()
+        for p in procs.values():
+            p.stdin.close()
+            p.wait(600)
+        hub_cpu_s = process_cpu_s(hub_pid) - hub_cpu0
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    failed = [f"{r} (exit {p.returncode})" for r, p in procs.items() if p.returncode != 0]
+    if failed:
+        raise FloorError(f"lockstep floor: {', '.join(failed)} failed")
+    res = {r: json.loads((tmp / f"{r}.json").read_text()) for r in roles}
+    res["HUB"] = {"cpu_s": hub_cpu_s, "sent": 0, "ok": True}
+    return res
+
+
+def print_floor(res: dict, cycles: int, period_s: float) -> tuple[float, float]:
+    """Print the floor's figures; return its real-time factor and frames/s."""
+    wall = res["PLANT"]["wall_s"]
+    frames = sum(r["sent"] for r in res.values())
+    rtf = cycles * period_s / wall
+    print(f"lockstep floor (nodes doing no work), {len(res) - 1} processes and the hub, {os.cpu_count()} cores, "
+          f"{cycles} cycles: RTF {rtf:.2f}x, {frames / wall:.0f} frames/s sent, all ok: "
+          f"{all(r['ok'] for r in res.values())}")
+    print("  CPU per cycle, ms: " + ", ".join(f"{k} {1e3 * r['cpu_s'] / cycles:.3f}" for k, r in res.items())
+          + f"; together {1e3 * sum(r['cpu_s'] for r in res.values()) / cycles:.2f} ms of the "
+          f"{2e3 * wall / cycles:.2f} ms two cores have in a cycle")
+    return rtf, frames / wall
+
+
+def main(argv=None) -> int:
+    parser = parser_for(__doc__)
+    parser.add_argument("--cycles", type=positive_int, default=4000, help="plant cycles (default 4000: 20 s)")
+    parser.add_argument("--logger", action="store_true", help="a seventh process receiving every frame")
+    args = parser.parse_args(argv)
+    period_s = CanCodec().info(SYNC_MESSAGE).cycle_time_s
+    with tempfile.TemporaryDirectory() as tmp_dir, EmbeddedBusProcess(0) as server:
+        try:
+            res = floor(server.url, server.pid, Path(tmp_dir), args.cycles, args.logger)
+        except FloorError as exc:
+            print(exc, file=sys.stderr)
+            return 1
+    print_floor(res, args.cycles, period_s)
+    return 0
+
+
+if __name__ == "__main__":
+    if len(sys.argv) > 1 and sys.argv[1] == "--role":
+        run_role(sys.argv[2], sys.argv[3], int(sys.argv[4]), sys.argv[5])
+        sys.exit(0)
+    sys.exit(main())
