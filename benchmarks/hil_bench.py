@@ -143,8 +143,8 @@ def main(argv=None) -> int:
                   f"{bench_rate / raw:.2f} (goal >= 0.5)")
             floor_cycles = round(float(t1_s) / period_s)
             try:
-                floor_rtf, floor_rate = print_floor(floor(server.url, server.pid, tmp, floor_cycles, logger=True),
-                                                    floor_cycles, period_s)
+                floor_rtf, floor_rate = print_floor(floor(spec, server.pid, tmp, floor_cycles, logger=True),
+                                                    floor_cycles, period_s, spec)
                 print(f"  bench/floor RTF ratio {m['rtf'] / floor_rtf:.2f}; floor/raw frame-rate ratio "
                       f"{floor_rate / raw:.2f} (the most any node code reaches against the raw rate)")
             except FloorError as exc:

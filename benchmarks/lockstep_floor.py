@@ -20,6 +20,7 @@ the work. Printed: RTF (5 ms a cycle over the wall time), frames/s, each process
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import select
@@ -35,9 +36,9 @@ sys.path.insert(0, str(ROOT))
 import can  # noqa: E402
 
 from benchmark_args import parser_for  # noqa: E402
-from dbc.bus import open_bus  # noqa: E402
+from dbc.bus import BusError, network_spec, open_bus  # noqa: E402
 from dbc.codec import SYNC_MESSAGE, CanCodec  # noqa: E402
-from dbc.embedded_bus import EmbeddedBusProcess, network_url  # noqa: E402
+from dbc.embedded_bus import EmbeddedBusProcess  # noqa: E402
 from hil.bus_logger import process_cpu_s  # noqa: E402
 
 CORNERS = ("FL", "FR", "RL", "RR")
@@ -89,16 +90,19 @@ def frame_cycle(msg: can.Message) -> int:
     return int.from_bytes(bytes(msg.data[:4]), "little")
 
 
-def run_role(url: str, role: str, cycles: int, out: str) -> None:
+def run_role(spec: str, role: str, cycles: int, out: str) -> None:
     codec = CanCodec()
     f = Frames(codec)
     bench_network = codec.info("TRUTH_SYNC").network
     filters = None
     if role != "LOGGER":
         filters = [{"can_id": codec.info(n).frame_id, "can_mask": 0x7FF, "extended": False} for n in LISTEN[role]]
-    bus = open_bus(f"embedded:{url}", can_filters=filters)
-    bench = open_bus(f"embedded:{network_url(url, bench_network.lower())}",
-                     can_filters=None if role == "LOGGER" else [{"can_id": 0, "can_mask": 0x7FF, "extended": True}])
+    try:
+        bus = open_bus(spec, can_filters=filters)
+        bench = open_bus(network_spec(spec, codec.networks().index(bench_network), bench_network),
+                         can_filters=None if role == "LOGGER" else [{"can_id": 0, "can_mask": 0x7FF, "extended": True}])
+    except BusError as exc:
+        sys.exit(f"lockstep floor, {role}: {exc}")
     print("READY", flush=True)
     sys.stdin.readline()  # the start barrier
     cpu0, wall0 = time.process_time(), time.perf_counter()
@@ -161,24 +165,25 @@ def run_role(url: str, role: str, cycles: int, out: str) -> None:
     bench.shutdown()
 
 
-def floor(url: str, hub_pid: int, tmp: Path, cycles: int, logger: bool) -> dict:
-    """Each process's wall and CPU seconds from the start barrier (``run_role``), and the hub's CPU
-    over the same exchange (``HUB``)."""
+def floor(spec: str, hub_pid: int | None, tmp: Path, cycles: int, logger: bool) -> dict:
+    """Each process's wall and CPU seconds from the start barrier (``run_role``) on the bus
+    ``spec``, and the embedded hub's CPU over the same exchange (``HUB``; with ``hub_pid`` None,
+    e.g. on SocketCAN, none)."""
     roles = (*ROLES, *(("LOGGER",) if logger else ()))
-    procs = {r: subprocess.Popen([sys.executable, __file__, "--role", url, r, str(cycles), str(tmp / f"{r}.json")],
+    procs = {r: subprocess.Popen([sys.executable, __file__, "--role", spec, r, str(cycles), str(tmp / f"{r}.json")],
                                  stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True) for r in roles}
     try:
         late = [r for r, p in procs.items() if p.stdout.readline().strip() != "READY"]
         if late:
             raise FloorError(f"lockstep floor: {', '.join(late)} could not join the bus")
-        hub_cpu0 = process_cpu_s(hub_pid)
+        hub_cpu0 = process_cpu_s(hub_pid) if hub_pid is not None else None
         for p in procs.values():
             p.stdin.write("GO\n")
             p.stdin.flush()
         for p in procs.values():
             p.stdin.close()
             p.wait(600)
-        hub_cpu_s = process_cpu_s(hub_pid) - hub_cpu0
+        hub_cpu_s = process_cpu_s(hub_pid) - hub_cpu0 if hub_pid is not None else None
     finally:
         for p in procs.values():
             if p.poll() is None:
@@ -188,17 +193,19 @@ def floor(url: str, hub_pid: int, tmp: Path, cycles: int, logger: bool) -> dict:
     if failed:
         raise FloorError(f"lockstep floor: {', '.join(failed)} failed")
     res = {r: json.loads((tmp / f"{r}.json").read_text()) for r in roles}
-    res["HUB"] = {"cpu_s": hub_cpu_s, "sent": 0, "ok": True}
+    if hub_cpu_s is not None:
+        res["HUB"] = {"cpu_s": hub_cpu_s, "sent": 0, "ok": True}
     return res
 
 
-def print_floor(res: dict, cycles: int, period_s: float) -> tuple[float, float]:
+def print_floor(res: dict, cycles: int, period_s: float, bus: str) -> tuple[float, float]:
     """Print the floor's figures; return its real-time factor and frames/s."""
     wall = res["PLANT"]["wall_s"]
     frames = sum(r["sent"] for r in res.values())
     rtf = cycles * period_s / wall
-    print(f"lockstep floor (nodes doing no work), {len(res) - 1} processes and the hub, {os.cpu_count()} cores, "
-          f"{cycles} cycles: RTF {rtf:.2f}x, {frames / wall:.0f} frames/s sent, all ok: "
+    processes = len(res) - ("HUB" in res)
+    print(f"lockstep floor (nodes doing no work) on {bus}, {processes} processes{' and the hub' * ('HUB' in res)}, "
+          f"{os.cpu_count()} cores, {cycles} cycles: RTF {rtf:.2f}x, {frames / wall:.0f} frames/s sent, all ok: "
           f"{all(r['ok'] for r in res.values())}")
     print("  CPU per cycle, ms: " + ", ".join(f"{k} {1e3 * r['cpu_s'] / cycles:.3f}" for k, r in res.items())
           + f"; together {1e3 * sum(r['cpu_s'] for r in res.values()) / cycles:.2f} ms of the "
@@ -210,15 +217,25 @@ def main(argv=None) -> int:
     parser = parser_for(__doc__)
     parser.add_argument("--cycles", type=positive_int, default=4000, help="plant cycles (default 4000: 20 s)")
     parser.add_argument("--logger", action="store_true", help="a seventh process receiving every frame")
+    parser.add_argument("--bus", default=None, metavar="SPEC",
+                        help="this bus (e.g. socketcan:vcan0 inside hil/uml-run, its bench network vcan1) "
+                             "instead of an embedded hub of its own")
     args = parser.parse_args(argv)
     period_s = CanCodec().info(SYNC_MESSAGE).cycle_time_s
-    with tempfile.TemporaryDirectory() as tmp_dir, EmbeddedBusProcess(0) as server:
+    if args.bus:
         try:
-            res = floor(server.url, server.pid, Path(tmp_dir), args.cycles, args.logger)
+            open_bus(args.bus).shutdown()
+        except BusError as exc:
+            parser.exit(2, f"{parser.prog}: error: {exc}\n")
+    with tempfile.TemporaryDirectory() as tmp_dir, \
+            (contextlib.nullcontext() if args.bus else EmbeddedBusProcess(0)) as server:
+        try:
+            res = floor(args.bus or f"embedded:{server.url}", None if args.bus else server.pid, Path(tmp_dir),
+                        args.cycles, args.logger)
         except FloorError as exc:
             print(exc, file=sys.stderr)
             return 1
-    print_floor(res, args.cycles, period_s)
+    print_floor(res, args.cycles, period_s, args.bus or "embedded bus")
     return 0
 
 

@@ -13,7 +13,7 @@ from lockstep_floor import ROLES, floor  # noqa: E402
 def test_the_floor_exchange_runs_every_cycle_and_the_logger_gets_every_frame(tmp_path):
     cycles = 45
     with EmbeddedBusProcess(0) as server:
-        res = floor(server.url, server.pid, tmp_path, cycles, logger=True)
+        res = floor(f"embedded:{server.url}", server.pid, tmp_path, cycles, logger=True)
     assert all(res[r]["ok"] for r in ROLES)
     sent = sum(res[r]["sent"] for r in ROLES)
     # the plant's five frames a cycle and the corners' and the supervisor's one, besides the
