@@ -36,7 +36,7 @@ sys.path.insert(0, str(ROOT))
 import can  # noqa: E402
 
 from benchmark_args import parser_for  # noqa: E402
-from dbc.bus import BusError, network_spec, open_bus  # noqa: E402
+from dbc.bus import BusError, network_spec, open_bus, send_frames  # noqa: E402
 from dbc.codec import SYNC_MESSAGE, CanCodec  # noqa: E402
 from dbc.embedded_bus import EmbeddedBusProcess  # noqa: E402
 from hil.bus_logger import process_cpu_s  # noqa: E402
@@ -139,22 +139,22 @@ def run_role(spec: str, role: str, cycles: int, out: str) -> None:
                     frames.append(f.frame("VEHICLE_SPEED", k))
                 if k % f.every("HB_PLANT") == 0:
                     frames.append(f.frame("HB_PLANT", k))
-                bus.send_many(frames)
+                send_frames(bus, frames)
                 sent += len(frames)
                 if k % f.every("TRUTH_BODY") == 0:
-                    bench.send_many([f.frame(n, k) for n in TRUTH])
+                    send_frames(bench, [f.frame(n, k) for n in TRUTH])
                     sent += len(TRUTH)
                 ok = wait_for(k, output_ids)
             elif role == "SUPERVISOR":
                 ok = wait_for(k, sensor_ids) and (k == 0 or wait_for(k - 1, output_ids))
                 frames = [f.frame("SUP_CMD", k)] + ([f.frame("HB_SUPERVISOR", k)] if k % f.every("HB_SUPERVISOR") == 0 else [])
-                bus.send_many(frames)
+                send_frames(bus, frames)
                 sent += len(frames)
             else:
                 ok = wait_for(k, {sync_id} | sensor_ids) and (k == 0 or wait_for(k - 1, {sup_id}))
                 frames = [f.frame(f"{role}_OUT", k)] + ([f.frame(f"HB_{role}", k)] if k % f.every(f"HB_{role}") == 0 else [])
                 heard.setdefault(k, set()).add(codec.info(f"{role}_OUT").frame_id)  # (its own, not echoed)
-                bus.send_many(frames)
+                send_frames(bus, frames)
                 sent += len(frames)
             heard.pop(k - 2, None)
             if not ok:
@@ -209,7 +209,7 @@ def print_floor(res: dict, cycles: int, period_s: float, bus: str) -> tuple[floa
           f"{all(r['ok'] for r in res.values())}")
     print("  CPU per cycle, ms: " + ", ".join(f"{k} {1e3 * r['cpu_s'] / cycles:.3f}" for k, r in res.items())
           + f"; together {1e3 * sum(r['cpu_s'] for r in res.values()) / cycles:.2f} ms of the "
-          f"{2e3 * wall / cycles:.2f} ms two cores have in a cycle")
+          f"{os.cpu_count() * 1e3 * wall / cycles:.2f} ms {os.cpu_count()} cores have in a cycle")
     return rtf, frames / wall
 
 

@@ -150,6 +150,16 @@ def open_bus(spec: str | BusSpec | None, *, can_filters=None,
     return bus
 
 
+def send_frames(bus: can.BusABC, frames: list[can.Message]) -> None:
+    """Send ``frames`` in their order: in one write where the bus can (``send_many``: the embedded
+    bus, where a run of frames then costs the hub and every receiver one wake-up), else one by one."""
+    if len(frames) > 1 and hasattr(bus, "send_many"):
+        bus.send_many(frames)
+    else:
+        for frame in frames:
+            bus.send(frame)
+
+
 def _kernel_socket(bus) -> socket.socket | None:
     sock = getattr(bus, "socket", None)
     return sock if isinstance(sock, socket.socket) else None

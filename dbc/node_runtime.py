@@ -27,7 +27,7 @@ import numpy as np
 
 from dbc.codec import (SYNC_MESSAGE, TIMEOUT_PERIODS, CanCodec, CodecError, RxMonitor, RxResult, counter_of,
                        load_database, next_cycle, value_table, wire_layout)
-from dbc.bus import BusError, kernel_drops, network_spec, open_bus
+from dbc.bus import BusError, kernel_drops, network_spec, open_bus, send_frames
 from dbc.injection import SENDER_KINDS, InjectionError, TxFaults, parse_injections
 from dbc.embedded_bus import EmbeddedBusDown
 
@@ -395,12 +395,7 @@ class NodeShell:
         finally:
             queued, self._batch = self._batch, None
             for bus, run in itertools.groupby(queued, key=lambda entry: entry[0]):  # (buses compare by identity)
-                frames = [frame for _, frame in run]
-                if len(frames) > 1 and hasattr(bus, "send_many"):
-                    bus.send_many(frames)
-                else:
-                    for frame in frames:
-                        bus.send(frame)
+                send_frames(bus, [frame for _, frame in run])
 
     def _transmit(self, bus: can.BusABC, frame: can.Message) -> None:
         if self._batch is not None:
