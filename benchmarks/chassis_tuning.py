@@ -6,6 +6,7 @@
     python benchmarks/chassis_tuning.py --rough-road                  search [chassis.rough_road] alone
     python benchmarks/chassis_tuning.py --evaluate                    only print the current gains' figures
     python benchmarks/chassis_tuning.py --tradeoff --out DIR          the trade-off figure (training and test sets)
+    python benchmarks/chassis_tuning.py --ceiling [--lag-s 0.015]     the T2 ceiling (below), optionally with the MR lag
 
 Training set (in process, the ECU step functions as on the bus; every figure / passive with the
 same fault): ISO 8608 B and C roads (seeds 11..15, 30, 40 and 60 km/h), rough roads (ISO D at 30
@@ -34,7 +35,13 @@ road left and right, are where it acts). ``--rough-road``: the same over [chassi
 (the weights on a road that rolls the car hard, with or without a leak, started from its table or
 the fault-free weights), on the runs it acts on (ROUGH_RUNS: in the training set the bump sets and
 the four rough random roads; every other run's road roll rate stays below the schedule's low end). The test set (T1, T2, fault-free T2) is printed beside, never
-used by the search. Prints figures; asserts nothing; writes nothing unless --out.
+used by the search. ``--ceiling``: the one search that is not a tuning: the rough-road table and
+the estimator's first five time constants searched ON T2 (with the FL leak and fault-free, J with
+the goals 1.25x / 1.10x as the only constraints, steps x0.25/x4, x0.5/x2, x0.7/x1.4), then the
+training and test sets under those gains, and bump sets around T2 (its geometry at other speeds
+and shifts, held out: ``t2_neighbours``) under the calibration's and those gains: how far this law
+family reaches on T2, and whether that reach holds off T2. ``--lag-s TAU``: the plant's MR current time constant and the
+ECU calibration's alike (every mode). Prints figures; asserts nothing; writes nothing unless --out.
 """
 
 from __future__ import annotations
@@ -57,6 +64,7 @@ from hil.scenario import InProcessBench, metrics  # noqa: E402
 from plant_sim.leak_fault import LeakFault  # noqa: E402
 from plant_sim.roads import BumpsRoad, ChirpRoad, Iso8608Road, road_from_spec  # noqa: E402
 from plant_sim.simulation import PlantSimulation, SensorNoise  # noqa: E402
+from plant_sim.vehicle_parameters import VehicleParameters  # noqa: E402
 from benchmark_args import parser_for  # noqa: E402
 
 KMH = 1 / 3.6
@@ -152,10 +160,16 @@ def test_set():
 
 
 class Evaluator:
-    """Runs scenarios with the chassis law for given gains; passive references cached."""
+    """Runs scenarios with the chassis law for given gains; passive references cached.
+    ``lag_s``: the MR current time constant of the plant (damper_tau_s) and of the ECU calibration
+    (current_time_constant_s) alike; 0, the calibration's dampers."""
 
-    def __init__(self):
+    def __init__(self, lag_s: float = 0.0):
         self.calibration = load_calibration()
+        if lag_s:
+            self.calibration = dataclasses.replace(
+                self.calibration, damper=dict(self.calibration.damper, current_time_constant_s=lag_s))
+        self.plant = VehicleParameters().with_overrides({"damper_tau_s": lag_s} if lag_s else {})
         self.codec = CanCodec()
         self.settings = settings = load_isolation_settings()
         self.bench = InProcessBench(self.calibration, self.codec, settings, "ftc", allocation="chassis")
@@ -186,9 +200,9 @@ class Evaluator:
         noise = dict(zip(("noise", "seed"), noise))
         key = (name, *noise.values())
         if key not in self._passive_cache:
-            sim = PlantSimulation(road, duration, fault=fault, **noise)
+            sim = PlantSimulation(road, duration, self.plant, fault=fault, **noise)
             self._passive_cache[key] = metrics(sim, self.passive.run(sim))
-        sim = PlantSimulation(road, duration, fault=fault, **noise)
+        sim = PlantSimulation(road, duration, self.plant, fault=fault, **noise)
         m = metrics(sim, self.bench.run(sim))
         p = self._passive_cache[key]
         return {"roll": m["roll_rms_rad"] / p["roll_rms_rad"], "heave": m["heave_acc_rms_mps2"] / p["heave_acc_rms_mps2"],
@@ -196,17 +210,18 @@ class Evaluator:
                 "fault": fault.corner, "false_alarm": m["false_alarms"]}
 
 
-def cost(rows: list[dict]) -> float:
+def cost(rows: list[dict], heave_limit: float = HEAVE_LIMIT, tyre_limit: float = TYRE_LIMIT) -> float:
     roll = np.mean([r["roll"] for r in rows])
-    heave = np.mean([max(0.0, r["heave"] - HEAVE_LIMIT) for r in rows])
-    tyre = np.mean([max(0.0, r["tyre"] - TYRE_LIMIT) for r in rows])
+    heave = np.mean([max(0.0, r["heave"] - heave_limit) for r in rows])
+    tyre = np.mean([max(0.0, r["tyre"] - tyre_limit) for r in rows])
     return float(roll + 4.0 * heave + 8.0 * tyre)
 
 
-def evaluate(ev: Evaluator, gains: dict, scenarios) -> tuple[float, list[dict]]:
+def evaluate(ev: Evaluator, gains: dict, scenarios, limits: tuple[float, float] = (HEAVE_LIMIT, TYRE_LIMIT)
+             ) -> tuple[float, list[dict]]:
     ev.set_gains(gains)
     rows = [ev.run(s) for s in scenarios]
-    return cost(rows), rows
+    return cost(rows, *limits), rows
 
 
 def print_rows(title, scenarios, rows):
@@ -231,16 +246,26 @@ def search(ev: Evaluator, gains: dict, rounds: int, noise_seeds: int = 1, mode: 
     runs it acts on (the leak runs; [chassis.rough_road]: ROUGH_RUNS)."""
     scenarios = training_set(noise_seeds)
     train = rough_runs(scenarios) if mode == "rough_road" else leak_runs(scenarios) if mode else scenarios
-    best, _ = evaluate(ev, gains, train)
-    print(f"start J = {best:.4f}" + (f" ({len(train)} runs it acts on)" if mode else ""))
-    for factors in [(0.5, 2.0)] * rounds + [(0.7, 1.4)] * rounds:
-        for key in WEIGHTS if mode else WEIGHTS + ESTIMATOR:
+    keys = [(mode, key) for key in WEIGHTS] if mode else [(None, key) for key in WEIGHTS + ESTIMATOR]
+    return coordinate_search(ev, gains, train, keys, [(0.5, 2.0)] * rounds + [(0.7, 1.4)] * rounds,
+                             note=f" ({len(train)} runs it acts on)" if mode else "")
+
+
+def coordinate_search(ev: Evaluator, gains: dict, scenarios, keys, factor_sets,
+                      limits: tuple[float, float] = (HEAVE_LIMIT, TYRE_LIMIT), note: str = "") -> dict:
+    """For each factor pair in turn, each (table, key) of ``keys`` (table None: the [chassis] table
+    itself, else one of MODE_TABLES) times each factor, keeping the first that lowers J on
+    ``scenarios``; a value 0 is tried at 0.1 going up."""
+    best, _ = evaluate(ev, gains, scenarios, limits)
+    print(f"start J = {best:.4f}{note}")
+    for factors in factor_sets:
+        for mode, key in keys:
             table = gains[mode] if mode else gains
             for factor in factors:
                 value = table[key] * factor if table[key] > 0 else (0.1 if factor > 1 else 0.0)
                 trial = dict(gains, **{mode: dict(table, **{key: value})}) if mode else dict(gains, **{key: value})
                 try:
-                    j, _ = evaluate(ev, trial, train)
+                    j, _ = evaluate(ev, trial, scenarios, limits)
                 except CalibrationError:  # a step out of the calibration's rules (e.g. a schedule's ends crossed)
                     continue
                 if j < best - 1e-4:
@@ -248,6 +273,33 @@ def search(ev: Evaluator, gains: dict, rounds: int, noise_seeds: int = 1, mode: 
                     print(f"  {mode + '.' if mode else ''}{key} -> {value:.4g}: J = {j:.4f}", flush=True)
                     break
     return gains
+
+
+# the T2 ceiling (--ceiling): what acts on T2 (the rough-road table; the estimator's time constants,
+# which act on every road), searched on T2 itself with the goals as the only constraints
+CEILING_KEYS = [("rough_road", key) for key in WEIGHTS] + [(None, key) for key in ESTIMATOR[:5]]
+CEILING_FACTORS = [(0.25, 4.0), (0.5, 2.0), (0.7, 1.4)]
+GOAL_LIMITS = (1.25, 1.10)  # the issue's price: heave acceleration and tyre force / passive
+
+
+def t2_neighbours():
+    """Bump sets around T2, fault-free, no noise (held out of every search): T2's bumps (5 cm, 1.0 m,
+    6 m apart, right side shifted half a wheelbase) at 20 and 40 km/h, with other shifts (1.0 m,
+    2.5 m) at 30 km/h, and two other bump sets at T2's shift. What the ceiling's gains do off T2."""
+    half = 0.5 * WHEELBASE_M
+    rows = [(0.04, 1.2, 7.0, 25, half), (0.06, 0.8, 5.0, 40, half), (0.05, 1.0, 6.0, 30, 1.0),
+            (0.05, 1.0, 6.0, 30, 2.5), (0.05, 1.0, 6.0, 20, half), (0.05, 1.0, 6.0, 40, half)]
+    return [(f"bumps {100 * h:.0f}cm/{length}m/{spacing}m {kmh}kmh shift{shift:.3f} ff",
+             ShiftedBumps(kmh * KMH, WHEELBASE_M, h, length, spacing, 4.0, 5, "T2 neighbour", 6.0, shift), 6.0,
+             LeakFault()) for h, length, spacing, kmh, shift in rows]
+
+
+def ceiling(ev: Evaluator, gains: dict) -> dict:
+    """The T2 ceiling: CEILING_KEYS searched on the test set's two T2 runs (J with GOAL_LIMITS). It
+    tunes on the case it reports: a measure of what this law family can reach there, not a result."""
+    t2 = [s for s in test_set() if s[0].startswith("T2")]
+    return coordinate_search(ev, gains, t2, CEILING_KEYS, CEILING_FACTORS, GOAL_LIMITS,
+                             note=" (T2 with the FL leak and fault-free: tuned ON the test case)")
 
 
 def tradeoff(ev: Evaluator, gains: dict, out: Path) -> None:
@@ -307,15 +359,22 @@ def main(argv=None) -> int:
                              "([chassis.level_road])")
     parser.add_argument("--rough-road", action="store_true",
                         help="search only the weights used on a road that rolls the car hard ([chassis.rough_road])")
+    parser.add_argument("--ceiling", action="store_true",
+                        help="the T2 ceiling: the rough-road weights and the estimator's time constants searched "
+                             "ON T2 (a measure of the law's reach, not a result), then every set under them")
+    parser.add_argument("--lag-s", type=float, default=0.0, metavar="TAU",
+                        help="the MR current time constant of the plant and of the ECU calibration (default 0)")
     parser.add_argument("--training-only", action="store_true", help="do not print the test set")
     parser.add_argument("--noise-seeds", type=int, default=1, metavar="N",
                         help="accelerometer-noise realisations per training run (default 1)")
     args = parser.parse_args(argv)
     if args.noise_seeds < 1:
         parser.error("--noise-seeds must be >= 1")
-    if args.accommodation + args.level_road + args.rough_road > 1:
-        parser.error("--accommodation, --level-road and --rough-road search different tables: give one")
-    ev = Evaluator()
+    if args.accommodation + args.level_road + args.rough_road + args.ceiling > 1:
+        parser.error("--accommodation, --level-road, --rough-road and --ceiling search different tables: give one")
+    if not 0.0 <= args.lag_s <= 0.1:
+        parser.error(f"--lag-s must be in [0, 0.1] s, got {args.lag_s:g}")
+    ev = Evaluator(args.lag_s)
     gains = {k: ev.calibration.chassis[k] for k in WEIGHTS + ESTIMATOR}
     gains["accommodation"] = {k: ev.calibration.chassis.get("accommodation", {}).get(k, gains[k]) for k in WEIGHTS}
     gains["level_road"] = {k: ev.calibration.chassis.get("level_road", {}).get(k, gains["accommodation"][k])
@@ -335,14 +394,22 @@ def main(argv=None) -> int:
     if args.tradeoff:
         tradeoff(ev, gains, Path(args.out or "chassis_out"))
         return 0
-    if not args.evaluate:
+    if args.ceiling:
+        j, rows = evaluate(ev, gains, t2_neighbours(), GOAL_LIMITS)
+        print_rows(f"T2's neighbours under the calibration's gains: J = {j:.4f} (goal limits)", t2_neighbours(), rows)
+        gains = ceiling(ev, gains)
+        print("the T2 ceiling's gains (tuned on T2):", json.dumps(gains))
+        j, rows = evaluate(ev, gains, t2_neighbours(), GOAL_LIMITS)
+        print_rows(f"T2's neighbours under the ceiling's gains: J = {j:.4f} (goal limits)", t2_neighbours(), rows)
+    elif not args.evaluate:
         mode = ("accommodation" if args.accommodation else "level_road" if args.level_road
                 else "rough_road" if args.rough_road else None)
         gains = search(ev, gains, args.rounds, args.noise_seeds, mode)
         print("chosen weights:", json.dumps(gains))
     sets = [("training set", training_set(args.noise_seeds))]
     if not args.training_only:
-        sets.append(("test set (not used by the search)", test_set()))
+        sets.append(("test set (its T2 runs searched on: the ceiling)" if args.ceiling
+                     else "test set (not used by the search)", test_set()))
         sets.append(("test set with the training's accelerometer noise", noisy(test_set(), seeds=1)))
     for title, scenarios in sets:
         j, rows = evaluate(ev, gains, scenarios)
