@@ -2,12 +2,14 @@
 
 The bench's lockstep exchange over the embedded bus with nodes that do no work: six processes in
 the plant's, the four corners' and the supervisor's places, each joining with that node's receive
-filters and sending that node's frames of each cycle (IDs, lengths, networks and periods from the
-DBC; the payload only the cycle's number), and waiting for what that node waits for:
+filters (hearing its own sync or output back, as those nodes do), sending that node's frames of
+each cycle (IDs, lengths, networks and periods from the DBC; the payload only the cycle's
+number), and waiting for what that node waits for:
 
 - the plant: cycle k's sync, four sensor frames (and the speed, the heartbeat, the truth frames on
   the bench network when due) in one write, then the four corners' outputs of k;
-- a corner: cycle k's sync and four sensor frames, and SUP_CMD of k-1; then its output of k;
+- a corner: cycle k's sync and four sensor frames, SUP_CMD and the four outputs of k-1; then its
+  output of k;
 - the supervisor: cycle k's sensor frames and the outputs of k-1; then SUP_CMD of k;
 - with ``--logger``, a seventh process receiving every frame of both networks (as the bench's
   logger does, without writing).
@@ -20,6 +22,7 @@ the work. Printed: RTF (5 ms a cycle over the wall time), frames/s, each process
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import json
 import os
@@ -48,21 +51,24 @@ HEARTBEATS = ("HB_PLANT", *(f"HB_ECU_{c}" for c in CORNERS), "HB_SUPERVISOR")
 TRUTH = ("TRUTH_SYNC", "TRUTH_BODY", "TRUTH_FDELTA", "TRUTH_DAMPER_FORCE")
 LOGGER_QUIET_S = 2.0  # the logger stops once neither network has had a frame for this long
 ROLES = ("PLANT", *(f"ECU_{c}" for c in CORNERS), "SUPERVISOR")
-# what each node listens to (as plant_sim.bench_process, ecu.corner_process, ecu.supervisor_process)
+# what each node listens to (as plant_sim.bench_process, ecu.corner_process, ecu.supervisor_process),
+# and the message of its own it hears back from the bus as they do (NodeShell's own_echo)
 LISTEN = {"PLANT": (*OUTPUTS, *HEARTBEATS[1:]),
           "SUPERVISOR": (SYNC_MESSAGE, "VEHICLE_SPEED", *SENSORS, *OUTPUTS, *HEARTBEATS[:5])}
 for _c in CORNERS:
     LISTEN[f"ECU_{_c}"] = (SYNC_MESSAGE, *SENSORS, *OUTPUTS, "SUP_CMD", *HEARTBEATS)
+OWN_ECHO = {"PLANT": SYNC_MESSAGE, **{f"ECU_{c}": f"ECU_{c}_OUT" for c in CORNERS}}
+MAX_CYCLES = 65535  # the payload's cycle number in the 2-byte sync frame
 
 
 class FloorError(RuntimeError):
     """The exchange did not run to its end (a process could not join, or died)."""
 
 
-def positive_int(text: str) -> int:
+def cycle_count(text: str) -> int:
     value = int(text)
-    if value < 1:
-        raise ValueError(text)
+    if not 1 <= value <= MAX_CYCLES:
+        raise argparse.ArgumentTypeError(f"must be 1..{MAX_CYCLES}, got {text}")
     return value
 
 
@@ -94,11 +100,12 @@ def run_role(spec: str, role: str, cycles: int, out: str) -> None:
     codec = CanCodec()
     f = Frames(codec)
     bench_network = codec.info("TRUTH_SYNC").network
-    filters = None
+    filters, echo = None, OWN_ECHO.get(role)
     if role != "LOGGER":
-        filters = [{"can_id": codec.info(n).frame_id, "can_mask": 0x7FF, "extended": False} for n in LISTEN[role]]
+        filters = [{"can_id": codec.info(n).frame_id, "can_mask": 0x7FF, "extended": False}
+                   for n in {*LISTEN[role], *([echo] if echo else [])}]
     try:
-        bus = open_bus(spec, can_filters=filters)
+        bus = open_bus(spec, can_filters=filters, receive_own_messages=echo is not None)
         bench = open_bus(network_spec(spec, codec.networks().index(bench_network), bench_network),
                          can_filters=None if role == "LOGGER" else [{"can_id": 0, "can_mask": 0x7FF, "extended": True}])
     except BusError as exc:
@@ -150,10 +157,9 @@ def run_role(spec: str, role: str, cycles: int, out: str) -> None:
                 frames = [f.frame("SUP_CMD", k)] + ([f.frame("HB_SUPERVISOR", k)] if k % f.every("HB_SUPERVISOR") == 0 else [])
                 send_frames(bus, frames)
                 sent += len(frames)
-            else:
-                ok = wait_for(k, {sync_id} | sensor_ids) and (k == 0 or wait_for(k - 1, {sup_id}))
+            else:  # (its own output comes back too: the set of k-1 is all four)
+                ok = wait_for(k, {sync_id} | sensor_ids) and (k == 0 or wait_for(k - 1, {sup_id} | output_ids))
                 frames = [f.frame(f"{role}_OUT", k)] + ([f.frame(f"HB_{role}", k)] if k % f.every(f"HB_{role}") == 0 else [])
-                heard.setdefault(k, set()).add(codec.info(f"{role}_OUT").frame_id)  # (its own, not echoed)
                 send_frames(bus, frames)
                 sent += len(frames)
             heard.pop(k - 2, None)
@@ -215,7 +221,7 @@ def print_floor(res: dict, cycles: int, period_s: float, bus: str) -> tuple[floa
 
 def main(argv=None) -> int:
     parser = parser_for(__doc__)
-    parser.add_argument("--cycles", type=positive_int, default=4000, help="plant cycles (default 4000: 20 s)")
+    parser.add_argument("--cycles", type=cycle_count, default=4000, help="plant cycles (default 4000: 20 s)")
     parser.add_argument("--logger", action="store_true", help="a seventh process receiving every frame")
     parser.add_argument("--bus", default=None, metavar="SPEC",
                         help="this bus (e.g. socketcan:vcan0 inside hil/uml-run, its bench network vcan1) "
