@@ -40,8 +40,10 @@ the estimator's first five time constants searched ON T2 (with the FL leak and f
 the goals 1.25x / 1.10x as the only constraints, steps x0.25/x4, x0.5/x2, x0.7/x1.4), then the
 training and test sets under those gains, and bump sets around T2 (its geometry at other speeds
 and shifts, held out: ``t2_neighbours``) under the calibration's and those gains: how far this law
-family reaches on T2, and whether that reach holds off T2. ``--lag-s TAU``: the plant's MR current time constant and the
-ECU calibration's alike (every mode). Prints figures; asserts nothing; writes nothing unless --out.
+family reaches on T2, and whether that reach holds off T2. ``--lag-s TAU``: the plant's MR
+current time constant and the ECU calibration's alike (every mode; the isolation threshold's
+fault-free runs, ``hil.fdi_thresholds``, keep the plant without it). Prints figures; asserts
+nothing; writes nothing unless --out.
 """
 
 from __future__ import annotations
