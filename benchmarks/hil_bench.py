@@ -32,7 +32,7 @@ sys.path.insert(0, str(ROOT))
 import can  # noqa: E402
 
 from benchmark_args import parser_for  # noqa: E402
-from lockstep_floor import FloorError, floor, print_floor  # noqa: E402
+from lockstep_floor import FloorError, floor, print_floor, run_at_barrier  # noqa: E402
 from dbc.bus import open_bus  # noqa: E402
 from dbc.codec import SYNC_MESSAGE, CanCodec  # noqa: E402
 from dbc.embedded_bus import EmbeddedBusProcess  # noqa: E402
@@ -70,23 +70,11 @@ def raw_rate(url: str, tmp: Path) -> float:
     """Frames/s on the hub with N_NODES processes sending N_FRAMES each and receiving all others'.
     They start together once all have joined (a start time 2 s ahead, as before, was too short for
     six interpreters starting on two cores: a late node missed the first frames)."""
-    procs = [subprocess.Popen([sys.executable, __file__, "--node", url, str(i), str(tmp / f"n{i}.json")],
-                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True) for i in range(N_NODES)]
-    try:
-        joined = [p.stdout.readline().strip() == "READY" for p in procs]
-        if not all(joined):
-            print(f"  raw exchange: {joined.count(False)} of {N_NODES} processes could not join the bus")
-            return float("nan")
-        for p in procs:
-            p.stdin.write("GO\n")
-            p.stdin.close()
-        for p in procs:
-            p.wait(300)
-    finally:  # (one that failed to join leaves the others waiting at the barrier)
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-                p.wait()
+    late, _ = run_at_barrier({i: [sys.executable, __file__, "--node", url, str(i), str(tmp / f"n{i}.json")]
+                              for i in range(N_NODES)}, timeout_s=300)
+    if late:
+        print(f"  raw exchange: {len(late)} of {N_NODES} processes could not join the bus")
+        return float("nan")
     results = [json.loads((tmp / f"n{i}.json").read_text()) for i in range(N_NODES)]
     seconds = max(r["seconds"] for r in results)
     lost = sum((N_NODES - 1) * N_FRAMES - r["received"] for r in results)

@@ -114,8 +114,10 @@ def run_role(spec: str, role: str, cycles: int, out: str) -> None:
     sys.stdin.readline()  # the start barrier
     cpu0, wall0 = time.process_time(), time.perf_counter()
     got = sent = 0
-    sync_id, sup_id = f.ids(SYNC_MESSAGE).pop(), f.ids("SUP_CMD").pop()
+    sync_id, sup_id = codec.info(SYNC_MESSAGE).frame_id, codec.info("SUP_CMD").frame_id
     sensor_ids, output_ids = f.ids(*SENSORS), f.ids(*OUTPUTS)
+    speed_every, truth_every = f.every("VEHICLE_SPEED"), f.every("TRUTH_BODY")
+    heartbeat_every = f.every(f"HB_{role}") if role != "LOGGER" else 0
     heard: dict[int, set[int]] = {}  # cycle -> frame IDs of it heard
 
     def wait_for(k: int, ids: set[int]) -> bool:
@@ -142,24 +144,24 @@ def run_role(spec: str, role: str, cycles: int, out: str) -> None:
         for k in range(cycles):
             if role == "PLANT":
                 frames = [f.frame(SYNC_MESSAGE, k), *(f.frame(n, k) for n in SENSORS)]
-                if k % f.every("VEHICLE_SPEED") == 0:
+                if k % speed_every == 0:
                     frames.append(f.frame("VEHICLE_SPEED", k))
-                if k % f.every("HB_PLANT") == 0:
+                if k % heartbeat_every == 0:
                     frames.append(f.frame("HB_PLANT", k))
                 send_frames(bus, frames)
                 sent += len(frames)
-                if k % f.every("TRUTH_BODY") == 0:
+                if k % truth_every == 0:
                     send_frames(bench, [f.frame(n, k) for n in TRUTH])
                     sent += len(TRUTH)
                 ok = wait_for(k, output_ids)
             elif role == "SUPERVISOR":
                 ok = wait_for(k, sensor_ids) and (k == 0 or wait_for(k - 1, output_ids))
-                frames = [f.frame("SUP_CMD", k)] + ([f.frame("HB_SUPERVISOR", k)] if k % f.every("HB_SUPERVISOR") == 0 else [])
+                frames = [f.frame("SUP_CMD", k)] + ([f.frame("HB_SUPERVISOR", k)] if k % heartbeat_every == 0 else [])
                 send_frames(bus, frames)
                 sent += len(frames)
             else:  # (its own output comes back too: the set of k-1 is all four)
                 ok = wait_for(k, {sync_id} | sensor_ids) and (k == 0 or wait_for(k - 1, {sup_id} | output_ids))
-                frames = [f.frame(f"{role}_OUT", k)] + ([f.frame(f"HB_{role}", k)] if k % f.every(f"HB_{role}") == 0 else [])
+                frames = [f.frame(f"{role}_OUT", k)] + ([f.frame(f"HB_{role}", k)] if k % heartbeat_every == 0 else [])
                 send_frames(bus, frames)
                 sent += len(frames)
             heard.pop(k - 2, None)
@@ -176,32 +178,47 @@ def floor(spec: str, hub_pid: int | None, tmp: Path, cycles: int, logger: bool) 
     ``spec``, and the embedded hub's CPU over the same exchange (``HUB``; with ``hub_pid`` None,
     e.g. on SocketCAN, none)."""
     roles = (*ROLES, *(("LOGGER",) if logger else ()))
-    procs = {r: subprocess.Popen([sys.executable, __file__, "--role", spec, r, str(cycles), str(tmp / f"{r}.json")],
-                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True) for r in roles}
+    hub_cpu = []  # the hub's CPU seconds when the processes are released and when they have ended
+    sample = (lambda: hub_cpu.append(process_cpu_s(hub_pid))) if hub_pid is not None else None
+    late, codes = run_at_barrier({r: [sys.executable, __file__, "--role", spec, r, str(cycles), str(tmp / f"{r}.json")]
+                                  for r in roles}, sample)
+    if late:
+        raise FloorError(f"lockstep floor: {', '.join(late)} could not join the bus")
+    failed = [f"{r} (exit {code})" for r, code in codes.items() if code != 0]
+    if failed:
+        raise FloorError(f"lockstep floor: {', '.join(failed)} failed")
+    res = {r: json.loads((tmp / f"{r}.json").read_text()) for r in roles}
+    if sample is not None:
+        sample()
+        res["HUB"] = {"cpu_s": hub_cpu[1] - hub_cpu[0], "sent": 0, "ok": True}
+    return res
+
+
+def run_at_barrier(commands: dict, on_release=None, timeout_s: float = 600.0) -> tuple[list, dict]:
+    """Start every command (a process that prints READY once it has joined the bus, then waits for
+    a line on stdin); once all are ready, call ``on_release`` and release them together; wait for
+    them to end. Returns the keys of those that never got ready ([] if none) and each one's exit
+    code; a process still running then (the others wait for one that failed) is killed. (Six
+    interpreters starting on two cores can miss a start time a few seconds ahead: a barrier.)"""
+    procs = {k: subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+             for k, cmd in commands.items()}
     try:
-        late = [r for r, p in procs.items() if p.stdout.readline().strip() != "READY"]
-        if late:
-            raise FloorError(f"lockstep floor: {', '.join(late)} could not join the bus")
-        hub_cpu0 = process_cpu_s(hub_pid) if hub_pid is not None else None
-        for p in procs.values():
-            p.stdin.write("GO\n")
-            p.stdin.flush()
-        for p in procs.values():
-            p.stdin.close()
-            p.wait(600)
-        hub_cpu_s = process_cpu_s(hub_pid) - hub_cpu0 if hub_pid is not None else None
+        late = [k for k, p in procs.items() if p.stdout.readline().strip() != "READY"]
+        if not late:
+            if on_release is not None:
+                on_release()
+            for p in procs.values():
+                p.stdin.write("GO\n")
+                p.stdin.flush()
+            for p in procs.values():
+                p.stdin.close()
+                p.wait(timeout_s)
     finally:
         for p in procs.values():
             if p.poll() is None:
                 p.kill()
                 p.wait()
-    failed = [f"{r} (exit {p.returncode})" for r, p in procs.items() if p.returncode != 0]
-    if failed:
-        raise FloorError(f"lockstep floor: {', '.join(failed)} failed")
-    res = {r: json.loads((tmp / f"{r}.json").read_text()) for r in roles}
-    if hub_cpu_s is not None:
-        res["HUB"] = {"cpu_s": hub_cpu_s, "sent": 0, "ok": True}
-    return res
+    return late, {k: p.returncode for k, p in procs.items()}
 
 
 def print_floor(res: dict, cycles: int, period_s: float, bus: str) -> tuple[float, float]:
